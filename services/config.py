@@ -1,0 +1,69 @@
+"""The whole config file as one validated object: every service loads it, so a bad file stops them all.
+
+Section models live beside their service (``services/<name>/config.py``); this module composes them.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, field_validator, model_validator
+
+from services.control.config import ControlConfig, PlannerConfig
+from services.evaluator.config import EvaluatorConfig
+from services.executor.config import ExecutorConfig
+from services.fusion.config import FusionConfig
+from services.render.config import RenderConfig
+from services.twin.config import TwinConfig
+from shared import config as config_io
+from shared.config import ConfigModel, ZenohSettings
+from shared.errors import ConfigError
+from shared.tokens import SecuritySettings
+
+
+class ProjectConfig(ConfigModel):
+    cell: str = Field("c0", pattern=r"^[a-z0-9][a-z0-9_-]*$", description="the work cell: ag/<cell>/... keys")
+    log_level: Literal["debug", "info", "warning", "error"] = "info"
+    zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
+    security: SecuritySettings = Field(default_factory=SecuritySettings)
+    twin: TwinConfig = Field(default_factory=TwinConfig)
+    render: RenderConfig = Field(default_factory=RenderConfig)
+    evaluators: list[EvaluatorConfig] = Field(min_length=1)
+    fusion: FusionConfig = Field(default_factory=FusionConfig)
+    executor: ExecutorConfig = Field(default_factory=ExecutorConfig)
+    control: ControlConfig = Field(default_factory=ControlConfig)
+    planner: PlannerConfig = Field(default_factory=PlannerConfig)
+
+    @field_validator("evaluators")
+    @classmethod
+    def _unique_names(cls, value: list[EvaluatorConfig]) -> list[EvaluatorConfig]:
+        names = [e.name for e in value]
+        duplicates = sorted({n for n in names if names.count(n) > 1})
+        if duplicates:
+            raise ValueError(f"evaluator names must be unique, repeated: {duplicates}")
+        return value
+
+    @model_validator(mode="after")
+    def _quorum(self) -> ProjectConfig:
+        if self.fusion.quorum > len(self.evaluators):
+            raise ValueError(
+                f"fusion.quorum {self.fusion.quorum} exceeds the {len(self.evaluators)} configured evaluators"
+            )
+        return self
+
+    def evaluator(self, name: str) -> EvaluatorConfig:
+        for spec in self.evaluators:
+            if spec.name == name:
+                return spec
+        raise ConfigError(
+            f"no evaluator named {name!r} in the config (configured: {[e.name for e in self.evaluators]})"
+        )
+
+
+def load_project_config(
+    explicit: str | os.PathLike[str] | None = None, overrides: list[str] | None = None
+) -> tuple[ProjectConfig, Path]:
+    """Load and validate the config file (``--config``, ``$AG_CONFIG`` or the default) with ``--set`` overrides."""
+    return config_io.load(ProjectConfig, explicit, overrides)

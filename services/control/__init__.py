@@ -1,0 +1,1 @@
+"""Control: the REST API, the receding-horizon episode loop, the episode store."""

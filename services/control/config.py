@@ -1,0 +1,62 @@
+"""``[control]`` (REST API, store) and ``[planner]`` (proposal sampling and the Appendix A schedules)."""
+
+from __future__ import annotations
+
+import math
+
+from pydantic import Field, model_validator
+
+from shared.config import ConfigModel
+
+
+class ControlConfig(ConfigModel):
+    instance: str = Field("main", description="instance name in the control keys")
+    host: str = Field("127.0.0.1", description="REST API bind address")
+    port: int = Field(8080, ge=0, le=65535, description="REST API port (0: any free port)")
+    twin_timeout_s: float = Field(30.0, gt=0, description="deadline of twin reset/filter/validate requests")
+    executor_timeout_s: float = Field(120.0, gt=0, description="deadline of one executed segment")
+    max_episodes: int = Field(1, ge=1, description="episodes that may run at once on this cell")
+    store: str = Field(
+        "var/episodes.sqlite", description="episode store (SQLite), relative to the project root"
+    )
+
+
+class PlannerConfig(ConfigModel):
+    """Paper Appendix A: R_t' = Rmin + (R0 - Rmin) e^(-λ_R t'), θ likewise, N anneals from N0 to Nmin."""
+
+    r0: float = Field(0.25, gt=0, description="initial sampling radius, metres")
+    r_min: float = Field(0.10, gt=0, description="final sampling radius, metres")
+    lambda_r: float = Field(0.693, ge=0)
+    theta0_deg: float = Field(90.0, gt=0, le=180)
+    theta_min_deg: float = Field(30.0, gt=0, le=180)
+    lambda_theta: float = Field(0.712, ge=0)
+    n0: int = Field(8, ge=1, le=32, description="candidates at the start of a stage")
+    n_min: int = Field(3, ge=1, le=32, description="candidates late in a stage")
+    min_length: float = Field(0.01, gt=0, description="shortest sampled segment, metres")
+    exploration: float = Field(
+        0.34, ge=0, le=1, description="share of guided proposals drawn uniformly instead"
+    )
+    max_steps: int = Field(80, ge=1, description="steps before an episode gives up (a task may set fewer)")
+    max_barren_steps: int = Field(
+        6, ge=1, description="consecutive steps with nothing feasible/valid before giving up"
+    )
+    sample_box_min: tuple[float, float, float] = (-0.50, -0.28, 0.705)
+    sample_box_max: tuple[float, float, float] = (0.50, 0.28, 1.20)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> PlannerConfig:
+        if self.r_min > self.r0:
+            raise ValueError("r_min must not exceed r0")
+        if self.theta_min_deg > self.theta0_deg:
+            raise ValueError("theta_min_deg must not exceed theta0_deg")
+        if self.n_min > self.n0:
+            raise ValueError("n_min must not exceed n0")
+        return self
+
+    @property
+    def theta0(self) -> float:
+        return math.radians(self.theta0_deg)
+
+    @property
+    def theta_min(self) -> float:
+        return math.radians(self.theta_min_deg)

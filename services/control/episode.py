@@ -1,0 +1,379 @@
+"""The receding-horizon episode loop (paper §III, DESIGN.md §1), run by control against the other services.
+
+Per step: sample proposals (score-guided prior, N/R/θ schedule) -> the twin filters whole segments -> fusion renders,
+asks every evaluator and fuses (Eq. 1-3, 5) -> the twin validates the chosen segment with physics (rollback on
+failure) -> the step is committed to the store -> the executor executes exactly the validated waypoints and gripper
+command -> signals advance the stage or end the episode. Every request crosses Zenoh with an explicit deadline.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from services.config import ProjectConfig
+from services.control.planner import DirectionalPrior, ProposalSampler, Schedule, schedule
+from services.control.records import CandidateRecord, EpisodeRecord, StepRecord
+from services.control.store import EpisodeStore
+from shared import keys, tasks
+from shared.bus import Bus
+from shared.errors import AGError
+from shared.messages import (
+    AbortRequest,
+    BeginRequest,
+    DecideReply,
+    DecideRequest,
+    EpisodeEvent,
+    ExecuteRequest,
+    FilterReply,
+    FilterRequest,
+    ResetRequest,
+    Segment,
+    TwinState,
+    ValidateReply,
+    ValidateRequest,
+)
+
+log = logging.getLogger("ag.control")
+
+
+@dataclass
+class _Outcome:
+    kind: str  # barren | rejected | moved | halted
+    state: TwinState | None = None
+    prior: DirectionalPrior | None = None
+    transition: bool = False
+    complete: bool = False
+
+
+class EpisodeRunner:
+    """Runs one episode to its end; ``abort()`` stops it between or during steps and stops the robot."""
+
+    def __init__(
+        self,
+        bus: Bus,
+        config: ProjectConfig,
+        store: EpisodeStore,
+        record: EpisodeRecord,
+        on_event: Callable[[EpisodeEvent], None],
+    ) -> None:
+        self.bus = bus
+        self.config = config
+        self.store = store
+        self.record = record
+        self.task = tasks.load_task(record.task)
+        self.sampler = ProposalSampler(config.planner)
+        self.rng = np.random.default_rng(record.seed)
+        self._on_event = on_event
+        self._seq = 0
+        self._aborted: str | None = None
+        cell = config.cell
+        self.twin_key = lambda ep: ep.key(cell, config.twin.instance)
+        self.exec_key = lambda ep: ep.key(cell, config.executor.instance)
+        self.fusion_key = keys.FUSION_DECIDE.key(cell, config.fusion.instance)
+
+    # --------------------------------------------------------------------------------------------- events
+    def event(self, kind: str, step: int | None = None, **data: Any) -> None:
+        self._seq += 1
+        message = EpisodeEvent(
+            episode_id=self.record.id, seq=self._seq, kind=kind, step=step, time=time.time(), data=data
+        )
+        try:
+            self.bus.publish_raw(keys.episode_event_key(self.config.cell, self.record.id), message)
+        except Exception as exc:  # events are best effort; the store is the record
+            log.debug("event publish failed: %s", exc)
+        self._on_event(message)
+
+    def abort(self, reason: str) -> None:
+        self._aborted = reason
+
+    # ----------------------------------------------------------------------------------------------- run
+    async def run(self) -> EpisodeRecord:
+        record = self.record
+        record.status = "running"
+        self.store.save_episode(record)
+        self.event("started", task=record.task, variant=record.variant, seed=record.seed)
+        try:
+            status, reason = await self._loop()
+        except asyncio.CancelledError:
+            status, reason = "aborted", self._aborted or "cancelled"
+            await self._stop_robot(reason)
+        except AGError as exc:
+            status, reason = "failed", f"{type(exc).__name__}: {exc.message}"
+            await self._stop_robot(reason)
+        except Exception as exc:  # a bug must still end the episode cleanly and stop the robot
+            log.exception("episode %s crashed", record.id)
+            status, reason = "failed", f"internal error: {type(exc).__name__}: {exc}"
+            await self._stop_robot(reason)
+        record.status = status  # type: ignore[assignment]
+        record.reason = reason
+        record.finished_at = time.time()
+        self.store.save_episode(record)
+        self.event("finished", status=status, reason=reason, steps=len(record.steps))
+        log.info("episode %s %s: %s", record.id, status, reason)
+        return record
+
+    async def _stop_robot(self, reason: str) -> None:
+        try:
+            await self.bus.request(
+                self.exec_key(keys.EXEC_ABORT),
+                keys.EXEC_ABORT,
+                AbortRequest(episode_id=self.record.id, reason=reason),
+                timeout=5.0,
+            )
+        except AGError as exc:
+            log.warning("could not reach the executor to stop episode %s: %s", self.record.id, exc)
+
+    async def _loop(self) -> tuple[str, str]:
+        record, planner = self.record, self.config.planner
+        reset = await self.bus.request(
+            self.twin_key(keys.TWIN_RESET),
+            keys.TWIN_RESET,
+            ResetRequest(episode_id=record.id, task=record.task, seed=record.seed),
+            timeout=self.config.control.twin_timeout_s,
+        )
+        begin = await self.bus.request(
+            self.exec_key(keys.EXEC_BEGIN),
+            keys.EXEC_BEGIN,
+            BeginRequest(grant=reset.grant, scene=reset.scene, backend=record.backend),
+            timeout=self.config.control.executor_timeout_s,
+        )
+        record.backend = begin.backend
+        state = reset.state
+        stage, stage_step, barren = 0, 0, 0
+        prior: DirectionalPrior | None = None
+        active_views: list[int] = []
+        max_steps = min(self.task.max_steps, planner.max_steps)
+        for index in range(max_steps):
+            if self._aborted:
+                raise asyncio.CancelledError
+            uniform = record.variant == "vgtg"
+            plan = schedule(planner, 0 if uniform else stage_step)
+            step = StepRecord(
+                index=index,
+                stage=stage,
+                stage_name=self.task.stages[stage].name,
+                stage_step=stage_step,
+                count=plan.count,
+                radius=plan.radius,
+                theta_deg=math.degrees(plan.theta),
+                version=state.version,
+            )
+            self.event("step_started", index, stage=stage, version=state.version)
+            started = time.perf_counter()
+            outcome = await self._step(step, state, plan, None if uniform else prior, active_views)
+            step.timings_ms["total_ms"] = (time.perf_counter() - started) * 1000
+            record.steps.append(step)
+            self.store.save_step(record.id, step)
+            if outcome.kind == "barren":
+                barren += 1
+                prior, stage_step = None, 0  # fall back to the stage's initial R and θ, no guidance
+                if barren >= planner.max_barren_steps:
+                    return "failed", f"{barren} barren steps in a row: {step.outcome}"
+                continue
+            barren = 0
+            active_views = step.active_views or active_views
+            if outcome.kind == "halted":
+                return "failed", step.outcome
+            prior = outcome.prior
+            if outcome.state is not None:
+                state = outcome.state
+            if outcome.complete:
+                success = step.execution.get("task_success")
+                if success is None:
+                    success = step.validation.get("task_success", False)
+                if success:
+                    return "succeeded", f"task complete after {index + 1} steps"
+                return (
+                    "failed",
+                    f"the evaluators signalled completion but the task is not achieved ({step.outcome})",
+                )
+            if outcome.transition:
+                stage = min(stage + 1, len(self.task.stages) - 1)
+                record.stage = stage
+                stage_step, prior = 0, None
+            else:
+                stage_step += 1
+        return "failed", f"step limit of {max_steps} reached in stage {self.task.stages[stage].name}"
+
+    # ---------------------------------------------------------------------------------------------- step
+    async def _step(
+        self,
+        step: StepRecord,
+        state: TwinState,
+        plan: Schedule,
+        prior: DirectionalPrior | None,
+        active_views: list[int],
+    ) -> _Outcome:
+        record = self.record
+        origin = np.array(state.tcp.position)
+        stage_spec = self.task.stages[step.stage]
+        proposals = self.sampler.propose(origin, plan, prior, self.rng)
+        t = time.perf_counter()
+        filtered: FilterReply = await self.bus.request(
+            self.twin_key(keys.TWIN_FILTER),
+            keys.TWIN_FILTER,
+            FilterRequest(
+                episode_id=record.id,
+                version=state.version,
+                stage=step.stage,
+                proposals=proposals,
+                orientation=record.variant != "rcrm",
+            ),
+            timeout=self.config.control.twin_timeout_s,
+        )
+        step.timings_ms["filter_ms"] = (time.perf_counter() - t) * 1000
+        step.orientation_target = filtered.orientation_target
+        targets = {p.id: p.target for p in proposals}
+        segments: list[Segment] = []
+        for outcome in filtered.outcomes:
+            candidate = CandidateRecord(
+                id=outcome.id, target=targets[outcome.id], status=outcome.status, reason=outcome.reason
+            )
+            if outcome.segment is not None:
+                segments.append(outcome.segment)
+                candidate.waypoints = len(outcome.segment.waypoints)
+                candidate.endpoint = tuple(float(x) for x in outcome.segment.waypoints[-1])
+            step.candidates.append(candidate)
+        step.feasible = len(segments)
+        self.event("candidates", step.index, feasible=step.feasible, proposed=len(proposals))
+        if not segments:
+            step.outcome = "no feasible candidate"
+            return _Outcome("barren")
+
+        t = time.perf_counter()
+        axes = (
+            [stage_spec.object] + ([stage_spec.target] if stage_spec.target else [])
+            if stage_spec.orientation != "none"
+            else []
+        )
+        decision: DecideReply = await self.bus.request(
+            self.fusion_key,
+            keys.FUSION_DECIDE,
+            DecideRequest(
+                episode_id=record.id,
+                step=step.index,
+                version=state.version,
+                variant=record.variant,
+                task=self.task.context(step.stage).model_copy(update={"instruction": record.instruction}),
+                segments=segments,
+                evaluators=record.evaluators,
+                active_views=active_views,
+                axes=axes,
+                seed=record.seed,
+            ),
+            timeout=self.config.fusion.timeout_s,
+        )
+        step.timings_ms["decide_ms"] = (time.perf_counter() - t) * 1000
+        self._record_decision(step, decision)
+        self.event(
+            "scores",
+            step.index,
+            scores={s.id: s.score for s in decision.scores},
+            active_views=decision.active_views,
+        )
+        if decision.chosen is None:
+            step.outcome = f"no decision: {decision.reason}"
+            return _Outcome("barren")
+        chosen = next(s for s in segments if s.id == decision.chosen)
+        self.event("chosen", step.index, id=decision.chosen, score=step.chosen_score, signals=step.signals)
+        scores = {s.id: s.score for s in decision.scores}
+        next_prior = DirectionalPrior.from_scores(
+            origin, [s.waypoints[-1] for s in segments], [scores.get(s.id, 0.0) for s in segments]
+        )
+
+        t = time.perf_counter()
+        validation: ValidateReply = await self.bus.request(
+            self.twin_key(keys.TWIN_VALIDATE),
+            keys.TWIN_VALIDATE,
+            ValidateRequest(
+                episode_id=record.id, version=state.version, segment=chosen, gripper=decision.signals.gripper
+            ),
+            timeout=self.config.control.twin_timeout_s,
+        )
+        step.timings_ms["validate_ms"] = (time.perf_counter() - t) * 1000
+        step.validation = {
+            "ok": validation.ok,
+            "reason": validation.reason,
+            "grasped": validation.grasped,
+            "released": validation.released,
+            "task_success": validation.task_success,
+        }
+        if not validation.ok or validation.validated is None:
+            step.outcome = f"validation rejected T{chosen.id}: {validation.reason}"
+            # Planning resumes from the pre-validation state; guidance keeps the scores but avoids the rejected path.
+            penalised = [
+                scores.get(s.id, 0.0) if s.id != chosen.id else min(scores.values()) - 1.0 for s in segments
+            ]
+            retry_prior = DirectionalPrior.from_scores(origin, [s.waypoints[-1] for s in segments], penalised)
+            return _Outcome("rejected", prior=retry_prior)
+
+        # Committed before the robot moves: a crash after this line never loses a step that moved the robot.
+        step.outcome = f"validated T{chosen.id}, executing"
+        self.store.save_step(record.id, step)
+        t = time.perf_counter()
+        executed = await self.bus.request(
+            self.exec_key(keys.EXEC_EXECUTE),
+            keys.EXEC_EXECUTE,
+            ExecuteRequest(validated=validation.validated, predicted=validation.state),
+            timeout=self.config.control.executor_timeout_s,
+        )
+        step.timings_ms["execute_ms"] = (time.perf_counter() - t) * 1000
+        step.execution = {
+            "ok": executed.ok,
+            "reason": executed.reason,
+            "backend": executed.backend,
+            "divergence_tcp_m": executed.divergence.tcp_m,
+            "divergence_objects_m": executed.divergence.objects_m,
+            "task_success": executed.task_success,
+        }
+        self.event("executed", step.index, ok=executed.ok, divergence_tcp_m=executed.divergence.tcp_m)
+        if not executed.ok:
+            step.outcome = f"executor stopped the episode: {executed.reason}"
+            return _Outcome("halted")
+
+        signals = decision.signals
+        transition = signals.stage_transition
+        if transition and signals.gripper == "close" and validation.grasped is None:
+            transition = False  # the evaluators expected a grasp that did not happen: stay in the stage
+        if transition and signals.gripper == "open" and validation.released is None:
+            transition = False
+        step.outcome = f"executed T{chosen.id}" + (
+            f", gripper {signals.gripper}" if signals.gripper != "none" else ""
+        )
+        if validation.grasped:
+            step.outcome += f" (grasped {validation.grasped})"
+        if validation.released:
+            step.outcome += f" (released {validation.released})"
+        return _Outcome(
+            "moved",
+            state=validation.state,
+            prior=next_prior,
+            transition=transition,
+            complete=signals.task_complete,
+        )
+
+    def _record_decision(self, step: StepRecord, decision: DecideReply) -> None:
+        scores = {s.id: s.score for s in decision.scores}
+        for candidate in step.candidates:
+            candidate.score = scores.get(candidate.id)
+        step.chosen = decision.chosen
+        step.chosen_score = scores.get(decision.chosen) if decision.chosen is not None else None
+        step.active_views = decision.active_views
+        step.replacements = decision.replacements
+        step.views = [v.model_dump() for v in decision.views]
+        step.evaluators = [e.model_dump() for e in decision.evaluators]
+        step.assessments = [a.model_dump(mode="json") for a in decision.assessments]
+        step.signals = decision.signals.model_dump()
+        step.vlm_calls = sum(e.calls for e in decision.evaluators)
+        step.tokens = sum(e.prompt_tokens + e.completion_tokens for e in decision.evaluators)
+        for name, value in decision.timings_ms.items():
+            step.timings_ms[f"decide.{name}"] = value
+        step.images = [self.store.put_image(image.png) for image in decision.images]

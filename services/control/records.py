@@ -1,0 +1,88 @@
+"""What the episode loop records: the REST API's response models and the store's rows (the paper's execution logs)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pydantic import BaseModel, Field
+
+from shared.messages import EpisodeStatus, Variant
+
+
+class CandidateRecord(BaseModel):
+    id: int
+    target: tuple[float, float, float]
+    status: str  # ok | prefix | dropped
+    reason: str
+    waypoints: int = 0
+    endpoint: tuple[float, float, float] | None = None
+    score: float | None = None  # S_j
+
+
+class StepRecord(BaseModel):
+    index: int
+    stage: int
+    stage_name: str
+    stage_step: int  # t'
+    count: int  # N_t'
+    radius: float  # R_t'
+    theta_deg: float  # θ_t'
+    version: int  # the state the step planned from
+    candidates: list[CandidateRecord] = Field(default_factory=list)
+    feasible: int = 0
+    chosen: int | None = None
+    chosen_score: float | None = None
+    active_views: list[int] = Field(default_factory=list)
+    replacements: list[tuple[int, int]] = Field(default_factory=list)
+    views: list[dict[str, Any]] = Field(default_factory=list)  # s_v, q_v, σ_v, α_v per view
+    evaluators: list[dict[str, Any]] = Field(default_factory=list)
+    assessments: list[dict[str, Any]] = Field(
+        default_factory=list
+    )  # every evaluator's parsed (and raw) answer
+    signals: dict[str, Any] = Field(default_factory=dict)
+    orientation_target: tuple[float, float, float, float] | None = None
+    validation: dict[str, Any] = Field(default_factory=dict)
+    execution: dict[str, Any] = Field(default_factory=dict)
+    timings_ms: dict[str, float] = Field(default_factory=dict)
+    vlm_calls: int = 0
+    tokens: int = 0
+    outcome: str = ""  # what this step led to, in words
+    images: list[str] = Field(default_factory=list)  # names of the stored images (views and layout)
+
+
+class EpisodeRequest(BaseModel):
+    """Body of ``POST /episodes``."""
+
+    model_config = {"extra": "forbid"}
+
+    task: str = Field(description="a task name, see GET /tasks")
+    instruction: str | None = Field(
+        None, max_length=2000, description="overrides the task's default instruction"
+    )
+    seed: int = Field(0, ge=0, le=2**31 - 1)
+    variant: Variant = "full"
+    evaluators: list[str] | None = Field(
+        None, min_length=1, description="configured evaluator names (default: all)"
+    )
+    backend: str | None = Field(None, description="an enabled executor backend (default: the configured one)")
+
+
+class EpisodeSummary(BaseModel):
+    id: str
+    status: EpisodeStatus
+
+
+class EpisodeRecord(BaseModel):
+    id: str
+    task: str
+    instruction: str
+    seed: int
+    variant: Variant
+    evaluators: list[str]
+    backend: str
+    status: EpisodeStatus
+    reason: str = ""
+    created_at: float
+    finished_at: float | None = None
+    stage: int = 0
+    steps: list[StepRecord] = Field(default_factory=list)

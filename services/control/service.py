@@ -1,0 +1,184 @@
+"""Control as a service: the REST API in the same asyncio loop as the Zenoh bridge, episodes as asyncio tasks."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import socket
+import time
+import uuid
+from collections.abc import Iterator
+from typing import Any
+
+import uvicorn
+from fastapi import HTTPException
+
+from services.config import ProjectConfig
+from services.control.api import create_app
+from services.control.episode import EpisodeRunner
+from services.control.records import EpisodeRecord, EpisodeRequest
+from services.control.store import EpisodeStore
+from shared import keys, tasks
+from shared.bus import Bus
+from shared.config import resolve_path
+from shared.errors import AGError, ConfigError, TaskError
+from shared.messages import EpisodeEvent, HealthRequest
+from shared.service import Service
+
+log = logging.getLogger("ag.control")
+
+
+class _EmbeddedServer(uvicorn.Server):
+    """uvicorn inside our loop: the service owns SIGINT/SIGTERM, not uvicorn."""
+
+    @contextlib.contextmanager
+    def capture_signals(self) -> Iterator[None]:
+        yield
+
+
+class ControlService(Service):
+    name = "control"
+
+    def __init__(self, bus: Bus, instance: str, config: ProjectConfig) -> None:
+        super().__init__(bus, instance)
+        self.config = config
+        self.store = EpisodeStore(resolve_path(config.control.store))
+        self.evaluator_names = [e.name for e in config.evaluators]
+        self.runners: dict[str, tuple[EpisodeRunner, asyncio.Task[EpisodeRecord]]] = {}
+        self.alive: set[tuple[str, str]] = set()
+        self.app = create_app(self)
+        self.port: int | None = None
+        self._server: _EmbeddedServer | None = None
+        self._server_task: asyncio.Task[None] | None = None
+        self.events: list[EpisodeEvent] = []
+
+    # ------------------------------------------------------------------------------------------ lifecycle
+    async def start(self) -> None:
+        self.bus.watch_alive(None, self._on_alive)
+        sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind((self.config.control.host, self.config.control.port))
+        except OSError as exc:
+            sock.close()
+            raise ConfigError(
+                f"[control] cannot listen on {self.config.control.host}:{self.config.control.port}: {exc.strerror}"
+            ) from None
+        self.port = sock.getsockname()[1]
+        self._server = _EmbeddedServer(
+            uvicorn.Config(self.app, log_level="warning", lifespan="off", access_log=False)
+        )
+        self._server_task = asyncio.create_task(self._server.serve(sockets=[sock]))
+        while not self._server.started:
+            if self._server_task.done():
+                self._server_task.result()
+                raise ConfigError("the REST server stopped while starting")
+            await asyncio.sleep(0.01)
+        log.info("REST API on http://%s:%d", self.config.control.host, self.port)
+
+    async def stop(self) -> None:
+        for runner, task in list(self.runners.values()):
+            runner.abort("control service stopping")
+            task.cancel()
+        for _, task in list(self.runners.values()):
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await task
+        if self._server is not None and self._server_task is not None:
+            self._server.should_exit = True
+            with contextlib.suppress(Exception):
+                await self._server_task
+        self.store.close()
+
+    def _on_alive(self, service: str, instance: str, alive: bool) -> None:
+        (self.alive.add if alive else self.alive.discard)((service, instance))
+
+    # ------------------------------------------------------------------------------------------ episodes
+    async def start_episode(self, body: EpisodeRequest) -> EpisodeRecord:
+        try:
+            task = tasks.load_task(body.task)
+        except TaskError as exc:
+            raise HTTPException(422, f"task: {exc.message}") from None
+        evaluators = body.evaluators or list(self.evaluator_names)
+        unknown = [e for e in evaluators if e not in self.evaluator_names]
+        if unknown:
+            raise HTTPException(
+                422, f"evaluators: not configured: {unknown} (configured: {self.evaluator_names})"
+            )
+        backend = body.backend or self.config.executor.backend
+        if backend not in self.config.executor.backends:
+            raise HTTPException(
+                422, f"backend: {backend!r} is not enabled (enabled: {self.config.executor.backends})"
+            )
+        running = [i for i, (_, t) in self.runners.items() if not t.done()]
+        if len(running) >= self.config.control.max_episodes:
+            raise HTTPException(
+                409, f"episode {running[0]} is still running on cell {self.cell}: abort it or wait"
+            )
+        record = EpisodeRecord(
+            id=uuid.uuid4().hex[:12],
+            task=body.task,
+            instruction=body.instruction or task.instruction,
+            seed=body.seed,
+            variant=body.variant,
+            evaluators=evaluators,
+            backend=backend,
+            status="pending",
+            created_at=time.time(),
+        )
+        self.store.save_episode(record)
+        runner = EpisodeRunner(self.bus, self.config, self.store, record, self._keep_event)
+        self.runners[record.id] = (runner, asyncio.create_task(runner.run(), name=f"episode-{record.id}"))
+        return record
+
+    def _keep_event(self, event: EpisodeEvent) -> None:
+        self.events.append(event)
+        del self.events[:-1000]
+
+    def episode(self, episode_id: str) -> EpisodeRecord | None:
+        if episode_id in self.runners:
+            return self.runners[episode_id][0].record
+        return self.store.get(episode_id)
+
+    async def abort_episode(self, episode_id: str) -> EpisodeRecord:
+        if episode_id not in self.runners:
+            record = self.store.get(episode_id)
+            if record is None:
+                raise HTTPException(404, f"episode_id: no episode {episode_id!r}")
+            raise HTTPException(409, f"episode {episode_id} is not running (status {record.status})")
+        runner, task = self.runners[episode_id]
+        if task.done():
+            raise HTTPException(409, f"episode {episode_id} is not running (status {runner.record.status})")
+        runner.abort("aborted through the REST API")
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        return runner.record
+
+    # -------------------------------------------------------------------------------------------- health
+    async def health(self) -> dict[str, Any]:
+        async def probe(service: str, instance: str) -> dict[str, Any]:
+            entry: dict[str, Any] = {"service": service, "instance": instance, "alive": True}
+            try:
+                reply = await self.bus.request(
+                    keys.health(service).key(self.cell, instance),
+                    keys.health(service),
+                    HealthRequest(),
+                    timeout=2.0,
+                )
+                entry.update(healthy=reply.state == "running", state=reply.state, detail=reply.detail)
+            except AGError as exc:
+                entry.update(healthy=False, state="unreachable", detail={"error": exc.message})
+            return entry
+
+        seen = sorted(self.alive | {(self.name, self.instance)})
+        instances = await asyncio.gather(*(probe(s, i) for s, i in seen))
+        present = {s for s, _ in seen}
+        expected = {"twin", "render", "fusion", "executor", "control"}
+        missing = sorted(expected - present)
+        missing += [f"evaluator/{e}" for e in self.evaluator_names if ("evaluator", e) not in seen]
+        ok = not missing and all(i["healthy"] for i in instances)
+        return {"ok": ok, "cell": self.cell, "missing": missing, "instances": list(instances)}
+
+    def health_detail(self) -> dict[str, str | int | float | bool | None]:
+        return {"port": self.port, "running": sum(1 for _, t in self.runners.values() if not t.done())}

@@ -1,0 +1,135 @@
+"""The episode store: SQLite in WAL mode, images as content-addressed files beside it.
+
+A step is committed before its segment is sent to the executor, so a crash never loses a step that moved the robot.
+On open, episodes still marked ``running`` (their control process died) become ``interrupted`` with their steps
+intact. Nothing secret is stored: records hold the names of evaluators, never their keys.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sqlite3
+import threading
+import time
+from pathlib import Path
+
+from services.control.records import EpisodeRecord, StepRecord
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS episodes (
+    id TEXT PRIMARY KEY,
+    task TEXT NOT NULL,
+    status TEXT NOT NULL,
+    created_at REAL NOT NULL,
+    record TEXT NOT NULL
+);
+CREATE TABLE IF NOT EXISTS steps (
+    episode_id TEXT NOT NULL REFERENCES episodes(id),
+    idx INTEGER NOT NULL,
+    record TEXT NOT NULL,
+    PRIMARY KEY (episode_id, idx)
+);
+CREATE INDEX IF NOT EXISTS episodes_status ON episodes(status, created_at);
+"""
+
+
+class EpisodeStore:
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.images = path.parent / f"{path.stem}-images"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.images.mkdir(parents=True, exist_ok=True)
+        self._lock = threading.Lock()
+        self._db = sqlite3.connect(str(path), check_same_thread=False, isolation_level=None)
+        self._db.execute("PRAGMA journal_mode=WAL")
+        self._db.execute("PRAGMA synchronous=NORMAL")
+        self._db.executescript(SCHEMA)
+        self.interrupted = self._mark_interrupted()
+
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()
+
+    def _mark_interrupted(self) -> list[str]:
+        with self._lock:
+            rows = self._db.execute(
+                "SELECT id, record FROM episodes WHERE status IN ('running', 'pending')"
+            ).fetchall()
+            for episode_id, raw in rows:
+                record = EpisodeRecord.model_validate_json(raw)
+                record.status = "interrupted"
+                record.reason = "the control service stopped while the episode was running"
+                record.finished_at = time.time()
+                self._db.execute(
+                    "UPDATE episodes SET status = ?, record = ? WHERE id = ?",
+                    (record.status, record.model_dump_json(exclude={"steps"}), episode_id),
+                )
+        return [row[0] for row in rows]
+
+    # ------------------------------------------------------------------------------------------- writes
+    def save_episode(self, record: EpisodeRecord) -> None:
+        with self._lock:
+            self._db.execute(
+                "INSERT INTO episodes (id, task, status, created_at, record) VALUES (?, ?, ?, ?, ?) "
+                "ON CONFLICT(id) DO UPDATE SET status = excluded.status, record = excluded.record",
+                (
+                    record.id,
+                    record.task,
+                    record.status,
+                    record.created_at,
+                    record.model_dump_json(exclude={"steps"}),
+                ),
+            )
+
+    def save_step(self, episode_id: str, step: StepRecord) -> None:
+        with self._lock:
+            self._db.execute(
+                "INSERT INTO steps (episode_id, idx, record) VALUES (?, ?, ?) "
+                "ON CONFLICT(episode_id, idx) DO UPDATE SET record = excluded.record",
+                (episode_id, step.index, step.model_dump_json()),
+            )
+
+    def put_image(self, data: bytes, suffix: str = ".png") -> str:
+        name = hashlib.sha256(data).hexdigest()[:32] + suffix
+        target = self.images / name
+        if not target.exists():
+            tmp = target.with_suffix(".tmp")
+            tmp.write_bytes(data)
+            tmp.replace(target)
+        return name
+
+    # -------------------------------------------------------------------------------------------- reads
+    def get(self, episode_id: str) -> EpisodeRecord | None:
+        with self._lock:
+            row = self._db.execute("SELECT record FROM episodes WHERE id = ?", (episode_id,)).fetchone()
+            if row is None:
+                return None
+            steps = self._db.execute(
+                "SELECT record FROM steps WHERE episode_id = ? ORDER BY idx", (episode_id,)
+            ).fetchall()
+        record = EpisodeRecord.model_validate_json(row[0])
+        record.steps = [StepRecord.model_validate_json(s[0]) for s in steps]
+        return record
+
+    def list(
+        self, status: str | None = None, task: str | None = None, limit: int = 50, offset: int = 0
+    ) -> list[EpisodeRecord]:
+        query, args = "SELECT record FROM episodes WHERE 1=1", []
+        if status:
+            query += " AND status = ?"
+            args.append(status)
+        if task:
+            query += " AND task = ?"
+            args.append(task)
+        query += " ORDER BY created_at DESC LIMIT ? OFFSET ?"
+        args += [limit, offset]
+        with self._lock:
+            rows = self._db.execute(query, args).fetchall()
+        return [EpisodeRecord.model_validate(json.loads(r[0])) for r in rows]
+
+    def image_path(self, name: str) -> Path | None:
+        if "/" in name or ".." in name:
+            return None
+        path = self.images / name
+        return path if path.exists() else None

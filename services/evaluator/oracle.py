@@ -1,0 +1,274 @@
+"""The oracle evaluator: answers the VLM's structured questions from privileged twin state. It is not a VLM.
+
+It reads the true scene, the committed state and the task's declared stage goals, and answers in exactly the
+response schema a VLM answers in (``AssessReply``), so fusion cannot tell the difference except by the provider name:
+
+- safety: clearance of the path from every body other than the intended target, relative to how close the stage
+  goal itself must come to that body;
+- task alignment: progress of the endpoint toward the current stage goal along an approach funnel (stay above the
+  goal until horizontally close), orientation targets being part of the goal;
+- efficiency: path directness (progress per metre travelled);
+- physical plausibility: reachability and joint margins at the endpoint;
+- view clarity q: projected separation of the candidates' endpoints, how many are in frame, foreshortening of the
+  paths, whether the goal is in frame.
+
+A seeded perception model adds Gaussian noise whose spread grows as a view's clarity falls (and is larger for the
+holistic prompt), so that view selection and multi-view fusion matter as they do with a real VLM. The signals
+(gripper, stage transition, completion) are judged for the candidate the oracle itself scores best.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+
+import numpy as np
+
+from services.evaluator.config import OracleEvaluatorConfig
+from shared import tasks
+from shared.cameras import Camera, ViewSpec
+from shared.geometry import densify, path_length, pose_matrix
+from shared.messages import (
+    AssessReply,
+    AssessRequest,
+    BodySpec,
+    CandidateScores,
+    SceneSpec,
+    Segment,
+    Signals,
+    TwinState,
+    ViewAssessment,
+)
+from shared.sim import cell, ur5e
+from shared.sim.shapes import signed_distance
+
+TEMPLATE_VERSION = "oracle-v1"
+DEFAULT_WEIGHTS = np.array([0.25, 0.35, 0.20, 0.20])
+
+
+def approach_potential(point: np.ndarray, goal: np.ndarray, approach_height: float) -> float:
+    """Distance to ``goal`` along a funnel: until horizontally close, staying ``approach_height`` above it is free."""
+    horizontal = float(np.linalg.norm(point[:2] - goal[:2]))
+    rise = float(point[2] - goal[2])
+    required = min(approach_height, 1.5 * horizontal)
+    return horizontal + abs(rise) + 2.0 * max(0.0, required - rise)
+
+
+class Oracle:
+    """Scores for one request; stateless apart from its configuration."""
+
+    def __init__(
+        self, config: OracleEvaluatorConfig, views: dict[int, ViewSpec], width: int, height: int
+    ) -> None:
+        self.config = config
+        self.views = views
+        self.width = width
+        self.height = height
+        self.kin = ur5e.UR5eKinematics(cell.ROBOT_BASE, cell.ROBOT_BASE_YAW)
+
+    # -------------------------------------------------------------------------------------- true scores
+    def true_scores(
+        self, task: tasks.TaskSpec, scene: SceneSpec, state: TwinState, stage: int, segments: list[Segment]
+    ) -> tuple[dict[int, np.ndarray], tasks.StageGoal]:
+        goal = tasks.stage_goal(task, stage, scene, state)
+        poses = {b.name: (np.array(b.position), np.array(b.orientation)) for b in state.bodies}
+        obstacles = [b for b in scene.bodies if b.name not in (goal.target, state.attached)]
+        q_now = np.array(state.joints)
+        scores = {}
+        for segment in segments:
+            scores[segment.id] = np.array(
+                [
+                    self._safety(segment, goal, obstacles, poses),
+                    self._alignment(segment, goal),
+                    self._efficiency(segment, goal),
+                    self._plausibility(segment, q_now),
+                ]
+            )
+        return scores, goal
+
+    def _safety(
+        self,
+        segment: Segment,
+        goal: tasks.StageGoal,
+        obstacles: list[BodySpec],
+        poses: dict[str, tuple[np.ndarray, np.ndarray]],
+    ) -> float:
+        points = densify(segment.waypoints, 0.01)
+        worst = 1.0
+        for body in obstacles:
+            # Movable bodies are where the state says; fixtures never move from their scene pose.
+            position, orientation = poses.get(
+                body.name, (np.array(body.pose.position), np.array(body.pose.orientation))
+            )
+            needed = signed_distance(body, position, orientation, goal.tcp_position)
+            threshold = float(np.clip(needed, 0.01, 0.06))
+            closest = min(
+                signed_distance(body, position, orientation, p) for p in points[:: max(1, len(points) // 25)]
+            )
+            closest = min(closest, signed_distance(body, position, orientation, points[-1]))
+            worst = min(worst, float(np.clip(closest / threshold, 0.0, 1.0)))
+        return 1.0 + 9.0 * worst
+
+    def _alignment(self, segment: Segment, goal: tasks.StageGoal) -> float:
+        start = approach_potential(segment.waypoints[0], goal.tcp_position, goal.approach_height)
+        end = approach_potential(segment.waypoints[-1], goal.tcp_position, goal.approach_height)
+        progress = (start - end) / max(start, 0.02)
+        value = 4.0 + 6.0 * progress if progress >= 0 else 4.0 + 3.0 * progress
+        return float(np.clip(value, 1.0, 10.0))
+
+    def _efficiency(self, segment: Segment, goal: tasks.StageGoal) -> float:
+        length = path_length(segment.waypoints)
+        if length < 1e-4:
+            return 1.0
+        before = float(np.linalg.norm(segment.waypoints[0] - goal.tcp_position))
+        after = float(np.linalg.norm(segment.waypoints[-1] - goal.tcp_position))
+        directness = (before - after) / length
+        return float(1.0 + 9.0 * np.clip((directness + 1.0) / 2.0, 0.0, 1.0))
+
+    def _plausibility(self, segment: Segment, q_now: np.ndarray) -> float:
+        q = self.kin.ik(segment.waypoints[-1], segment.orientations[-1], q_now)
+        if q is None:
+            return 1.0
+        margin = float(np.min(np.minimum(q - ur5e.JOINT_LOWER, ur5e.JOINT_UPPER - q)))
+        wrist = abs(math.sin(q[4]))  # wrist singularity when q5 -> 0
+        return float(1.0 + 9.0 * np.clip(margin / 0.8, 0.0, 1.0) * np.clip(wrist / 0.3, 0.0, 1.0))
+
+    # ------------------------------------------------------------------------------------------ clarity
+    def clarity(self, view: int, segments: list[Segment], goal: tasks.StageGoal) -> float:
+        camera = Camera(self.views[view], self.width, self.height)
+        ends = np.array([s.waypoints[-1] for s in segments])
+        pixels, depth = camera.project(ends)
+        inside = (
+            (depth > 0.05)
+            & (pixels[:, 0] >= 0)
+            & (pixels[:, 0] < self.width)
+            & (pixels[:, 1] >= 0)
+            & (pixels[:, 1] < self.height)
+        )
+        in_frame = float(np.mean(inside))
+        if len(ends) > 1:
+            gaps = np.linalg.norm(pixels[:, None, :] - pixels[None, :, :], axis=2)
+            np.fill_diagonal(gaps, np.inf)
+            separation = float(np.clip(np.median(gaps.min(axis=1)) / 40.0, 0.0, 1.0))
+        else:
+            separation = 1.0
+        ratios = []
+        for segment in segments:
+            length = path_length(segment.waypoints)
+            if length < 1e-3:
+                continue
+            projected, z = camera.project(segment.waypoints[[0, -1]])
+            if np.any(z <= 0.05):
+                ratios.append(0.0)
+                continue
+            focal = self.height / (2 * math.tan(math.radians(self.views[view].fov_deg) / 2))
+            ratios.append(
+                float(np.linalg.norm(projected[1] - projected[0]) / (focal * length / float(np.mean(z))))
+            )
+        foreshortening = float(np.clip(np.median(ratios), 0.0, 1.0)) if ratios else 0.5
+        goal_pixels, goal_depth = camera.project(goal.tcp_position[None, :])
+        u, v = goal_pixels[0]
+        goal_visible = 1.0 if goal_depth[0] > 0.05 and 0 <= u < self.width and 0 <= v < self.height else 0.0
+        return 10.0 * (0.4 * separation + 0.2 * in_frame + 0.2 * foreshortening + 0.2 * goal_visible)
+
+    # ---------------------------------------------------------------------------------------- answering
+    def _rng(self, request: AssessRequest, view: int) -> np.random.Generator:
+        text = f"{self.config.seed}|{request.seed}|{request.episode_id}|{request.step}|{view}|{request.kind}|{request.prompt}"
+        return np.random.default_rng(int.from_bytes(hashlib.sha256(text.encode()).digest()[:8], "little"))
+
+    def assess(
+        self, request: AssessRequest, task: tasks.TaskSpec, scene: SceneSpec, state: TwinState
+    ) -> AssessReply:
+        truth, goal = self.true_scores(task, scene, state, request.task.stage.index, request.segments)
+        ids = [s.id for s in request.segments]
+        answers = []
+        perceived_total = {cid: np.zeros(4) for cid in ids}
+        for view in request.views:
+            rng = self._rng(request, view)
+            clarity = self.clarity(view, request.segments, goal)
+            spread = self.config.noise * (1.0 + 1.5 * (1.0 - clarity / 10.0))
+            if request.prompt == "holistic":
+                spread *= 1.5
+            scores = []
+            for cid in ids:
+                noisy = truth[cid] + rng.normal(0.0, spread, 4) if spread > 0 else truth[cid].copy()
+                if request.prompt == "holistic":
+                    holistic = float(DEFAULT_WEIGHTS @ truth[cid]) + (
+                        rng.normal(0.0, spread) if spread > 0 else 0.0
+                    )
+                    noisy = np.full(4, holistic)
+                noisy = np.clip(np.round(noisy, 1), 1.0, 10.0)
+                perceived_total[cid] += noisy
+                scores.append(
+                    CandidateScores(
+                        id=cid,
+                        safety=noisy[0],
+                        alignment=noisy[1],
+                        efficiency=noisy[2],
+                        plausibility=noisy[3],
+                    )
+                )
+            answered_clarity = clarity + (
+                rng.normal(0.0, 0.5 * self.config.noise) if self.config.noise > 0 else 0.0
+            )
+            picks = (
+                sorted(ids, key=lambda c: -float(DEFAULT_WEIGHTS @ perceived_total[c]))[:3]
+                if request.prompt == "pivot"
+                else []
+            )
+            answers.append(
+                ViewAssessment(
+                    view=view,
+                    valid=True,
+                    clarity=float(np.clip(round(answered_clarity, 1), 0.0, 10.0)),
+                    scores=scores,
+                    picks=picks,
+                )
+            )
+        best = max(ids, key=lambda c: float(DEFAULT_WEIGHTS @ perceived_total[c]))
+        signals = self.signals(
+            task,
+            scene,
+            state,
+            request.task.stage.index,
+            goal,
+            next(s for s in request.segments if s.id == best),
+        )
+        return AssessReply(
+            evaluator=self.config.name,
+            provider="oracle",
+            kind=request.kind,
+            views=answers,
+            signals=signals,
+            latency_ms=0.0,
+            template_version=TEMPLATE_VERSION,
+        )
+
+    def signals(
+        self,
+        task: tasks.TaskSpec,
+        scene: SceneSpec,
+        state: TwinState,
+        stage: int,
+        goal: tasks.StageGoal,
+        best: Segment,
+    ) -> Signals:
+        """Gripper, stage transition and completion, judged for the best candidate's endpoint."""
+        spec = task.stages[stage]
+        last = stage == len(task.stages) - 1
+        end = best.waypoints[-1]
+        if spec.kind == "grasp":
+            body = state.body(spec.object)
+            body_spec = next(b for b in scene.bodies if b.name == spec.object)
+            distance = signed_distance(body_spec, np.array(body.position), np.array(body.orientation), end)
+            if state.attached is None and distance <= tasks.GRASP_REACH:
+                return Signals(gripper="close", stage_transition=not last, task_complete=last)
+            return Signals()
+        if state.attached == spec.object and goal.object_position is not None and state.grasp is not None:
+            world_tcp = pose_matrix(end, best.orientations[-1])
+            object_at = (world_tcp @ pose_matrix(state.grasp.position, state.grasp.orientation))[:3, 3]
+            offset = object_at - goal.object_position
+            tolerance = task.success.xy_tolerance * 0.75  # release only where the task would count as done
+            if float(np.linalg.norm(offset[:2])) <= tolerance and abs(float(offset[2])) <= 0.008:
+                return Signals(gripper="open", stage_transition=not last, task_complete=last)
+        return Signals()

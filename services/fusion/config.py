@@ -1,0 +1,39 @@
+"""``[fusion]``: view selection and fusion settings."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, field_validator
+
+from services.fusion.equations import DEFAULT_WEIGHTS, check_weights
+from shared.config import ConfigModel
+
+
+class FusionConfig(ConfigModel):
+    instance: str = Field("main", description="instance name in the fusion keys")
+    weights: tuple[float, float, float, float] = Field(
+        DEFAULT_WEIGHTS,
+        description="criterion weights: safety, task alignment, efficiency, physical plausibility",
+    )
+    lambda_c: float = Field(0.5, ge=0, description="disagreement penalty of Eq. 5")
+    active_views: int = Field(3, ge=1, le=8, description="views kept active and fused per step")
+    initial_views: list[int] = Field(
+        default_factory=lambda: [1, 4, 7], description="active views of an episode's first step"
+    )
+    canonical_view: int = Field(
+        1, ge=1, description="the single view of ablation AG-MVECW and the PIVOT-style baseline"
+    )
+    unused_views: Literal["eager", "lazy"] = Field(
+        "eager",
+        description="eager: rank every unused view at once (lowest latency); lazy: only as replacement needs",
+    )
+    quorum: int = Field(1, ge=1, description="evaluators with valid answers needed for a decision")
+    render_retries: int = Field(2, ge=0, description="re-tries of a failed render on another worker")
+    timeout_s: float = Field(60.0, gt=0, description="deadline of one decision (control side)")
+
+    @field_validator("weights")
+    @classmethod
+    def _weights(cls, value: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
+        check_weights(value)
+        return value

@@ -1,0 +1,93 @@
+"""The paper's fusion equations, as pure functions over score arrays.
+
+Notation (paper §III-B, Appendix A): ``s[m, j, k]`` is evaluator m's score of candidate j on criterion k in one view,
+``w`` the criterion weights (non-negative, summing to 1), ``q_v`` a view's clarity/usefulness answer.
+
+- Eq. 1  view ranking      s_v = 1/(|F| M) Σ_j Σ_m Σ_k w_k s[m, j, k]
+- Eq. 5  disagreement      σ_v = sqrt( 1/|F| Σ_j Var_m( Σ_k w_k s[m, j, k] ) ),  σ_v = 0 for M = 1
+- Eq. 5  fusion weights    α_v = (q_v / (1 + λ_C σ_v)) / Σ_u (q_u / (1 + λ_C σ_u))
+- Eq. 3  final score       S_j = Σ_v α_v Σ_k w_k (1/M Σ_m s[m, j, k])
+
+Edge cases, defined rather than accidental: an empty feasible set has no view score (``ValueError``: there is
+nothing to rank); when every retained view answers q = 0 (the denominator of Eq. 5 is not positive) the views are
+weighted equally; a view with no valid answer does not enter fusion at all (its α is 0 and the others renormalize).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+DEFAULT_WEIGHTS = (0.25, 0.35, 0.20, 0.20)
+CRITERIA = ("safety", "alignment", "efficiency", "plausibility")
+
+
+def check_weights(weights: tuple[float, ...] | list[float] | np.ndarray) -> np.ndarray:
+    w = np.asarray(weights, dtype=np.float64)
+    if w.shape != (4,) or np.any(w < 0) or not np.isclose(w.sum(), 1.0):
+        raise ValueError(f"criterion weights must be 4 non-negative numbers summing to 1, got {list(w)}")
+    return w
+
+
+def weighted(scores: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Σ_k w_k s[..., k]: the criterion-weighted score of every (evaluator, candidate)."""
+    return np.asarray(scores, dtype=np.float64) @ weights
+
+
+def view_rank(scores: np.ndarray, weights: np.ndarray) -> float:
+    """Eq. 1 for one view: ``scores`` is (M, |F|, 4)."""
+    scores = np.asarray(scores, dtype=np.float64)
+    if scores.ndim != 3 or scores.shape[1] == 0 or scores.shape[0] == 0:
+        raise ValueError("view ranking needs a nonempty feasible set and at least one evaluator")
+    return float(weighted(scores, weights).mean())
+
+
+def disagreement(scores: np.ndarray, weights: np.ndarray) -> float:
+    """Eq. 5 (σ_v) for one view: population variance across evaluators, averaged over candidates, square-rooted."""
+    scores = np.asarray(scores, dtype=np.float64)
+    if scores.shape[0] <= 1:
+        return 0.0
+    per_candidate = weighted(scores, weights)  # (M, |F|)
+    return float(np.sqrt(np.mean(np.var(per_candidate, axis=0))))
+
+
+def fusion_weights(clarity: dict[int, float], sigma: dict[int, float], lambda_c: float) -> dict[int, float]:
+    """Eq. 5 (α_v) over the retained views; equal weights when no view has positive clarity."""
+    if not clarity:
+        return {}
+    raw = {v: max(0.0, clarity[v]) / (1.0 + lambda_c * sigma.get(v, 0.0)) for v in clarity}
+    total = sum(raw.values())
+    if total <= 0:
+        return {v: 1.0 / len(raw) for v in raw}
+    return {v: value / total for v, value in raw.items()}
+
+
+def final_scores(per_view: dict[int, np.ndarray], alpha: dict[int, float], weights: np.ndarray) -> np.ndarray:
+    """Eq. 3: ``per_view[v]`` is (M_v, |F|, 4) for each retained view; returns S_j for every candidate."""
+    total: np.ndarray | None = None
+    for view, scores in per_view.items():
+        contribution = alpha[view] * weighted(np.asarray(scores, dtype=np.float64).mean(axis=0), weights)
+        total = contribution if total is None else total + contribution
+    if total is None:
+        raise ValueError("no view to fuse")
+    return total
+
+
+def replace_views(
+    active: list[int], rank: dict[int, float], unused: list[int]
+) -> tuple[list[int], list[tuple[int, int]]]:
+    """The best unused view replaces the worst active view while it ranks higher; repeat until no improvement.
+
+    Views without a rank (no valid answer) are treated as worst among the active and are never brought in.
+    """
+    active = list(active)
+    pool = [v for v in unused if v in rank]
+    swaps: list[tuple[int, int]] = []
+    while pool:
+        worst = min(active, key=lambda v: (rank.get(v, -np.inf), -v))
+        best = max(pool, key=lambda v: (rank[v], -v))
+        if rank[best] <= rank.get(worst, -np.inf):
+            break
+        active[active.index(worst)] = best
+        pool.remove(best)  # the replaced view ranks below every active view now: it can never come back
+        swaps.append((worst, best))
+    return active, swaps

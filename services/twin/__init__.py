@@ -1,0 +1,1 @@
+"""The digital twin: the PyBullet planning state of one cell (filter, validation gate, state versions, tokens)."""

@@ -1,0 +1,78 @@
+"""The twin as a Zenoh service: reset, filter, validate and scene queryables; state publications."""
+
+from __future__ import annotations
+
+import asyncio
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, TypeVar
+
+from services.config import ProjectConfig
+from services.twin.twin import DigitalTwin
+from shared import keys, tokens
+from shared.bus import Bus
+from shared.messages import (
+    FilterReply,
+    FilterRequest,
+    ResetReply,
+    ResetRequest,
+    SceneReply,
+    SceneRequest,
+    ValidateReply,
+    ValidateRequest,
+)
+from shared.service import Service
+
+T = TypeVar("T")
+
+
+class TwinService(Service):
+    name = "twin"
+
+    def __init__(self, bus: Bus, instance: str, config: ProjectConfig) -> None:
+        super().__init__(bus, instance)
+        self.config = config
+        self.twin = DigitalTwin(config.twin, bus.cell, tokens.load_secret(config.security))
+        # PyBullet is not thread-safe: every twin operation runs on this one thread, in arrival order,
+        # while the asyncio loop stays free to answer health queries.
+        self._sim = ThreadPoolExecutor(max_workers=1, thread_name_prefix="twin-sim")
+
+    async def start(self) -> None:
+        self.bus.serve(self.key(keys.TWIN_RESET), keys.TWIN_RESET, self.reset)
+        self.bus.serve(self.key(keys.TWIN_FILTER), keys.TWIN_FILTER, self.filter)
+        self.bus.serve(self.key(keys.TWIN_VALIDATE), keys.TWIN_VALIDATE, self.validate)
+        self.bus.serve(self.key(keys.TWIN_SCENE), keys.TWIN_SCENE, self.scene)
+
+    async def stop(self) -> None:
+        await self._run(self.twin.close)
+        self._sim.shutdown(wait=True)
+
+    async def _run(self, fn: Any, *args: Any) -> Any:
+        return await asyncio.get_running_loop().run_in_executor(self._sim, fn, *args)
+
+    def _publish_state(self, state: Any) -> None:
+        self.bus.publish(self.key(keys.TWIN_STATE), keys.TWIN_STATE, state)
+
+    async def reset(self, request: ResetRequest) -> ResetReply:
+        reply: ResetReply = await self._run(self.twin.reset, request.episode_id, request.task, request.seed)
+        self._publish_state(reply.state)
+        return reply
+
+    async def filter(self, request: FilterRequest) -> FilterReply:
+        return await self._run(self.twin.filter, request)
+
+    async def validate(self, request: ValidateRequest) -> ValidateReply:
+        reply: ValidateReply = await self._run(self.twin.validate, request)
+        if reply.ok:
+            self._publish_state(reply.state)
+        return reply
+
+    async def scene(self, _: SceneRequest) -> SceneReply:
+        def current() -> SceneReply:
+            if self.twin.world is None:
+                return SceneReply(scene=None, state=None)
+            return SceneReply(scene=self.twin.scene, state=self.twin.snapshot())
+
+        return await self._run(current)
+
+    def health_detail(self) -> dict[str, str | int | float | bool | None]:
+        return {"episode": self.twin.episode_id or None, "version": self.twin.version}

@@ -1,0 +1,90 @@
+"""The one error hierarchy of the project.
+
+Every error a service raises on purpose is an ``AGError``; anything else is a bug. Errors that cross Zenoh are
+sent as a ``reply_err`` carrying an ``ErrorReply`` (``code`` + ``message``) and are raised again on the caller's
+side as ``RemoteError`` with the same code, so a caller can branch on ``code`` without parsing text.
+
+    AGError
+    ├── ConfigError            a config or scene file is wrong: names the file, the key and what was expected
+    ├── MessageError           a payload that does not decode into the message type expected on its key
+    ├── BusError               Zenoh transport problems
+    │   ├── RequestTimeout     no reply before the request's deadline
+    │   └── NoResponder        nobody serves the key (the service is not running)
+    ├── RemoteError            the peer answered with an error (``code`` says which kind)
+    ├── TaskError              unknown task, bad task definition
+    ├── KinematicsError        no IK solution / joint limits
+    ├── StaleStateError        a request names a state version the receiver does not hold
+    ├── TokenError             a validation token that does not verify (forged, altered, replayed, stale)
+    ├── SafetyError            the executor refuses a motion (workspace box, limits, abort)
+    └── EpisodeError           the planning loop cannot go on (barren steps, dead services)
+"""
+
+from __future__ import annotations
+
+
+class AGError(Exception):
+    """Base of every deliberate error. ``code`` is the stable machine-readable kind sent over Zenoh."""
+
+    code = "internal"
+
+    def __init__(self, message: str, *, code: str | None = None) -> None:
+        super().__init__(message)
+        self.message = message
+        if code is not None:
+            self.code = code
+
+    def __str__(self) -> str:
+        return self.message
+
+
+class ConfigError(AGError):
+    code = "bad_config"
+
+
+class MessageError(AGError):
+    code = "bad_request"
+
+
+class BusError(AGError):
+    code = "unavailable"
+
+
+class RequestTimeout(BusError):
+    code = "timeout"
+
+
+class NoResponder(BusError):
+    code = "unavailable"
+
+
+class RemoteError(AGError):
+    """The peer that served ``key`` replied with an error."""
+
+    def __init__(self, key: str, code: str, message: str) -> None:
+        super().__init__(f"{key}: {code}: {message}", code=code)
+        self.key = key
+        self.remote_message = message
+
+
+class TaskError(AGError):
+    code = "bad_task"
+
+
+class KinematicsError(AGError):
+    code = "unreachable"
+
+
+class StaleStateError(AGError):
+    code = "stale_version"
+
+
+class TokenError(AGError):
+    code = "bad_token"
+
+
+class SafetyError(AGError):
+    code = "unsafe"
+
+
+class EpisodeError(AGError):
+    code = "episode_failed"

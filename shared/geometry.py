@@ -1,0 +1,180 @@
+"""Geometry helpers: quaternions (x, y, z, w), SLERP, segment interpolation, rigid transfer (paper Eq. 6).
+
+Pure numpy, no simulator: the twin, the render farm, the oracle and the executor all use these, so the interpolated
+waypoints and orientations a candidate is filtered, drawn, validated and executed with are computed once, one way.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+ArrayLike = Sequence[float] | np.ndarray
+
+
+def normalize(q: ArrayLike) -> np.ndarray:
+    q = np.asarray(q, dtype=np.float64)
+    n = np.linalg.norm(q)
+    if not n > 1e-12:
+        raise ValueError("zero quaternion")
+    return q / n
+
+
+def quat_multiply(a: ArrayLike, b: ArrayLike) -> np.ndarray:
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return np.array(
+        [
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ]
+    )
+
+
+def quat_conjugate(q: ArrayLike) -> np.ndarray:
+    x, y, z, w = q
+    return np.array([-x, -y, -z, w])
+
+
+def quat_to_matrix(q: ArrayLike) -> np.ndarray:
+    x, y, z, w = normalize(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def matrix_to_quat(r: np.ndarray) -> np.ndarray:
+    r = np.asarray(r, dtype=np.float64)
+    trace = r[0, 0] + r[1, 1] + r[2, 2]
+    if trace > 0:
+        s = math.sqrt(trace + 1.0) * 2
+        q = [(r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s, 0.25 * s]
+    elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
+        s = math.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2]) * 2
+        q = [0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s, (r[2, 1] - r[1, 2]) / s]
+    elif r[1, 1] > r[2, 2]:
+        s = math.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2]) * 2
+        q = [(r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s, (r[0, 2] - r[2, 0]) / s]
+    else:
+        s = math.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1]) * 2
+        q = [(r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s, (r[1, 0] - r[0, 1]) / s]
+    q = normalize(q)
+    return q if q[3] >= 0 else -q
+
+
+def quat_from_axis_angle(axis: ArrayLike, angle: float) -> np.ndarray:
+    axis = np.asarray(axis, dtype=np.float64)
+    axis = axis / np.linalg.norm(axis)
+    s = math.sin(angle / 2)
+    return np.array([axis[0] * s, axis[1] * s, axis[2] * s, math.cos(angle / 2)])
+
+
+def quat_from_yaw(yaw: float) -> np.ndarray:
+    return quat_from_axis_angle((0.0, 0.0, 1.0), yaw)
+
+
+def yaw_of(q: ArrayLike) -> float:
+    """Heading of the body x axis projected on the horizontal plane."""
+    r = quat_to_matrix(q)
+    return math.atan2(r[1, 0], r[0, 0])
+
+
+def quat_angle(a: ArrayLike, b: ArrayLike) -> float:
+    """Rotation angle between two orientations, in [0, pi]."""
+    d = abs(float(np.dot(normalize(a), normalize(b))))
+    return 2.0 * math.acos(min(1.0, d))
+
+
+def wrap_angle(angle: float) -> float:
+    return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
+def slerp(a: ArrayLike, b: ArrayLike, t: float) -> np.ndarray:
+    a = normalize(a)
+    b = normalize(b)
+    dot = float(np.dot(a, b))
+    if dot < 0.0:  # take the short way round
+        b = -b
+        dot = -dot
+    if dot > 0.9995:
+        return normalize(a + t * (b - a))
+    theta = math.acos(dot)
+    return (math.sin((1 - t) * theta) * a + math.sin(t * theta) * b) / math.sin(theta)
+
+
+def interpolate_segment(
+    start: ArrayLike,
+    end: ArrayLike,
+    spacing: float,
+    start_orientation: ArrayLike,
+    end_orientation: ArrayLike | None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Linear waypoints from ``start`` to ``end`` at most ``spacing`` apart (both ends included), with orientations.
+
+    Ordinary motion keeps ``start_orientation``; with ``end_orientation`` the orientation is SLERPed along the
+    segment so that it is reached at the endpoint (paper §III-C).
+    """
+    start = np.asarray(start, dtype=np.float64)
+    end = np.asarray(end, dtype=np.float64)
+    if spacing <= 0:
+        raise ValueError("spacing must be > 0")
+    length = float(np.linalg.norm(end - start))
+    count = max(2, math.ceil(length / spacing) + 1)
+    t = np.linspace(0.0, 1.0, count)
+    waypoints = start[None, :] + t[:, None] * (end - start)[None, :]
+    q0 = normalize(start_orientation)
+    if end_orientation is None:
+        orientations = np.repeat(q0[None, :], count, axis=0)
+    else:
+        orientations = np.array([slerp(q0, end_orientation, float(s)) for s in t])
+    return waypoints, orientations
+
+
+def pose_matrix(position: ArrayLike, orientation: ArrayLike) -> np.ndarray:
+    t = np.eye(4)
+    t[:3, :3] = quat_to_matrix(orientation)
+    t[:3, 3] = position
+    return t
+
+
+def matrix_pose(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return t[:3, 3].copy(), matrix_to_quat(t[:3, :3])
+
+
+def invert(t: np.ndarray) -> np.ndarray:
+    inv = np.eye(4)
+    inv[:3, :3] = t[:3, :3].T
+    inv[:3, 3] = -t[:3, :3].T @ t[:3, 3]
+    return inv
+
+
+def rigid_transfer(world_object_target: ArrayLike, object_in_ee: ArrayLike) -> np.ndarray:
+    """Paper Eq. 6: W_R_E* = W_R_O* · O_R_E, with O_R_E fixed by a non-slipping grasp.
+
+    ``object_in_ee`` is the object's orientation in the end-effector frame (E_R_O), as the twin records it at grasp
+    time, so O_R_E is its inverse.
+    """
+    o_r_e = quat_conjugate(normalize(object_in_ee))
+    return normalize(quat_multiply(normalize(world_object_target), o_r_e))
+
+
+def densify(points: np.ndarray, spacing: float) -> np.ndarray:
+    """The polyline through ``points`` resampled so that consecutive points are at most ``spacing`` apart."""
+    out = [points[0]]
+    for a, b in itertools.pairwise(points):
+        count = max(1, math.ceil(float(np.linalg.norm(b - a)) / spacing))
+        out.extend(a + (b - a) * (k / count) for k in range(1, count + 1))
+    return np.array(out)
+
+
+def path_length(points: np.ndarray) -> float:
+    return float(np.sum(np.linalg.norm(np.diff(points, axis=0), axis=1))) if len(points) > 1 else 0.0

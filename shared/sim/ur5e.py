@@ -1,0 +1,232 @@
+"""The UR5e: Universal Robots' published DH table, forward kinematics, analytic IK and a URDF built from the table.
+
+The URDF is generated from the same DH rows the FK uses (joint i+1's origin in link i is ``xyz=(a_i, 0, d_i)``,
+``rpy=(alpha_i, 0, 0)``), so PyBullet's link frames, ``fk`` and ``ur_analytic_ik`` agree by construction (tested to
+1e-6 m). Visual and collision geometry are primitives along the DH offsets: cheap to render and to collide.
+The gripper is a two-finger parallel jaw on the flange; the TCP sits between the finger pads.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import ur_analytic_ik
+
+from shared.geometry import invert, matrix_pose, pose_matrix
+
+# Universal Robots' published DH parameters for the UR5e (notes/robot.md).
+DH_A = (0.0, -0.425, -0.3922, 0.0, 0.0, 0.0)
+DH_D = (0.1625, 0.0, 0.0, 0.1333, 0.0997, 0.0996)
+DH_ALPHA = (math.pi / 2, 0.0, 0.0, math.pi / 2, -math.pi / 2, 0.0)
+# +-360 deg on every joint; the elbow limited to +-180 deg as in the ROS description (self-collision).
+JOINT_LOWER = np.array([-2 * math.pi, -2 * math.pi, -math.pi, -2 * math.pi, -2 * math.pi, -2 * math.pi])
+JOINT_UPPER = -JOINT_LOWER
+MAX_JOINT_SPEED = math.pi  # rad/s (180 deg/s)
+JOINT_EFFORT = (150.0, 150.0, 150.0, 28.0, 28.0, 28.0)
+LINK_MASS = (3.761, 8.058, 2.846, 1.37, 1.3, 0.365)
+JOINT_NAMES = tuple(f"joint_{i + 1}" for i in range(6))
+
+# Gripper on the flange (flange frame: z out of the tool plate).
+PALM_DEPTH = 0.05  # palm block from the flange
+FINGER_LENGTH = 0.085  # from the palm to the fingertips
+TCP_OFFSET = 0.12  # flange -> TCP along z: between the finger pads, 15 mm above the fingertips
+MAX_OPENING = 0.085  # jaw opening, metres
+FINGER_THICKNESS = 0.012
+FINGERTIP_BELOW_TCP = PALM_DEPTH + FINGER_LENGTH - TCP_OFFSET
+
+
+def dh_transform(a: float, d: float, alpha: float, theta: float) -> np.ndarray:
+    ct, st, ca, sa = math.cos(theta), math.sin(theta), math.cos(alpha), math.sin(alpha)
+    return np.array(
+        [
+            [ct, -st * ca, st * sa, a * ct],
+            [st, ct * ca, -ct * sa, a * st],
+            [0.0, sa, ca, d],
+            [0.0, 0.0, 0.0, 1.0],
+        ]
+    )
+
+
+def fk_flange(q: np.ndarray | list[float]) -> np.ndarray:
+    """Base -> flange (DH frame 6) as a 4x4 matrix."""
+    t = np.eye(4)
+    for i in range(6):
+        t = t @ dh_transform(DH_A[i], DH_D[i], DH_ALPHA[i], float(q[i]))
+    return t
+
+
+FLANGE_TO_TCP = np.eye(4)
+FLANGE_TO_TCP[2, 3] = TCP_OFFSET
+TCP_TO_FLANGE = invert(FLANGE_TO_TCP)
+
+
+class UR5eKinematics:
+    """FK/IK of a UR5e mounted at ``base`` (world pose), for the TCP between the finger pads."""
+
+    def __init__(self, base_position: tuple[float, float, float], base_yaw: float = 0.0) -> None:
+        from shared.geometry import quat_from_yaw
+
+        self.world_base = pose_matrix(base_position, quat_from_yaw(base_yaw))
+        self.base_world = invert(self.world_base)
+
+    def tcp_matrix(self, q: np.ndarray | list[float]) -> np.ndarray:
+        return self.world_base @ fk_flange(q) @ FLANGE_TO_TCP
+
+    def tcp_pose(self, q: np.ndarray | list[float]) -> tuple[np.ndarray, np.ndarray]:
+        return matrix_pose(self.tcp_matrix(q))
+
+    def solutions(self, position: np.ndarray, orientation: np.ndarray) -> list[np.ndarray]:
+        target = self.base_world @ pose_matrix(position, orientation) @ TCP_TO_FLANGE
+        return [
+            np.asarray(s, dtype=np.float64)
+            for s in ur_analytic_ik.ur5e.inverse_kinematics(np.ascontiguousarray(target))
+        ]
+
+    def ik(
+        self,
+        position: np.ndarray,
+        orientation: np.ndarray,
+        near: np.ndarray,
+        max_step: float | None = None,
+    ) -> np.ndarray | None:
+        """The IK solution nearest ``near`` (joint-space), within joint limits, or None.
+
+        Each analytic solution is shifted by multiples of 2*pi to the equivalent nearest ``near`` (the solver
+        answers in [-pi, pi], the joints turn +-2*pi). With ``max_step`` a solution that needs a larger jump of any
+        joint (a wrist flip between consecutive waypoints) is rejected.
+        """
+        near = np.asarray(near, dtype=np.float64)
+        best: np.ndarray | None = None
+        best_cost = math.inf
+        for solution in self.solutions(position, orientation):
+            if not np.all(np.isfinite(solution)):
+                continue
+            shifted = near + (solution - near + math.pi) % (2 * math.pi) - math.pi
+            if np.any(shifted < JOINT_LOWER) or np.any(shifted > JOINT_UPPER):
+                shifted = solution  # the unshifted one may still be inside the limits
+                if np.any(shifted < JOINT_LOWER) or np.any(shifted > JOINT_UPPER):
+                    continue
+            step = np.abs(shifted - near)
+            if max_step is not None and float(step.max()) > max_step:
+                continue
+            # Weight the big joints more: moving the shoulder to save a wrist turn is the wrong trade.
+            cost = float(step @ np.array([2.0, 2.0, 1.5, 1.0, 1.0, 0.5]))
+            if cost < best_cost:
+                best, best_cost = shifted, cost
+        return best
+
+
+def _box(
+    size: tuple[float, float, float], xyz: tuple[float, float, float], rgba: str, rpy: str = "0 0 0"
+) -> str:
+    geometry = f'<geometry><box size="{size[0]:.4f} {size[1]:.4f} {size[2]:.4f}"/></geometry>'
+    origin = f'<origin xyz="{xyz[0]:.5f} {xyz[1]:.5f} {xyz[2]:.5f}" rpy="{rpy}"/>'
+    return (
+        f'<visual>{origin}{geometry}<material name="m{rgba.replace(" ", "_")}"><color rgba="{rgba}"/></material></visual>'
+        f"<collision>{origin}{geometry}</collision>"
+    )
+
+
+def _cylinder(radius: float, length: float, xyz: tuple[float, float, float], rpy: str, rgba: str) -> str:
+    geometry = f'<geometry><cylinder radius="{radius:.4f}" length="{length:.4f}"/></geometry>'
+    origin = f'<origin xyz="{xyz[0]:.5f} {xyz[1]:.5f} {xyz[2]:.5f}" rpy="{rpy}"/>'
+    return (
+        f'<visual>{origin}{geometry}<material name="m{rgba.replace(" ", "_")}"><color rgba="{rgba}"/></material></visual>'
+        f"<collision>{origin}{geometry}</collision>"
+    )
+
+
+def _inertial(mass: float) -> str:
+    i = max(1e-4, 0.01 * mass)
+    return f'<inertial><mass value="{mass}"/><inertia ixx="{i}" iyy="{i}" izz="{i}" ixy="0" ixz="0" iyz="0"/></inertial>'
+
+
+_BLUE = "0.35 0.55 0.75 1"
+_GREY = "0.75 0.77 0.8 1"
+_DARK = "0.15 0.15 0.17 1"
+_ROT_X = f"{math.pi / 2:.6f} 0 0"  # a cylinder's axis is z; this turns it onto y
+_ROT_Y = f"0 {math.pi / 2:.6f} 0"  # ... onto x
+
+
+def _link_geometry(i: int) -> str:
+    """Primitive geometry of link i+1 (its frame: the frame after joint i+1 turned, before the DH offset)."""
+    a, d = DH_A[i], DH_D[i]
+    if i == 0:  # shoulder: housing around joint 1 up to joint 2
+        return _cylinder(0.06, 0.14, (0, 0, 0.09), "0 0 0", _BLUE) + _cylinder(
+            0.06, 0.13, (0, 0, d), _ROT_X, _BLUE
+        )
+    if i == 1:  # upper arm along -x; housing of joint 3 at the far end
+        tube = _cylinder(0.05, abs(a) - 0.14, (a / 2, 0, 0.0), _ROT_Y, _GREY)
+        return tube + _cylinder(0.055, 0.12, (a, 0, 0), "0 0 0", _BLUE)
+    if i == 2:  # forearm along -x, ending short of wrist 1 so the wrist can fold
+        return _cylinder(0.038, abs(a) - 0.12, (a / 2 + 0.02, 0, 0.0), _ROT_Y, _GREY)
+    # wrists: housing around the joint, offset d along the joint axis
+    return _cylinder(0.045, 0.09, (0, 0, d * 0.55), "0 0 0", _BLUE)
+
+
+@functools.cache
+def urdf_text() -> str:
+    links = [
+        '<link name="base_link">'
+        + _inertial(4.0)
+        + _cylinder(0.075, 0.09, (0, 0, 0.045), "0 0 0", _DARK)
+        + "</link>"
+    ]
+    joints = []
+    parent = "base_link"
+    origin = (0.0, 0.0, 0.0, 0.0)  # xyz, roll
+    for i in range(6):
+        name = f"link_{i + 1}"
+        links.append(f'<link name="{name}">{_inertial(LINK_MASS[i])}{_link_geometry(i)}</link>')
+        joints.append(
+            f'<joint name="{JOINT_NAMES[i]}" type="revolute"><parent link="{parent}"/><child link="{name}"/>'
+            f'<origin xyz="{origin[0]:.6f} {origin[1]:.6f} {origin[2]:.6f}" rpy="{origin[3]:.9f} 0 0"/>'
+            f'<axis xyz="0 0 1"/><limit lower="{JOINT_LOWER[i]:.6f}" upper="{JOINT_UPPER[i]:.6f}" '
+            f'effort="{JOINT_EFFORT[i]}" velocity="{MAX_JOINT_SPEED:.4f}"/></joint>'
+        )
+        parent = name
+        origin = (DH_A[i], 0.0, DH_D[i], DH_ALPHA[i])
+    # flange = DH frame 6
+    finger_z = PALM_DEPTH + FINGER_LENGTH / 2
+    palm = _box((0.05, 0.11, PALM_DEPTH), (0, 0, PALM_DEPTH / 2), _DARK)
+    links.append('<link name="flange">' + _inertial(0.6) + palm + "</link>")
+    joints.append(
+        f'<joint name="flange_joint" type="fixed"><parent link="link_6"/><child link="flange"/>'
+        f'<origin xyz="{origin[0]:.6f} {origin[1]:.6f} {origin[2]:.6f}" rpy="{origin[3]:.9f} 0 0"/></joint>'
+    )
+    for side, sign in (("left", 1.0), ("right", -1.0)):
+        finger = _box(
+            (0.022, FINGER_THICKNESS, FINGER_LENGTH), (0, sign * FINGER_THICKNESS / 2, finger_z), _GREY
+        )
+        links.append(f'<link name="finger_{side}">{_inertial(0.05)}{finger}</link>')
+        axis = f"0 {sign:.0f} 0"
+        joints.append(
+            f'<joint name="finger_{side}_joint" type="prismatic"><parent link="flange"/><child link="finger_{side}"/>'
+            f'<origin xyz="0 0 0" rpy="0 0 0"/><axis xyz="{axis}"/>'
+            f'<limit lower="0" upper="{MAX_OPENING / 2:.4f}" effort="40" velocity="0.2"/></joint>'
+        )
+    links.append('<link name="tcp">' + _inertial(0.001) + "</link>")
+    joints.append(
+        f'<joint name="tcp_joint" type="fixed"><parent link="flange"/><child link="tcp"/>'
+        f'<origin xyz="0 0 {TCP_OFFSET}" rpy="0 0 0"/></joint>'
+    )
+    return '<?xml version="1.0"?>\n<robot name="ur5e">' + "".join(links) + "".join(joints) + "</robot>\n"
+
+
+@functools.cache
+def urdf_path() -> Path:
+    """The generated URDF on disk (PyBullet loads files), one per process and content."""
+    text = urdf_text()
+    directory = Path(tempfile.gettempdir()) / f"antigrounding-{os.getuid()}"
+    directory.mkdir(parents=True, exist_ok=True)
+    path = directory / f"ur5e-{abs(hash(text)) % 10**10}.urdf"
+    if not path.exists() or path.read_text() != text:
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(text)
+        tmp.replace(path)
+    return path
