@@ -432,6 +432,7 @@ class ExecuteReply(Message):
     tcp: Pose
     divergence: Divergence
     task_success: bool | None = None  # judged in the world (sim backend); None where it cannot be judged
+    task_detail: str = ""  # why the world's success predicate holds or not
     elapsed_ms: float
 
 

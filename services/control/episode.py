@@ -191,10 +191,8 @@ class EpisodeRunner:
                     success = step.validation.get("task_success", False)
                 if success:
                     return "succeeded", f"task complete after {index + 1} steps"
-                return (
-                    "failed",
-                    f"the evaluators signalled completion but the task is not achieved ({step.outcome})",
-                )
+                detail = step.execution.get("task_detail") or step.outcome
+                return "failed", f"the evaluators signalled completion but the task is not achieved: {detail}"
             if outcome.transition:
                 stage = min(stage + 1, len(self.task.stages) - 1)
                 record.stage = stage
@@ -333,6 +331,7 @@ class EpisodeRunner:
             "divergence_tcp_m": executed.divergence.tcp_m,
             "divergence_objects_m": executed.divergence.objects_m,
             "task_success": executed.task_success,
+            "task_detail": executed.task_detail,
         }
         self.event("executed", step.index, ok=executed.ok, divergence_tcp_m=executed.divergence.tcp_m)
         if not executed.ok:

@@ -182,6 +182,7 @@ class ExecutorService(Service):
             tcp=observation.tcp,
             divergence=divergence,
             task_success=None if outcome is None else outcome[0],
+            task_detail="" if outcome is None else outcome[1],
             elapsed_ms=(time.perf_counter() - started) * 1000,
         )
 

@@ -52,6 +52,7 @@ class Violation(Exception):
 class _Saved:
     state_id: int
     q: np.ndarray
+    servo_target: np.ndarray
     attached: str | None
     grasp_in_tcp: np.ndarray | None
     gripper_closed: bool
@@ -135,21 +136,14 @@ class DigitalTwin:
         goal = self.stage_goal(request.stage)
         orientation_target = goal.tcp_orientation if request.orientation else None
         start_position, start_orientation = world.tcp()
-        saved_q, saved_v = world.q.copy(), world.joint_velocities()
-        held = world.attached
-        held_pose = world.pose(held) if held else None
-        outcomes = []
-        try:
-            for proposal in request.proposals:
-                outcomes.append(
-                    self._sweep(
-                        proposal, saved_q, start_position, start_orientation, orientation_target, goal
-                    )
+        start_q = world.q.copy()
+        with world.sweep() as bodies:
+            outcomes = [
+                self._sweep(
+                    proposal, start_q, start_position, start_orientation, orientation_target, goal, bodies
                 )
-        finally:
-            world.set_joints(saved_q, saved_v)
-            if held is not None and held_pose is not None:
-                world.set_pose(held, *held_pose)
+                for proposal in request.proposals
+            ]
         return FilterReply(
             version=self.version,
             outcomes=outcomes,
@@ -183,11 +177,11 @@ class DigitalTwin:
         start_orientation: np.ndarray,
         orientation_target: np.ndarray | None,
         goal: tasks.StageGoal,
+        bodies: list[int],
     ) -> FilterOutcome:
         world = self._world()
         segment = self.interpolate(proposal, start_position, start_orientation, orientation_target)
         q = start_q.copy()
-        bodies = [world.robot] + ([world.ids[world.attached]] if world.attached else [])
         for index in range(1, len(segment.waypoints)):
             reason = self._waypoint_violation(world, segment, index, q, bodies, goal)
             if isinstance(reason, str):
@@ -365,7 +359,8 @@ class DigitalTwin:
             position, _ = world.pose(name)
             if position[2] < floor:
                 raise Violation(f"dropped:{name}")
-            if name in (world.attached, grasped, released, target):
+            # Touching the intended target is allowed; pushing it away is not (it is checked like any other body).
+            if name in (world.attached, grasped, released):
                 continue
             before = saved.poses[name][0]
             if float(np.linalg.norm(position - before)) > self.config.disturbance_tolerance:
@@ -384,6 +379,7 @@ class DigitalTwin:
         return _Saved(
             state_id=pb.saveState(physicsClientId=world.client),
             q=world.q.copy(),
+            servo_target=world.servo_target.copy(),
             attached=world.attached,
             grasp_in_tcp=None if world.grasp_in_tcp is None else world.grasp_in_tcp.copy(),
             gripper_closed=world.gripper_closed,
@@ -398,7 +394,7 @@ class DigitalTwin:
         world.gripper_closed = saved.gripper_closed
         world.opening = saved.opening
         world.q = saved.q.copy()
-        world.hold(saved.q)
+        world.hold(saved.servo_target)
         half = saved.opening / 2
         for j in world.finger_joints:
             pb.setJointMotorControl2(

@@ -7,9 +7,10 @@ perturbed). Each ``World`` owns its own DIRECT client, so several live side by s
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,6 +24,7 @@ from shared.sim import cell, ur5e
 from shared.sim.shapes import signed_distance
 
 ROBOT = "robot"
+PROXY_PARK = (0.0, 0.0, -50.0)  # where unused proxies wait, far below everything
 
 
 def scene_id(scene: SceneSpec) -> str:
@@ -57,6 +59,7 @@ class World:
         pb.setGravity(0, 0, -9.81 if gravity else 0.0, physicsClientId=self.client)
         pb.setPhysicsEngineParameter(numSolverIterations=60, physicsClientId=self.client)
         self.specs: dict[str, BodySpec] = {}
+        self._shapes: dict[str, int] = {}
         self.ids: dict[str, int] = {}
         self.names: dict[int, str] = {}
         self.attached: str | None = None
@@ -64,9 +67,13 @@ class World:
         self._constraint: int | None = None
         self.gripper_closed = False
         self.opening = ur5e.MAX_OPENING
+        self.proxies: dict[str, int] = {}  # graspable body -> its kinematic stand-in for sweeps
+        self._sweeping = False
         for body in scene.bodies:
             self._add_body(body)
         self._load_robot(np.asarray(scene.robot_joints, dtype=np.float64))
+        for name in [n for n, s in self.specs.items() if s.graspable]:
+            self._add_proxy(name)
 
     # ------------------------------------------------------------------------------------------ building
     def _add_body(self, body: BodySpec) -> None:
@@ -98,6 +105,30 @@ class World:
         self.specs[body.name] = body
         self.ids[body.name] = body_id
         self.names[body_id] = body.name
+        self._shapes[body.name] = col
+
+    def _add_proxy(self, name: str) -> None:
+        """A massless, invisible copy of a graspable body's collision shape, parked out of the scene.
+
+        Kinematic sweeps carry the proxy instead of the held body, so filtering never teleports a dynamic body
+        (PyBullet renormalizes a reset quaternion and zeroes velocities: the state would not be restored exactly).
+        """
+        proxy = pb.createMultiBody(
+            baseMass=0,
+            baseCollisionShapeIndex=self._shapes[name],
+            baseVisualShapeIndex=-1,
+            basePosition=PROXY_PARK,
+            physicsClientId=self.client,
+        )
+        # A static body is not tested against static fixtures by default: give the proxy a dynamic body's filter.
+        pb.setCollisionFilterGroupMask(proxy, -1, 1, -1, physicsClientId=self.client)
+        pb.setCollisionFilterPair(proxy, self.ids[name], -1, -1, 0, physicsClientId=self.client)
+
+        for link in range(-1, pb.getNumJoints(self.robot, physicsClientId=self.client)):
+            if link in self.gripper_links:
+                pb.setCollisionFilterPair(proxy, self.robot, -1, link, 0, physicsClientId=self.client)
+        self.proxies[name] = proxy
+        self.names[proxy] = name  # contacts of the proxy read as contacts of the body it stands for
 
     def _load_robot(self, q: np.ndarray) -> None:
         c = self.client
@@ -143,13 +174,49 @@ class World:
 
     # --------------------------------------------------------------------------------------------- robot
     def set_joints(self, q: np.ndarray, velocities: np.ndarray | None = None) -> None:
-        """Teleport the arm (kinematic use: sweeps and mirrors)."""
+        """Teleport the arm (kinematic use: sweeps and mirrors); inside ``sweep()`` the held proxy follows."""
         for k, j in enumerate(self.arm_joints):
             v = 0.0 if velocities is None else float(velocities[k])
             pb.resetJointState(self.robot, j, float(q[k]), v, physicsClientId=self.client)
         self.q = np.asarray(q, dtype=np.float64).copy()
-        if self.attached is not None and self.grasp_in_tcp is not None:
-            self._carry_attached()
+        if self._sweeping and self.attached is not None and self.grasp_in_tcp is not None:
+            position, orientation = matrix_pose(self.tcp_matrix() @ self.grasp_in_tcp)
+            pb.resetBasePositionAndOrientation(
+                self.proxies[self.attached],
+                [float(x) for x in position],
+                [float(x) for x in orientation],
+                physicsClientId=self.client,
+            )
+
+    @contextlib.contextmanager
+    def sweep(self) -> Iterator[list[int]]:
+        """A kinematic sweep: yields the bodies to check contacts for, and restores the arm exactly afterwards.
+
+        The held body stays where it is, out of the contact checks; its proxy rides with the gripper instead.
+        """
+        saved_q, saved_v = self.q.copy(), self.joint_velocities()
+        held = self.attached
+        robot_links = range(-1, pb.getNumJoints(self.robot, physicsClientId=self.client))
+        if held is not None:
+            for link in robot_links:
+                pb.setCollisionFilterPair(
+                    self.robot, self.ids[held], link, -1, 0, physicsClientId=self.client
+                )
+        self._sweeping = True
+        try:
+            yield [self.robot] + ([self.proxies[held]] if held is not None else [])
+        finally:
+            self._sweeping = False
+            self.set_joints(saved_q, saved_v)
+            if held is not None:
+                pb.resetBasePositionAndOrientation(
+                    self.proxies[held], PROXY_PARK, (0, 0, 0, 1), physicsClientId=self.client
+                )
+                for link in robot_links:
+                    if link not in self.gripper_links:
+                        pb.setCollisionFilterPair(
+                            self.robot, self.ids[held], link, -1, 1, physicsClientId=self.client
+                        )
 
     def joint_positions(self) -> np.ndarray:
         states = pb.getJointStates(self.robot, self.arm_joints, physicsClientId=self.client)
@@ -170,7 +237,8 @@ class World:
 
     def hold(self, q: np.ndarray | None = None) -> None:
         """Servo the arm joints at ``q`` (default: where they are) so physics steps keep it there."""
-        target = self.q if q is None else q
+        target = (self.q if q is None else np.asarray(q, dtype=np.float64)).copy()
+        self.servo_target = target  # part of the state a rollback restores: it drives every later step
         pb.setJointMotorControlArray(
             self.robot,
             self.arm_joints,
@@ -202,6 +270,14 @@ class World:
             self.ids[name],
             [float(x) for x in position],
             [float(x) for x in orientation],
+            physicsClientId=self.client,
+        )
+
+    def set_velocity(self, name: str, linear: np.ndarray, angular: np.ndarray) -> None:
+        pb.resetBaseVelocity(
+            self.ids[name],
+            [float(x) for x in linear],
+            [float(x) for x in angular],
             physicsClientId=self.client,
         )
 
@@ -297,15 +373,20 @@ class World:
         self.gripper_closed = True
         self.set_fingers(0.0)
 
-    def _carry_attached(self) -> None:
-        assert self.attached is not None and self.grasp_in_tcp is not None
-        position, orientation = matrix_pose(self.tcp_matrix() @ self.grasp_in_tcp)
-        self.set_pose(self.attached, position, orientation)
-
     def restore_attachment(
         self, attached: str | None, grasp_in_tcp: np.ndarray | None, physical: bool
     ) -> None:
         """Make the attachment exactly ``attached``/``grasp_in_tcp`` again (after a rollback)."""
+        unchanged = attached == self.attached and (
+            (grasp_in_tcp is None and self.grasp_in_tcp is None)
+            or (
+                grasp_in_tcp is not None
+                and self.grasp_in_tcp is not None
+                and np.array_equal(grasp_in_tcp, self.grasp_in_tcp)
+            )
+        )
+        if unchanged and (self._constraint is not None) == (physical and attached is not None):
+            return  # keep the very constraint: a recreated one would not carry the solver's warm start
         if self._constraint is not None:
             pb.removeConstraint(self._constraint, physicsClientId=self.client)
             self._constraint = None

@@ -1,0 +1,126 @@
+"""Shared fixtures: a real Zenoh hub per test (a unix socket in the test's tmp dir), the project config pointed at
+it, and a helper that starts real services in the test process and shuts every one down (sessions closed)."""
+
+from __future__ import annotations
+
+import os
+import socket
+from collections.abc import AsyncIterator, Awaitable, Callable
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from services.config import ProjectConfig, load_project_config
+from shared.bus import Bus
+from shared.config import PROJECT_ROOT, ZenohSettings
+from shared.service import Service
+
+SECRET = "test-secret-0123456789abcdef"
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@pytest.fixture
+def endpoint(tmp_path: Path) -> str:
+    # Unix socket paths are limited to ~107 bytes; pytest's tmp dirs are well below that.
+    path = tmp_path / "z.sock"
+    assert len(str(path)) < 100, path
+    return f"unixsock-stream/{path}"
+
+
+@pytest.fixture
+def listen(tmp_path: Path) -> Callable[[], list[str]]:
+    """A fresh unix-socket listen endpoint per session: Zenoh peers only reach each other when each one listens
+    (measured: peers that only dial a common hub peer or router see none of each other's queryables)."""
+    count = iter(range(10_000))
+    return lambda: [f"unixsock-stream/{tmp_path}/p{next(count)}.sock"]
+
+
+@pytest.fixture
+def peer(endpoint: str, listen: Callable[[], list[str]]) -> Callable[[], ZenohSettings]:
+    return lambda: ZenohSettings(mode="peer", connect=[endpoint], listen=listen(), multicast_scouting=False)
+
+
+@pytest.fixture
+async def hub(endpoint: str) -> AsyncIterator[Bus]:
+    """The peer the services of a test meet at (what `ag up` or the compose router is in production)."""
+    bus = await Bus.connect(ZenohSettings(mode="peer", connect=[], listen=[endpoint]), "c0")
+    try:
+        yield bus
+    finally:
+        await bus.close()
+
+
+@pytest.fixture
+def secret(monkeypatch: pytest.MonkeyPatch) -> str:
+    monkeypatch.setenv("AG_TOKEN_SECRET", SECRET)
+    return SECRET
+
+
+def make_config(tmp_path: Path, endpoint: str, *extra: str) -> ProjectConfig:
+    overrides = [
+        f'zenoh.connect=["{endpoint}"]',
+        "zenoh.listen=[]",
+        f'control.store="{tmp_path}/episodes.sqlite"',
+        "control.port=0",
+        "render.width=320",
+        "render.height=240",
+        *extra,
+    ]
+    config, _ = load_project_config(PROJECT_ROOT / "configs" / "default.toml", overrides)
+    return config
+
+
+@pytest.fixture
+def config(tmp_path: Path, endpoint: str, secret: str) -> ProjectConfig:
+    return make_config(tmp_path, endpoint)
+
+
+StartFn = Callable[..., Awaitable[Any]]
+
+
+@pytest.fixture
+async def start_service(
+    hub: Bus, config: ProjectConfig, peer: Callable[[], ZenohSettings]
+) -> AsyncIterator[StartFn]:
+    """``await start_service(TwinService, "main")``: a real service on its own Zenoh session, stopped after the test."""
+    started: list[tuple[Service, Bus]] = []
+
+    async def start(service_type: type[Service], instance: str, project: ProjectConfig | None = None) -> Any:
+        cfg = project or config
+        bus = await Bus.connect(peer(), cfg.cell)
+        service = service_type(bus, instance, cfg)
+        await service.launch()
+        started.append((service, bus))
+        return service
+
+    try:
+        yield start
+    finally:
+        for service, bus in reversed(started):
+            await service.shutdown()
+            await bus.close()
+
+
+@pytest.fixture
+async def client_bus(
+    hub: Bus, config: ProjectConfig, peer: Callable[[], ZenohSettings]
+) -> AsyncIterator[Bus]:
+    """A session playing the caller (control, fusion) in per-service tests."""
+    bus = await Bus.connect(peer(), config.cell)
+    try:
+        yield bus
+    finally:
+        await bus.close()
+
+
+def subprocess_env(**extra: str) -> dict[str, str]:
+    env = dict(os.environ)
+    env.update(extra)
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    return env

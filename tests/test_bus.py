@@ -1,0 +1,133 @@
+"""The Zenoh bridge over real peers (a unix socket hub per test): request/reply, errors, fan-out, liveliness."""
+
+from __future__ import annotations
+
+import asyncio
+
+import pytest
+
+from shared import keys
+from shared.bus import Bus
+from shared.codec import encode
+from shared.errors import MessageError, NoResponder, RemoteError, RequestTimeout, StaleStateError
+from shared.messages import HealthReply, HealthRequest
+
+ENDPOINT = keys.health("twin")
+
+
+def _reply(instance: str) -> HealthReply:
+    return HealthReply(service="twin", instance=instance, state="running", uptime_s=0.0)
+
+
+@pytest.fixture
+async def peers(hub: Bus, peer):
+    a = await Bus.connect(peer(), "c0")
+    b = await Bus.connect(peer(), "c0")
+    try:
+        yield a, b
+    finally:
+        await a.close()
+        await b.close()
+
+
+async def test_request_reply_between_two_peers(peers):
+    server, client = peers
+
+    async def handle(_: HealthRequest) -> HealthReply:
+        return _reply("main")
+
+    server.serve(ENDPOINT.key("c0", "main"), ENDPOINT, handle)
+    await asyncio.sleep(0.2)
+    reply = await client.request(ENDPOINT.key("c0", "main"), ENDPOINT, HealthRequest(), timeout=2.0)
+    assert reply == _reply("main")
+
+
+async def test_handler_errors_arrive_as_remote_errors_with_their_code(peers):
+    server, client = peers
+
+    async def handle(_: HealthRequest) -> HealthReply:
+        raise StaleStateError("v3 is gone")
+
+    server.serve(ENDPOINT.key("c0", "main"), ENDPOINT, handle)
+    await asyncio.sleep(0.2)
+    with pytest.raises(RemoteError) as caught:
+        await client.request(ENDPOINT.key("c0", "main"), ENDPOINT, HealthRequest(), timeout=2.0)
+    assert caught.value.code == "stale_version"
+    assert "v3 is gone" in caught.value.remote_message
+
+
+async def test_a_bad_payload_is_answered_with_bad_request_and_the_server_keeps_serving(peers):
+    server, client = peers
+
+    async def handle(_: HealthRequest) -> HealthReply:
+        return _reply("main")
+
+    key = ENDPOINT.key("c0", "main")
+    server.serve(key, ENDPOINT, handle)
+    await asyncio.sleep(0.2)
+    replies = await asyncio.to_thread(
+        lambda: list(client.session.get(key, payload=b"\x00garbage", timeout=2.0))
+    )
+    assert len(replies) == 1 and replies[0].err is not None
+    assert b"bad_request" in replies[0].err.payload.to_bytes()
+    assert (await client.request(key, ENDPOINT, HealthRequest(), timeout=2.0)).instance == "main"
+
+
+async def test_no_responder_and_timeout_are_distinct(peers):
+    server, client = peers
+    with pytest.raises(NoResponder, match="no service answered"):
+        await client.request(ENDPOINT.key("c0", "nobody"), ENDPOINT, HealthRequest(), timeout=0.5)
+
+    async def slow(_: HealthRequest) -> HealthReply:
+        await asyncio.sleep(2.0)
+        return _reply("slow")
+
+    server.serve(ENDPOINT.key("c0", "slow"), ENDPOINT, slow)
+    await asyncio.sleep(0.2)
+    with pytest.raises(RequestTimeout):
+        await client.request(ENDPOINT.key("c0", "slow"), ENDPOINT, HealthRequest(), timeout=0.5)
+
+
+async def test_fan_out_gets_one_reply_per_queryable(peers):
+    server, client = peers
+    for name in ("a", "b", "c"):
+
+        async def handle(_: HealthRequest, name: str = name) -> HealthReply:
+            return _reply(name)
+
+        server.serve(ENDPOINT.key("c0", name), ENDPOINT, handle)
+    await asyncio.sleep(0.2)
+    outcomes = await client.request_all("ag/c0/twin/*/health", ENDPOINT, HealthRequest(), timeout=2.0)
+    assert sorted(o.value.instance for o in outcomes) == ["a", "b", "c"]
+    assert sorted(keys.instance_of(o.key) for o in outcomes) == ["a", "b", "c"]
+
+
+async def test_a_reply_of_the_wrong_type_is_an_error_not_a_crash(peers):
+    server, client = peers
+    key = ENDPOINT.key("c0", "liar")
+
+    def on_query(query):
+        with query:
+            query.reply(key, encode(HealthRequest()))
+
+    server._entities.append(server.session.declare_queryable(key, on_query))
+    await asyncio.sleep(0.2)
+    with pytest.raises(MessageError, match="expected a HealthReply"):
+        await client.request(key, ENDPOINT, HealthRequest(), timeout=2.0)
+
+
+async def test_liveliness_tokens_come_and_go(peers):
+    server, client = peers
+    seen: list[tuple[str, str, bool]] = []
+    client.watch_alive("render", lambda s, i, alive: seen.append((s, i, alive)))
+    server.declare_alive("render", "w1")
+    await asyncio.sleep(0.3)
+    assert ("render", "w1") in await client.alive("render")
+    assert ("render", "w1", True) in seen
+    await server.close()  # the token goes with the session
+    for _ in range(50):
+        if ("render", "w1", False) in seen:
+            break
+        await asyncio.sleep(0.05)
+    assert ("render", "w1", False) in seen
+    assert ("render", "w1") not in await client.alive("render")

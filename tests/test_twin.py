@@ -1,0 +1,221 @@
+"""The digital twin's planning state: seeded resets, the whole-segment filter and its prefix rule, the validation
+gate with bit-identical rollback, and validation tokens that bind exactly what was validated."""
+
+from __future__ import annotations
+
+import numpy as np
+import pybullet as pb
+import pytest
+
+from services.twin.config import TwinConfig
+from services.twin.twin import DigitalTwin
+from shared import tasks, tokens
+from shared.errors import StaleStateError, TokenError
+from shared.messages import FilterRequest, Proposal, Segment, ValidateRequest
+from shared.sim import cell, ur5e
+
+SECRET = b"k" * 32
+
+
+def raw_state(twin: DigitalTwin) -> tuple:
+    """Everything PyBullet knows about the scene, for exact comparisons."""
+    world = twin.world
+    assert world is not None
+    c = world.client
+    bodies = tuple(
+        (pb.getBasePositionAndOrientation(i, physicsClientId=c), pb.getBaseVelocity(i, physicsClientId=c))
+        for i in sorted(world.ids.values())
+    )
+    joints = tuple(
+        tuple(pb.getJointState(world.robot, j, physicsClientId=c)[:2])
+        for j in range(pb.getNumJoints(world.robot, physicsClientId=c))
+    )
+    constraints = tuple(
+        pb.getConstraintInfo(pb.getConstraintUniqueId(k, physicsClientId=c), physicsClientId=c)[:7]
+        for k in range(pb.getNumConstraints(physicsClientId=c))
+    )
+    grasp = None if world.grasp_in_tcp is None else tuple(world.grasp_in_tcp.ravel())
+    return bodies, joints, constraints, world.attached, grasp, world.gripper_closed, tuple(world.q)
+
+
+@pytest.fixture
+def twin():
+    t = DigitalTwin(TwinConfig(), "c0", SECRET)
+    t.reset("ep", "sponge_stacking", 0)
+    yield t
+    t.close()
+
+
+def _filter(twin: DigitalTwin, *targets, stage: int = 0, orientation: bool = True):
+    proposals = [Proposal(id=i + 1, target=tuple(t)) for i, t in enumerate(targets)]
+    return twin.filter(
+        FilterRequest(
+            episode_id="ep", version=twin.version, stage=stage, proposals=proposals, orientation=orientation
+        )
+    )
+
+
+def _grasp(twin: DigitalTwin) -> None:
+    """Bring the gripper around the yellow sponge and close it, through the twin's public operations."""
+    goal = twin.stage_goal(0)
+    for target, gripper in ((goal.tcp_position + [0, 0, 0.08], "none"), (goal.tcp_position, "close")):
+        outcome = _filter(twin, target).outcomes[0]
+        assert outcome.status == "ok", outcome.reason
+        reply = twin.validate(
+            ValidateRequest(episode_id="ep", version=twin.version, segment=outcome.segment, gripper=gripper)
+        )
+        assert reply.ok, reply.reason
+    assert twin.world.attached == "yellow_sponge"
+
+
+def test_reset_is_deterministic_by_seed_and_the_task_is_not_done_at_reset():
+    a, b, c = (DigitalTwin(TwinConfig(), "c0", SECRET) for _ in range(3))
+    try:
+        sa = a.reset("e", "sponge_stacking", 3).state
+        sb = b.reset("e", "sponge_stacking", 3).state
+        sc = c.reset("e", "sponge_stacking", 4).state
+        assert sa.bodies == sb.bodies and sa.joints == sb.joints
+        assert sa.bodies != sc.bodies
+        assert not a.task_success()
+    finally:
+        for t in (a, b, c):
+            t.close()
+
+
+def test_a_segment_into_the_table_keeps_the_prefix_before_the_first_violation(twin):
+    start = np.array(twin.snapshot().tcp.position)
+    target = np.array([start[0], start[1], 0.60])
+    outcome = _filter(twin, target, orientation=False).outcomes[0]
+    full = twin.interpolate(
+        Proposal(id=1, target=tuple(target)), start, np.array(twin.snapshot().tcp.orientation), None
+    )
+    # The fingertips reach below the TCP; they touch the table when the TCP is this low.
+    limit = cell.TABLE_HEIGHT + ur5e.FINGERTIP_BELOW_TCP - twin.config.contact_slop
+    first_bad = int(np.argmax(full.waypoints[:, 2] < limit))
+    assert outcome.status == "prefix"
+    assert outcome.reason == f"prefix:collision:table@{first_bad}"
+    np.testing.assert_array_equal(outcome.segment.waypoints, full.waypoints[:first_bad])
+
+
+def test_a_segment_blocked_at_once_is_dropped_and_every_candidate_keeps_its_id(twin):
+    goal = twin.stage_goal(0)
+    # Hover just above the table, then aim into it: violated at the first waypoint.
+    low = goal.tcp_position + np.array([0.12, 0.0, 0.0])
+    outcome = _filter(twin, low).outcomes[0]
+    assert outcome.status in ("ok", "prefix")
+    reply = twin.validate(
+        ValidateRequest(episode_id="ep", version=twin.version, segment=outcome.segment, gripper="none")
+    )
+    assert reply.ok, reply.reason
+    here = np.array(twin.snapshot().tcp.position)
+    outcomes = _filter(twin, here + [0, 0, -0.05], here + [0, 0, 0.05], here + [0.03, 0, 0.02]).outcomes
+    assert [o.id for o in outcomes] == [1, 2, 3]
+    assert outcomes[0].status == "dropped" and outcomes[0].reason.startswith("dropped:collision:table")
+    assert outcomes[1].reason == "ok"
+
+
+def test_filtering_leaves_the_state_exactly_as_it_was(twin):
+    _grasp(twin)
+    before = raw_state(twin)
+    here = np.array(twin.snapshot().tcp.position)
+    _filter(twin, here + [0.1, 0.05, 0.1], here + [-0.2, 0, -0.1], here + [0, 0.3, 0.2], stage=1)
+    assert raw_state(twin) == before
+
+
+def test_a_rejected_validation_restores_the_state_bit_for_bit(twin):
+    _grasp(twin)
+    before = raw_state(twin)
+    version = twin.version
+    here = np.array(twin.snapshot().tcp.position)
+    # The held sponge driven through the table: the filter would prune it; the gate must refuse it too.
+    waypoints = np.linspace(here, here + [0.0, 0.0, -0.08], 9)
+    segment = Segment(
+        id=1, waypoints=waypoints, orientations=np.tile(twin.snapshot().tcp.orientation, (9, 1))
+    )
+    reply = twin.validate(ValidateRequest(episode_id="ep", version=version, segment=segment, gripper="open"))
+    assert not reply.ok and "table" in reply.reason
+    assert twin.version == version
+    assert raw_state(twin) == before
+    # ... and it keeps behaving like a twin that never tried: the same next step gives the same state.
+    twin.world.step(20)
+    after_rollback = raw_state(twin)
+    fresh = DigitalTwin(TwinConfig(), "c0", SECRET)
+    try:
+        fresh.reset("ep", "sponge_stacking", 0)
+        _grasp(fresh)
+        fresh.world.step(20)
+        assert raw_state(fresh) == after_rollback
+    finally:
+        fresh.close()
+
+
+def test_closing_on_nothing_is_a_recorded_no_op(twin):
+    here = np.array(twin.snapshot().tcp.position)
+    outcome = _filter(twin, here + [0, 0, -0.02]).outcomes[0]
+    reply = twin.validate(
+        ValidateRequest(episode_id="ep", version=twin.version, segment=outcome.segment, gripper="close")
+    )
+    assert reply.ok and reply.reason == "ok:closed_on_nothing" and reply.grasped is None
+    assert twin.world.attached is None
+
+
+def test_the_token_binds_the_exact_segment_gripper_and_versions(twin):
+    here = np.array(twin.snapshot().tcp.position)
+    outcome = _filter(twin, here + [0.05, 0.0, -0.05]).outcomes[0]
+    reply = twin.validate(
+        ValidateRequest(episode_id="ep", version=twin.version, segment=outcome.segment, gripper="none")
+    )
+    grant = reply.validated
+    assert grant is not None and grant.to_version == grant.from_version + 1 == twin.version
+    tokens.verify(grant, SECRET, ttl_s=60)
+    moved = grant.segment.waypoints.copy()
+    moved[3, 0] += 1e-9
+    tampered = [
+        grant.model_copy(update={"segment": grant.segment.model_copy(update={"waypoints": moved})}),
+        grant.model_copy(update={"gripper": "close"}),
+        grant.model_copy(update={"to_version": grant.to_version + 1}),
+        grant.model_copy(update={"episode_id": "other"}),
+    ]
+    for forged in tampered:
+        with pytest.raises(TokenError):
+            tokens.verify(forged, SECRET, ttl_s=60)
+    with pytest.raises(TokenError):
+        tokens.verify(grant, b"another-secret-0123456789", ttl_s=60)
+    with pytest.raises(TokenError, match="old"):
+        tokens.verify(grant, SECRET, ttl_s=60, now=grant.issued_at + 3600)
+
+
+def test_requests_for_a_stale_version_are_refused(twin):
+    here = np.array(twin.snapshot().tcp.position)
+    with pytest.raises(StaleStateError, match="v0"):
+        twin.filter(
+            FilterRequest(episode_id="ep", version=0, stage=0, proposals=[Proposal(id=1, target=tuple(here))])
+        )
+    with pytest.raises(StaleStateError, match="episode"):
+        twin.filter(
+            FilterRequest(
+                episode_id="x", version=twin.version, stage=0, proposals=[Proposal(id=1, target=tuple(here))]
+            )
+        )
+
+
+def test_the_scripted_solution_achieves_the_task_in_the_twin(twin):
+    _grasp(twin)
+    goal = twin.stage_goal(1)
+    for target, gripper in (
+        (np.array(twin.snapshot().tcp.position) + [0, 0, 0.1], "none"),
+        (goal.tcp_position + [0, 0, 0.06], "none"),
+        (goal.tcp_position, "open"),
+    ):
+        outcome = _filter(twin, target, stage=1).outcomes[0]
+        assert outcome.status == "ok", outcome.reason
+        reply = twin.validate(
+            ValidateRequest(episode_id="ep", version=twin.version, segment=outcome.segment, gripper=gripper)
+        )
+        assert reply.ok, reply.reason
+    assert reply.released == "yellow_sponge"
+    assert reply.task_success and twin.task_success()
+    ok, detail = tasks.succeeded(
+        twin.task, twin.scene, {n: twin.world.pose(n) for n in twin.world.movable()}, None
+    )
+    assert ok, detail
