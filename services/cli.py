@@ -38,6 +38,9 @@ from shared.tokens import new_secret
 
 log = logging.getLogger("ag")
 GRACE_S = 10.0
+# The demo's default seed. Not every seed succeeds: with the oracle, 9 of seeds 0-9 do (seed 0 runs out of steps
+# in the placement); seed 2 finishes in about 35 steps, which makes a demo of reasonable length.
+DEMO_SEED = 2
 _LOCAL = ("tcp/127.0.0.1:", "tcp/localhost:", "tcp/[::1]:", "unixsock-stream/")
 
 
@@ -297,7 +300,7 @@ def main(argv: list[str] | None = None) -> int:
     demo = commands.add_parser("demo", help="ag up plus one episode through the REST API; exit 0 on success")
     _config_args(demo)
     demo.add_argument("--task", default="sponge_stacking")
-    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--seed", type=int, default=DEMO_SEED, help=f"reset seed (default {DEMO_SEED})")
     demo.add_argument("--variant", default="full")
     demo.add_argument("--verbose", action="store_true", help="show the services' info logs")
     commands.add_parser("tasks", help="list the tasks with their instructions")

@@ -15,8 +15,7 @@ side as ``RemoteError`` with the same code, so a caller can branch on ``code`` w
     ├── KinematicsError        no IK solution / joint limits
     ├── StaleStateError        a request names a state version the receiver does not hold
     ├── TokenError             a validation token that does not verify (forged, altered, replayed, stale)
-    ├── SafetyError            the executor refuses a motion (workspace box, limits, abort)
-    └── EpisodeError           the planning loop cannot go on (barren steps, dead services)
+    └── SafetyError            the executor refuses a motion (workspace box, limits, abort)
 """
 
 from __future__ import annotations
@@ -84,7 +83,3 @@ class TokenError(AGError):
 
 class SafetyError(AGError):
     code = "unsafe"
-
-
-class EpisodeError(AGError):
-    code = "episode_failed"

@@ -397,7 +397,7 @@ class DecideReply(Message):
     assessments: list[AssessReply] = Field(default_factory=list)
     images: list[ViewImage] = Field(
         default_factory=list
-    )  # the active views as rendered, and the layout (view -1)
+    )  # the active views as rendered, and the layout (view 0)
     timings_ms: dict[str, float] = Field(default_factory=dict)
     reason: str = ""
 

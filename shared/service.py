@@ -3,7 +3,7 @@
 A service subclasses ``Service`` and implements ``start`` (declare its queryables and subscribers on ``self.bus``)
 and optionally ``stop``. ``run_service`` is what every ``services/<name>/__main__.py`` calls:
 
-    raise SystemExit(run_service(TwinService, config, instance="main"))
+    raise SystemExit(run_service(TwinService, config.zenoh, config.cell, "main", config=config))
 
 It opens the Zenoh session, starts the service, declares the liveliness token ``ag/<cell>/alive/<service>/<instance>``
 and a ``health`` queryable answered from the asyncio loop (a token proves the session lives, the health answer proves
@@ -18,7 +18,9 @@ import logging
 import os
 import signal
 import time
-from typing import Any
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, TypeVar
 
 from shared import keys
 from shared.bus import Bus
@@ -27,6 +29,24 @@ from shared.errors import AGError
 from shared.messages import HealthReply, HealthRequest
 
 log = logging.getLogger("ag.service")
+T = TypeVar("T")
+
+
+class SerialWorker:
+    """One thread that runs blocking work (a PyBullet client, a robot driver) in arrival order.
+
+    PyBullet clients are not thread-safe: a service that owns one runs every call on this single thread, while its
+    asyncio loop stays free to answer health queries.
+    """
+
+    def __init__(self, name: str) -> None:
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix=name)
+
+    async def run(self, fn: Callable[..., T], *args: Any) -> T:
+        return await asyncio.get_running_loop().run_in_executor(self._pool, fn, *args)
+
+    def shutdown(self) -> None:
+        self._pool.shutdown(wait=True)
 
 
 class ServiceState(enum.Enum):

@@ -31,12 +31,11 @@ from shared.geometry import (
 )
 from shared.messages import BodySpec, Gripper, Pose, SceneSpec, StageInfo, TaskContext, TwinState
 from shared.sim import cell, ur5e
-from shared.sim.shapes import footprint_radius, half_height, signed_distance
+from shared.sim.shapes import footprint_radius, half_height
 
 TASKS_DIR = PROJECT_ROOT / "configs" / "tasks"
-GRASP_REACH = (
-    0.005  # a closing jaw catches a graspable body whose surface is this close to the TCP (or around it)
-)
+# A closing jaw catches a graspable body whose surface is this close to the TCP (or that surrounds it).
+GRASP_REACH = 0.008
 PLACE_CLEARANCE = 0.006  # a placed body is released this far above its support
 
 
@@ -74,7 +73,7 @@ class StageSpec(ConfigModel):
     object: str  # the body grasped (grasp) or carried (place)
     target: str | None = None  # place: the body the object goes onto
     orientation: Literal["none", "grasp_align", "match_yaw"] = "none"
-    approach_height: float = Field(0.08, ge=0)
+    approach_height: float = Field(0.04, ge=0, description="stay this high above the goal until close to it")
 
     @model_validator(mode="after")
     def _target_for_place(self) -> StageSpec:
@@ -326,11 +325,3 @@ def succeeded(
         f"{', still held' if attached else ''}"
     )
     return ok, detail
-
-
-def grasp_reachable(
-    scene: SceneSpec, state_poses: dict[str, tuple[np.ndarray, np.ndarray]], name: str, tcp: np.ndarray
-) -> bool:
-    spec = _body_spec(scene, name)
-    position, orientation = state_poses[name]
-    return signed_distance(spec, position, orientation, tcp) <= GRASP_REACH

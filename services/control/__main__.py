@@ -1,4 +1,4 @@
-"""`python -m services.control [--config FILE] [--instance NAME]`: the control service and its REST API (one per cell)."""
+"""`python -m services.control [--config FILE] [--instance NAME] [--set KEY=VALUE]`: the control service and its REST API (one per cell)."""
 
 from services.control.service import ControlService
 from services.runner import service_main

@@ -1,4 +1,4 @@
-"""`python -m services.evaluator [--config FILE] [--instance NAME]`: one evaluator worker; NAME is the evaluator."""
+"""`python -m services.evaluator [--config FILE] [--instance NAME] [--set KEY=VALUE]`: one evaluator worker; NAME is the evaluator."""
 
 from services.config import ProjectConfig
 from services.evaluator.service import EvaluatorService

@@ -1,4 +1,4 @@
-"""`python -m services.executor [--config FILE] [--instance NAME]`: the executor (one per robot)."""
+"""`python -m services.executor [--config FILE] [--instance NAME] [--set KEY=VALUE]`: the executor (one per robot)."""
 
 from services.executor.service import ExecutorService
 from services.runner import service_main

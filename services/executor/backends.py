@@ -89,8 +89,9 @@ def perturb(scene: SceneSpec, config: SimWorldConfig) -> SceneSpec:
 class SimWorldBackend(RobotBackend):
     name = "sim"
 
-    def __init__(self, config: SimWorldConfig, max_joint_step: float = 1.0) -> None:
+    def __init__(self, config: SimWorldConfig, max_tool_speed: float, max_joint_step: float = 1.0) -> None:
         self.config = config
+        self.max_tool_speed = max_tool_speed
         self.max_joint_step = max_joint_step
         self.world: World | None = None
         self.task: tasks.TaskSpec | None = None
@@ -111,11 +112,12 @@ class SimWorldBackend(RobotBackend):
 
     def execute(self, segment: Segment, gripper: Gripper) -> Observation:
         world = self._world()
+        substeps = world.substeps_for(segment.waypoints, self.max_tool_speed)
         try:
             world.follow(
                 segment.waypoints,
                 segment.orientations,
-                substeps=self.config.substeps_per_waypoint,
+                substeps=substeps,
                 max_joint_step=self.max_joint_step,
             )
         except KinematicsError as exc:
@@ -172,9 +174,9 @@ class DryRunBackend(RobotBackend):
         return Observation(tcp=self.tcp, bodies=None)
 
 
-def make_backend(name: str, sim: SimWorldConfig) -> RobotBackend:
+def make_backend(name: str, sim: SimWorldConfig, max_tool_speed: float) -> RobotBackend:
     if name == "sim":
-        return SimWorldBackend(sim)
+        return SimWorldBackend(sim, max_tool_speed)
     if name == "dry-run":
         return DryRunBackend()
     raise SafetyError(f"unknown executor backend {name!r}")

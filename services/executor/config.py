@@ -34,7 +34,6 @@ class SimWorldConfig(ConfigModel):
     calibration_offset: tuple[float, float, float] = Field(
         (0.0, 0.0, 0.0), description="robot base offset, metres"
     )
-    substeps_per_waypoint: int = Field(8, ge=1)
     settle_steps: int = Field(60, ge=0)
 
 

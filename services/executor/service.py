@@ -13,8 +13,6 @@ import asyncio
 import logging
 import time
 from collections import deque
-from concurrent.futures import ThreadPoolExecutor
-from typing import Any
 
 import numpy as np
 
@@ -34,7 +32,7 @@ from shared.messages import (
     TwinState,
     ValidatedSegment,
 )
-from shared.service import Service
+from shared.service import SerialWorker, Service
 from shared.sim.world import scene_id
 
 log = logging.getLogger("ag.executor")
@@ -55,7 +53,7 @@ class ExecutorService(Service):
         self.executed = 0
         self._nonces: deque[str] = deque(maxlen=4096)
         self._motion = asyncio.Lock()
-        self._robot = ThreadPoolExecutor(max_workers=1, thread_name_prefix="executor-robot")
+        self._worker = SerialWorker("executor-robot")
 
     async def start(self) -> None:
         self.bus.serve(self.key(keys.EXEC_BEGIN), keys.EXEC_BEGIN, self.begin)
@@ -64,12 +62,9 @@ class ExecutorService(Service):
 
     async def stop(self) -> None:
         if self.backend is not None:
-            await self._run(self.backend.stop)
-            await self._run(self.backend.close)
-        self._robot.shutdown(wait=True)
-
-    async def _run(self, fn: Any, *args: Any) -> Any:
-        return await asyncio.get_running_loop().run_in_executor(self._robot, fn, *args)
+            await self._worker.run(self.backend.stop)
+            await self._worker.run(self.backend.close)
+        self._worker.shutdown()
 
     # ------------------------------------------------------------------------------------------ checking
     def _verify(self, grant: ValidatedSegment, kind: str) -> None:
@@ -120,10 +115,10 @@ class ExecutorService(Service):
         async with self._motion:
             self._nonces.append(grant.nonce)
             if self.backend is not None:
-                await self._run(self.backend.stop)
-                await self._run(self.backend.close)
-            backend = make_backend(backend_name, self.config.sim)
-            observation: Observation = await self._run(backend.begin, request.scene)
+                await self._worker.run(self.backend.stop)
+                await self._worker.run(self.backend.close)
+            backend = make_backend(backend_name, self.config.sim, self.config.max_tool_speed)
+            observation: Observation = await self._worker.run(backend.begin, request.scene)
             self.backend = backend
             self.episode_id = grant.episode_id
             self.version = grant.to_version
@@ -154,14 +149,16 @@ class ExecutorService(Service):
             self._nonces.append(grant.nonce)
             assert grant.segment is not None
             try:
-                observation: Observation = await self._run(self.backend.execute, grant.segment, grant.gripper)
+                observation: Observation = await self._worker.run(
+                    self.backend.execute, grant.segment, grant.gripper
+                )
             except SafetyError as exc:
                 self.halted = exc.message
                 raise
             self.version = grant.to_version
             self.executed += 1
             divergence = self._divergence(observation, request.predicted)
-            outcome = await self._run(self.backend.success)
+            outcome = await self._worker.run(self.backend.success)
         reason = ""
         ok = True
         if (

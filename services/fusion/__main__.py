@@ -1,4 +1,4 @@
-"""`python -m services.fusion [--config FILE] [--instance NAME]`: a fusion service (stateless, run any number)."""
+"""`python -m services.fusion [--config FILE] [--instance NAME] [--set KEY=VALUE]`: a fusion service (stateless, run any number)."""
 
 from services.fusion.service import FusionService
 from services.runner import service_main

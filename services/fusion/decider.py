@@ -59,6 +59,24 @@ class _Ledger:
             outcome.reason = outcome.reason or error
 
 
+def _question(
+    request: DecideRequest, kind: str, prompt: str, views: list[int], image: bytes
+) -> AssessRequest:
+    """One evaluator question of this step: a single view (``view``) or the active-view layout (``assess``)."""
+    return AssessRequest(
+        episode_id=request.episode_id,
+        step=request.step,
+        version=request.version,
+        kind=kind,  # type: ignore[arg-type]
+        prompt=prompt,  # type: ignore[arg-type]
+        task=request.task,
+        segments=request.segments,
+        views=views,
+        images=[image],
+        seed=request.seed,
+    )
+
+
 def _valid(answer: ViewAssessment, ids: set[int], prompt: str) -> bool:
     if not answer.valid:
         return False
@@ -119,18 +137,7 @@ class Decider:
 
         t = time.perf_counter()
         layout_png = encode_png(compose_layout([decode_png(images[v].png) for v in active], active, ids))
-        assess = AssessRequest(
-            episode_id=request.episode_id,
-            step=request.step,
-            version=request.version,
-            kind="assess",
-            prompt=prompt,  # type: ignore[arg-type]
-            task=request.task,
-            segments=request.segments,
-            views=active,
-            images=[layout_png],
-            seed=request.seed,
-        )
+        assess = _question(request, "assess", prompt, active, layout_png)
         answers = await self._ask_all(request.evaluators, assess, ledger)
         timings["assess_ms"] = (time.perf_counter() - t) * 1000
 
@@ -172,22 +179,13 @@ class Decider:
     ) -> dict[int, float]:
         """Eq. 1 for each of ``views``: single-view prompts to every evaluator, all concurrently."""
 
-        def single(view: int) -> AssessRequest:
-            return AssessRequest(
-                episode_id=request.episode_id,
-                step=request.step,
-                version=request.version,
-                kind="view",
-                prompt=prompt,  # type: ignore[arg-type]
-                task=request.task,
-                segments=request.segments,
-                views=[view],
-                images=[images[view].png],
-                seed=request.seed,
-            )
-
         per_view = await asyncio.gather(
-            *(self._ask_all(request.evaluators, single(v), ledger) for v in views)
+            *(
+                self._ask_all(
+                    request.evaluators, _question(request, "view", prompt, [v], images[v].png), ledger
+                )
+                for v in views
+            )
         )
         rank: dict[int, float] = {}
         ids = sorted(id_set)

@@ -1,4 +1,4 @@
-"""`python -m services.render [--config FILE] [--instance NAME]`: one render worker; run several for a farm."""
+"""`python -m services.render [--config FILE] [--instance NAME] [--set KEY=VALUE]`: one render worker; run several for a farm."""
 
 import os
 import re

@@ -2,10 +2,7 @@
 
 from __future__ import annotations
 
-import asyncio
 import time
-from concurrent.futures import ThreadPoolExecutor
-from typing import Any
 
 from services.config import ProjectConfig
 from services.render.renderer import SceneMirror
@@ -16,7 +13,7 @@ from shared.config import resolve_path
 from shared.errors import MessageError, StaleStateError
 from shared.messages import RenderReply, RenderRequest, SceneSpec, TwinState, ViewImage
 from shared.mirror import StateFollower
-from shared.service import Service
+from shared.service import SerialWorker, Service
 
 
 class RenderService(Service):
@@ -28,7 +25,7 @@ class RenderService(Service):
         self.views = load_views(resolve_path(self.config.views_file))
         self.mirror = SceneMirror(self.config.renderer)
         # PyBullet is not thread-safe: loading, applying and drawing all run on this one thread.
-        self._sim = ThreadPoolExecutor(max_workers=1, thread_name_prefix="render-sim")
+        self._worker = SerialWorker("render-sim")
         self.follower = StateFollower(
             bus,
             wait_s=self.config.state_wait_s,
@@ -43,17 +40,14 @@ class RenderService(Service):
         self.bus.serve(self.key(keys.RENDER_VIEWS), keys.RENDER_VIEWS, self.render)
 
     async def stop(self) -> None:
-        await self._run(self.mirror.close)
-        self._sim.shutdown(wait=True)
-
-    async def _run(self, fn: Any, *args: Any) -> Any:
-        return await asyncio.get_running_loop().run_in_executor(self._sim, fn, *args)
+        await self._worker.run(self.mirror.close)
+        self._worker.shutdown()
 
     async def _load_scene(self, scene: SceneSpec) -> None:
-        await self._run(self.mirror.load, scene)
+        await self._worker.run(self.mirror.load, scene)
 
     async def _apply_state(self, state: TwinState) -> None:
-        await self._run(self.mirror.apply, state)
+        await self._worker.run(self.mirror.apply, state)
 
     async def render(self, request: RenderRequest) -> RenderReply:
         started = time.perf_counter()
@@ -87,7 +81,7 @@ class RenderService(Service):
                 for view in request.views
             ]
 
-        images = await self._run(draw)
+        images = await self._worker.run(draw)
         self.rendered += len(images)
         return RenderReply(
             version=request.version,

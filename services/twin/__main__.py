@@ -1,4 +1,4 @@
-"""`python -m services.twin [--config FILE] [--instance NAME]`: the digital twin (one per cell)."""
+"""`python -m services.twin [--config FILE] [--instance NAME] [--set KEY=VALUE]`: the digital twin (one per cell)."""
 
 from services.runner import service_main
 from services.twin.service import TwinService

@@ -17,8 +17,18 @@ class TwinConfig(ConfigModel):
     penetration_tolerance: float = Field(
         0.005, ge=0, description="allowed penetration of the intended target"
     )
+    physics_margin: float = Field(
+        0.003,
+        ge=0,
+        description="extra contact depth the physics gate allows over the filter (dynamics jitter)",
+    )
+    max_contact_force: float = Field(
+        8.0, gt=0, description="a non-target contact pressing harder than this (N) fails validation"
+    )
     max_joint_step: float = Field(0.6, gt=0, description="largest joint change between waypoints (rad)")
-    substeps_per_waypoint: int = Field(8, ge=1, description="physics steps per waypoint during validation")
+    tool_speed: float = Field(
+        0.25, gt=0, le=3.0, description="TCP speed validation executes at, m/s (the executor's)"
+    )
     settle_steps: int = Field(60, ge=0, description="physics steps after the gripper action")
     reach_tolerance: float = Field(
         0.01, gt=0, description="validation fails if the TCP ends farther than this"
@@ -26,4 +36,3 @@ class TwinConfig(ConfigModel):
     disturbance_tolerance: float = Field(
         0.01, gt=0, description="a non-target body moved farther fails validation"
     )
-    exec_timeout_s: float = Field(30.0, gt=0, description="longest a twin operation may take")

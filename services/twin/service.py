@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import asyncio
-from concurrent.futures import ThreadPoolExecutor
-from typing import Any, TypeVar
+from typing import Any
 
 from services.config import ProjectConfig
 from services.twin.twin import DigitalTwin
@@ -20,9 +18,7 @@ from shared.messages import (
     ValidateReply,
     ValidateRequest,
 )
-from shared.service import Service
-
-T = TypeVar("T")
+from shared.service import SerialWorker, Service
 
 
 class TwinService(Service):
@@ -34,7 +30,7 @@ class TwinService(Service):
         self.twin = DigitalTwin(config.twin, bus.cell, tokens.load_secret(config.security))
         # PyBullet is not thread-safe: every twin operation runs on this one thread, in arrival order,
         # while the asyncio loop stays free to answer health queries.
-        self._sim = ThreadPoolExecutor(max_workers=1, thread_name_prefix="twin-sim")
+        self._worker = SerialWorker("twin-sim")
 
     async def start(self) -> None:
         self.bus.serve(self.key(keys.TWIN_RESET), keys.TWIN_RESET, self.reset)
@@ -43,25 +39,24 @@ class TwinService(Service):
         self.bus.serve(self.key(keys.TWIN_SCENE), keys.TWIN_SCENE, self.scene)
 
     async def stop(self) -> None:
-        await self._run(self.twin.close)
-        self._sim.shutdown(wait=True)
-
-    async def _run(self, fn: Any, *args: Any) -> Any:
-        return await asyncio.get_running_loop().run_in_executor(self._sim, fn, *args)
+        await self._worker.run(self.twin.close)
+        self._worker.shutdown()
 
     def _publish_state(self, state: Any) -> None:
         self.bus.publish(self.key(keys.TWIN_STATE), keys.TWIN_STATE, state)
 
     async def reset(self, request: ResetRequest) -> ResetReply:
-        reply: ResetReply = await self._run(self.twin.reset, request.episode_id, request.task, request.seed)
+        reply: ResetReply = await self._worker.run(
+            self.twin.reset, request.episode_id, request.task, request.seed
+        )
         self._publish_state(reply.state)
         return reply
 
     async def filter(self, request: FilterRequest) -> FilterReply:
-        return await self._run(self.twin.filter, request)
+        return await self._worker.run(self.twin.filter, request)
 
     async def validate(self, request: ValidateRequest) -> ValidateReply:
-        reply: ValidateReply = await self._run(self.twin.validate, request)
+        reply: ValidateReply = await self._worker.run(self.twin.validate, request)
         if reply.ok:
             self._publish_state(reply.state)
         return reply
@@ -72,7 +67,7 @@ class TwinService(Service):
                 return SceneReply(scene=None, state=None)
             return SceneReply(scene=self.twin.scene, state=self.twin.snapshot())
 
-        return await self._run(current)
+        return await self._worker.run(current)
 
     def health_detail(self) -> dict[str, str | int | float | bool | None]:
         return {"episode": self.twin.episode_id or None, "version": self.twin.version}

@@ -209,20 +209,31 @@ class DigitalTwin:
         reason = self.classify(world, contacts, goal.target)
         return reason if reason is not None else q
 
-    def classify(self, world: World, contacts: list[Contact], target: str) -> str | None:
-        """First violation among ``contacts`` in the paper's order, or None when the contacts are allowed."""
-        slop, tolerance = self.config.contact_slop, self.config.penetration_tolerance
+    def classify(
+        self, world: World, contacts: list[Contact], target: str, physics: bool = False
+    ) -> str | None:
+        """First violation among ``contacts`` in the paper's order, or None when the contacts are allowed.
+
+        Kinematic sweeps judge depth only. The physics gate (``physics=True``) allows ``physics_margin`` more depth,
+        because contact depths jitter under dynamics and a gate stricter than the filter would refuse every move out
+        of a state the filter let the robot reach (observed: an episode stuck, every segment refused at waypoint 1);
+        and it also counts a non-target contact pressing harder than ``max_contact_force``, because physics pushes
+        bodies apart instead of letting them interpenetrate (a held object driven into the table stays shallow).
+        """
+        margin = self.config.physics_margin if physics else 0.0
+        slop, tolerance = self.config.contact_slop + margin, self.config.penetration_tolerance + margin
         held = world.attached
         order = {"self_collision": 0, "collision": 1, "penetration": 2, "held_collision": 3}
         worst: tuple[int, str] | None = None
         for contact in contacts:
             a, b = contact.a, contact.b
             a_robot, b_robot = a.startswith(f"{ROBOT}:"), b.startswith(f"{ROBOT}:")
+            pressing = physics and contact.force > self.config.max_contact_force
+            deep = contact.distance < -slop or pressing
             if a_robot and b_robot:
-                kind = "self_collision"
-                if contact.distance > -slop:
+                if not deep:
                     continue
-                label = f"self_collision:{a.split(':')[1]}/{b.split(':')[1]}"
+                kind, label = "self_collision", f"self_collision:{a.split(':')[1]}/{b.split(':')[1]}"
             else:
                 other = b if a_robot or a == held else a
                 mover = a if other == b else b
@@ -230,15 +241,13 @@ class DigitalTwin:
                     continue  # the gripper holding its object
                 if other == target:
                     if contact.distance > -tolerance:
-                        continue
+                        continue  # intended contact with the target
                     kind, label = "penetration", f"penetration:{target}"
+                elif not deep:
+                    continue
                 elif mover == held:
-                    if contact.distance > -slop:
-                        continue
                     kind, label = "held_collision", f"held_collision:{other}"
                 else:
-                    if contact.distance > -slop:
-                        continue
                     kind, label = "collision", f"collision:{other}"
             rank = order[kind]
             if worst is None or rank < worst[0]:
@@ -336,7 +345,7 @@ class DigitalTwin:
         bodies = [world.robot] + ([world.ids[world.attached]] if world.attached else [])
 
         def check(index: int) -> None:
-            reason = self.classify(world, world.current_contacts(bodies), target)
+            reason = self.classify(world, world.current_contacts(bodies), target, physics=True)
             if reason is not None:
                 raise Violation(f"{reason}@{index}")
 
@@ -344,7 +353,7 @@ class DigitalTwin:
             world.follow(
                 segment.waypoints,
                 segment.orientations,
-                substeps=self.config.substeps_per_waypoint,
+                substeps=world.substeps_for(segment.waypoints, self.config.tool_speed),
                 max_joint_step=self.config.max_joint_step,
                 check=check,
             )

@@ -36,7 +36,8 @@ def scene_id(scene: SceneSpec) -> str:
 class Contact:
     a: str  # "robot:<link>" or a body name
     b: str
-    distance: float  # negative = penetration depth
+    distance: float  # negative = penetration depth (the deepest point of the pair)
+    force: float = 0.0  # total normal force, newtons (only meaningful after a physics step)
 
 
 class World:
@@ -412,18 +413,20 @@ class World:
         return self.current_contacts(bodies)
 
     def current_contacts(self, bodies: list[int]) -> list[Contact]:
-        found: list[Contact] = []
-        seen: set[tuple[str, str]] = set()
+        """One entry per touching pair: its deepest penetration and its total normal force."""
+        pairs: dict[tuple[str, str], tuple[float, float]] = {}
+        queried: set[int] = set()
         for body in bodies:
             for point in pb.getContactPoints(bodyA=body, physicsClientId=self.client):
+                if point[2] in queried:
+                    continue  # already counted from the other body's side
                 a = self._contact_name(point[1], point[3])
                 b = self._contact_name(point[2], point[4])
                 pair = (a, b) if a <= b else (b, a)
-                if pair in seen:
-                    continue
-                seen.add(pair)
-                found.append(Contact(a, b, float(point[8])))
-        return found
+                depth, force = pairs.get(pair, (np.inf, 0.0))
+                pairs[pair] = (min(depth, float(point[8])), force + float(point[9]))
+            queried.add(body)
+        return [Contact(a, b, depth, force) for (a, b), (depth, force) in pairs.items()]
 
     def _contact_name(self, body: int, link: int) -> str:
         if body == self.robot:
@@ -435,6 +438,12 @@ class World:
         for _ in range(count):
             pb.stepSimulation(physicsClientId=self.client)
         self.q = self.joint_positions()
+
+    def substeps_for(self, waypoints: np.ndarray, speed: float) -> int:
+        """Physics steps per waypoint so that no gap between waypoints is crossed faster than ``speed`` (m/s)."""
+        gaps = np.linalg.norm(np.diff(waypoints, axis=0), axis=1)
+        widest = float(gaps.max()) if len(gaps) else 0.0
+        return max(1, math.ceil(widest / (speed * self.time_step)))
 
     def follow(
         self,

@@ -1,0 +1,103 @@
+# AntiGrounding in docker compose: a Zenoh router and the six services, each in its own container.
+#
+#   AG_TOKEN_SECRET=$(python -c 'import secrets; print(secrets.token_urlsafe(32))') docker compose up --build
+#   curl localhost:8080/health
+#   curl -X POST localhost:8080/episodes -H 'content-type: application/json' -d '{"task": "sponge_stacking", "seed": 0}'
+#
+# Every service runs `python -m services.<name> --config /app/configs/compose.toml`; ./configs is mounted
+# read-only, so a config change needs only a restart, not a rebuild. The services are Zenoh peers: they dial
+# the router (tcp/zenoh:7447, retrying in the background until it is up) and then mesh with each other.
+# Scale the render farm with `docker compose up --scale render=N` (each replica names itself host-pid).
+# tests/test_compose.py starts the services of this file as local processes (there is no Docker engine in CI).
+
+name: antigrounding
+
+x-env: &env
+  PYTHONUNBUFFERED: "1"
+  # The base Zenoh config of every service: peer mode, dial the router until it answers (deploy/zenoh/peer.json5).
+  ZENOH_CONFIG: /app/deploy/zenoh/peer.json5
+
+x-service: &service
+  build:
+    context: .
+    dockerfile: deploy/Dockerfile
+  image: antigrounding:latest
+  init: true
+  restart: unless-stopped
+  stop_grace_period: 15s
+  environment: *env
+  volumes:
+    - ./configs:/app/configs:ro
+  depends_on:
+    - zenoh
+
+services:
+  zenoh:
+    image: eclipse/zenoh:1.10.2
+    init: true
+    restart: unless-stopped
+    command: ["-c", "/router.json5"]
+    volumes:
+      - ./deploy/zenoh/router.json5:/router.json5:ro
+    ports:
+      - "7447:7447"
+
+  twin:
+    <<: *service
+    command: ["python", "-m", "services.twin", "--config", "/app/configs/compose.toml"]
+    environment:
+      <<: *env
+      # Only the twin (signs validated segments) and the executor (verifies them) hold the secret.
+      AG_TOKEN_SECRET: ${AG_TOKEN_SECRET:?set AG_TOKEN_SECRET (16+ characters) for the twin and the executor}
+
+  executor:
+    <<: *service
+    command: ["python", "-m", "services.executor", "--config", "/app/configs/compose.toml"]
+    environment:
+      <<: *env
+      AG_TOKEN_SECRET: ${AG_TOKEN_SECRET:?set AG_TOKEN_SECRET (16+ characters) for the twin and the executor}
+
+  render:
+    <<: *service
+    command: ["python", "-m", "services.render", "--config", "/app/configs/compose.toml"]
+    deploy:
+      replicas: 2
+
+  evaluator-oracle:
+    <<: *service
+    # One worker per configured evaluator: --instance is the evaluator's name in the config's [[evaluators]].
+    command: ["python", "-m", "services.evaluator", "--config", "/app/configs/compose.toml", "--instance", "oracle"]
+    environment:
+      <<: *env
+      # Keys of VLM providers, for evaluators configured with one (the oracle needs none).
+      OPENAI_API_KEY: ${OPENAI_API_KEY:-}
+      ANTHROPIC_API_KEY: ${ANTHROPIC_API_KEY:-}
+      GEMINI_API_KEY: ${GEMINI_API_KEY:-}
+    deploy:
+      replicas: 1
+
+  fusion:
+    <<: *service
+    command: ["python", "-m", "services.fusion", "--config", "/app/configs/compose.toml"]
+
+  control:
+    <<: *service
+    command: ["python", "-m", "services.control", "--config", "/app/configs/compose.toml"]
+    ports:
+      - "8080:8080"
+    volumes:
+      - ./configs:/app/configs:ro
+      - control-store:/app/var
+    healthcheck:
+      test:
+        - CMD
+        - python
+        - -c
+        - "import httpx, sys; sys.exit(0 if httpx.get('http://127.0.0.1:8080/health', timeout=5).json()['ok'] else 1)"
+      interval: 10s
+      timeout: 8s
+      start_period: 30s
+      retries: 3
+
+volumes:
+  control-store:

@@ -1,0 +1,187 @@
+"""The ``ag`` command end to end: ``ag demo`` runs a real episode across processes and exits 0 on success;
+``ag up`` serves the REST API (bad requests get 4xx naming the field), runs an episode, and on SIGINT stops every
+child it started (no orphans)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from .conftest import free_port, subprocess_env
+
+pytestmark = pytest.mark.slow
+AG = [sys.executable, "-m", "services.cli"]
+
+
+def _overrides(tmp_path: Path) -> list[str]:
+    hub = free_port()
+    return [
+        "--set",
+        f'zenoh.connect=["tcp/127.0.0.1:{hub}"]',
+        "--set",
+        f'control.store="{tmp_path}/episodes.sqlite"',
+        "--set",
+        "render.workers=2",
+    ]
+
+
+def _children(pid: int) -> set[int]:
+    found: set[int] = set()
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        try:
+            found |= {int(c) for c in (task / "children").read_text().split()}
+        except OSError:
+            continue
+    return found
+
+
+def test_ag_demo_runs_one_episode_and_exits_0_on_success(tmp_path):
+    port = free_port()
+    result = subprocess.run(
+        [*AG, "demo", "--task", "sponge_stacking", "--seed", "2", "--port", str(port), *_overrides(tmp_path)],
+        env=subprocess_env(),
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    steps = [line for line in result.stdout.splitlines() if line.startswith("step ")]
+    assert len(steps) >= 3
+    assert all("feasible" in s and "chosen" in s and " s |" in s for s in steps)
+    assert "succeeded" in result.stdout.splitlines()[-1]
+
+
+def _ag_up(tmp_path: Path) -> tuple[subprocess.Popen[str], int]:
+    """``ag up`` on free ports, returned once it says it is up."""
+    port = free_port()
+    process = subprocess.Popen(
+        [*AG, "up", "--port", str(port), *_overrides(tmp_path)],
+        env=subprocess_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    deadline = time.monotonic() + 120
+    assert process.stdout is not None
+    for line in process.stdout:
+        if "is up" in line:
+            return process, port
+        if time.monotonic() > deadline:
+            break
+    process.kill()
+    raise AssertionError("ag up never became ready")
+
+
+def test_ag_up_serves_rest_refuses_bad_input_and_stops_every_child(tmp_path):
+    process, port = _ag_up(tmp_path)
+    children: set[int] = set()
+    try:
+        children = _children(process.pid)
+        assert len(children) == 7  # twin, executor, 2 render, oracle, fusion, control
+        client = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30)
+
+        health = client.get("/health").json()
+        assert health["ok"], health
+        assert {i["service"] for i in health["instances"]} == {
+            "twin",
+            "render",
+            "evaluator",
+            "fusion",
+            "executor",
+            "control",
+        }
+
+        bad = [
+            ({}, "task"),
+            ({"task": "nope"}, "task: unknown task 'nope'"),
+            ({"task": "sponge_stacking", "seed": "x"}, "seed"),
+            ({"task": "sponge_stacking", "evaluators": ["gpt9"]}, "evaluators"),
+            ({"task": "sponge_stacking", "variant": "best"}, "variant"),
+            ({"task": "sponge_stacking", "backend": "rtde"}, "backend"),
+            ({"task": "sponge_stacking", "colour": "red"}, "colour"),
+        ]
+        for body, expected in bad:
+            response = client.post("/episodes", json=body)
+            assert 400 <= response.status_code < 500, (body, response.text)
+            assert expected in response.json()["detail"], (body, response.text)
+        assert (
+            client.post(
+                "/episodes", content=b"{not json", headers={"content-type": "application/json"}
+            ).status_code
+            == 422
+        )
+        assert client.get("/episodes/nope").status_code == 404
+        assert client.post("/episodes/nope/abort").status_code == 404
+
+        started = client.post("/episodes", json={"task": "sponge_stacking", "seed": 2})
+        assert started.status_code == 201
+        episode = started.json()["id"]
+        assert client.post("/episodes", json={"task": "sponge_stacking"}).status_code == 409  # one at a time
+        while True:
+            record = client.get(f"/episodes/{episode}").json()
+            if record["status"] not in ("pending", "running"):
+                break
+            time.sleep(0.25)
+        assert record["status"] == "succeeded", record["reason"]
+        assert record["steps"] and record["steps"][0]["candidates"]
+        listed = client.get("/episodes", params={"status": "succeeded"}).json()
+        assert [e["id"] for e in listed] == [episode]
+    finally:
+        process.send_signal(signal.SIGINT)
+        try:
+            code = process.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            code = process.wait()
+    assert code == 0
+    time.sleep(0.5)
+    orphans = [pid for pid in children if Path(f"/proc/{pid}").exists() and "zombie" not in _state(pid)]
+    assert not orphans, f"children still running after ag up stopped: {orphans}"
+
+
+def _state(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/status").read_text().lower()
+    except OSError:
+        return "zombie"
+
+
+def test_ag_up_with_a_bad_config_starts_nothing(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text(
+        '[[evaluators]]\nname = "o"\nprovider = "oracle"\n[fusion]\nweights = [0.5, 0.5, 0.5, 0.5]\n'
+    )
+    result = subprocess.run(
+        [*AG, "up", "--config", str(path)], env=subprocess_env(), capture_output=True, text=True, timeout=60
+    )
+    assert result.returncode == 2
+    assert (
+        str(path) in result.stderr and "fusion.weights" in result.stderr and "summing to 1" in result.stderr
+    )
+
+
+def test_ag_tasks_lists_the_tasks():
+    result = subprocess.run([*AG, "tasks"], env=subprocess_env(), capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0 and "sponge_stacking" in result.stdout
+
+
+def test_orphans_are_impossible_even_if_ag_is_killed(tmp_path):
+    process, _ = _ag_up(tmp_path)
+    children = _children(process.pid)
+    assert children
+    os.kill(process.pid, signal.SIGKILL)
+    process.wait()
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline:
+        alive = [pid for pid in children if Path(f"/proc/{pid}").exists() and "zombie" not in _state(pid)]
+        if not alive:
+            break
+        time.sleep(0.2)
+    assert not alive, f"children outlived a killed ag: {alive}"
