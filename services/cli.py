@@ -15,6 +15,8 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import importlib
+import importlib.util
 import logging
 import os
 import signal
@@ -290,7 +292,38 @@ def _config_args(parser: argparse.ArgumentParser) -> None:
     )
 
 
+# Tools and benchmarks live beside the service they exercise; each module has ``main(argv, prog) -> int`` and parses
+# its own flags. Only those whose module exists are offered.
+TOOLS = {
+    "check-tasks": "services.twin.check_tasks",
+    "replay": "services.control.replay",
+    "refine": "services.control.refine",
+    "export": "services.control.export",
+}
+BENCHES = {
+    "filter": "services.twin.bench",
+    "render": "services.render.bench",
+    "latency": "services.fusion.bench",
+    "tasks": "services.control.bench",
+}
+
+
+def _available(table: dict[str, str]) -> dict[str, str]:
+    return {name: module for name, module in table.items() if importlib.util.find_spec(module) is not None}
+
+
+def _dispatch(module: str, prog: str, argv: list[str]) -> int:
+    entry = importlib.import_module(module)
+    return int(entry.main(argv, prog=prog))
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    tools, benches = _available(TOOLS), _available(BENCHES)
+    if argv and argv[0] in tools:
+        return _dispatch(tools[argv[0]], f"ag {argv[0]}", argv[1:])
+    if argv and argv[0] == "bench" and len(argv) > 1 and argv[1] in benches:
+        return _dispatch(benches[argv[1]], f"ag bench {argv[1]}", argv[2:])
     parser = argparse.ArgumentParser(
         prog="ag", description="AntiGrounding: VLM-guided manipulation over Zenoh"
     )
@@ -304,6 +337,10 @@ def main(argv: list[str] | None = None) -> int:
     demo.add_argument("--variant", default="full")
     demo.add_argument("--verbose", action="store_true", help="show the services' info logs")
     commands.add_parser("tasks", help="list the tasks with their instructions")
+    for name in tools:
+        commands.add_parser(name, help=f"see ag {name} --help", add_help=False)
+    bench = commands.add_parser("bench", help="benchmarks: " + (", ".join(benches) or "none yet"))
+    bench.add_argument("name", choices=sorted(benches) or ["none"])
     args = parser.parse_args(argv)
 
     if args.command == "tasks":

@@ -31,7 +31,7 @@ from shared.geometry import (
 )
 from shared.messages import BodySpec, Gripper, Pose, SceneSpec, StageInfo, TaskContext, TwinState
 from shared.sim import cell, ur5e
-from shared.sim.shapes import footprint_radius, half_height
+from shared.sim.shapes import footprint_radius, half_height, signed_distance
 
 TASKS_DIR = PROJECT_ROOT / "configs" / "tasks"
 # A closing jaw catches a graspable body whose surface is this close to the TCP (or that surrounds it).
@@ -325,3 +325,52 @@ def succeeded(
         f"{', still held' if attached else ''}"
     )
     return ok, detail
+
+
+# --------------------------------------------------------------------------------------- stage semantics
+GRASP_MARGIN = 0.004  # metres inside the jaw's reach before a careful evaluator calls "close"
+RELEASE_DROP = 0.03  # metres above its goal a carried body may be released from (it drops onto its support)
+
+
+@dataclass(frozen=True)
+class PredictedSignals:
+    gripper: Gripper
+    stage_transition: bool
+    task_complete: bool
+
+
+def predict_signals(
+    task: TaskSpec,
+    stage_index: int,
+    scene: SceneSpec,
+    state: TwinState,
+    goal: StageGoal,
+    end_position: np.ndarray,
+    end_orientation: np.ndarray,
+) -> PredictedSignals:
+    """The signals that are right if the TCP ends at this pose: what a perfect evaluator would answer.
+
+    Grasp stages close when the object is clearly between the fingers (a margin inside the jaw's reach), and first
+    reopen a jaw that closed on nothing; place stages open when the carried body would be released where the task
+    counts as done (a short drop onto the support is fine). The last stage's transition is the completion signal.
+    """
+    spec = task.stages[stage_index]
+    last = stage_index == len(task.stages) - 1
+    done = PredictedSignals(gripper="none", stage_transition=not last, task_complete=last)
+    if spec.kind == "grasp":
+        if state.attached is None and state.gripper_closed:
+            return PredictedSignals(gripper="open", stage_transition=False, task_complete=False)
+        body = state.body(spec.object)
+        distance = signed_distance(
+            _body_spec(scene, spec.object), np.array(body.position), np.array(body.orientation), end_position
+        )
+        if state.attached is None and distance <= GRASP_REACH - GRASP_MARGIN:
+            return PredictedSignals("close", done.stage_transition, done.task_complete)
+    elif state.attached == spec.object and goal.object_position is not None and state.grasp is not None:
+        world_tcp = pose_matrix(end_position, end_orientation)
+        object_at = (world_tcp @ pose_matrix(state.grasp.position, state.grasp.orientation))[:3, 3]
+        offset = object_at - goal.object_position
+        tolerance = task.success.xy_tolerance * 0.75  # release only where the task would count as done
+        if float(np.linalg.norm(offset[:2])) <= tolerance and -0.01 <= float(offset[2]) <= RELEASE_DROP:
+            return PredictedSignals("open", done.stage_transition, done.task_complete)
+    return PredictedSignals(gripper="none", stage_transition=False, task_complete=False)

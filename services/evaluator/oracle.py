@@ -27,7 +27,7 @@ import numpy as np
 from services.evaluator.config import OracleEvaluatorConfig
 from shared import tasks
 from shared.cameras import Camera, ViewSpec
-from shared.geometry import densify, path_length, pose_matrix
+from shared.geometry import densify, path_length
 from shared.messages import (
     AssessReply,
     AssessRequest,
@@ -44,8 +44,6 @@ from shared.sim.shapes import signed_distance
 
 TEMPLATE_VERSION = "oracle-v1"
 DEFAULT_WEIGHTS = np.array([0.25, 0.35, 0.20, 0.20])
-GRASP_MARGIN = 0.004  # metres inside the jaw's reach before the oracle calls "close"
-RELEASE_DROP = 0.03  # metres above its goal a carried body may be released from (it drops onto its support)
 
 
 def approach_potential(point: np.ndarray, goal: np.ndarray, approach_height: float) -> float:
@@ -255,27 +253,16 @@ class Oracle:
         goal: tasks.StageGoal,
         best: Segment,
     ) -> Signals:
-        """Gripper, stage transition and completion, judged for the best candidate's endpoint."""
-        spec = task.stages[stage]
-        last = stage == len(task.stages) - 1
-        end = best.waypoints[-1]
-        if spec.kind == "grasp":
-            if state.attached is None and state.gripper_closed:
-                return Signals(gripper="open")  # an earlier close caught nothing: open the jaw again first
-            body = state.body(spec.object)
-            body_spec = next(b for b in scene.bodies if b.name == spec.object)
-            distance = signed_distance(body_spec, np.array(body.position), np.array(body.orientation), end)
-            # Judged with a margin inside the jaw's real reach: close only when the object is clearly between the
-            # fingers, as a careful evaluator would from the picture.
-            if state.attached is None and distance <= tasks.GRASP_REACH - GRASP_MARGIN:
-                return Signals(gripper="close", stage_transition=not last, task_complete=last)
-            return Signals()
-        if state.attached == spec.object and goal.object_position is not None and state.grasp is not None:
-            world_tcp = pose_matrix(end, best.orientations[-1])
-            object_at = (world_tcp @ pose_matrix(state.grasp.position, state.grasp.orientation))[:3, 3]
-            offset = object_at - goal.object_position
-            tolerance = task.success.xy_tolerance * 0.75  # release only where the task would count as done
-            # A short drop onto the support is fine; released lower than the goal it would have to be pressed in.
-            if float(np.linalg.norm(offset[:2])) <= tolerance and -0.01 <= float(offset[2]) <= RELEASE_DROP:
-                return Signals(gripper="open", stage_transition=not last, task_complete=last)
-        return Signals()
+        """Gripper, stage transition and completion, judged for the best candidate's endpoint.
+
+        What would happen there is the task's own semantics (``shared.tasks.predict_signals``); the oracle only
+        decides which candidate it judges.
+        """
+        predicted = tasks.predict_signals(
+            task, stage, scene, state, goal, best.waypoints[-1], best.orientations[-1]
+        )
+        return Signals(
+            gripper=predicted.gripper,
+            stage_transition=predicted.stage_transition,
+            task_complete=predicted.task_complete,
+        )
