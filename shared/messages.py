@@ -352,12 +352,12 @@ class DecideRequest(Message):
     task: TaskContext
     segments: list[Segment] = Field(min_length=1)
     evaluators: list[str] = Field(min_length=1)
-    active_views: list[int] = Field(
-        default_factory=list
-    )  # last step's active views (empty: the configured start)
-    axes: list[str] = Field(
-        default_factory=list
-    )  # bodies whose axis triads the renders show (orientation stages)
+    # Last step's active views (empty: the configured start).
+    active_views: list[int] = Field(default_factory=list)
+    # Bodies whose axis triads the renders show (orientation-sensitive stages).
+    axes: list[str] = Field(default_factory=list)
+    # Last step's view ranks s_v: the order in which the lazy policy tries unused views.
+    view_prior: list[tuple[int, float]] = Field(default_factory=list)
     seed: int = 0
 
 

@@ -37,6 +37,12 @@ class PlannerConfig(ConfigModel):
         0.34, ge=0, le=1, description="share of guided proposals drawn uniformly instead"
     )
     max_steps: int = Field(80, ge=1, description="steps before an episode gives up (a task may set fewer)")
+    pivot_iterations: int = Field(
+        3, ge=1, le=10, description="PIVOT-style baseline: pick-refit-resample rounds per step"
+    )
+    pivot_min_std: float = Field(
+        0.01, gt=0, description="PIVOT-style baseline: floor on the refit Gaussian's spread, m"
+    )
     max_barren_steps: int = Field(
         6, ge=1, description="consecutive steps with nothing feasible/valid before giving up"
     )

@@ -34,6 +34,7 @@ from shared.messages import (
     ExecuteRequest,
     FilterReply,
     FilterRequest,
+    Proposal,
     ResetRequest,
     Segment,
     TwinState,
@@ -150,6 +151,7 @@ class EpisodeRunner:
         stage, stage_step, barren = 0, 0, 0
         prior: DirectionalPrior | None = None
         active_views: list[int] = []
+        view_prior: list[tuple[int, float]] = []
         max_steps = min(self.task.max_steps, planner.max_steps)
         for index in range(max_steps):
             if self._aborted:
@@ -168,7 +170,9 @@ class EpisodeRunner:
             )
             self.event("step_started", index, stage=stage, version=state.version)
             started = time.perf_counter()
-            outcome = await self._step(step, state, plan, None if uniform else prior, active_views)
+            outcome = await self._step(
+                step, state, plan, None if uniform else prior, active_views, view_prior
+            )
             step.timings_ms["total_ms"] = (time.perf_counter() - started) * 1000
             record.steps.append(step)
             self.store.save_step(record.id, step)
@@ -180,6 +184,11 @@ class EpisodeRunner:
                 continue
             barren = 0
             active_views = step.active_views or active_views
+            view_prior = [
+                (int(v["view"]), float(v["rank_score"]))
+                for v in step.views
+                if v.get("rank_score") is not None
+            ] or view_prior
             if outcome.kind == "halted":
                 return "failed", step.outcome
             prior = outcome.prior
@@ -202,18 +211,9 @@ class EpisodeRunner:
         return "failed", f"step limit of {max_steps} reached in stage {self.task.stages[stage].name}"
 
     # ---------------------------------------------------------------------------------------------- step
-    async def _step(
-        self,
-        step: StepRecord,
-        state: TwinState,
-        plan: Schedule,
-        prior: DirectionalPrior | None,
-        active_views: list[int],
-    ) -> _Outcome:
+    async def _filter(self, step: StepRecord, state: TwinState, proposals: list[Proposal]) -> list[Segment]:
+        """Ask the twin to filter ``proposals``; record every candidate with its reason; return the feasible set."""
         record = self.record
-        origin = np.array(state.tcp.position)
-        stage_spec = self.task.stages[step.stage]
-        proposals = self.sampler.propose(origin, plan, prior, self.rng)
         t = time.perf_counter()
         filtered: FilterReply = await self.bus.request(
             self.twin_key(keys.TWIN_FILTER),
@@ -227,10 +227,13 @@ class EpisodeRunner:
             ),
             timeout=self.config.control.twin_timeout_s,
         )
-        step.timings_ms["filter_ms"] = (time.perf_counter() - t) * 1000
+        step.timings_ms["filter_ms"] = (
+            step.timings_ms.get("filter_ms", 0.0) + (time.perf_counter() - t) * 1000
+        )
         step.orientation_target = filtered.orientation_target
         targets = {p.id: p.target for p in proposals}
         segments: list[Segment] = []
+        step.candidates = []
         for outcome in filtered.outcomes:
             candidate = CandidateRecord(
                 id=outcome.id, target=targets[outcome.id], status=outcome.status, reason=outcome.reason
@@ -242,16 +245,24 @@ class EpisodeRunner:
             step.candidates.append(candidate)
         step.feasible = len(segments)
         self.event("candidates", step.index, feasible=step.feasible, proposed=len(proposals))
-        if not segments:
-            step.outcome = "no feasible candidate"
-            return _Outcome("barren")
+        return segments
 
-        t = time.perf_counter()
+    async def _decide(
+        self,
+        step: StepRecord,
+        state: TwinState,
+        segments: list[Segment],
+        active_views: list[int],
+        view_prior: list[tuple[int, float]],
+    ) -> DecideReply:
+        record = self.record
+        stage_spec = self.task.stages[step.stage]
         axes = (
             [stage_spec.object] + ([stage_spec.target] if stage_spec.target else [])
             if stage_spec.orientation != "none"
             else []
         )
+        t = time.perf_counter()
         decision: DecideReply = await self.bus.request(
             self.fusion_key,
             keys.FUSION_DECIDE,
@@ -265,11 +276,14 @@ class EpisodeRunner:
                 evaluators=record.evaluators,
                 active_views=active_views,
                 axes=axes,
+                view_prior=view_prior,
                 seed=record.seed,
             ),
             timeout=self.config.fusion.timeout_s,
         )
-        step.timings_ms["decide_ms"] = (time.perf_counter() - t) * 1000
+        step.timings_ms["decide_ms"] = (
+            step.timings_ms.get("decide_ms", 0.0) + (time.perf_counter() - t) * 1000
+        )
         self._record_decision(step, decision)
         self.event(
             "scores",
@@ -277,6 +291,65 @@ class EpisodeRunner:
             scores={s.id: s.score for s in decision.scores},
             active_views=decision.active_views,
         )
+        return decision
+
+    async def _pivot_rounds(
+        self, step: StepRecord, state: TwinState, plan: Schedule, origin: np.ndarray
+    ) -> tuple[list[Segment], DecideReply | None]:
+        """The PIVOT-style baseline's loop: one annotated view, the evaluators pick ids, a Gaussian is refit to the
+        picked endpoints (with a floor on its spread) and resampled, for a few iterations; the last best pick is
+        executed. Candidate generation, filtering, rendering and execution are the same as AntiGrounding's."""
+        planner = self.config.planner
+        proposals = self.sampler.propose(origin, plan, None, self.rng)
+        segments: list[Segment] = []
+        decision: DecideReply | None = None
+        calls = tokens = 0
+        for iteration in range(planner.pivot_iterations):
+            segments = await self._filter(step, state, proposals)
+            if not segments:
+                return segments, None
+            decision = await self._decide(step, state, segments, [], [])
+            calls, tokens = calls + step.vlm_calls, tokens + step.tokens
+            step.pivot.append(
+                {
+                    "iteration": iteration,
+                    "candidates": len(segments),
+                    "points": {s.id: s.score for s in decision.scores},
+                }
+            )
+            if decision.chosen is None or iteration == planner.pivot_iterations - 1:
+                break
+            picked = [s for s in segments if any(c.id == s.id and c.score > 0 for c in decision.scores)]
+            ends = np.array([s.waypoints[-1] for s in picked])
+            mean = ends.mean(axis=0)
+            spread = np.maximum(ends.std(axis=0), planner.pivot_min_std)
+            proposals = self.sampler.gaussian(mean, spread, plan.count, self.rng)
+        step.vlm_calls, step.tokens = calls, tokens
+        return segments, decision
+
+    async def _step(
+        self,
+        step: StepRecord,
+        state: TwinState,
+        plan: Schedule,
+        prior: DirectionalPrior | None,
+        active_views: list[int],
+        view_prior: list[tuple[int, float]],
+    ) -> _Outcome:
+        record = self.record
+        origin = np.array(state.tcp.position)
+        if record.variant == "pivot":
+            segments, pivot_decision = await self._pivot_rounds(step, state, plan, origin)
+            if not segments or pivot_decision is None:
+                step.outcome = "no feasible candidate"
+                return _Outcome("barren")
+            decision = pivot_decision
+        else:
+            segments = await self._filter(step, state, self.sampler.propose(origin, plan, prior, self.rng))
+            if not segments:
+                step.outcome = "no feasible candidate"
+                return _Outcome("barren")
+            decision = await self._decide(step, state, segments, active_views, view_prior)
         if decision.chosen is None:
             step.outcome = f"no decision: {decision.reason}"
             return _Outcome("barren")

@@ -107,6 +107,16 @@ class ProposalSampler:
             proposals.append(Proposal(id=candidate_id, target=tuple(float(x) for x in target)))
         return proposals
 
+    def gaussian(
+        self, mean: np.ndarray, spread: np.ndarray, count: int, rng: np.random.Generator
+    ) -> list[Proposal]:
+        """Targets drawn from a diagonal Gaussian (the PIVOT-style baseline's refit), inside the sampling box."""
+        proposals = []
+        for candidate_id in range(1, count + 1):
+            target = np.clip(rng.normal(mean, spread), self.box_min, self.box_max)
+            proposals.append(Proposal(id=candidate_id, target=tuple(float(x) for x in target)))
+        return proposals
+
     def _one(
         self, origin: np.ndarray, plan: Schedule, prior: DirectionalPrior | None, rng: np.random.Generator
     ) -> np.ndarray:

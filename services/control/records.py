@@ -46,6 +46,7 @@ class StepRecord(BaseModel):
     timings_ms: dict[str, float] = Field(default_factory=dict)
     vlm_calls: int = 0
     tokens: int = 0
+    pivot: list[dict[str, Any]] = Field(default_factory=list)  # PIVOT-style baseline: each iteration's picks
     outcome: str = ""  # what this step led to, in words
     images: list[str] = Field(default_factory=list)  # names of the stored images (views and layout)
 

@@ -12,6 +12,7 @@ import asyncio
 import time
 from collections import Counter
 from collections.abc import Awaitable, Callable
+from typing import TypeVar
 
 import numpy as np
 
@@ -32,6 +33,7 @@ from shared.messages import (
     ViewScore,
 )
 
+T = TypeVar("T")
 RenderFn = Callable[[DecideRequest, list[int]], Awaitable[dict[int, ViewImage]]]
 AskFn = Callable[[str, AssessRequest], Awaitable[AssessReply]]
 LAYOUT_VIEW = 0  # ViewImage.view of the assessment layout
@@ -86,12 +88,34 @@ def _valid(answer: ViewAssessment, ids: set[int], prompt: str) -> bool:
 
 
 class Decider:
-    def __init__(self, config: FusionConfig, views: list[int], render: RenderFn, ask: AskFn) -> None:
+    """One decision step. ``concurrent=False`` issues every request one at a time (the benchmark's reference)."""
+
+    def __init__(
+        self, config: FusionConfig, views: list[int], render: RenderFn, ask: AskFn, concurrent: bool = True
+    ) -> None:
         self.config = config
         self.views = sorted(views)
         self.weights = eq.check_weights(config.weights)
         self._render = render
         self._ask = ask
+        self.concurrent = concurrent
+
+    async def _gather(self, *calls: Awaitable[T]) -> list[T]:
+        if self.concurrent:
+            return list(await asyncio.gather(*calls))
+        return [await call for call in calls]
+
+    def _start_views(self, request: DecideRequest) -> list[int]:
+        active = [v for v in request.active_views if v in self.views] or [
+            v for v in self.config.initial_views if v in self.views
+        ]
+        active = active[: self.config.active_views]
+        for v in self.views:  # top up when the configured start has fewer views than active_views
+            if len(active) >= self.config.active_views:
+                break
+            if v not in active:
+                active.append(v)
+        return active
 
     async def decide(self, request: DecideRequest) -> DecideReply:
         started = time.perf_counter()
@@ -100,35 +124,25 @@ class Decider:
         id_set = set(ids)
         ledger = _Ledger(request.evaluators)
         prompt = {"svt": "holistic", "pivot": "pivot"}.get(request.variant, "structured")
+        # AG-MVECW and the PIVOT-style baseline look through one canonical view: no ranking, no replacement.
         single_view = request.variant in ("mvecw", "pivot")
-
-        if single_view:
-            active = [self.config.canonical_view]
-            candidates = list(active)
-        else:
-            active = [v for v in request.active_views if v in self.views] or [
-                v for v in self.config.initial_views if v in self.views
-            ]
-            active = active[: self.config.active_views]
-            for v in self.views:  # top up when the configured start has fewer views than active_views
-                if len(active) >= self.config.active_views:
-                    break
-                if v not in active:
-                    active.append(v)
-            candidates = self.views if self.config.unused_views == "eager" else list(active)
+        lazy = self.config.unused_views == "lazy"
+        active = [self.config.canonical_view] if single_view else self._start_views(request)
+        first = active if single_view or lazy else self.views
 
         t = time.perf_counter()
-        images = await self._render(request, candidates)
+        images = await self._render(request, first)
         timings["render_ms"] = (time.perf_counter() - t) * 1000
 
         rank: dict[int, float] = {}
         swaps: list[tuple[int, int]] = []
         if not single_view:
             t = time.perf_counter()
-            rank.update(await self._rank(request, candidates, images, prompt, ledger, id_set))
-            if self.config.unused_views == "lazy":
+            rank.update(await self._rank(request, first, images, prompt, ledger, id_set))
+            if lazy:
+                prior = dict(request.view_prior)
                 active, swaps = await self._lazy_replace(
-                    request, active, rank, images, prompt, ledger, id_set, timings
+                    request, active, rank, prior, images, prompt, ledger, id_set, timings
                 )
             else:
                 active, swaps = eq.replace_views(active, rank, [v for v in self.views if v not in active])
@@ -165,7 +179,7 @@ class Decider:
             ledger.record(name, reply, None, (time.perf_counter() - t) * 1000)
             return name, reply
 
-        results = await asyncio.gather(*(one(name) for name in evaluators))
+        results = await self._gather(*(one(name) for name in evaluators))
         return {name: reply for name, reply in results if reply is not None}
 
     async def _rank(
@@ -179,7 +193,7 @@ class Decider:
     ) -> dict[int, float]:
         """Eq. 1 for each of ``views``: single-view prompts to every evaluator, all concurrently."""
 
-        per_view = await asyncio.gather(
+        per_view = await self._gather(
             *(
                 self._ask_all(
                     request.evaluators, _question(request, "view", prompt, [v], images[v].png), ledger
@@ -201,26 +215,34 @@ class Decider:
         request: DecideRequest,
         active: list[int],
         rank: dict[int, float],
+        prior: dict[int, float],
         images: dict[int, ViewImage],
         prompt: str,
         ledger: _Ledger,
         id_set: set[int],
         timings: dict[str, float],
     ) -> tuple[list[int], list[tuple[int, int]]]:
-        """Score unused views one at a time, as the replacement loop needs them (fewer calls than eager)."""
+        """Score unused views only as the replacement loop needs them (the paper's protocol, fewer calls).
+
+        Unused views are tried best-first by last step's rank (unranked ones after, by id); each one that beats the
+        worst active view replaces it and the next is tried; the first that does not ends the loop, since the rest
+        are expected to rank lower still.
+        """
         active = list(active)
         swaps: list[tuple[int, int]] = []
-        for view in [v for v in self.views if v not in active]:
+        unused = sorted((v for v in self.views if v not in active), key=lambda v: (-prior.get(v, -np.inf), v))
+        for view in unused:
             t = time.perf_counter()
             images.update(await self._render(request, [view]))
             timings["render_ms"] = timings.get("render_ms", 0.0) + (time.perf_counter() - t) * 1000
             rank.update(await self._rank(request, [view], images, prompt, ledger, id_set))
             if view not in rank:
-                continue
+                continue  # no valid answer for this view: it cannot enter, try the next
             worst = min(active, key=lambda v: (rank.get(v, -np.inf), -v))
-            if rank[view] > rank.get(worst, -np.inf):
-                active[active.index(worst)] = view
-                swaps.append((worst, view))
+            if rank[view] <= rank.get(worst, -np.inf):
+                break
+            active[active.index(worst)] = view
+            swaps.append((worst, view))
         return active, swaps
 
     @staticmethod

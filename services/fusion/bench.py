@@ -1,0 +1,258 @@
+"""``ag bench latency``: the decision step's latency, parallel pipeline against a sequential reference.
+
+    ag bench latency --evaluators 3 --views 8 --vlm-latency 1.0 --json
+
+Starts the services as processes (``ag up``'s supervisor) with M oracle evaluators whose answers are delayed by the
+given latency, so they stand in for slow VLMs, then runs the same decision steps twice: through the fusion service
+(every render and evaluator call concurrent) and through the same ``Decider`` issuing every request one at a time.
+The critical path is the sum of the serial stages the protocol cannot avoid: the filter, one render round (the
+slowest worker's share of the views), the two VLM rounds (view ranking, then the assessment of the active views)
+and the fusion arithmetic. Medians over the steps are printed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import math
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from services.cli import Supervisor
+from services.config import load_project_config
+from services.control.config import PlannerConfig
+from services.control.planner import ProposalSampler, schedule
+from services.fusion.decider import Decider
+from shared import keys, tasks
+from shared.bus import Bus
+from shared.config import PROJECT_ROOT
+from shared.errors import AGError
+from shared.messages import (
+    AssessRequest,
+    DecideReply,
+    DecideRequest,
+    FilterRequest,
+    RenderRequest,
+    ResetRequest,
+    Segment,
+    ViewImage,
+)
+
+TIMEOUT = 120.0
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def _views_file(count: int, tmp: Path) -> Path:
+    """The first ``count`` views of the project's views file, as a views file of their own."""
+    text = (PROJECT_ROOT / "configs" / "views.toml").read_text()
+    blocks = text.split("[[views]]")
+    path = tmp / "views.toml"
+    path.write_text("[[views]]".join(blocks[: count + 1]))
+    return path
+
+
+def _overrides(
+    evaluators: int, latency: float, workers: int, store: Path, views: Path, count: int
+) -> list[str]:
+    tables = ", ".join(
+        f'{{name = "o{k}", provider = "oracle", seed = {k}, latency_s = {latency}, timeout_s = {latency * 4 + 10}}}'
+        for k in range(1, evaluators + 1)
+    )
+    return [
+        f"evaluators=[{tables}]",
+        f'zenoh.connect=["tcp/127.0.0.1:{_free_port()}"]',
+        f"control.port={_free_port()}",
+        f'control.store="{store}"',
+        f"render.workers={workers}",
+        'fusion.unused_views="eager"',
+        f'render.views_file="{views}"',
+        f"fusion.initial_views={list(range(1, min(3, count) + 1))}",
+        "fusion.canonical_view=1",
+        f"fusion.active_views={min(3, count)}",
+        f"fusion.timeout_s={latency * 30 + 60}",
+        'log_level="warning"',
+    ]
+
+
+async def _run(args: argparse.Namespace) -> dict[str, Any]:
+    with tempfile.TemporaryDirectory(prefix="ag-bench-") as tmp:
+        views_file = _views_file(args.views, Path(tmp))
+        overrides = _overrides(
+            args.evaluators,
+            args.vlm_latency,
+            args.workers,
+            Path(tmp) / "episodes.sqlite",
+            views_file,
+            args.views,
+        )
+        config, path = load_project_config(args.config, overrides)
+        views = list(range(1, args.views + 1))
+        fusion_config = config.fusion
+        supervisor = Supervisor(config, path.resolve(), overrides)
+        await supervisor.start()
+        try:
+            await supervisor.wait_ready(120)
+            assert supervisor.hub is not None
+            return await _measure(supervisor.hub, config, fusion_config, views, args)
+        finally:
+            await supervisor.stop()
+
+
+async def _measure(
+    bus: Bus, config: Any, fusion_config: Any, views: list[int], args: argparse.Namespace
+) -> dict[str, Any]:
+    cell = config.cell
+    names = [e.name for e in config.evaluators]
+    workers = sorted(i for s, i in await bus.alive("render"))
+    task = tasks.load_task(args.task)
+    reset = await bus.request(
+        keys.TWIN_RESET.key(cell, config.twin.instance),
+        keys.TWIN_RESET,
+        ResetRequest(episode_id="bench", task=args.task, seed=args.seed),
+        TIMEOUT,
+    )
+    state = reset.state
+    sampler = ProposalSampler(PlannerConfig())
+    rng = np.random.default_rng(args.seed)
+
+    async def render_one_at_a_time(request: DecideRequest, wanted: list[int]) -> dict[int, ViewImage]:
+        images: dict[int, ViewImage] = {}
+        for view in wanted:
+            message = RenderRequest(
+                episode_id=request.episode_id,
+                version=request.version,
+                views=[view],
+                segments=request.segments,
+                width=config.render.width,
+                height=config.render.height,
+                marks=config.render.marks,
+            )
+            reply = await bus.request(
+                keys.RENDER_VIEWS.key(cell, workers[0]), keys.RENDER_VIEWS, message, TIMEOUT
+            )
+            images.update({i.view: i for i in reply.images})
+        return images
+
+    async def ask(name: str, request: AssessRequest):
+        return await bus.request(keys.EVAL_ASSESS.key(cell, name), keys.EVAL_ASSESS, request, TIMEOUT)
+
+    sequential = Decider(fusion_config, views, render_one_at_a_time, ask, concurrent=False)
+    rows = []
+    for step in range(args.steps):
+        proposals = sampler.propose(np.array(state.tcp.position), schedule(PlannerConfig(), 0), None, rng)
+        t = time.perf_counter()
+        filtered = await bus.request(
+            keys.TWIN_FILTER.key(cell, config.twin.instance),
+            keys.TWIN_FILTER,
+            FilterRequest(episode_id="bench", version=state.version, stage=0, proposals=proposals),
+            TIMEOUT,
+        )
+        filter_s = time.perf_counter() - t
+        segments: list[Segment] = [o.segment for o in filtered.outcomes if o.segment is not None]
+        request = DecideRequest(
+            episode_id="bench",
+            step=step,
+            version=state.version,
+            task=task.context(0),
+            segments=segments,
+            evaluators=names,
+            active_views=views[: fusion_config.active_views],
+            seed=args.seed,
+        )
+        t = time.perf_counter()
+        parallel: DecideReply = await bus.request(
+            keys.FUSION_DECIDE.key(cell, config.fusion.instance), keys.FUSION_DECIDE, request, TIMEOUT
+        )
+        parallel_s = filter_s + time.perf_counter() - t
+        t = time.perf_counter()
+        reference = await sequential.decide(request)
+        sequential_s = filter_s + time.perf_counter() - t
+        if reference.chosen != parallel.chosen:
+            raise AGError(
+                f"step {step}: the sequential reference chose T{reference.chosen}, the pipeline T{parallel.chosen}"
+            )
+        # One render round: the slowest worker renders its share of the views one after another.
+        t = time.perf_counter()
+        await render_one_at_a_time(request, [views[0]])
+        one_view_s = time.perf_counter() - t
+        render_round_s = one_view_s * math.ceil(len(views) / max(1, len(workers)))
+        t = time.perf_counter()
+        await ask(names[0], AssessRequest(
+            episode_id="bench", step=step, version=state.version, kind="assess", task=task.context(0),
+            segments=segments, views=parallel.active_views, images=[parallel.images[-1].png], seed=args.seed,
+        ))  # fmt: skip
+        vlm_call_s = time.perf_counter() - t
+        critical_s = (
+            filter_s + render_round_s + 2 * vlm_call_s + parallel.timings_ms.get("fuse_ms", 0.0) / 1000
+        )
+        calls = sum(e.calls for e in parallel.evaluators)
+        rows.append(
+            {
+                "parallel_s": parallel_s,
+                "sequential_s": sequential_s,
+                "critical_path_s": critical_s,
+                "calls": calls,
+            }
+        )
+        print(
+            f"step {step}: parallel {parallel_s:.2f} s, sequential {sequential_s:.2f} s, critical path {critical_s:.2f} s, "
+            f"{calls} VLM calls, {len(segments)} candidates",
+            file=sys.stderr,
+            flush=True,
+        )
+    result = {
+        key: round(statistics.median(r[key] for r in rows), 3)
+        for key in ("parallel_s", "sequential_s", "critical_path_s")
+    }
+    result["calls"] = int(statistics.median(r["calls"] for r in rows))
+    result.update(
+        steps=len(rows),
+        evaluators=len(names),
+        views=len(views),
+        render_workers=len(workers),
+        vlm_latency_s=args.vlm_latency,
+        parallel_over_critical=round(result["parallel_s"] / result["critical_path_s"], 3),
+        speedup_over_sequential=round(result["sequential_s"] / result["parallel_s"], 2),
+        machine=f"{os.cpu_count()} cores",
+    )
+    return result
+
+
+def main(argv: list[str], prog: str = "ag bench latency") -> int:
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
+    parser.add_argument("--config", default=str(PROJECT_ROOT / "configs" / "default.toml"))
+    parser.add_argument("--evaluators", type=int, default=3, help="oracle evaluators standing in for VLMs")
+    parser.add_argument(
+        "--views", type=int, default=8, help="views ranked per step (the first N of the views file)"
+    )
+    parser.add_argument("--vlm-latency", type=float, default=1.0, help="seconds each evaluator call takes")
+    parser.add_argument("--workers", type=int, default=2, help="render workers")
+    parser.add_argument("--steps", type=int, default=3, help="decision steps measured")
+    parser.add_argument("--task", default="sponge_stacking")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
+    args = parser.parse_args(argv)
+    if not (1 <= args.evaluators <= 8 and 1 <= args.views <= 8 and args.steps >= 1 and args.vlm_latency >= 0):
+        parser.error("--evaluators and --views must be 1..8, --steps >= 1, --vlm-latency >= 0")
+    try:
+        result = asyncio.run(_run(args))
+    except AGError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    print(json.dumps(result) if args.json else "\n".join(f"{k}: {v}" for k, v in result.items()))
+    return 0

@@ -1,0 +1,143 @@
+"""The planning loop over the real services (separate processes): every variant runs an episode with its own
+behaviour, a dead evaluator out of three leaves the episode running, and the lazy view policy asks fewer questions
+than the eager one for the same decision."""
+
+from __future__ import annotations
+
+import asyncio
+import signal
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from services.cli import Supervisor
+from services.config import load_project_config
+from shared.config import PROJECT_ROOT
+
+from .conftest import free_port
+
+pytestmark = pytest.mark.slow
+
+EVALUATORS = (
+    "evaluators=["
+    + ", ".join(f'{{name = "o{k}", provider = "oracle", seed = {k}, timeout_s = 5.0}}' for k in (1, 2, 3))
+    + "]"
+)
+
+
+def _overrides(tmp_path: Path, *extra: str) -> list[str]:
+    return [
+        EVALUATORS,
+        f'zenoh.connect=["tcp/127.0.0.1:{free_port()}"]',
+        f"control.port={free_port()}",
+        f'control.store="{tmp_path}/episodes.sqlite"',
+        "render.workers=2",
+        "render.width=320",
+        "render.height=240",
+        "planner.max_steps=4",
+        'log_level="warning"',
+        *extra,
+    ]
+
+
+async def _run_episode(client: httpx.AsyncClient, body: dict) -> dict:
+    response = await client.post("/episodes", json=body)
+    assert response.status_code == 201, response.text
+    episode = response.json()["id"]
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        record = (await client.get(f"/episodes/{episode}")).json()
+        if record["status"] not in ("pending", "running"):
+            return record
+        await asyncio.sleep(0.2)
+    raise AssertionError(f"episode {episode} did not end")
+
+
+@pytest.fixture
+async def system(tmp_path):
+    overrides = _overrides(tmp_path)
+    config, path = load_project_config(PROJECT_ROOT / "configs" / "default.toml", overrides)
+    supervisor = Supervisor(config, path, overrides)
+    await supervisor.start()
+    try:
+        await supervisor.wait_ready(120)
+        port = await supervisor.control_port()
+        async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{port}", timeout=30) as client:
+            yield supervisor, client
+    finally:
+        await supervisor.stop()
+
+
+async def test_every_variant_runs_an_episode_with_its_own_behaviour(system):
+    _, client = system
+    records = {}
+    for variant in ("full", "svt", "mvecw", "vgtg", "rcrm", "pivot"):
+        record = await _run_episode(
+            client, {"task": "sponge_stacking", "seed": 2, "variant": variant, "evaluators": ["o1"]}
+        )
+        assert record["status"] in ("succeeded", "failed"), record
+        assert record["steps"], variant
+        records[variant] = record
+    full = records["full"]["steps"][0]
+    assert (
+        len(full["active_views"]) == 3 and len([v for v in full["views"] if v["rank_score"] is not None]) == 8
+    )
+    assert full["orientation_target"] is not None  # the grasp stage aligns the jaw (rigid transfer)
+    # svt: one holistic score fills every criterion
+    for assessment in records["svt"]["steps"][0]["assessments"]:
+        for view in assessment["views"]:
+            for s in view["scores"]:
+                assert s["safety"] == s["alignment"] == s["efficiency"] == s["plausibility"]
+    # mvecw: the canonical view alone, nothing ranked or replaced
+    for step in records["mvecw"]["steps"]:
+        assert step["active_views"] == [1] and step["replacements"] == []
+        assert all(v["rank_score"] is None for v in step["views"])
+    # vgtg: no schedule, no guidance: N0 and R0 on every step
+    assert all(s["count"] == 8 and s["radius"] == pytest.approx(0.25) for s in records["vgtg"]["steps"])
+    assert [s["count"] for s in records["full"]["steps"][:3]] == [8, 6, 4]
+    # rcrm: no orientation-sensitive rigid transfer
+    assert all(s["orientation_target"] is None for s in records["rcrm"]["steps"])
+    # pivot: pick, refit, resample for the configured iterations on the canonical view
+    for step in records["pivot"]["steps"]:
+        if step["chosen"] is not None:
+            assert len(step["pivot"]) == 3 and step["active_views"] == [1]
+
+
+async def test_a_dead_evaluator_out_of_three_does_not_stop_the_episode(system):
+    supervisor, client = system
+    dead = next(c for c in supervisor.children if c.service == "evaluator" and c.instance == "o3")
+    dead.process.send_signal(signal.SIGKILL)
+    await dead.process.wait()
+    record = await _run_episode(
+        client, {"task": "sponge_stacking", "seed": 2, "evaluators": ["o1", "o2", "o3"]}
+    )
+    assert record["status"] == "failed" and "step limit" in record["reason"], record["reason"]
+    assert len(record["steps"]) == 4
+    for step in record["steps"]:
+        assert step["chosen"] is not None
+        outcomes = {e["evaluator"]: e for e in step["evaluators"]}
+        assert outcomes["o1"]["ok"] and outcomes["o2"]["ok"]
+        assert not outcomes["o3"]["ok"] and outcomes["o3"]["reason"]
+
+
+async def test_lazy_view_ranking_asks_fewer_questions_than_eager(tmp_path):
+    calls = {}
+    for policy in ("eager", "lazy"):
+        overrides = _overrides(tmp_path / policy, f'fusion.unused_views="{policy}"', "planner.max_steps=2")
+        config, path = load_project_config(PROJECT_ROOT / "configs" / "default.toml", overrides)
+        supervisor = Supervisor(config, path, overrides)
+        await supervisor.start()
+        try:
+            await supervisor.wait_ready(120)
+            port = await supervisor.control_port()
+            async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{port}", timeout=30) as client:
+                record = await _run_episode(
+                    client, {"task": "sponge_stacking", "seed": 2, "evaluators": ["o1"]}
+                )
+        finally:
+            await supervisor.stop()
+        calls[policy] = [s["vlm_calls"] for s in record["steps"]]
+    assert calls["eager"] == [9, 9]  # 8 ranking prompts + 1 assessment
+    assert all(3 + 1 <= lazy < 9 for lazy in calls["lazy"]), calls
