@@ -125,7 +125,11 @@ class Supervisor:
             await self._spawn(child)
 
     async def _spawn(self, child: Child) -> None:
-        child.process = await asyncio.create_subprocess_exec(*child.args, env=child.env)
+        # Services never write results to stdout; native libraries do (pybullet, EGL). Keep ag's stdout for its own
+        # output (demo lines, benchmark JSON) by sending the children's stdout to stderr.
+        child.process = await asyncio.create_subprocess_exec(
+            *child.args, env=child.env, stdout=sys.stderr.fileno()
+        )
         child.exited = None
         self._watchers.append(asyncio.create_task(self._watch(child)))
 

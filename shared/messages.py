@@ -166,6 +166,13 @@ class FilterRequest(Message):
     orientation: bool = True
 
 
+class AxisGoal(Message):
+    """The orientation a body should reach in an orientation-sensitive stage (W_R_O*, drawn as a target triad)."""
+
+    body: str
+    orientation: Quat
+
+
 class FilterOutcome(Message):
     id: int
     status: Literal["ok", "prefix", "dropped"]
@@ -176,7 +183,8 @@ class FilterOutcome(Message):
 class FilterReply(Message):
     version: int
     outcomes: list[FilterOutcome]
-    orientation_target: Quat | None = None
+    orientation_target: Quat | None = None  # the TCP's target (W_R_E*, Eq. 6) every segment SLERPs to
+    axis_goal: AxisGoal | None = None  # the object orientation behind it, for the renders
     elapsed_ms: float
 
 
@@ -246,6 +254,7 @@ class RenderRequest(Message):
     height: int = Field(default=480, ge=32, le=4096)
     marks: bool = False  # Set-of-Mark labels on task-relevant objects
     axes: list[str] = Field(default_factory=list)  # bodies whose RGB axis triads are drawn
+    axis_goals: list[AxisGoal] = Field(default_factory=list)  # target orientations drawn beside them
 
 
 class ViewImage(Message):
@@ -354,8 +363,9 @@ class DecideRequest(Message):
     evaluators: list[str] = Field(min_length=1)
     # Last step's active views (empty: the configured start).
     active_views: list[int] = Field(default_factory=list)
-    # Bodies whose axis triads the renders show (orientation-sensitive stages).
+    # Bodies whose axis triads the renders show (orientation-sensitive stages), and their target orientations.
     axes: list[str] = Field(default_factory=list)
+    axis_goals: list[AxisGoal] = Field(default_factory=list)
     # Last step's view ranks s_v: the order in which the lazy policy tries unused views.
     view_prior: list[tuple[int, float]] = Field(default_factory=list)
     seed: int = 0

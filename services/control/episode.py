@@ -27,6 +27,7 @@ from shared.bus import Bus
 from shared.errors import AGError
 from shared.messages import (
     AbortRequest,
+    AxisGoal,
     BeginRequest,
     DecideReply,
     DecideRequest,
@@ -75,6 +76,7 @@ class EpisodeRunner:
         self._on_event = on_event
         self._seq = 0
         self._aborted: str | None = None
+        self._axis_goal: AxisGoal | None = None  # the last filter's object orientation target
         cell = config.cell
         self.twin_key = lambda ep: ep.key(cell, config.twin.instance)
         self.exec_key = lambda ep: ep.key(cell, config.executor.instance)
@@ -231,6 +233,7 @@ class EpisodeRunner:
             step.timings_ms.get("filter_ms", 0.0) + (time.perf_counter() - t) * 1000
         )
         step.orientation_target = filtered.orientation_target
+        self._axis_goal = filtered.axis_goal
         targets = {p.id: p.target for p in proposals}
         segments: list[Segment] = []
         step.candidates = []
@@ -276,6 +279,9 @@ class EpisodeRunner:
                 evaluators=record.evaluators,
                 active_views=active_views,
                 axes=axes,
+                axis_goals=[self._axis_goal]
+                if self._axis_goal is not None and self._axis_goal.body in axes
+                else [],
                 view_prior=view_prior,
                 seed=record.seed,
             ),

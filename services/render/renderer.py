@@ -18,8 +18,8 @@ import pybullet as pb
 from shared import palette
 from shared.cameras import Camera, ViewSpec
 from shared.geometry import densify, quat_to_matrix
-from shared.imaging import encode_png, put_label
-from shared.messages import SceneSpec, Segment, TwinState
+from shared.imaging import encode_png, put_label, set_of_marks
+from shared.messages import AxisGoal, SceneSpec, Segment, TwinState
 from shared.sim.world import World
 
 log = logging.getLogger("ag.render")
@@ -85,6 +85,7 @@ class SceneMirror:
         segments: list[Segment],
         marks: bool,
         axes: list[str],
+        axis_goals: list[AxisGoal] | None = None,
     ) -> bytes:
         assert self.world is not None and self.state is not None
         camera = Camera(spec, width, height)
@@ -102,7 +103,14 @@ class SceneMirror:
         if marks:
             self._draw_marks(image, camera)
         for name in axes:
-            self._draw_axes(image, camera, name)
+            position, orientation = self.world.pose(name) if name in self.world.ids else (None, None)
+            if position is not None:
+                self._draw_triad(image, camera, position, orientation, 0.07, 2, solid=True)
+        for goal in axis_goals or []:
+            if goal.body in self.world.ids:
+                # The target orientation, drawn at the body, thinner and dashed: the evaluator compares the two.
+                position, _ = self.world.pose(goal.body)
+                self._draw_triad(image, camera, position, np.array(goal.orientation), 0.09, 1, solid=False)
         for segment in segments:
             self._draw_path(image, camera, depth, segment)
         tcp = np.array(self.state.tcp.position)
@@ -151,7 +159,7 @@ class SceneMirror:
 
     def _draw_marks(self, image: np.ndarray, camera: Camera) -> None:
         assert self.world is not None
-        for number, name in enumerate(self.world.movable(), start=1):
+        for number, name, _ in set_of_marks(self.world.scene):
             position, _ = self.world.pose(name)
             pixels, distances = camera.project(position[None, :])
             if distances[0] <= 0.05:
@@ -163,24 +171,39 @@ class SceneMirror:
             cv2.rectangle(image, (u - 2, v - th - 4), (u + tw + 2, v + 2), (0, 0, 0), 1)
             cv2.putText(image, text, (u, v - 1), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
 
-    def _draw_axes(self, image: np.ndarray, camera: Camera, name: str) -> None:
-        assert self.world is not None
-        if name not in self.world.ids:
-            return
-        position, orientation = self.world.pose(name)
+    @staticmethod
+    def _draw_triad(
+        image: np.ndarray,
+        camera: Camera,
+        position: np.ndarray,
+        orientation: np.ndarray,
+        length: float,
+        thickness: int,
+        solid: bool,
+    ) -> None:
+        """An RGB x/y/z axis triad at ``position``: solid for the body's axes, dashed for its target orientation."""
         rotation = quat_to_matrix(orientation)
-        ends = np.vstack([position, position + 0.07 * rotation.T])
+        ends = np.vstack([position, position + length * rotation.T])
         pixels, distances = camera.project(ends)
         if np.any(distances <= 0.05):
             return
-        origin = (round(pixels[0, 0]), round(pixels[0, 1]))
+        origin = pixels[0]
         for k, rgb in enumerate(((230, 30, 30), (30, 200, 30), (30, 60, 230))):
-            cv2.arrowedLine(
-                image,
-                origin,
-                (round(pixels[k + 1, 0]), round(pixels[k + 1, 1])),
-                rgb,
-                2,
-                cv2.LINE_AA,
-                tipLength=0.2,
-            )
+            tip = pixels[k + 1]
+            if solid:
+                cv2.arrowedLine(
+                    image, (round(origin[0]), round(origin[1])), (round(tip[0]), round(tip[1])), rgb, thickness,
+                    cv2.LINE_AA, tipLength=0.2,
+                )  # fmt: skip
+                continue
+            for part in range(0, 10, 2):  # five dashes
+                a = origin + (tip - origin) * (part / 10)
+                b = origin + (tip - origin) * ((part + 1) / 10)
+                cv2.line(
+                    image,
+                    (round(a[0]), round(a[1])),
+                    (round(b[0]), round(b[1])),
+                    rgb,
+                    thickness + 1,
+                    cv2.LINE_AA,
+                )

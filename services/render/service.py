@@ -74,6 +74,7 @@ class RenderService(Service):
                         request.segments,
                         request.marks,
                         request.axes,
+                        request.axis_goals,
                     ),
                     width=request.width,
                     height=request.height,

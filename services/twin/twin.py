@@ -26,6 +26,7 @@ from shared import tasks, tokens
 from shared.errors import KinematicsError, StaleStateError, TaskError
 from shared.geometry import interpolate_segment
 from shared.messages import (
+    AxisGoal,
     FilterOutcome,
     FilterReply,
     FilterRequest,
@@ -150,6 +151,9 @@ class DigitalTwin:
             orientation_target=None
             if orientation_target is None
             else tuple(float(x) for x in orientation_target),
+            axis_goal=None
+            if orientation_target is None or goal.object_orientation is None or goal.held is None
+            else AxisGoal(body=goal.held, orientation=tuple(float(x) for x in goal.object_orientation)),
             elapsed_ms=(time.perf_counter() - started) * 1000,
         )
 
