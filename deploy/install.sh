@@ -9,6 +9,7 @@ cd "$(dirname "$0")/.."
 
 extras=""
 if [ "${1:-}" = "--test" ]; then extras="[test]"; fi
+testing=${extras:+yes}
 
 python=${PYTHON:-python3}
 if ! command -v "$python" >/dev/null 2>&1; then
@@ -24,6 +25,8 @@ fi
 # render farm falls back to TinyRenderer without them). python3-venv: Debian's python3 has no ensurepip without it.
 wanted="libegl1 libegl-mesa0 libgl1-mesa-dri"
 "$python" -c 'import ensurepip' 2>/dev/null || wanted="$wanted python3-venv"
+# The dashboard's browser test drives Debian's Chromium (Playwright does not download a browser here).
+if [ -n "$testing" ]; then wanted="$wanted chromium"; fi
 if command -v apt-get >/dev/null 2>&1 && command -v dpkg-query >/dev/null 2>&1; then
     missing=""
     for pkg in $wanted; do

@@ -40,6 +40,9 @@ from shared.tokens import new_secret
 
 log = logging.getLogger("ag")
 GRACE_S = 10.0
+RESTARTABLE = ("render", "evaluator", "fusion")
+MAX_RESTARTS = 5
+RESTART_DELAY_S = 0.5
 # The demo's default seed. Not every seed succeeds: with the oracle, 9 of seeds 0-9 do (seed 0 runs out of steps
 # in the placement); seed 2 finishes in about 35 steps, which makes a demo of reasonable length.
 DEMO_SEED = 2
@@ -55,6 +58,7 @@ class Child:
     process: asyncio.subprocess.Process | None = None
     exited: int | None = None
     ready: bool = False
+    ready_once: bool = False  # announced itself at least once (a child failing at start is not restarted)
     restarts: int = field(default=0)
 
 
@@ -138,18 +142,28 @@ class Supervisor:
         code = await child.process.wait()
         child.exited = code
         child.ready = False
-        if not self.stopping:
-            log.error("%s/%s exited with status %d", child.service, child.instance, code)
+        if self.stopping:
+            return
+        log.error("%s/%s exited with status %d", child.service, child.instance, code)
+        # Stateless workers come back by themselves; the twin, executor and control hold state a restart would
+        # silently lose, so their death stays visible (the episode that used them fails with the reason).
+        if child.service in RESTARTABLE and child.ready_once and child.restarts < MAX_RESTARTS:
+            child.restarts += 1
+            await asyncio.sleep(RESTART_DELAY_S)
+            if not self.stopping:
+                log.warning("restarting %s/%s (restart %d)", child.service, child.instance, child.restarts)
+                await self._spawn(child)
 
     def _on_alive(self, service: str, instance: str, alive: bool) -> None:
         for child in self.children:
             if child.service == service and child.instance == instance:
                 child.ready = alive
+                child.ready_once = child.ready_once or alive
 
     async def wait_ready(self, timeout: float) -> None:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            dead = [c for c in self.children if c.exited is not None]
+            dead = [c for c in self.children if c.exited is not None and not c.ready_once]
             if dead:
                 names = ", ".join(f"{c.service}/{c.instance} (status {c.exited})" for c in dead)
                 raise AGError(f"services exited while starting: {names}")

@@ -396,6 +396,11 @@ class EvaluatorOutcome(Message):
     latency_ms: float = 0.0
 
 
+LAYOUT_VIEW = (
+    0  # ViewImage.view of the assessment layout (the active views side by side) in DecideReply.images
+)
+
+
 class DecideReply(Message):
     chosen: int | None
     scores: list[CandidateScore]

@@ -116,10 +116,12 @@ async def test_a_dead_evaluator_out_of_three_does_not_stop_the_episode(system):
     assert record["status"] == "failed" and "step limit" in record["reason"], record["reason"]
     assert len(record["steps"]) == 4
     for step in record["steps"]:
-        assert step["chosen"] is not None
+        assert step["chosen"] is not None  # o1 and o2 kept deciding
         outcomes = {e["evaluator"]: e for e in step["evaluators"]}
         assert outcomes["o1"]["ok"] and outcomes["o2"]["ok"]
-        assert not outcomes["o3"]["ok"] and outcomes["o3"]["reason"]
+    # o3 was left out with its reason while it was down (ag up restarts it after a moment).
+    first = {e["evaluator"]: e for e in record["steps"][0]["evaluators"]}
+    assert not first["o3"]["ok"] and first["o3"]["reason"]
 
 
 async def test_lazy_view_ranking_asks_fewer_questions_than_eager(tmp_path):

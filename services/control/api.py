@@ -1,22 +1,35 @@
-"""The REST API (FastAPI) served by control. OpenAPI is published at ``/openapi.json``.
+"""The REST API (FastAPI) served by control. OpenAPI is published at ``/openapi.json``; the dashboard at ``/``.
 
-Every bad request is a 4xx whose ``detail`` names the field and what was expected; none is a 5xx.
+Every bad request is a 4xx whose ``detail`` names the field and what was expected; none is a 5xx. The endpoints
+that start or stop motion (``POST /episodes``, ``POST /episodes/{id}/abort``) take a bearer token when one is
+configured (``[control] auth``, ``api_token_env``).
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+import hmac
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any
 
-from fastapi import FastAPI, HTTPException, Query, Request
+from fastapi import Depends, FastAPI, Header, HTTPException, Query, Request
+from fastapi import Path as PathParam
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response, StreamingResponse
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from prometheus_client import CONTENT_TYPE_LATEST
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from services.control.records import EpisodeRecord, EpisodeRequest, EpisodeSummary
+from services.control.events import sse
+from services.control.records import EpisodeRecord, EpisodeRequest, EpisodeSummary, StepRecord
 from shared import tasks
 from shared.messages import EpisodeStatus
 
 if TYPE_CHECKING:
     from services.control.service import ControlService
+
+DASHBOARD = Path(__file__).with_name("dashboard.html")
+EPISODE_ID = PathParam(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_-]+$")
+_bearer = HTTPBearer(auto_error=False)
 
 
 def _field_errors(exc: RequestValidationError) -> list[str]:
@@ -31,7 +44,8 @@ def create_app(control: ControlService) -> FastAPI:
     app = FastAPI(
         title="AntiGrounding control",
         version="0.1.0",
-        description="Start and inspect episodes of the AntiGrounding planning loop (simulation results are simulation results).",
+        description="Start and inspect episodes of the AntiGrounding planning loop "
+        "(simulation results are simulation results; the oracle evaluator is an oracle, not a VLM).",
     )
 
     @app.exception_handler(RequestValidationError)
@@ -39,7 +53,41 @@ def create_app(control: ControlService) -> FastAPI:
         messages = _field_errors(exc)
         return JSONResponse(status_code=422, content={"detail": "; ".join(messages), "errors": messages})
 
-    @app.post("/episodes", status_code=201, response_model=EpisodeSummary)
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(_: Request, exc: StarletteHTTPException) -> JSONResponse:
+        return JSONResponse(status_code=exc.status_code, content={"detail": exc.detail}, headers=exc.headers)
+
+    def motion_allowed(credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]) -> None:
+        """Bearer auth for the endpoints that start or stop motion (when a token is configured)."""
+        if control.api_token is None:
+            return
+        if credentials is None or not hmac.compare_digest(
+            credentials.credentials.encode(), control.api_token.encode()
+        ):
+            raise HTTPException(
+                401, "Authorization: a valid 'Bearer <token>' is required to start or stop motion",
+                headers={"WWW-Authenticate": "Bearer"},
+            )  # fmt: skip
+
+    def episode_or_404(episode_id: str) -> EpisodeRecord:
+        record = control.episode(episode_id)
+        if record is None:
+            raise HTTPException(404, f"episode_id: no episode {episode_id!r}")
+        return record
+
+    def step_or_404(record: EpisodeRecord, index: int) -> StepRecord:
+        for step in record.steps:
+            if step.index == index:
+                return step
+        raise HTTPException(404, f"step: episode {record.id} has no step {index} ({len(record.steps)} steps)")
+
+    @app.get("/", response_class=HTMLResponse, include_in_schema=False)
+    async def dashboard() -> HTMLResponse:
+        return HTMLResponse(DASHBOARD.read_text())
+
+    @app.post(
+        "/episodes", status_code=201, response_model=EpisodeSummary, dependencies=[Depends(motion_allowed)]
+    )
     async def start_episode(body: EpisodeRequest) -> EpisodeSummary:
         record = await control.start_episode(body)
         return EpisodeSummary(id=record.id, status=record.status)
@@ -49,19 +97,64 @@ def create_app(control: ControlService) -> FastAPI:
         status: EpisodeStatus | None = None,
         task: str | None = Query(None, max_length=64),
         limit: int = Query(50, ge=1, le=500),
-        offset: int = Query(0, ge=0),
+        offset: int = Query(0, ge=0, le=10**9),
     ) -> list[EpisodeRecord]:
         return control.store.list(status=status, task=task, limit=limit, offset=offset)
 
     @app.get("/episodes/{episode_id}", response_model=EpisodeRecord)
-    async def get_episode(episode_id: str) -> EpisodeRecord:
-        record = control.episode(episode_id)
-        if record is None:
-            raise HTTPException(404, f"episode_id: no episode {episode_id!r}")
-        return record
+    async def get_episode(episode_id: Annotated[str, EPISODE_ID]) -> EpisodeRecord:
+        return episode_or_404(episode_id)
 
-    @app.post("/episodes/{episode_id}/abort", response_model=EpisodeSummary)
-    async def abort_episode(episode_id: str) -> EpisodeSummary:
+    @app.get("/episodes/{episode_id}/steps/{step}", response_model=StepRecord)
+    async def get_step(
+        episode_id: Annotated[str, EPISODE_ID], step: Annotated[int, PathParam(ge=0, le=10**6)]
+    ) -> StepRecord:
+        return step_or_404(episode_or_404(episode_id), step)
+
+    @app.get("/episodes/{episode_id}/steps/{step}/views/{view}.png", response_class=FileResponse)
+    async def get_view_image(
+        episode_id: Annotated[str, EPISODE_ID],
+        step: Annotated[int, PathParam(ge=0, le=10**6)],
+        view: Annotated[int, PathParam(ge=0, le=64)],
+    ) -> FileResponse:
+        return _image(step_or_404(episode_or_404(episode_id), step), str(view))
+
+    @app.get("/episodes/{episode_id}/steps/{step}/layout.png", response_class=FileResponse)
+    async def get_layout_image(
+        episode_id: Annotated[str, EPISODE_ID], step: Annotated[int, PathParam(ge=0, le=10**6)]
+    ) -> FileResponse:
+        return _image(step_or_404(episode_or_404(episode_id), step), "layout")
+
+    def _image(step: StepRecord, key: str) -> FileResponse:
+        name = step.images.get(key)
+        path = control.store.image_path(name) if name else None
+        if path is None:
+            have = ", ".join(sorted(step.images)) or "none"
+            raise HTTPException(404, f"view: step {step.index} has no image {key!r} (stored: {have})")
+        return FileResponse(path, media_type="image/png")
+
+    @app.get("/episodes/{episode_id}/events")
+    async def episode_events(
+        episode_id: Annotated[str, EPISODE_ID],
+        live: bool = True,
+        last_event_id: Annotated[int | None, Header(ge=0)] = None,
+    ) -> StreamingResponse:
+        """Server-sent events: step started, candidates, scores, chosen, executed, finished."""
+        record = episode_or_404(episode_id)
+        running = record.status in ("pending", "running")
+
+        async def body():
+            async for event in control.hub.stream(episode_id, last_event_id or 0, live and running):
+                yield sse(event)
+
+        return StreamingResponse(
+            body(), media_type="text/event-stream", headers={"Cache-Control": "no-cache"}
+        )
+
+    @app.post(
+        "/episodes/{episode_id}/abort", response_model=EpisodeSummary, dependencies=[Depends(motion_allowed)]
+    )
+    async def abort_episode(episode_id: Annotated[str, EPISODE_ID]) -> EpisodeSummary:
         record = await control.abort_episode(episode_id)
         return EpisodeSummary(id=record.id, status=record.status)
 
@@ -78,5 +171,9 @@ def create_app(control: ControlService) -> FastAPI:
     @app.get("/health")
     async def health() -> dict[str, Any]:
         return await control.health()
+
+    @app.get("/metrics", response_class=Response)
+    async def metrics() -> Response:
+        return Response(control.metrics.render(), media_type=CONTENT_TYPE_LATEST)
 
     return app

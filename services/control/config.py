@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 from pydantic import Field, model_validator
 
@@ -18,6 +19,14 @@ class ControlConfig(ConfigModel):
     max_episodes: int = Field(1, ge=1, description="episodes that may run at once on this cell")
     store: str = Field(
         "var/episodes.sqlite", description="episode store (SQLite), relative to the project root"
+    )
+    api_token_env: str = Field(
+        "AG_API_TOKEN", description="environment variable holding the REST bearer token"
+    )
+    auth: Literal["auto", "required", "off"] = Field(
+        "auto",
+        description="bearer auth on the endpoints that start or stop motion; auto: required when the rtde backend is "
+        "enabled, otherwise used when the token variable is set",
     )
 
 
@@ -45,6 +54,11 @@ class PlannerConfig(ConfigModel):
     )
     max_barren_steps: int = Field(
         6, ge=1, description="consecutive steps with nothing feasible/valid before giving up"
+    )
+    barren_backoff_s: float = Field(
+        0.5,
+        ge=0,
+        description="wait this many seconds times the barren-step count before the next step (cap 5 s)",
     )
     sample_box_min: tuple[float, float, float] = (-0.50, -0.28, 0.705)
     sample_box_max: tuple[float, float, float] = (0.50, 0.28, 1.20)

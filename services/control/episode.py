@@ -26,6 +26,7 @@ from shared import keys, tasks
 from shared.bus import Bus
 from shared.errors import AGError
 from shared.messages import (
+    LAYOUT_VIEW,
     AbortRequest,
     AxisGoal,
     BeginRequest,
@@ -65,6 +66,7 @@ class EpisodeRunner:
         store: EpisodeStore,
         record: EpisodeRecord,
         on_event: Callable[[EpisodeEvent], None],
+        on_step: Callable[[StepRecord], None] = lambda step: None,
     ) -> None:
         self.bus = bus
         self.config = config
@@ -74,6 +76,7 @@ class EpisodeRunner:
         self.sampler = ProposalSampler(config.planner)
         self.rng = np.random.default_rng(record.seed)
         self._on_event = on_event
+        self._on_step = on_step
         self._seq = 0
         self._aborted: str | None = None
         self._axis_goal: AxisGoal | None = None  # the last filter's object orientation target
@@ -178,11 +181,15 @@ class EpisodeRunner:
             step.timings_ms["total_ms"] = (time.perf_counter() - started) * 1000
             record.steps.append(step)
             self.store.save_step(record.id, step)
+            self._on_step(step)
             if outcome.kind == "barren":
                 barren += 1
                 prior, stage_step = None, 0  # fall back to the stage's initial R and θ, no guidance
                 if barren >= planner.max_barren_steps:
                     return "failed", f"{barren} barren steps in a row: {step.outcome}"
+                # Back off before trying again: a barren step is often a service that is restarting
+                # (an evaluator, a render worker); retrying at once would spend the whole budget in a second.
+                await asyncio.sleep(min(planner.barren_backoff_s * barren, 5.0))
                 continue
             barren = 0
             active_views = step.active_views or active_views
@@ -454,4 +461,7 @@ class EpisodeRunner:
         step.tokens = sum(e.prompt_tokens + e.completion_tokens for e in decision.evaluators)
         for name, value in decision.timings_ms.items():
             step.timings_ms[f"decide.{name}"] = value
-        step.images = [self.store.put_image(image.png) for image in decision.images]
+        step.images = {
+            ("layout" if image.view == LAYOUT_VIEW else str(image.view)): self.store.put_image(image.png)
+            for image in decision.images
+        }

@@ -48,7 +48,8 @@ class StepRecord(BaseModel):
     tokens: int = 0
     pivot: list[dict[str, Any]] = Field(default_factory=list)  # PIVOT-style baseline: each iteration's picks
     outcome: str = ""  # what this step led to, in words
-    images: list[str] = Field(default_factory=list)  # names of the stored images (views and layout)
+    # Stored images of the step: view id (as text) or "layout" -> content-addressed file name in the store.
+    images: dict[str, str] = Field(default_factory=dict)
 
 
 class EpisodeRequest(BaseModel):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import os
 import socket
 import time
 import uuid
@@ -17,13 +18,16 @@ from fastapi import HTTPException
 from services.config import ProjectConfig
 from services.control.api import create_app
 from services.control.episode import EpisodeRunner
+from services.control.events import EventHub
+from services.control.metrics import Metrics
 from services.control.records import EpisodeRecord, EpisodeRequest
 from services.control.store import EpisodeStore
 from shared import keys, tasks
 from shared.bus import Bus
 from shared.config import resolve_path
 from shared.errors import AGError, ConfigError, TaskError
-from shared.messages import EpisodeEvent, HealthRequest
+from shared.logging import register_secret
+from shared.messages import HealthRequest
 from shared.service import Service
 
 log = logging.getLogger("ag.control")
@@ -51,7 +55,9 @@ class ControlService(Service):
         self.port: int | None = None
         self._server: _EmbeddedServer | None = None
         self._server_task: asyncio.Task[None] | None = None
-        self.events: list[EpisodeEvent] = []
+        self.hub = EventHub(self.store)
+        self.metrics = Metrics()
+        self.api_token = self._api_token()
 
     # ------------------------------------------------------------------------------------------ lifecycle
     async def start(self) -> None:
@@ -127,13 +133,40 @@ class ControlService(Service):
             created_at=time.time(),
         )
         self.store.save_episode(record)
-        runner = EpisodeRunner(self.bus, self.config, self.store, record, self._keep_event)
-        self.runners[record.id] = (runner, asyncio.create_task(runner.run(), name=f"episode-{record.id}"))
+        runner = EpisodeRunner(
+            self.bus, self.config, self.store, record, self.hub.publish, self.metrics.record_step
+        )
+        task = asyncio.create_task(runner.run(), name=f"episode-{record.id}")
+        task.add_done_callback(lambda t: asyncio.ensure_future(self._finished(t)))
+        self.runners[record.id] = (runner, task)
+        self.metrics.started.inc()
         return record
 
-    def _keep_event(self, event: EpisodeEvent) -> None:
-        self.events.append(event)
-        del self.events[:-1000]
+    async def _finished(self, task: asyncio.Task[EpisodeRecord]) -> None:
+        if not task.cancelled() and task.exception() is None:
+            self.metrics.episodes.labels(status=task.result().status).inc()
+
+    def _api_token(self) -> str | None:
+        """The bearer token for the motion endpoints, from the environment (never from a file).
+
+        ``auth = "auto"`` requires it when a real robot backend is enabled and uses it whenever it is set.
+        """
+        control = self.config.control
+        token = os.environ.get(control.api_token_env) or None
+        needed = control.auth == "required" or (
+            control.auth == "auto" and "rtde" in self.config.executor.backends
+        )
+        if control.auth == "off":
+            return None
+        if needed and not token:
+            raise ConfigError(
+                f"[control] the REST API needs a bearer token for the endpoints that start or stop motion: set "
+                f"{control.api_token_env} (auth = {control.auth!r}, executor backends {self.config.executor.backends})"
+            )
+        if token is not None and len(token) < 16:
+            raise ConfigError(f"{control.api_token_env} is too short: use at least 16 characters")
+        register_secret(token)
+        return token
 
     def episode(self, episode_id: str) -> EpisodeRecord | None:
         if episode_id in self.runners:

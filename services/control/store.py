@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 from services.control.records import EpisodeRecord, StepRecord
+from shared.messages import EpisodeEvent
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS episodes (
@@ -29,6 +30,12 @@ CREATE TABLE IF NOT EXISTS steps (
     idx INTEGER NOT NULL,
     record TEXT NOT NULL,
     PRIMARY KEY (episode_id, idx)
+);
+CREATE TABLE IF NOT EXISTS events (
+    episode_id TEXT NOT NULL REFERENCES episodes(id),
+    seq INTEGER NOT NULL,
+    event TEXT NOT NULL,
+    PRIMARY KEY (episode_id, seq)
 );
 CREATE INDEX IF NOT EXISTS episodes_status ON episodes(status, created_at);
 """
@@ -89,6 +96,20 @@ class EpisodeStore:
                 "ON CONFLICT(episode_id, idx) DO UPDATE SET record = excluded.record",
                 (episode_id, step.index, step.model_dump_json()),
             )
+
+    def save_event(self, event: EpisodeEvent) -> None:
+        with self._lock:
+            self._db.execute(
+                "INSERT OR REPLACE INTO events (episode_id, seq, event) VALUES (?, ?, ?)",
+                (event.episode_id, event.seq, event.model_dump_json()),
+            )
+
+    def events(self, episode_id: str, after: int = 0) -> list[EpisodeEvent]:
+        with self._lock:
+            rows = self._db.execute(
+                "SELECT event FROM events WHERE episode_id = ? AND seq > ? ORDER BY seq", (episode_id, after)
+            ).fetchall()
+        return [EpisodeEvent.model_validate_json(r[0]) for r in rows]
 
     def put_image(self, data: bytes, suffix: str = ".png") -> str:
         name = hashlib.sha256(data).hexdigest()[:32] + suffix

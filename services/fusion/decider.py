@@ -21,6 +21,7 @@ from services.fusion.config import FusionConfig
 from shared.errors import AGError
 from shared.imaging import compose_layout, decode_png, encode_png
 from shared.messages import (
+    LAYOUT_VIEW,
     AssessReply,
     AssessRequest,
     CandidateScore,
@@ -36,7 +37,6 @@ from shared.messages import (
 T = TypeVar("T")
 RenderFn = Callable[[DecideRequest, list[int]], Awaitable[dict[int, ViewImage]]]
 AskFn = Callable[[str, AssessRequest], Awaitable[AssessReply]]
-LAYOUT_VIEW = 0  # ViewImage.view of the assessment layout
 
 
 class _Ledger:

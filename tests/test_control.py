@@ -1,0 +1,252 @@
+"""The control service over the real services (separate processes): step records, stored images, server-sent
+events, metrics, bearer auth on the motion endpoints, and reliability when services die mid-episode."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import signal
+import subprocess
+import sys
+import time
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+import httpx
+import pytest
+
+from services.cli import Supervisor
+from services.config import load_project_config
+from shared import keys
+from shared.config import PROJECT_ROOT
+from shared.messages import HealthRequest
+
+from .conftest import SECRET, free_port, subprocess_env
+
+pytestmark = pytest.mark.slow
+TOKEN = "test-api-token-0123456789"
+
+
+def _overrides(tmp_path: Path, *extra: str) -> list[str]:
+    return [
+        f'zenoh.connect=["tcp/127.0.0.1:{free_port()}"]',
+        f"control.port={free_port()}",
+        f'control.store="{tmp_path}/episodes.sqlite"',
+        "render.workers=2",
+        "render.width=320",
+        "render.height=240",
+        'log_level="warning"',
+        *extra,
+    ]
+
+
+@asynccontextmanager
+async def running(tmp_path: Path, *extra: str):
+    overrides = _overrides(tmp_path, *extra)
+    config, path = load_project_config(PROJECT_ROOT / "configs" / "default.toml", overrides)
+    supervisor = Supervisor(config, path, overrides)
+    await supervisor.start()
+    try:
+        await supervisor.wait_ready(120)
+        port = await supervisor.control_port()
+        async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{port}", timeout=30) as client:
+            yield supervisor, client, overrides
+    finally:
+        await supervisor.stop()
+
+
+async def _start(client: httpx.AsyncClient, headers: dict | None = None, **body) -> str:
+    response = await client.post(
+        "/episodes", json={"task": "sponge_stacking", "seed": 2, **body}, headers=headers
+    )
+    assert response.status_code == 201, response.text
+    return response.json()["id"]
+
+
+async def _until(client: httpx.AsyncClient, episode: str, predicate, timeout: float = 150) -> dict:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        record = (await client.get(f"/episodes/{episode}")).json()
+        if predicate(record):
+            return record
+        await asyncio.sleep(0.2)
+    raise AssertionError(f"episode {episode}: condition not reached; last status {record['status']}")
+
+
+def _ended(record: dict) -> bool:
+    return record["status"] not in ("pending", "running")
+
+
+def _child(supervisor: Supervisor, service: str, instance: str):
+    return next(c for c in supervisor.children if c.service == service and c.instance == instance)
+
+
+async def _health(supervisor: Supervisor, service: str, instance: str):
+    endpoint = keys.health(service)
+    return await supervisor.hub.request(endpoint.key("c0", instance), endpoint, HealthRequest(), 5.0)
+
+
+async def test_steps_images_events_and_metrics_are_served(tmp_path):
+    async with running(tmp_path, "planner.max_steps=4") as (_, client, _):
+        episode = await _start(client)
+        # Live server-sent events from the start to the finished event.
+        kinds = []
+        async with client.stream("GET", f"/episodes/{episode}/events") as stream:
+            assert stream.headers["content-type"].startswith("text/event-stream")
+            async for line in stream.aiter_lines():
+                if line.startswith("event: "):
+                    kinds.append(line.removeprefix("event: "))
+                    if kinds[-1] == "finished":
+                        break
+        assert kinds[0] == "started" and kinds[-1] == "finished"
+        for kind in ("step_started", "candidates", "scores", "chosen", "executed"):
+            assert kind in kinds
+        record = await _until(client, episode, _ended)
+        step = (await client.get(f"/episodes/{episode}/steps/0")).json()
+        assert step["index"] == 0 and step["candidates"] and step["timings_ms"]["filter_ms"] > 0
+        for view in step["active_views"]:
+            image = await client.get(f"/episodes/{episode}/steps/0/views/{view}.png")
+            assert image.status_code == 200 and image.content.startswith(b"\x89PNG")
+        layout = await client.get(f"/episodes/{episode}/steps/0/layout.png")
+        assert layout.status_code == 200 and layout.headers["content-type"] == "image/png"
+        missing = await client.get(
+            f"/episodes/{episode}/steps/0/views/{9 if 9 not in step['active_views'] else 8}.png"
+        )
+        assert missing.status_code == 404 and "no image" in missing.json()["detail"]
+        assert (await client.get(f"/episodes/{episode}/steps/99")).status_code == 404
+        # Replay of the stored events after a given id, for a client that reconnects.
+        replay = await client.get(
+            f"/episodes/{episode}/events", params={"live": "false"}, headers={"Last-Event-ID": "3"}
+        )
+        ids = [int(line[4:]) for line in replay.text.splitlines() if line.startswith("id: ")]
+        assert ids and min(ids) == 4 and "event: finished" in replay.text
+        metrics = (await client.get("/metrics")).text
+        assert f'ag_episodes_total{{status="{record["status"]}"}} 1.0' in metrics
+        assert "ag_step_seconds_count 4.0" in metrics
+        # 4 steps x (8 ranking prompts + 1 assessment)
+        assert 'ag_vlm_calls_total{evaluator="oracle"} 36.0' in metrics
+        # The export is a self-contained folder: the record, its events, every image the steps name.
+        exported = await asyncio.to_thread(
+            subprocess.run,
+            [sys.executable, "-m", "services.cli", "export", episode, "--out", str(tmp_path / "out"),
+             "--set", f'control.store="{tmp_path}/episodes.sqlite"'],
+            capture_output=True, text=True, timeout=60, env=subprocess_env(),
+        )  # fmt: skip
+        assert exported.returncode == 0, exported.stderr
+        folder = tmp_path / "out" / episode
+        saved = json.loads((folder / "episode.json").read_text())
+        assert saved["id"] == episode and len(saved["steps"]) == len(record["steps"])
+        names = {name for s in saved["steps"] for name in s["images"].values()}
+        assert names and names == {p.name for p in (folder / "images").iterdir()}
+        assert len((folder / "events.jsonl").read_text().splitlines()) == len(ids) + 3
+
+
+async def test_motion_endpoints_need_the_bearer_token_when_one_is_set(tmp_path, monkeypatch):
+    monkeypatch.setenv("AG_API_TOKEN", TOKEN)
+    async with running(tmp_path, "planner.max_steps=60") as (_, client, _):
+        body = {"task": "sponge_stacking", "seed": 2}
+        assert (await client.post("/episodes", json=body)).status_code == 401
+        wrong = await client.post("/episodes", json=body, headers={"Authorization": "Bearer nope"})
+        assert wrong.status_code == 401 and "Bearer" in wrong.json()["detail"]
+        auth = {"Authorization": f"Bearer {TOKEN}"}
+        episode = await _start(client, headers=auth)
+        assert (await client.get(f"/episodes/{episode}")).status_code == 200  # reading needs no token
+        assert (await client.post(f"/episodes/{episode}/abort")).status_code == 401
+        aborted = await client.post(f"/episodes/{episode}/abort", headers=auth)
+        assert aborted.status_code == 200 and aborted.json()["status"] == "aborted"
+
+
+def test_control_refuses_to_start_without_a_token_when_auth_is_required(tmp_path):
+    env = subprocess_env(AG_TOKEN_SECRET=SECRET)
+    env.pop("AG_API_TOKEN", None)
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "services.control",
+            *[a for o in _overrides(tmp_path, 'control.auth="required"') for a in ("--set", o)],
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert result.returncode == 2 and "AG_API_TOKEN" in result.stderr
+
+
+async def test_a_control_restart_mid_episode_loses_nothing_it_recorded(tmp_path):
+    async with running(tmp_path) as (supervisor, client, overrides):
+        episode = await _start(client)
+        await _until(client, episode, lambda r: len(r["steps"]) >= 4)
+        control = _child(supervisor, "control", "main")
+        control.process.send_signal(signal.SIGKILL)
+        await control.process.wait()
+        executed = (await _health(supervisor, "executor", "main")).detail["executed"]
+        # A new control process on the same store: the episode is interrupted, every executed step is there.
+        restarted = await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "services.control", *[a for o in overrides for a in ("--set", o)],
+            env=subprocess_env(), stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.DEVNULL,
+        )  # fmt: skip
+        try:
+            port = next(int(o.split("=")[1]) for o in overrides if o.startswith("control.port="))
+            async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{port}", timeout=30) as fresh:
+                for _ in range(100):
+                    try:
+                        record = (await fresh.get(f"/episodes/{episode}")).json()
+                        break
+                    except httpx.TransportError:
+                        await asyncio.sleep(0.1)
+                assert record["status"] == "interrupted" and "stopped" in record["reason"]
+                moved = [s for s in record["steps"] if s["validation"].get("ok")]
+                assert len(moved) >= executed >= 4  # nothing the robot did is missing from the record
+        finally:
+            restarted.send_signal(signal.SIGTERM)
+            await restarted.wait()
+
+
+async def test_killing_the_twin_mid_episode_fails_it_and_the_robot_stops(tmp_path):
+    async with running(tmp_path) as (supervisor, client, _):
+        episode = await _start(client)
+        await _until(client, episode, lambda r: len(r["steps"]) >= 3)
+        twin = _child(supervisor, "twin", "main")
+        twin.process.send_signal(signal.SIGKILL)
+        await twin.process.wait()
+        record = await _until(client, episode, _ended, timeout=90)
+        assert record["status"] == "failed" and "twin" in record["reason"], record["reason"]
+        executor = (await _health(supervisor, "executor", "main")).detail
+        assert str(executor["halted"]).startswith("aborted")
+        await asyncio.sleep(1.0)
+        assert (await _health(supervisor, "executor", "main")).detail["executed"] == executor["executed"]
+
+
+async def test_killed_render_and_evaluator_workers_do_not_end_the_episode(tmp_path):
+    async with running(tmp_path) as (supervisor, client, _):
+        episode = await _start(client)
+        await _until(client, episode, lambda r: len(r["steps"]) >= 3)
+        worker = _child(supervisor, "render", "w0")
+        worker.process.send_signal(signal.SIGKILL)
+        await _until(client, episode, lambda r: len(r["steps"]) >= 8)
+        oracle = _child(supervisor, "evaluator", "oracle")
+        oracle.process.send_signal(signal.SIGKILL)
+        killed_at = len((await client.get(f"/episodes/{episode}")).json()["steps"])
+        record = await _until(client, episode, _ended, timeout=200)
+        assert oracle.restarts == 1 and worker.restarts == 1  # ag up brought both back
+        # The episode ran to its own end: the task done, or its step limit; not a failure caused by the kills.
+        assert record["status"] == "succeeded" or "step limit" in record["reason"], record["reason"]
+        after = record["steps"][killed_at:]
+        waited = [s for s in after if s["outcome"].startswith("no decision")]
+        moved = [s for s in after if s["outcome"].startswith("executed")]
+        assert len(waited) < 6 and len(moved) >= 5, [s["outcome"] for s in after]
+
+
+async def test_secrets_never_reach_the_store(tmp_path, monkeypatch):
+    monkeypatch.setenv("AG_API_TOKEN", TOKEN)
+    async with running(tmp_path, "planner.max_steps=2") as (supervisor, client, _):
+        episode = await _start(client, headers={"Authorization": f"Bearer {TOKEN}"})
+        await _until(client, episode, _ended)
+        secrets = [TOKEN.encode(), supervisor.secret.encode()]
+    files = [p for p in tmp_path.rglob("*") if p.is_file()]
+    assert any(p.suffix == ".sqlite" for p in files)
+    for path in files:
+        content = path.read_bytes()
+        assert not any(secret in content for secret in secrets), path

@@ -1,0 +1,64 @@
+"""The dashboard in headless Chromium (Debian's chromium driven by Playwright): the page loads, starts an episode
+through its form, and shows the episode's active views and its view x criterion x candidate heatmap, live."""
+
+from __future__ import annotations
+
+import shutil
+
+import pytest
+from playwright.async_api import async_playwright
+
+from .test_control import running
+
+pytestmark = pytest.mark.slow
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+# Without the background-networking flags Chromium keeps trying hosts this closed network refuses.
+FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+
+
+async def test_the_dashboard_starts_an_episode_and_shows_its_views_and_heatmap(tmp_path):
+    assert CHROMIUM, "Debian's chromium is needed for this test: deploy/install.sh --test installs it"
+    async with running(tmp_path, "planner.max_steps=6") as (_, client, _), async_playwright() as playwright:
+        browser = await playwright.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
+        try:
+            page = await browser.new_page(viewport={"width": 1400, "height": 1000})
+            errors: list[str] = []
+            page.on("pageerror", lambda error: errors.append(str(error)))
+            await page.goto(str(client.base_url) + "/")
+            await page.wait_for_selector("#task option[value=sponge_stacking]", state="attached")
+            await page.fill("#seed", "2")
+            await page.select_option("#variant", "full")
+            await page.click("#start-button")
+            await page.wait_for_selector("#views img", timeout=60_000)
+            await page.wait_for_selector("#heatmap-table td.cell", timeout=60_000)
+            images = page.locator("#views img")
+            assert await images.count() == 3
+            await page.wait_for_function(
+                "[...document.querySelectorAll('#views img')].every(i => i.complete && i.naturalWidth > 0)"
+            )
+            rows = await page.locator("#heatmap-table tr").count()
+            assert rows == 1 + 3 * 4  # header + 4 criteria for each of the 3 active views
+            values = await page.locator("#heatmap-table td.cell").evaluate_all(
+                "cells => cells.map(c => parseFloat(c.dataset.value))"
+            )
+            assert values and all(1 <= v <= 10 for v in values)
+            assert (await page.locator("#chosen").inner_text()).startswith("T")
+            # The page follows the episode to its end through the event stream.
+            await page.wait_for_function(
+                "document.querySelector('#episode-status')?.textContent !== 'running'", timeout=90_000
+            )
+            status = await page.locator("#episode-status").inner_text()
+            assert status in ("succeeded", "failed")
+            assert await page.locator("#timeline-svg rect").count() >= 1
+            assert not errors, errors
+        finally:
+            await browser.close()
