@@ -15,7 +15,9 @@ side as ``RemoteError`` with the same code, so a caller can branch on ``code`` w
     ├── KinematicsError        no IK solution / joint limits
     ├── StaleStateError        a request names a state version the receiver does not hold
     ├── TokenError             a validation token that does not verify (forged, altered, replayed, stale)
-    └── SafetyError            the executor refuses a motion (workspace box, limits, abort)
+    ├── SafetyError            the executor refuses a motion (workspace box, limits, abort)
+    └── ProviderError          a VLM provider call failed (HTTP status, connection, deadline, malformed body)
+        └── CacheMiss          replay mode: the response cache holds no answer for this request
 """
 
 from __future__ import annotations
@@ -83,3 +85,13 @@ class TokenError(AGError):
 
 class SafetyError(AGError):
     code = "unsafe"
+
+
+class ProviderError(AGError):
+    """A model provider did not answer usably; ``code`` is ``provider_error`` or ``timeout`` (deadline passed)."""
+
+    code = "provider_error"
+
+
+class CacheMiss(ProviderError):
+    code = "cache_miss"

@@ -324,10 +324,13 @@ class Signals(Message):
 
 
 class Usage(Message):
-    calls: int = 0
+    calls: int = 0  # model calls answered by the provider (re-asks included, HTTP retries and cache hits not)
     prompt_tokens: int = 0
     completion_tokens: int = 0
     cost_usd: float = 0.0
+    cached_calls: int = 0  # calls answered from the response cache (no tokens or cost spent)
+    retries: int = 0  # HTTP attempts repeated after a retryable failure
+    reasks: int = 0  # follow-up asks: a reply cut off at max_tokens, or one that failed validation
 
 
 class AssessReply(Message):
@@ -341,6 +344,8 @@ class AssessReply(Message):
     template_version: str
     raw: list[str] = Field(default_factory=list)
     cached: bool = False
+    model: str = ""  # the provider's model name ("" for the oracle)
+    reason: str = ""  # what went wrong outside the views (e.g. why ``signals`` is missing)
 
 
 # -------------------------------------------------------------------------------------------------- fusion

@@ -1,24 +1,45 @@
-"""``[[evaluators]]``: one table per evaluator worker."""
+"""``[[evaluators]]``: one table per evaluator worker, a union discriminated by ``provider``.
+
+    [[evaluators]]                      # the embedded oracle (privileged simulator state, not a VLM)
+    name = "oracle"
+    provider = "oracle"
+
+    [[evaluators]]                      # any OpenAI-compatible Chat Completions endpoint
+    name = "gemini"
+    provider = "openai"
+    base_url = "https://generativelanguage.googleapis.com/v1beta/openai/"
+    model = "gemini-2.5-flash"
+    api_key_env = "GEMINI_API_KEY"      # the key itself is never in a file, a log, a cache entry or a reply
+
+Server differences are data (``quirks``), not code paths: GLM-4V's raw base64 images, servers without
+``response_format`` (Hunyuan), models that want ``max_completion_tokens``. ``notes/vlm-apis.md`` lists what is known.
+"""
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Any, Literal
+from urllib.parse import urlsplit
 
-from pydantic import Field
+from pydantic import Discriminator, Field, Tag, field_validator, model_validator
 
 from shared.config import ConfigModel
+
+PROVIDERS = ("oracle", "openai")
+NAME_PATTERN = r"^[a-z0-9][a-z0-9_-]*$"
+ENV_PATTERN = r"^[A-Za-z_][A-Za-z0-9_]*$"
 
 
 class OracleEvaluatorConfig(ConfigModel):
     """The embedded oracle: scores from privileged twin state, answering in the VLM response schema. Not a VLM."""
 
-    name: str = Field(
-        pattern=r"^[a-z0-9][a-z0-9_-]*$", description="key chunk: ag/<cell>/evaluator/<name>/assess"
-    )
+    name: str = Field(pattern=NAME_PATTERN, description="key chunk: ag/<cell>/evaluator/<name>/assess")
     provider: Literal["oracle"]
     seed: int = Field(0, description="seed of the perception-noise model")
     noise: float = Field(
         0.0, ge=0, le=5, description="perception noise (score points) of a perfectly clear view"
+    )
+    holistic_factor: float = Field(
+        1.5, ge=1, le=5, description="noise multiplier for the holistic single-score prompt (AG-SVT)"
     )
     latency_s: float = Field(
         0.0, ge=0, le=120, description="injected latency per call, to emulate a slow VLM"
@@ -26,4 +47,161 @@ class OracleEvaluatorConfig(ConfigModel):
     timeout_s: float = Field(10.0, gt=0, description="fusion's deadline for one call to this evaluator")
 
 
-EvaluatorConfig = OracleEvaluatorConfig
+class Quirks(ConfigModel):
+    """What one OpenAI-compatible server accepts. The defaults are OpenAI's own API (and vLLM, SGLang)."""
+
+    image_format: Literal["data_url", "raw_base64"] = Field(
+        "data_url",
+        description="data_url: 'data:image/png;base64,...' (OpenAI and most servers); raw_base64: the bare "
+        "base64 text (GLM-4V)",
+    )
+    image_detail: Literal["auto", "low", "high", "omit"] = Field(
+        "high", description="image_url.detail; omit: leave the field out (servers that reject it)"
+    )
+    response_format: Literal["json_schema", "json_object", "none"] = Field(
+        "json_schema",
+        description="json_schema: strict schema in the nested json_schema.schema form; json_object: JSON mode "
+        "only; none: no response_format at all (Hunyuan), the prompt alone asks for JSON",
+    )
+    schema_bounds: bool = Field(
+        True,
+        description="put minimum/maximum/minItems/maxItems in the schema (off for servers that reject them)",
+    )
+    max_tokens_field: Literal["max_tokens", "max_completion_tokens"] = Field(
+        "max_tokens",
+        description="the name of the completion-length parameter (OpenAI reasoning models: "
+        "max_completion_tokens)",
+    )
+    system_role: bool = Field(
+        True, description="send the instructions as a system message; off: prepend them to the user message"
+    )
+    send_temperature: bool = Field(True, description="off for models that refuse a temperature parameter")
+    extra_body: dict[str, Any] = Field(
+        default_factory=dict,
+        description="extra top-level request fields, e.g. {thinking = {type = 'disabled'}} (no secrets here)",
+    )
+
+
+class PriceTable(ConfigModel):
+    """USD per million tokens; cost per call = prompt_tokens * prompt + completion_tokens * completion."""
+
+    prompt_usd_per_mtok: float = Field(ge=0, description="price of a million prompt (input) tokens")
+    completion_usd_per_mtok: float = Field(ge=0, description="price of a million completion (output) tokens")
+
+    def cost(self, prompt_tokens: int, completion_tokens: int) -> float:
+        return (
+            prompt_tokens * self.prompt_usd_per_mtok + completion_tokens * self.completion_usd_per_mtok
+        ) / 1e6
+
+
+class PromptTemplates(ConfigModel):
+    """Which versioned template file (``<dir>/<version>.toml``) answers each prompt kind."""
+
+    dir: str = Field("configs/prompts", description="template directory (relative to the project root)")
+    structured: str = Field("structured-v1", pattern=NAME_PATTERN, description="four-criterion assessment")
+    holistic: str = Field("holistic-v1", pattern=NAME_PATTERN, description="single holistic score (AG-SVT)")
+    pivot: str = Field("pivot-v1", pattern=NAME_PATTERN, description="PIVOT-style selection of the best ids")
+
+
+class OpenAIEvaluatorConfig(ConfigModel):
+    """A VLM behind an OpenAI-compatible Chat Completions endpoint (OpenAI, Gemini, vLLM, SGLang, Ollama, ...)."""
+
+    name: str = Field(pattern=NAME_PATTERN, description="key chunk: ag/<cell>/evaluator/<name>/assess")
+    provider: Literal["openai"]
+    base_url: str = Field(
+        description="the API root that 'chat/completions' is appended to, e.g. https://api.openai.com/v1 or "
+        "Gemini's https://generativelanguage.googleapis.com/v1beta/openai/"
+    )
+    model: str = Field(min_length=1, description="the model name the server expects")
+    api_key_env: str | None = Field(
+        None,
+        pattern=ENV_PATTERN,
+        description="environment variable holding the API key (sent as a Bearer token); unset: no key "
+        "(local servers)",
+    )
+    temperature: float = Field(0.0, ge=0, le=2, description="sampling temperature")
+    max_tokens: int = Field(1024, ge=16, le=65536, description="completion token limit of a first ask")
+    max_tokens_retry: int = Field(
+        4096, ge=16, le=131072, description="the limit of the one re-ask after a reply cut off at max_tokens"
+    )
+    timeout_s: float = Field(
+        120.0,
+        gt=0,
+        description="fusion's deadline for one answer; the worker fits every retry and re-ask inside it",
+    )
+    call_timeout_s: float = Field(
+        60.0,
+        gt=0,
+        description="total deadline of one HTTP call, body included (httpx's read timeout is "
+        "only the gap between bytes)",
+    )
+    connect_timeout_s: float = Field(10.0, gt=0, description="TCP/TLS connect timeout of one HTTP call")
+    max_retries: int = Field(
+        2, ge=0, le=10, description="retries of a call on 408/409/429/5xx, connect errors and timeouts"
+    )
+    max_concurrency: int = Field(4, ge=1, le=256, description="HTTP calls this worker has in flight at once")
+    reask: bool = Field(True, description="re-ask once with the validation errors of an unusable answer")
+    cache: Literal["off", "readwrite", "replay"] = Field(
+        "readwrite",
+        description="response cache: off; readwrite: answer from it and record new responses; replay: answer "
+        "only from it and fail on a miss",
+    )
+    cache_dir: str = Field("var/vlm-cache", description="cache directory (relative to the project root)")
+    templates: PromptTemplates = Field(default_factory=PromptTemplates)
+    quirks: Quirks = Field(default_factory=Quirks)
+    price: PriceTable | None = Field(None, description="optional price table for the cost of each call")
+
+    @field_validator("base_url")
+    @classmethod
+    def _url(cls, value: str) -> str:
+        parts = urlsplit(value)
+        if parts.scheme not in ("http", "https") or not parts.netloc:
+            raise ValueError(f"{value!r} is not an http(s) URL like 'https://api.openai.com/v1'")
+        if parts.query or parts.fragment:
+            raise ValueError("base_url takes no query or fragment (keys go in api_key_env, never in URLs)")
+        return value
+
+    @model_validator(mode="after")
+    def _limits(self) -> OpenAIEvaluatorConfig:
+        if self.call_timeout_s > self.timeout_s:
+            raise ValueError(
+                f"call_timeout_s {self.call_timeout_s} exceeds timeout_s {self.timeout_s}: one call must fit "
+                "in the answer's deadline"
+            )
+        if self.max_tokens_retry < self.max_tokens:
+            raise ValueError("max_tokens_retry must be at least max_tokens")
+        return self
+
+    @property
+    def chat_url(self) -> str:
+        # Gemini's compatibility root ends in '/openai/' and a relative join would drop its last segment without
+        # the slash; joining on a normalised slash gives the same URL with or without it.
+        return self.base_url.rstrip("/") + "/chat/completions"
+
+
+class _UnknownProvider(ConfigModel):
+    """Stands in for a table whose ``provider`` is missing or unknown, so the error names ``evaluators.N.provider``
+    (pydantic reports a bad discriminator at the list item, without the field)."""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _reject(cls, data: Any) -> Any:
+        got = data.get("provider") if isinstance(data, dict) else None
+        expected = " or ".join(repr(p) for p in PROVIDERS)
+        if got is None:
+            raise ValueError(f"missing: expected {expected}")
+        raise ValueError(f"expected {expected}, got {got!r}")
+
+
+def _provider_tag(value: Any) -> str:
+    provider = value.get("provider") if isinstance(value, dict) else getattr(value, "provider", None)
+    return provider if provider in PROVIDERS else "provider"
+
+
+EvaluatorConfig = Annotated[
+    Annotated[OracleEvaluatorConfig, Tag("oracle")]
+    | Annotated[OpenAIEvaluatorConfig, Tag("openai")]
+    | Annotated[_UnknownProvider, Tag("provider")],
+    Discriminator(_provider_tag),
+]
+"""One ``[[evaluators]]`` table. Errors inside a table read ``evaluators.<i>.<provider>.<key>``."""

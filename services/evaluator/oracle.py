@@ -21,13 +21,14 @@ from __future__ import annotations
 
 import hashlib
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
 from services.evaluator.config import OracleEvaluatorConfig
 from shared import tasks
 from shared.cameras import Camera, ViewSpec
-from shared.geometry import densify, path_length
+from shared.geometry import densify, path_length, quat_to_matrix
 from shared.messages import (
     AssessReply,
     AssessRequest,
@@ -40,10 +41,114 @@ from shared.messages import (
     ViewAssessment,
 )
 from shared.sim import cell, ur5e
-from shared.sim.shapes import signed_distance
+from shared.sim.shapes import half_height, signed_distance
 
-TEMPLATE_VERSION = "oracle-v1"
+TEMPLATE_VERSION = "oracle-v2"
 DEFAULT_WEIGHTS = np.array([0.25, 0.35, 0.20, 0.20])
+NOISE_GROWTH = 2.0  # a view of clarity 0 perceives with (1 + NOISE_GROWTH) times the noise of a perfect one
+RAY_STEP = 0.01  # metres between occlusion samples along a line of sight
+ARM_RADIUS = 0.045  # the UR5e links as capsules between DH frame origins
+GRIPPER_RADIUS = 0.035
+
+
+@dataclass(frozen=True)
+class ViewClarity:
+    """The geometry of one view for this step, each part in 0..1 (1 = best)."""
+
+    separation: float  # median projected gap between neighbouring candidate endpoints, / 40 px
+    in_frame: float  # share of endpoints inside the image
+    foreshortening: float  # median projected / true path length
+    goal_in_frame: float  # 1 when the stage goal projects inside the image
+    occlusion: float  # share of the stage target's sample points hidden behind bodies or the arm
+
+    @property
+    def q(self) -> float:
+        """View clarity q on 0..10: what the oracle answers, and what its perception noise follows."""
+        visible = self.goal_in_frame * (1.0 - self.occlusion)
+        return 10.0 * (
+            0.4 * self.separation + 0.2 * self.in_frame + 0.2 * self.foreshortening + 0.2 * visible
+        )
+
+
+def _distances(
+    body: BodySpec, position: np.ndarray, orientation: np.ndarray, points: np.ndarray
+) -> np.ndarray:
+    """``shared.sim.shapes.signed_distance`` for many points at once (negative inside)."""
+    local = (points - position) @ quat_to_matrix(orientation)
+    if body.shape == "box":
+        q = np.abs(local) - np.asarray(body.size) / 2
+        outside = np.linalg.norm(np.maximum(q, 0.0), axis=1)
+        return outside + np.minimum(q.max(axis=1), 0.0)
+    if body.shape == "cylinder":
+        radius, height = body.size
+        dr = np.hypot(local[:, 0], local[:, 1]) - radius
+        dz = np.abs(local[:, 2]) - height / 2
+        return np.hypot(np.maximum(dr, 0.0), np.maximum(dz, 0.0)) + np.minimum(np.maximum(dr, dz), 0.0)
+    return np.linalg.norm(local, axis=1) - body.size[0]
+
+
+def _capsule_distances(a: np.ndarray, b: np.ndarray, points: np.ndarray) -> np.ndarray:
+    ab = b - a
+    t = np.clip(((points - a) @ ab) / max(float(ab @ ab), 1e-12), 0.0, 1.0)
+    return np.linalg.norm(points - (a + t[:, None] * ab), axis=1)
+
+
+def arm_capsules(joints: list[float]) -> list[tuple[np.ndarray, np.ndarray, float]]:
+    """The arm as capsules (start, end, radius) between consecutive DH frame origins, and the gripper."""
+    kin = ur5e.UR5eKinematics(cell.ROBOT_BASE, cell.ROBOT_BASE_YAW)
+    frame = kin.world_base.copy()
+    origins = [frame[:3, 3].copy()]
+    for i in range(6):
+        frame = frame @ ur5e.dh_transform(ur5e.DH_A[i], ur5e.DH_D[i], ur5e.DH_ALPHA[i], float(joints[i]))
+        origins.append(frame[:3, 3].copy())
+    tcp = (frame @ ur5e.FLANGE_TO_TCP)[:3, 3]
+    capsules = [(origins[i], origins[i + 1], ARM_RADIUS) for i in range(len(origins) - 1)]
+    capsules.append((origins[-1], tcp, GRIPPER_RADIUS))
+    return capsules
+
+
+def _target_points(body: BodySpec, position: np.ndarray, orientation: np.ndarray) -> np.ndarray:
+    """The target's top face: its centre and four points toward its rim (what a camera above must see)."""
+    top = half_height(body)
+    if body.shape == "box":
+        hx, hy = 0.35 * body.size[0], 0.35 * body.size[1]
+    else:
+        hx = hy = 0.35 * body.size[0]
+    local = np.array([[0, 0, top], [hx, hy, top], [-hx, hy, top], [hx, -hy, top], [-hx, -hy, top]])
+    return position + local @ quat_to_matrix(orientation).T
+
+
+def target_occlusion(eye: np.ndarray, scene: SceneSpec, state: TwinState, target: str) -> float:
+    """Share of the target's sample points whose line of sight from ``eye`` passes through another body or the
+    arm (a geometric stand-in for what the renderer's depth test would hide)."""
+    poses = {b.name: (np.array(b.position), np.array(b.orientation)) for b in state.bodies}
+    spec = next((b for b in scene.bodies if b.name == target), None)
+    if spec is None:
+        return 0.0
+    position, orientation = poses.get(target, (np.array(spec.pose.position), np.array(spec.pose.orientation)))
+    points = _target_points(spec, position, orientation)
+    capsules = arm_capsules(state.joints)
+    hidden = 0
+    for point in points:
+        length = float(np.linalg.norm(point - eye))
+        count = max(2, int(length / RAY_STEP))
+        # Stop short of the target so that its own surface and what touches it do not count.
+        t = np.linspace(0.0, max(0.0, 1.0 - 0.015 / max(length, 1e-6)), count)
+        samples = eye + t[:, None] * (point - eye)
+        blocked = False
+        for body in scene.bodies:
+            if body.name == target:
+                continue
+            where, turn = poses.get(
+                body.name, (np.array(body.pose.position), np.array(body.pose.orientation))
+            )
+            if np.any(_distances(body, where, turn, samples) < 0.0):
+                blocked = True
+                break
+        if not blocked:
+            blocked = any(np.any(_capsule_distances(a, b, samples) < r) for a, b, r in capsules)
+        hidden += blocked
+    return hidden / len(points)
 
 
 def approach_potential(point: np.ndarray, goal: np.ndarray, approach_height: float) -> float:
@@ -134,8 +239,17 @@ class Oracle:
         return float(1.0 + 9.0 * np.clip(margin / 0.8, 0.0, 1.0) * np.clip(wrist / 0.3, 0.0, 1.0))
 
     # ------------------------------------------------------------------------------------------ clarity
-    def clarity(self, view: int, segments: list[Segment], goal: tasks.StageGoal) -> float:
-        camera = Camera(self.views[view], self.width, self.height)
+    def view_clarity(
+        self,
+        view: int,
+        segments: list[Segment],
+        goal: tasks.StageGoal,
+        scene: SceneSpec | None = None,
+        state: TwinState | None = None,
+    ) -> ViewClarity:
+        """How well ``view`` shows this step: the geometry behind q and behind the perception noise."""
+        spec = self.views[view]
+        camera = Camera(spec, self.width, self.height)
         ends = np.array([s.waypoints[-1] for s in segments])
         pixels, depth = camera.project(ends)
         inside = (
@@ -161,15 +275,35 @@ class Oracle:
             if np.any(z <= 0.05):
                 ratios.append(0.0)
                 continue
-            focal = self.height / (2 * math.tan(math.radians(self.views[view].fov_deg) / 2))
+            focal = self.height / (2 * math.tan(math.radians(spec.fov_deg) / 2))
             ratios.append(
                 float(np.linalg.norm(projected[1] - projected[0]) / (focal * length / float(np.mean(z))))
             )
         foreshortening = float(np.clip(np.median(ratios), 0.0, 1.0)) if ratios else 0.5
         goal_pixels, goal_depth = camera.project(goal.tcp_position[None, :])
         u, v = goal_pixels[0]
-        goal_visible = 1.0 if goal_depth[0] > 0.05 and 0 <= u < self.width and 0 <= v < self.height else 0.0
-        return 10.0 * (0.4 * separation + 0.2 * in_frame + 0.2 * foreshortening + 0.2 * goal_visible)
+        goal_in_frame = 1.0 if goal_depth[0] > 0.05 and 0 <= u < self.width and 0 <= v < self.height else 0.0
+        occlusion = (
+            target_occlusion(np.array(spec.eye), scene, state, goal.target)
+            if scene is not None and state is not None
+            else 0.0
+        )
+        return ViewClarity(separation, in_frame, foreshortening, goal_in_frame, occlusion)
+
+    def clarity(
+        self,
+        view: int,
+        segments: list[Segment],
+        goal: tasks.StageGoal,
+        scene: SceneSpec | None = None,
+        state: TwinState | None = None,
+    ) -> float:
+        return self.view_clarity(view, segments, goal, scene, state).q
+
+    def spread(self, clarity: float, prompt: str) -> float:
+        """Standard deviation (score points) of the perceived scores in a view of this clarity."""
+        spread = self.config.noise * (1.0 + NOISE_GROWTH * (1.0 - clarity / 10.0))
+        return spread * self.config.holistic_factor if prompt == "holistic" else spread
 
     # ---------------------------------------------------------------------------------------- answering
     def _rng(self, request: AssessRequest, view: int) -> np.random.Generator:
@@ -185,10 +319,8 @@ class Oracle:
         perceived_total = {cid: np.zeros(4) for cid in ids}
         for view in request.views:
             rng = self._rng(request, view)
-            clarity = self.clarity(view, request.segments, goal)
-            spread = self.config.noise * (1.0 + 1.5 * (1.0 - clarity / 10.0))
-            if request.prompt == "holistic":
-                spread *= 1.5
+            clarity = self.clarity(view, request.segments, goal, scene, state)
+            spread = self.spread(clarity, request.prompt)
             scores = []
             for cid in ids:
                 noisy = truth[cid] + rng.normal(0.0, spread, 4) if spread > 0 else truth[cid].copy()

@@ -1,20 +1,26 @@
-"""An evaluator worker as a Zenoh service: answers ``assess`` on ``ag/<cell>/evaluator/<name>/assess``."""
+"""An evaluator worker as a Zenoh service: answers ``assess`` on ``ag/<cell>/evaluator/<name>/assess``.
+
+The provider (``providers``) is chosen by the evaluator's ``provider``: the oracle mirrors the twin state and
+scores from it; ``openai`` asks a VLM over HTTP. Either way the request's shape is checked here first, and a
+provider failure becomes an error reply with its code while the worker keeps serving.
+"""
 
 from __future__ import annotations
 
-import asyncio
 import time
 
 from services.config import ProjectConfig
-from services.evaluator.oracle import Oracle
-from shared import keys, tasks
+from services.evaluator.config import OpenAIEvaluatorConfig, OracleEvaluatorConfig
+from services.evaluator.providers import OpenAIProvider, OracleProvider, Provider
+from shared import keys
 from shared.bus import Bus
 from shared.cameras import load_views
 from shared.config import resolve_path
-from shared.errors import MessageError
-from shared.messages import AssessReply, AssessRequest, Usage
-from shared.mirror import StateFollower
+from shared.errors import ConfigError, MessageError
+from shared.messages import AssessReply, AssessRequest
 from shared.service import Service
+
+IMAGE_MAGIC = (b"\x89PNG\r\n\x1a\n", b"\xff\xd8\xff")
 
 
 class EvaluatorService(Service):
@@ -24,21 +30,37 @@ class EvaluatorService(Service):
         super().__init__(bus, instance)
         self.spec = config.evaluator(instance)
         self.views = load_views(resolve_path(config.render.views_file))
-        self.oracle = Oracle(self.spec, self.views, config.render.width, config.render.height)
-        # The oracle reads privileged state: it mirrors the twin like a render worker does.
-        self.follower = StateFollower(
-            bus, wait_s=config.render.state_wait_s, timeout_s=config.render.timeout_s
-        )
+        self.provider: Provider
+        if isinstance(self.spec, OracleEvaluatorConfig):
+            self.provider = OracleProvider(
+                bus,
+                self.spec,
+                self.views,
+                config.render.width,
+                config.render.height,
+                state_wait_s=config.render.state_wait_s,
+                scene_timeout_s=config.render.timeout_s,
+            )
+        elif isinstance(self.spec, OpenAIEvaluatorConfig):
+            self.provider = OpenAIProvider(self.spec)
+        else:  # the config union admits nothing else; this guards a future provider added to it only
+            raise ConfigError(f"evaluator {instance}: provider {self.spec.provider!r} has no implementation")
         self.calls = 0
+        self.errors = 0
 
     async def start(self) -> None:
-        self.follower.start()
+        await self.provider.start()
         self.bus.serve(self.key(keys.EVAL_ASSESS), keys.EVAL_ASSESS, self.assess)
+
+    async def stop(self) -> None:
+        await self.provider.stop()
 
     def _check_shape(self, request: AssessRequest) -> None:
         unknown = [v for v in request.views if v not in self.views]
         if unknown:
             raise MessageError(f"AssessRequest.views: unknown view ids {unknown}")
+        if len(set(request.views)) != len(request.views):
+            raise MessageError(f"AssessRequest.views: view ids must be unique, got {request.views}")
         if request.kind == "view" and (len(request.views) != 1 or len(request.images) != 1):
             raise MessageError("AssessRequest: a 'view' request carries exactly one view and one image")
         if request.kind == "assess" and len(request.images) != 1:
@@ -46,19 +68,28 @@ class EvaluatorService(Service):
         ids = [s.id for s in request.segments]
         if len(set(ids)) != len(ids):
             raise MessageError(f"AssessRequest.segments: candidate ids must be unique, got {ids}")
+        if isinstance(self.spec, OpenAIEvaluatorConfig):
+            # A VLM is shown the image: bytes that are not an image would be paid for and answered at random.
+            for index, image in enumerate(request.images):
+                if not image.startswith(IMAGE_MAGIC):
+                    raise MessageError(f"AssessRequest.images[{index}]: not a PNG or JPEG image")
 
     async def assess(self, request: AssessRequest) -> AssessReply:
         started = time.perf_counter()
         self._check_shape(request)
-        scene, state = await self.follower.get(request.version, request.episode_id)
-        task = tasks.load_task(scene.task)
-        if self.spec.latency_s > 0:
-            await asyncio.sleep(self.spec.latency_s)
-        reply = await asyncio.to_thread(self.oracle.assess, request, task, scene, state)
+        try:
+            reply = await self.provider.assess(request)
+        except Exception:
+            self.errors += 1
+            raise
         self.calls += 1
-        reply.usage = Usage(calls=1)
         reply.latency_ms = (time.perf_counter() - started) * 1000
         return reply
 
     def health_detail(self) -> dict[str, str | int | float | bool | None]:
-        return {"provider": self.spec.provider, "calls": self.calls}
+        return {
+            "provider": self.spec.provider,
+            "calls": self.calls,
+            "errors": self.errors,
+            **self.provider.health_detail(),
+        }

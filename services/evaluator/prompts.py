@@ -1,0 +1,249 @@
+"""Prompt templates (versioned files in ``configs/prompts/``), the answer format and the strict JSON schema.
+
+A template file answers one prompt kind (``structured``, ``holistic`` or ``pivot``) and holds the instructions
+(``system``), the two request shapes (``view``: one view, for view ranking; ``assess``: the active views side by
+side, answered per view) and the follow-up that carries validation errors (``reask``). Its ``version`` is its file
+name, so changed wording means a new file and every reply records the version it answered (``template_version``).
+
+Placeholders (``string.Template``: ``$name``): ``$instruction``, ``$task``, ``$stage_number``, ``$stage_count``,
+``$stage_name``, ``$stage_description``, ``$candidates`` (one ``T<id>: <colour>`` line per candidate), ``$ids``,
+``$count``, ``$max_picks``, ``$view`` (``view`` shape), ``$views`` and ``$view_count`` (``assess`` shape),
+``$format`` (the answer's JSON form, generated here), ``$errors`` (``reask`` only).
+
+The schema is built here, not in the file: it depends on the request's views and candidate ids (enums), and strict
+structured output needs every property required, ``additionalProperties: false`` and per-candidate scores as an
+array of objects with an ``id`` enum (a map keyed by id cannot be strict). The JSON field names below are part of
+the template contract: change them only together with a new template version.
+"""
+
+from __future__ import annotations
+
+import string
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from shared import palette
+from shared.config import read_toml
+from shared.errors import ConfigError
+from shared.messages import AssessRequest
+
+PromptKind = Literal["structured", "holistic", "pivot"]
+SHAPES = ("view", "assess")
+CRITERIA = ("safety", "task_alignment", "efficiency", "physical_plausibility")
+GRIPPER = ("open", "close", "none")
+MAX_PICKS = 3
+REQUIRED_KEYS = ("version", "prompt", "system", "view", "assess", "reask")
+PLACEHOLDERS = {
+    "instruction",
+    "task",
+    "stage_number",
+    "stage_count",
+    "stage_name",
+    "stage_description",
+    "candidates",
+    "ids",
+    "count",
+    "max_picks",
+    "view",
+    "views",
+    "view_count",
+    "format",
+    "errors",
+}
+
+
+@dataclass(frozen=True)
+class Template:
+    version: str
+    prompt: PromptKind
+    system: string.Template
+    view: string.Template
+    assess: string.Template
+    reask: string.Template
+    path: Path
+
+
+@dataclass(frozen=True)
+class Expectation:
+    """What a usable answer must contain: one entry per asked view, every drawn id and no other."""
+
+    prompt: PromptKind
+    kind: Literal["view", "assess"]
+    views: tuple[int, ...]
+    ids: tuple[int, ...]
+
+    @property
+    def max_picks(self) -> int:
+        return min(MAX_PICKS, len(self.ids))
+
+
+@dataclass(frozen=True)
+class RenderedPrompt:
+    template: Template
+    system: str
+    user: str
+    schema: dict[str, Any]
+    expectation: Expectation
+    context: dict[str, str]
+
+    @property
+    def version(self) -> str:
+        return self.template.version
+
+    def reask(self, errors: list[str]) -> str:
+        listed = "\n".join(f"- {e}" for e in errors) or "- the answer was not usable"
+        return self.template.reask.substitute(self.context, errors=listed)
+
+
+def _check(template: string.Template, path: Path, key: str) -> None:
+    unknown = set()
+    for match in template.pattern.finditer(template.template):
+        name = match.group("named") or match.group("braced")
+        if match.group("invalid") is not None:
+            raise ConfigError(
+                f"{path}: {key}: a '$' that starts no placeholder (write '$$' for a dollar sign)"
+            )
+        if name and name not in PLACEHOLDERS:
+            unknown.add(name)
+    if unknown:
+        raise ConfigError(
+            f"{path}: {key}: unknown placeholders {sorted(unknown)} (known: {sorted(PLACEHOLDERS)})"
+        )
+
+
+def load_template(directory: Path, version: str, prompt: PromptKind) -> Template:
+    """Read and check ``<directory>/<version>.toml``; errors name the file and the key."""
+    path = directory / f"{version}.toml"
+    data = read_toml(path)
+    for key in REQUIRED_KEYS:
+        if not isinstance(data.get(key), str) or not data[key].strip():
+            raise ConfigError(f"{path}: {key}: a non-empty string is required")
+    extra = sorted(set(data) - set(REQUIRED_KEYS) - {"description"})
+    if extra:
+        raise ConfigError(f"{path}: unknown keys {extra}")
+    if data["version"] != version:
+        raise ConfigError(f"{path}: version: {data['version']!r} must equal the file name {version!r}")
+    if data["prompt"] != prompt:
+        raise ConfigError(
+            f"{path}: prompt: this template answers {data['prompt']!r}, configured for {prompt!r}"
+        )
+    parts = {key: string.Template(data[key].strip()) for key in ("system", "view", "assess", "reask")}
+    for key, template in parts.items():
+        _check(template, path, key)
+    for key in SHAPES:
+        if "$format" not in data[key] and "${format}" not in data[key]:
+            raise ConfigError(f"{path}: {key}: must contain $format (servers without a schema need the form)")
+    if "$errors" not in data["reask"] and "${errors}" not in data["reask"]:
+        raise ConfigError(f"{path}: reask: must contain $errors")
+    return Template(version=version, prompt=prompt, path=path, **parts)
+
+
+# --------------------------------------------------------------------------------------- answer form
+def _view_example(prompt: PromptKind, view: int, ids: tuple[int, ...], max_picks: int) -> str:
+    if prompt == "pivot":
+        return (
+            f'    {{"view": {view}, "view_clarity": <number 0-10>, '
+            f'"picks": [<up to {max_picks} candidate ids, best first>]}}'
+        )
+    if prompt == "holistic":
+        rows = [f'        {{"id": {i}, "score": <integer 1-10>}}' for i in ids]
+    else:
+        fields = ", ".join(f'"{c}": <integer 1-10>' for c in CRITERIA)
+        rows = [f'        {{"id": {i}, {fields}}}' for i in ids]
+    body = ",\n".join(rows)
+    return f'    {{"view": {view}, "view_clarity": <number 0-10>, "candidates": [\n{body}\n    ]}}'
+
+
+def answer_format(expectation: Expectation) -> str:
+    """The JSON form spelled out for this request's views and ids (what a server without a schema relies on)."""
+    entries = ",\n".join(
+        _view_example(expectation.prompt, v, expectation.ids, expectation.max_picks)
+        for v in expectation.views
+    )
+    return (
+        '{"views": [\n'
+        f"{entries}\n"
+        '  ],\n  "gripper": "open" | "close" | "none", "stage_transition": true | false, '
+        '"task_complete": true | false}'
+    )
+
+
+def _object(properties: dict[str, Any]) -> dict[str, Any]:
+    return {
+        "type": "object",
+        "properties": properties,
+        "required": list(properties),
+        "additionalProperties": False,
+    }
+
+
+def answer_schema(expectation: Expectation, bounds: bool = True) -> dict[str, Any]:
+    """The strict JSON schema of one answer (``response_format.json_schema.schema``)."""
+
+    def number(kind: str, low: int, high: int) -> dict[str, Any]:
+        return {"type": kind, "minimum": low, "maximum": high} if bounds else {"type": kind}
+
+    def array(items: dict[str, Any], low: int, high: int) -> dict[str, Any]:
+        schema: dict[str, Any] = {"type": "array", "items": items}
+        if bounds:
+            schema.update(minItems=low, maxItems=high)
+        return schema
+
+    ids = list(expectation.ids)
+    candidate_id = {"type": "integer", "enum": ids}
+    view_fields: dict[str, Any] = {
+        "view": {"type": "integer", "enum": list(expectation.views)},
+        "view_clarity": number("number", 0, 10),
+    }
+    if expectation.prompt == "pivot":
+        view_fields["picks"] = array(candidate_id, 1, expectation.max_picks)
+    else:
+        scores = ("score",) if expectation.prompt == "holistic" else CRITERIA
+        candidate = _object({"id": candidate_id, **{c: number("integer", 1, 10) for c in scores}})
+        view_fields["candidates"] = array(candidate, len(ids), len(ids))
+    count = len(expectation.views)
+    return _object(
+        {
+            "views": array(_object(view_fields), count, count),
+            "gripper": {"type": "string", "enum": list(GRIPPER)},
+            "stage_transition": {"type": "boolean"},
+            "task_complete": {"type": "boolean"},
+        }
+    )
+
+
+def schema_name(expectation: Expectation) -> str:
+    return f"antigrounding_{expectation.prompt}_{expectation.kind}"
+
+
+# -------------------------------------------------------------------------------------------- render
+def render(template: Template, request: AssessRequest, bounds: bool = True) -> RenderedPrompt:
+    ids = tuple(s.id for s in request.segments)
+    expectation = Expectation(prompt=request.prompt, kind=request.kind, views=tuple(request.views), ids=ids)
+    stage = request.task.stage
+    context = {
+        "instruction": request.task.instruction,
+        "task": request.task.task,
+        "stage_number": str(stage.index + 1),
+        "stage_count": str(stage.count),
+        "stage_name": stage.name,
+        "stage_description": stage.description,
+        "candidates": "\n".join(f"- {palette.label(i)}: {palette.colour_name(i)}" for i in ids),
+        "ids": ", ".join(palette.label(i) for i in ids),
+        "count": str(len(ids)),
+        "max_picks": str(expectation.max_picks),
+        "view": str(request.views[0]),
+        "views": ", ".join(f"View {v}" for v in request.views),
+        "view_count": str(len(request.views)),
+        "format": answer_format(expectation),
+    }
+    shape = template.view if request.kind == "view" else template.assess
+    return RenderedPrompt(
+        template=template,
+        system=template.system.substitute(context, errors=""),
+        user=shape.substitute(context, errors=""),
+        schema=answer_schema(expectation, bounds),
+        expectation=expectation,
+        context=context,
+    )
