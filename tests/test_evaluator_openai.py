@@ -725,3 +725,22 @@ async def test_fusion_decides_a_real_step_with_the_vlm_worker(
     assert shapes == [1] * 8 + [3]
     outcome = decision.evaluators[0]
     assert outcome.ok and outcome.prompt_tokens == 9 * 1200 and outcome.cost_usd > 0
+
+
+async def test_a_failed_re_ask_keeps_the_views_the_first_answer_got_right(
+    start_service, client_bus, config, server, api_key, tmp_path
+):
+    await start_vlm(start_service, config, evaluator(server, tmp_path))
+
+    def bad_view_4(seen: Seen) -> Reply:
+        data = json.loads(default_answer(seen))
+        data["views"][1]["view_clarity"] = "crisp"
+        return Reply(content=json.dumps(data))
+
+    server.script = [bad_view_4, Reply(status=400, body={"error": {"message": "context too long"}})]
+    reply = await ask(client_bus, question())
+    assert len(server.seen) == 2
+    assert [v.valid for v in reply.views] == [True, False, True]
+    assert "view 4: view_clarity must be a number from 0 to 10, got 'crisp'" in reply.views[1].reason
+    assert "the re-ask failed" in reply.reason and "HTTP 400: context too long" in reply.reason
+    assert reply.usage.calls == 1 and reply.usage.reasks == 1

@@ -15,6 +15,7 @@ is a miss, never an exception (and nothing is ever unpickled).
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import logging
@@ -97,12 +98,18 @@ class ResponseCache:
         # Defence in depth: a registered secret that somehow reached a prompt or an answer is scrubbed here too.
         text = redact(json.dumps(entry, ensure_ascii=False, indent=1, sort_keys=True))
         path = self.path(key)
+        temporary: str | None = None
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             handle, temporary = tempfile.mkstemp(prefix=".tmp-", suffix=".json", dir=path.parent)
             with os.fdopen(handle, "w", encoding="utf-8") as out:
                 out.write(text)
             os.replace(temporary, path)
+            temporary = None
             self.writes += 1
         except OSError as exc:  # a full or read-only disk costs the cache, not the answer
             log.warning("cannot write cache entry %s: %s", path, exc)
+        finally:
+            if temporary is not None:
+                with contextlib.suppress(OSError):
+                    os.unlink(temporary)

@@ -33,7 +33,7 @@ from urllib.parse import urlsplit
 import httpx
 
 from services.evaluator import retry
-from services.evaluator.cache import ResponseCache, cache_key
+from services.evaluator.cache import RESPONSE_FIELDS, ResponseCache, cache_key
 from services.evaluator.config import OpenAIEvaluatorConfig
 from shared.errors import CacheMiss, ProviderError
 from shared.logging import redact, register_secret
@@ -233,7 +233,8 @@ class ChatClient:
             hit = self.cache.get(key)
             if hit is not None:
                 self.stats.cached += 1
-                return ChatResult(**hit, cached=True, key=key)
+                fields = {name: hit[name] for name in RESPONSE_FIELDS}
+                return ChatResult(**fields, cached=True, key=key)
             if self.cache.mode == "replay":
                 raise CacheMiss(
                     f"evaluator {self.spec.name}: replay mode and no cached response for this request (key "

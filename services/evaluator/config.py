@@ -125,12 +125,12 @@ class OpenAIEvaluatorConfig(ConfigModel):
         4096, ge=16, le=131072, description="the limit of the one re-ask after a reply cut off at max_tokens"
     )
     timeout_s: float = Field(
-        120.0,
+        60.0,
         gt=0,
         description="fusion's deadline for one answer; the worker fits every retry and re-ask inside it",
     )
     call_timeout_s: float = Field(
-        60.0,
+        45.0,
         gt=0,
         description="total deadline of one HTTP call, body included (httpx's read timeout is "
         "only the gap between bytes)",
@@ -139,7 +139,7 @@ class OpenAIEvaluatorConfig(ConfigModel):
     max_retries: int = Field(
         2, ge=0, le=10, description="retries of a call on 408/409/429/5xx, connect errors and timeouts"
     )
-    max_concurrency: int = Field(4, ge=1, le=256, description="HTTP calls this worker has in flight at once")
+    max_concurrency: int = Field(8, ge=1, le=256, description="HTTP calls this worker has in flight at once")
     reask: bool = Field(True, description="re-ask once with the validation errors of an unusable answer")
     cache: Literal["off", "readwrite", "replay"] = Field(
         "readwrite",

@@ -238,7 +238,9 @@ def render(template: Template, request: AssessRequest, bounds: bool = True) -> R
         "view_count": str(len(request.views)),
         "format": answer_format(expectation),
     }
-    shape = template.view if request.kind == "view" else template.assess
+    # A one-view layout (AG-MVECW, the PIVOT-style baseline) is that view with a banner and legend: the single-view
+    # wording fits it, "1 views side by side" does not.
+    shape = template.view if request.kind == "view" or len(request.views) == 1 else template.assess
     return RenderedPrompt(
         template=template,
         system=template.system.substitute(context, errors=""),

@@ -33,7 +33,7 @@ from shared import tasks
 from shared.bus import Bus
 from shared.cameras import ViewSpec
 from shared.config import resolve_path
-from shared.errors import ConfigError, ProviderError
+from shared.errors import CacheMiss, ConfigError, ProviderError
 from shared.logging import redact
 from shared.messages import AssessReply, AssessRequest, Signals, Usage, ViewAssessment
 from shared.mirror import StateFollower
@@ -188,6 +188,8 @@ class OpenAIProvider:
             usage.reasks += 1
             try:
                 first = await ask(messages, self.spec.max_tokens_retry)
+            except CacheMiss:
+                raise  # a replay that drifted must say so, not quietly answer from less
             except ProviderError as exc:
                 notes.append(f"the longer re-ask failed: {exc.message}")
         refusal = self._refusal(first)
@@ -205,6 +207,8 @@ class OpenAIProvider:
             ]
             try:
                 second = await ask(follow_up, self.spec.max_tokens_retry)
+            except CacheMiss:
+                raise
             except ProviderError as exc:
                 notes.append(f"the re-ask failed: {exc.message}")
             else:
