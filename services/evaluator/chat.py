@@ -138,7 +138,6 @@ class ChatClient:
                 max_connections=spec.max_concurrency, max_keepalive_connections=spec.max_concurrency
             ),
             follow_redirects=False,
-            trust_env=False,  # proxies from the environment are not this worker's business (and may log URLs)
         )
         parts = urlsplit(spec.chat_url)
         self._where = f"{parts.netloc}{parts.path}"
