@@ -65,10 +65,19 @@ class Child:
 class Supervisor:
     """Starts, watches and stops the services of one cell as child processes."""
 
-    def __init__(self, config: ProjectConfig, config_path: Path, overrides: list[str]) -> None:
+    def __init__(
+        self,
+        config: ProjectConfig,
+        config_path: Path,
+        overrides: list[str],
+        services: tuple[str, ...] = ("twin", "executor", "render", "evaluator", "fusion", "control"),
+        listen_hub: bool = True,
+    ) -> None:
         self.config = config
         self.config_path = config_path
         self.overrides = overrides
+        self.services = services  # which of the cell's services to start (a benchmark cell needs no control)
+        self.listen_hub = listen_hub
         self.children: list[Child] = []
         self.hub: Bus | None = None
         self._watchers: list[asyncio.Task[None]] = []
@@ -90,6 +99,8 @@ class Supervisor:
         base_env[PARENT_ENV] = str(os.getpid())
         children = []
         for service, instance in layout:
+            if service not in self.services:
+                continue
             env = dict(base_env)
             if service in ("twin", "executor"):  # the only holders of the token secret
                 env[c.security.token_secret_env] = self.secret
@@ -109,7 +120,7 @@ class Supervisor:
 
     async def start(self) -> None:
         hub_endpoints = [e for e in self.config.zenoh.connect if e.startswith(_LOCAL)]
-        if self.config.zenoh.mode == "peer" and hub_endpoints:
+        if self.config.zenoh.mode == "peer" and hub_endpoints and self.listen_hub:
             hub = ZenohSettings(mode="peer", connect=[], listen=hub_endpoints, multicast_scouting=False)
             try:
                 self.hub = await Bus.connect(hub, self.config.cell)

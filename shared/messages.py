@@ -302,7 +302,8 @@ class AssessRequest(Message):
     task: TaskContext
     segments: list[Segment] = Field(min_length=1)
     views: list[int] = Field(min_length=1)
-    images: list[bytes] = Field(min_length=1)
+    # Empty when fusion runs with rendering off ([fusion] render = false): only the oracle answers without images.
+    images: list[bytes] = Field(default_factory=list)
     seed: int = 0
 
 

@@ -152,6 +152,7 @@ class EpisodeRunner:
             timeout=self.config.control.executor_timeout_s,
         )
         record.backend = begin.backend
+        record.scene = reset.scene.model_dump(mode="json")
         state = reset.state
         stage, stage_step, barren = 0, 0, 0
         prior: DirectionalPrior | None = None
@@ -172,6 +173,7 @@ class EpisodeRunner:
                 radius=plan.radius,
                 theta_deg=math.degrees(plan.theta),
                 version=state.version,
+                state=state.model_dump(mode="json"),
             )
             self.event("step_started", index, stage=stage, version=state.version)
             started = time.perf_counter()
@@ -182,6 +184,9 @@ class EpisodeRunner:
             record.steps.append(step)
             self.store.save_step(record.id, step)
             self._on_step(step)
+            record.vlm_calls += step.vlm_calls
+            record.tokens += step.tokens
+            record.cost_usd += sum(float(e.get("cost_usd", 0.0)) for e in step.evaluators)
             if outcome.kind == "barren":
                 barren += 1
                 prior, stage_step = None, 0  # fall back to the stage's initial R and θ, no guidance
@@ -254,6 +259,7 @@ class EpisodeRunner:
                 candidate.endpoint = tuple(float(x) for x in outcome.segment.waypoints[-1])
             step.candidates.append(candidate)
         step.feasible = len(segments)
+        step.segments = [s.model_dump(mode="json") for s in segments]
         self.event("candidates", step.index, feasible=step.feasible, proposed=len(proposals))
         return segments
 

@@ -28,6 +28,9 @@ class StepRecord(BaseModel):
     radius: float  # R_t'
     theta_deg: float  # θ_t'
     version: int  # the state the step planned from
+    # What replay needs to ask an evaluator again: the state planned from and the feasible segments as filtered.
+    state: dict[str, Any] | None = None
+    segments: list[dict[str, Any]] = Field(default_factory=list)
     candidates: list[CandidateRecord] = Field(default_factory=list)
     feasible: int = 0
     chosen: int | None = None
@@ -87,4 +90,11 @@ class EpisodeRecord(BaseModel):
     created_at: float
     finished_at: float | None = None
     stage: int = 0
+    scene: dict[str, Any] | None = (
+        None  # the twin's scene of this episode (replay rebuilds the oracle from it)
+    )
+    # Totals over the steps: what the episode cost in evaluator use.
+    vlm_calls: int = 0
+    tokens: int = 0
+    cost_usd: float = 0.0
     steps: list[StepRecord] = Field(default_factory=list)

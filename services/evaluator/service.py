@@ -61,9 +61,16 @@ class EvaluatorService(Service):
             raise MessageError(f"AssessRequest.views: unknown view ids {unknown}")
         if len(set(request.views)) != len(request.views):
             raise MessageError(f"AssessRequest.views: view ids must be unique, got {request.views}")
-        if request.kind == "view" and (len(request.views) != 1 or len(request.images) != 1):
-            raise MessageError("AssessRequest: a 'view' request carries exactly one view and one image")
-        if request.kind == "assess" and len(request.images) != 1:
+        if not request.images and isinstance(self.spec, OpenAIEvaluatorConfig):
+            raise MessageError(
+                f"AssessRequest.images: evaluator {self.spec.name} is a VLM and needs the rendered views "
+                "(is [fusion] render off? only the oracle answers without images)"
+            )
+        if request.kind == "view" and (len(request.views) != 1 or len(request.images) > 1):
+            raise MessageError(
+                "AssessRequest: a 'view' request carries exactly one view and at most one image"
+            )
+        if request.kind == "assess" and len(request.images) > 1:
             raise MessageError("AssessRequest: an 'assess' request carries one layout image of its views")
         ids = [s.id for s in request.segments]
         if len(set(ids)) != len(ids):

@@ -28,9 +28,14 @@ class FusionConfig(ConfigModel):
         "eager",
         description="eager: rank every unused view at once (lowest latency); lazy: only as replacement needs",
     )
+    render: bool = Field(
+        True,
+        description="render the views; false only for oracle studies (a VLM evaluator refuses requests without images)",
+    )
     quorum: int = Field(1, ge=1, description="evaluators with valid answers needed for a decision")
     render_retries: int = Field(2, ge=0, description="re-tries of a failed render on another worker")
-    timeout_s: float = Field(60.0, gt=0, description="deadline of one decision (control side)")
+    # Two VLM rounds per step (ranking, then assessment; more with the lazy policy) at ~10-30 s per real VLM call.
+    timeout_s: float = Field(180.0, gt=0, description="deadline of one decision (control side)")
 
     @field_validator("weights")
     @classmethod

@@ -74,7 +74,7 @@ def _question(
         task=request.task,
         segments=request.segments,
         views=views,
-        images=[image],
+        images=[image] if image else [],
         seed=request.seed,
     )
 
@@ -131,7 +131,7 @@ class Decider:
         first = active if single_view or lazy else self.views
 
         t = time.perf_counter()
-        images = await self._render(request, first)
+        images = await self._render(request, first) if self.config.render else {}
         timings["render_ms"] = (time.perf_counter() - t) * 1000
 
         rank: dict[int, float] = {}
@@ -150,7 +150,11 @@ class Decider:
             timings["rank_ms"] = (time.perf_counter() - t) * 1000
 
         t = time.perf_counter()
-        layout_png = encode_png(compose_layout([decode_png(images[v].png) for v in active], active, ids))
+        layout_png = (
+            encode_png(compose_layout([decode_png(images[v].png) for v in active], active, ids))
+            if self.config.render
+            else b""
+        )
         assess = _question(request, "assess", prompt, active, layout_png)
         answers = await self._ask_all(request.evaluators, assess, ledger)
         timings["assess_ms"] = (time.perf_counter() - t) * 1000
@@ -160,9 +164,10 @@ class Decider:
         timings["fuse_ms"] = (time.perf_counter() - t) * 1000
         timings["total_ms"] = (time.perf_counter() - started) * 1000
         reply.timings_ms = timings
-        reply.images = [images[v] for v in active] + [
-            ViewImage(view=LAYOUT_VIEW, png=layout_png, width=0, height=0)
-        ]
+        if self.config.render:
+            reply.images = [images[v] for v in active] + [
+                ViewImage(view=LAYOUT_VIEW, png=layout_png, width=0, height=0)
+            ]
         return reply
 
     # -------------------------------------------------------------------------------------------- asking
@@ -196,7 +201,9 @@ class Decider:
         per_view = await self._gather(
             *(
                 self._ask_all(
-                    request.evaluators, _question(request, "view", prompt, [v], images[v].png), ledger
+                    request.evaluators,
+                    _question(request, "view", prompt, [v], images[v].png if v in images else b""),
+                    ledger,
                 )
                 for v in views
             )
@@ -233,7 +240,8 @@ class Decider:
         unused = sorted((v for v in self.views if v not in active), key=lambda v: (-prior.get(v, -np.inf), v))
         for view in unused:
             t = time.perf_counter()
-            images.update(await self._render(request, [view]))
+            if self.config.render:
+                images.update(await self._render(request, [view]))
             timings["render_ms"] = timings.get("render_ms", 0.0) + (time.perf_counter() - t) * 1000
             rank.update(await self._rank(request, [view], images, prompt, ledger, id_set))
             if view not in rank:

@@ -1,0 +1,247 @@
+"""``ag bench tasks``: seeded episodes over tasks, variants and evaluator configurations, and the report.
+
+    ag bench tasks --tasks all --variants full,svt,mvecw,vgtg,rcrm,pivot --episodes 10 --seed 0 \\
+        [--evaluators oracle,a,a+b] [--workers 2] [--join CELL,...] [--no-render] [--json] [--out DIR]
+
+Each worker is a cell of its own: twin, executor (simulated world), fusion, the evaluators (and render workers
+unless ``--no-render``) as separate processes under a cell name of their own, all meeting on one Zenoh hub. The
+driver runs the control service's own episode loop (``EpisodeRunner``) for one episode per cell at a time, records
+everything in ``DIR/episodes.sqlite`` and writes the report (``report.md``, ``results.json``, plots) from that store.
+Cells on other hosts join with ``--join NAME``: start them there with ``ag up --set cell='"NAME"'`` pointed at the
+same Zenoh network. Results are simulation results; with the oracle they are an oracle study.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import random
+import sys
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from services.cli import Supervisor
+from services.config import ProjectConfig, load_project_config
+from services.control import report
+from services.control.episode import EpisodeRunner
+from services.control.records import EpisodeRecord
+from services.control.store import EpisodeStore
+from shared import keys, tasks
+from shared.bus import Bus
+from shared.config import PROJECT_ROOT, ZenohSettings
+from shared.errors import AGError, ConfigError
+from shared.messages import HealthRequest
+
+VARIANTS = ("full", "svt", "mvecw", "vgtg", "rcrm", "pivot")
+
+
+@dataclass(frozen=True)
+class Job:
+    task: str
+    variant: str
+    evaluators: tuple[str, ...]
+    seed: int
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def plan(args: argparse.Namespace, config: ProjectConfig) -> list[Job]:
+    names = (
+        tasks.task_names() if args.tasks == "all" else [t.strip() for t in args.tasks.split(",") if t.strip()]
+    )
+    for name in names:
+        tasks.load_task(name)  # a clear error for an unknown task, before anything starts
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    bad = [v for v in variants if v not in VARIANTS]
+    if bad:
+        raise ConfigError(f"--variants: unknown {bad} (known: {', '.join(VARIANTS)})")
+    configured = {e.name for e in config.evaluators}
+    setups = []
+    for item in (args.evaluators or "+".join(sorted(configured))).split(","):
+        members = tuple(m.strip() for m in item.split("+") if m.strip())
+        unknown = [m for m in members if m not in configured]
+        if not members or unknown:
+            raise ConfigError(
+                f"--evaluators: {item!r} names unconfigured evaluators {unknown} (configured: {sorted(configured)})"
+            )
+        setups.append(members)
+    return [
+        Job(task, variant, setup, args.seed + k)
+        for setup in setups
+        for variant in variants
+        for task in names
+        for k in range(args.episodes)
+    ]
+
+
+class Progress:
+    def __init__(self, total: int) -> None:
+        self.total, self.done, self.succeeded, self.started = total, 0, 0, time.monotonic()
+        self.tty = sys.stderr.isatty()
+
+    def update(self, record: EpisodeRecord) -> None:
+        self.done += 1
+        self.succeeded += record.status == "succeeded"
+        elapsed = time.monotonic() - self.started
+        left = elapsed / self.done * (self.total - self.done)
+        filled = round(30 * self.done / self.total)
+        line = (
+            f"[{'#' * filled}{'.' * (30 - filled)}] {self.done}/{self.total} episodes, {self.succeeded} succeeded, "
+            f"{elapsed / 60:.1f} min, ~{left / 60:.1f} min left"
+        )
+        print(("\r" + line) if self.tty else line, end="" if self.tty else "\n", file=sys.stderr, flush=True)
+
+
+async def _run(args: argparse.Namespace) -> dict[str, Any]:
+    out = Path(args.out)
+    hub_endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    common = [f'zenoh.connect=["{hub_endpoint}"]', 'log_level="warning"', *args.set]
+    if args.no_render:
+        common.append("fusion.render=false")
+    base, path = load_project_config(args.config, common)
+    jobs = plan(args, base)
+    random.Random(args.seed).shuffle(jobs)  # mix tasks over cells: no cell gets all the slow ones
+    store = EpisodeStore(out / "episodes.sqlite")
+    hub = await Bus.connect(ZenohSettings(mode="peer", connect=[], listen=[hub_endpoint]), "bench")
+    services = ("twin", "executor", "evaluator", "fusion") + (() if args.no_render else ("render",))
+    cells: list[tuple[ProjectConfig, Supervisor | None]] = []
+    try:
+        for k in range(args.workers):
+            name = f"bench{k}-{uuid.uuid4().hex[:4]}"
+            overrides = [*common, f'cell="{name}"', "render.workers=1"]
+            config, _ = load_project_config(path, overrides)
+            supervisor = Supervisor(config, path.resolve(), overrides, services=services, listen_hub=False)
+            await supervisor.start()
+            cells.append((config, supervisor))
+        for name in [n.strip() for n in (args.join or "").split(",") if n.strip()]:
+            config, _ = load_project_config(path, [*common, f'cell="{name}"'])
+            cells.append((config, None))
+        for _, supervisor in cells:
+            if supervisor is not None:
+                await supervisor.wait_ready(180)
+        print(f"{len(jobs)} episodes on {len(cells)} cells -> {out}", file=sys.stderr, flush=True)
+        queue: asyncio.Queue[Job] = asyncio.Queue()
+        for job in jobs:
+            queue.put_nowait(job)
+        progress = Progress(len(jobs))
+        await asyncio.gather(*(_worker(config, queue, store, progress, args.backend) for config, _ in cells))
+        print(file=sys.stderr)
+    finally:
+        for _, supervisor in cells:
+            if supervisor is not None:
+                await supervisor.stop()
+        await hub.close()
+    records = [store.get(r.id) for r in store.list(limit=10**6)]
+    store.close()
+    document = report.write([r for r in records if r is not None], out)
+    document["out"] = str(out)
+    document["episodes"] = len(jobs)
+    document["machine"] = f"{os.cpu_count()} cores"
+    return document
+
+
+async def _worker(
+    config: ProjectConfig, queue: asyncio.Queue[Job], store: EpisodeStore, progress: Progress, backend: str
+) -> None:
+    bus = await Bus.connect(config.zenoh.model_copy(update={"listen": ["tcp/127.0.0.1:0"]}), config.cell)
+    try:
+        await _reachable(bus, config)
+        while not queue.empty():
+            job = queue.get_nowait()
+            task = tasks.load_task(job.task)
+            record = EpisodeRecord(
+                id=uuid.uuid4().hex[:12],
+                task=job.task,
+                instruction=task.instruction,
+                seed=job.seed,
+                variant=job.variant,  # type: ignore[arg-type]
+                evaluators=list(job.evaluators),
+                backend=backend,
+                status="pending",
+                created_at=time.time(),
+            )
+            store.save_episode(record)
+            runner = EpisodeRunner(bus, config, store, record, store.save_event)
+            progress.update(await runner.run())
+    finally:
+        await bus.close()
+
+
+async def _reachable(bus: Bus, config: ProjectConfig, timeout: float = 60.0) -> None:
+    """Wait until this session reaches the cell's services: a fresh session needs a moment to learn the routes."""
+    wanted = [
+        ("twin", config.twin.instance),
+        ("fusion", config.fusion.instance),
+        ("executor", config.executor.instance),
+        *[("evaluator", e.name) for e in config.evaluators],
+    ]
+    deadline = time.monotonic() + timeout
+    for service, instance in wanted:
+        endpoint = keys.health(service)
+        while True:
+            try:
+                await bus.request(endpoint.key(config.cell, instance), endpoint, HealthRequest(), timeout=2.0)
+                break
+            except AGError:
+                if time.monotonic() > deadline:
+                    raise AGError(f"cell {config.cell}: {service}/{instance} is not reachable") from None
+                await asyncio.sleep(0.2)
+
+
+def main(argv: list[str], prog: str = "ag bench tasks") -> int:
+    parser = argparse.ArgumentParser(
+        prog=prog, description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--config", default=str(PROJECT_ROOT / "configs" / "default.toml"))
+    parser.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="config override for every cell"
+    )
+    parser.add_argument("--tasks", default="all", help="comma-separated task names, or all")
+    parser.add_argument("--variants", default="full", help=f"comma-separated: {','.join(VARIANTS)}")
+    parser.add_argument(
+        "--episodes", type=int, default=10, help="episodes per task, variant and evaluator setup"
+    )
+    parser.add_argument("--seed", type=int, default=0, help="first reset seed (episode k uses seed + k)")
+    parser.add_argument("--evaluators", help="setups: comma-separated, members joined by + (e.g. a,b,a+b)")
+    parser.add_argument(
+        "--workers", type=int, default=max(1, os.cpu_count() or 1), help="local cells to start"
+    )
+    parser.add_argument(
+        "--join", help="cells already running elsewhere on the Zenoh network, comma-separated"
+    )
+    parser.add_argument(
+        "--backend", default="sim", help="executor backend of every episode (sim: simulated world)"
+    )
+    parser.add_argument("--no-render", action="store_true", help="oracle studies only: no views are rendered")
+    parser.add_argument(
+        "--out", default="var/bench", help="folder for the store, report.md, results.json and plots"
+    )
+    parser.add_argument("--json", action="store_true", help='print {"results": [...]} as JSON on stdout')
+    args = parser.parse_args(argv)
+    if args.episodes < 1 or args.workers < 0 or (args.workers == 0 and not args.join):
+        parser.error("--episodes must be >= 1, and there must be at least one cell (--workers or --join)")
+    try:
+        document = asyncio.run(_run(args))
+    except AGError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(
+            json.dumps(
+                {"results": document["results"], "out": document["out"], "summary": document["summary"]}
+            )
+        )
+    else:
+        print(Path(document["out"], "report.md").read_text())
+    return 0
