@@ -9,6 +9,18 @@
 # the router (tcp/zenoh:7447, retrying in the background until it is up) and then mesh with each other.
 # Scale the render farm with `docker compose up --scale render=N` (each replica names itself host-pid).
 # tests/test_compose.py starts the services of this file as local processes (there is no Docker engine in CI).
+#
+# The `secure` profile is the same system over mutual TLS with an access-control policy (README.md, "The secure
+# profile"): a router that accepts only TLS links from certificates of the deployment's CA, services that are Zenoh
+# clients of it and listen nowhere, and a default-deny policy keyed on each certificate's common name.
+#
+#   deploy/make-certs.sh                                   CA + one identity per service into deploy/certs/
+#   AG_TOKEN_SECRET=... docker compose --profile secure up --build control-secure
+#   curl localhost:8081/health
+#
+# Naming control-secure starts it and, through depends_on, the rest of the profile, not the default services. The
+# profile's services live on their own network (`secure`), where the router answers as `zenoh`; its API is
+# published on 8081 so that it never collides with the default stack.
 
 name: antigrounding
 
@@ -30,6 +42,23 @@ x-service: &service
     - ./configs:/app/configs:ro
   depends_on:
     - zenoh
+
+# The services of the secure profile: the same image and commands with compose-secure.toml, the secure base Zenoh
+# config, and the service's own certificate directory (deploy/make-certs.sh) mounted read-only on /certs. A
+# container sees only its own key; the CA key is never mounted.
+x-secure-env: &secure-env
+  PYTHONUNBUFFERED: "1"
+  # Zenoh client of the secure router over mutual TLS, listening nowhere (deploy/zenoh/secure/client.json5).
+  ZENOH_CONFIG: /app/deploy/zenoh/secure/client.json5
+
+x-secure-service: &secure-service
+  <<: *service
+  profiles: ["secure"]
+  environment: *secure-env
+  networks:
+    - secure
+  depends_on:
+    - zenoh-secure
 
 services:
   zenoh:
@@ -99,5 +128,110 @@ services:
       start_period: 30s
       retries: 3
 
+  # ------------------------------------------------------------------------------------ profile: secure
+  zenoh-secure:
+    image: eclipse/zenoh:1.10.2
+    profiles: ["secure"]
+    init: true
+    restart: unless-stopped
+    # No REST plugin (zenohd's help calls it on by default, port 8000; `none` rules it out): it would reach the
+    # router's own session, which the access-control policy does not cover.
+    command: ["-c", "/router-secure.json5", "--rest-http-port", "none"]
+    volumes:
+      - ./deploy/zenoh/router-secure.json5:/router-secure.json5:ro
+      - ${AG_CERTS_DIR:-./deploy/certs}/zenoh-router:/certs:ro
+    networks:
+      secure:
+        # The name the services dial (tls/zenoh:7448) and one of the SANs of the router's certificate.
+        aliases:
+          - zenoh
+    ports:
+      # For services on other hosts (README.md, "Deployment across hosts").
+      - "7448:7448"
+
+  twin-secure:
+    <<: *secure-service
+    command: ["python", "-m", "services.twin", "--config", "/app/configs/compose-secure.toml"]
+    environment:
+      <<: *secure-env
+      AG_TOKEN_SECRET: ${AG_TOKEN_SECRET:?set AG_TOKEN_SECRET (16+ characters) for the twin and the executor}
+    volumes:
+      - ./configs:/app/configs:ro
+      - ${AG_CERTS_DIR:-./deploy/certs}/twin:/certs:ro
+
+  executor-secure:
+    <<: *secure-service
+    command: ["python", "-m", "services.executor", "--config", "/app/configs/compose-secure.toml"]
+    environment:
+      <<: *secure-env
+      AG_TOKEN_SECRET: ${AG_TOKEN_SECRET:?set AG_TOKEN_SECRET (16+ characters) for the twin and the executor}
+    volumes:
+      - ./configs:/app/configs:ro
+      - ${AG_CERTS_DIR:-./deploy/certs}/executor:/certs:ro
+
+  render-secure:
+    <<: *secure-service
+    command: ["python", "-m", "services.render", "--config", "/app/configs/compose-secure.toml"]
+    # Every replica holds the render identity: the policy grants per service, not per worker.
+    volumes:
+      - ./configs:/app/configs:ro
+      - ${AG_CERTS_DIR:-./deploy/certs}/render:/certs:ro
+    deploy:
+      replicas: 2
+
+  evaluator-oracle-secure:
+    <<: *secure-service
+    command:
+      ["python", "-m", "services.evaluator", "--config", "/app/configs/compose-secure.toml", "--instance", "oracle"]
+    environment:
+      <<: *secure-env
+      OPENAI_API_KEY: ${OPENAI_API_KEY:-}
+      ANTHROPIC_API_KEY: ${ANTHROPIC_API_KEY:-}
+      GEMINI_API_KEY: ${GEMINI_API_KEY:-}
+    volumes:
+      - ./configs:/app/configs:ro
+      - ${AG_CERTS_DIR:-./deploy/certs}/evaluator:/certs:ro
+    deploy:
+      replicas: 1
+
+  fusion-secure:
+    <<: *secure-service
+    command: ["python", "-m", "services.fusion", "--config", "/app/configs/compose-secure.toml"]
+    volumes:
+      - ./configs:/app/configs:ro
+      - ${AG_CERTS_DIR:-./deploy/certs}/fusion:/certs:ro
+
+  control-secure:
+    <<: *secure-service
+    command: ["python", "-m", "services.control", "--config", "/app/configs/compose-secure.toml"]
+    ports:
+      - "8081:8080"
+    volumes:
+      - ./configs:/app/configs:ro
+      - ${AG_CERTS_DIR:-./deploy/certs}/control:/certs:ro
+      - control-store-secure:/app/var
+    # `docker compose --profile secure up control-secure` starts the whole profile through these.
+    depends_on:
+      - zenoh-secure
+      - twin-secure
+      - executor-secure
+      - render-secure
+      - evaluator-oracle-secure
+      - fusion-secure
+    healthcheck:
+      test:
+        - CMD
+        - python
+        - -c
+        - "import httpx, sys; sys.exit(0 if httpx.get('http://127.0.0.1:8080/health', timeout=5).json()['ok'] else 1)"
+      interval: 10s
+      timeout: 8s
+      start_period: 30s
+      retries: 3
+
 volumes:
   control-store:
+  control-store-secure:
+
+networks:
+  secure:

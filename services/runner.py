@@ -7,6 +7,7 @@ import sys
 from collections.abc import Callable
 
 from services.config import ProjectConfig, load_project_config
+from shared.bus import zenoh_config
 from shared.errors import ConfigError
 from shared.logging import setup_logging
 from shared.service import Service, run_service
@@ -30,6 +31,9 @@ def service_main(
     try:
         config, _ = load_project_config(args.config, args.set)
         instance = args.instance or default_instance(config)
+        # The Zenoh side of the config too (ZENOH_CONFIG base file, TLS certificate paths): a bad one stops the
+        # service here with its name, not in a traceback or a silent wait for a router it can never reach.
+        zenoh_config(config.zenoh)
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -26,7 +26,7 @@ import zenoh
 
 from shared.codec import Message, decode, encode
 from shared.config import ZenohSettings
-from shared.errors import AGError, MessageError, NoResponder, RemoteError, RequestTimeout
+from shared.errors import AGError, ConfigError, MessageError, NoResponder, RemoteError, RequestTimeout
 from shared.keys import Endpoint, Topic, alive_key, alive_pattern, parse_alive_key
 from shared.messages import ErrorReply
 
@@ -46,10 +46,40 @@ def _env_endpoints(name: str) -> list[str] | None:
     return [part.strip() for part in value.split(",") if part.strip()]
 
 
+# The files a TLS link reads. Zenoh only finds a missing one when it dials, and a client that retries forever
+# (deploy/zenoh/secure/client.json5) would then wait in silence: check them when the config is built.
+TLS_FILES = (
+    "root_ca_certificate",
+    "connect_certificate",
+    "connect_private_key",
+    "listen_certificate",
+    "listen_private_key",
+)
+
+
+def _check_tls_files(config: zenoh.Config, source: str) -> None:
+    try:
+        tls = json.loads(config.get_json("transport/link/tls"))
+    except Exception:  # no such section in this Zenoh build
+        return
+    for key in TLS_FILES:
+        path = tls.get(key) if isinstance(tls, dict) else None
+        if path and not os.access(path, os.R_OK):
+            why = "does not exist" if not os.path.exists(path) else "is not readable by this user"
+            raise ConfigError(f"{source}: transport/link/tls/{key}: {path} {why}")
+
+
 def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
     """Build the Zenoh config: a JSON5 base file (``ZENOH_CONFIG`` or ``config_file``), then our explicit keys."""
     base_file = os.environ.get("ZENOH_CONFIG") or settings.config_file
-    config = zenoh.Config.from_file(base_file) if base_file else zenoh.Config()
+    if base_file:
+        try:
+            config = zenoh.Config.from_file(base_file)
+        except Exception as exc:  # zenoh raises ZError for a missing file, bad JSON5 or an unknown key
+            raise ConfigError(f"{base_file}: not a valid Zenoh config: {exc}") from None
+        _check_tls_files(config, base_file)
+    else:
+        config = zenoh.Config()
     explicit = settings.model_fields_set if base_file else set(type(settings).model_fields)
     connect = _env_endpoints(CONNECT_ENV)
     listen = _env_endpoints(LISTEN_ENV)

@@ -20,6 +20,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -158,19 +159,49 @@ def logs(procs: list[Proc]) -> str:
     return "\n".join(proc.tail() for proc in procs)
 
 
-def plan(compose: dict[str, Any], hub: str, control_port: int, store: Path, logdir: Path) -> list[dict]:
-    """One entry per process compose would run: name, argv, env."""
-    host_env = {key: os.environ[key] for key in HOST_ENV if key in os.environ}
-    runs = []
+def services_of(compose: dict[str, Any], profile: str | None = None) -> dict[str, dict[str, Any]]:
+    """The services ``docker compose up`` runs: those without ``profiles``; with ``profile``, those of that profile."""
+    chosen = {}
     for name, service in compose["services"].items():
-        if name == "zenoh":
+        profiles = service.get("profiles") or []
+        if (profile in profiles) if profile else not profiles:
+            chosen[name] = service
+    return chosen
+
+
+def is_router(service: dict[str, Any]) -> bool:
+    """The Zenoh router runs from the eclipse/zenoh image; every AntiGrounding service is built from deploy/."""
+    return "build" not in service and str(service.get("image", "")).startswith("eclipse/zenoh")
+
+
+def plan(
+    compose: dict[str, Any],
+    hub: str,
+    control_port: int,
+    store: Path,
+    logdir: Path,
+    profile: str | None = None,
+    extra_env: dict[str, str] | None = None,
+    prepare_env: Callable[[str, dict[str, Any], dict[str, str]], dict[str, str]] | None = None,
+) -> list[dict]:
+    """One entry per process compose would run: name, argv, env.
+
+    ``extra_env`` replaces the default endpoint overrides (a listen endpoint per peer); ``prepare_env`` may rewrite
+    a service's environment (the secure profile maps its certificate mount, tests/test_security.py)."""
+    host_env = {key: os.environ[key] for key in HOST_ENV if key in os.environ}
+    overrides = {"AG_ZENOH_LISTEN": "tcp/127.0.0.1:0"} if extra_env is None else extra_env
+    runs = []
+    for name, service in services_of(compose, profile).items():
+        if is_router(service):
             continue
         command = list(service["command"])
         assert command[:2] == ["python", "-m"], f"{name}: command {command} is not `python -m ...`"
         to_local = path_mapper(service)
         args = [sys.executable, *(to_local(str(part)) for part in command[1:])]
         env = {key: to_local(value) for key, value in environment_of(service).items()}
-        env = {**host_env, **env, "AG_ZENOH_CONNECT": hub, "AG_ZENOH_LISTEN": "tcp/127.0.0.1:0"}
+        env = {**host_env, **env, "AG_ZENOH_CONNECT": hub, **overrides}
+        if prepare_env is not None:
+            env = prepare_env(name, service, env)
         if command[2] == "services.control":
             args += [
                 "--set",
@@ -262,8 +293,9 @@ def test_compose_file_shape() -> None:
     with pytest.raises(InterpolationError, match=SECRET_ENV):
         load_compose({})
     compose = load_compose({SECRET_ENV: "s" * 32})
-    services = compose["services"]
+    services = services_of(compose)  # the default services; the secure profile: tests/test_security.py
     assert "zenoh" in services
+    assert all(is_router(s) == (n == "zenoh") for n, s in services.items())
     for name, service in services.items():
         if name == "zenoh":
             continue
