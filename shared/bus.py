@@ -18,6 +18,7 @@ import asyncio
 import json
 import logging
 import os
+import socket
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from typing import Any, TypeVar
@@ -67,6 +68,13 @@ def _check_tls_files(config: zenoh.Config, source: str) -> None:
         if path and not os.access(path, os.R_OK):
             why = "does not exist" if not os.path.exists(path) else "is not readable by this user"
             raise ConfigError(f"{source}: transport/link/tls/{key}: {path} {why}")
+
+
+def free_tcp_port(host: str = "127.0.0.1") -> int:
+    """A TCP port free right now on ``host`` (Zenoh cannot report the port it picked for ``:0``; notes/zenoh.md)."""
+    with socket.socket() as sock:
+        sock.bind((host, 0))
+        return sock.getsockname()[1]
 
 
 def zenoh_config(settings: ZenohSettings) -> zenoh.Config:

@@ -3,16 +3,20 @@ it, and a helper that starts real services in the test process and shuts every o
 
 from __future__ import annotations
 
+import asyncio
 import os
-import socket
+import time
 from collections.abc import AsyncIterator, Awaitable, Callable
+from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Any
 
+import httpx
 import pytest
 
+from services.cli import Supervisor
 from services.config import ProjectConfig, load_project_config
-from shared.bus import Bus
+from shared.bus import Bus, free_tcp_port
 from shared.config import PROJECT_ROOT, ZenohSettings
 from shared.service import Service
 
@@ -20,9 +24,7 @@ SECRET = "test-secret-0123456789abcdef"
 
 
 def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
+    return free_tcp_port()
 
 
 @pytest.fixture
@@ -124,3 +126,58 @@ def subprocess_env(**extra: str) -> dict[str, str]:
     env.update(extra)
     env.setdefault("PYTHONUNBUFFERED", "1")
     return env
+
+
+def system_overrides(tmp_path: Path, *extra: str) -> list[str]:
+    """Config overrides for a whole system under test: its own hub port, REST port and store, small renders."""
+    return [
+        f'zenoh.connect=["tcp/127.0.0.1:{free_port()}"]',
+        f"control.port={free_port()}",
+        f'control.store="{tmp_path}/episodes.sqlite"',
+        "render.workers=2",
+        "render.width=320",
+        "render.height=240",
+        'log_level="warning"',
+        *extra,
+    ]
+
+
+@asynccontextmanager
+async def running_system(
+    tmp_path: Path, *extra: str
+) -> AsyncIterator[tuple[Supervisor, httpx.AsyncClient, list[str]]]:
+    """Every service as its own process under ``ag up``'s supervisor, and an HTTP client on its REST API."""
+    overrides = system_overrides(tmp_path, *extra)
+    config, path = load_project_config(PROJECT_ROOT / "configs" / "default.toml", overrides)
+    supervisor = Supervisor(config, path, overrides)
+    await supervisor.start()
+    try:
+        await supervisor.wait_ready(120)
+        port = await supervisor.control_port()
+        async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{port}", timeout=30) as client:
+            yield supervisor, client, overrides
+    finally:
+        await supervisor.stop()
+
+
+async def episode_until(
+    client: httpx.AsyncClient, episode: str, predicate: Callable[[dict], bool], timeout: float = 150
+) -> dict:
+    deadline = time.monotonic() + timeout
+    record: dict = {}
+    while time.monotonic() < deadline:
+        record = (await client.get(f"/episodes/{episode}")).json()
+        if predicate(record):
+            return record
+        await asyncio.sleep(0.2)
+    raise AssertionError(f"episode {episode}: condition not reached; last status {record.get('status')}")
+
+
+def ended(record: dict) -> bool:
+    return record["status"] not in ("pending", "running")
+
+
+async def run_episode(client: httpx.AsyncClient, body: dict, timeout: float = 150) -> dict:
+    response = await client.post("/episodes", json=body)
+    assert response.status_code == 201, response.text
+    return await episode_until(client, response.json()["id"], ended, timeout)

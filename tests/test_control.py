@@ -8,51 +8,18 @@ import json
 import signal
 import subprocess
 import sys
-import time
-from contextlib import asynccontextmanager
-from pathlib import Path
 
 import httpx
 import pytest
 
 from services.cli import Supervisor
-from services.config import load_project_config
 from shared import keys
-from shared.config import PROJECT_ROOT
 from shared.messages import HealthRequest
 
-from .conftest import SECRET, free_port, subprocess_env
+from .conftest import SECRET, ended, episode_until, running_system, subprocess_env, system_overrides
 
 pytestmark = pytest.mark.slow
 TOKEN = "test-api-token-0123456789"
-
-
-def _overrides(tmp_path: Path, *extra: str) -> list[str]:
-    return [
-        f'zenoh.connect=["tcp/127.0.0.1:{free_port()}"]',
-        f"control.port={free_port()}",
-        f'control.store="{tmp_path}/episodes.sqlite"',
-        "render.workers=2",
-        "render.width=320",
-        "render.height=240",
-        'log_level="warning"',
-        *extra,
-    ]
-
-
-@asynccontextmanager
-async def running(tmp_path: Path, *extra: str):
-    overrides = _overrides(tmp_path, *extra)
-    config, path = load_project_config(PROJECT_ROOT / "configs" / "default.toml", overrides)
-    supervisor = Supervisor(config, path, overrides)
-    await supervisor.start()
-    try:
-        await supervisor.wait_ready(120)
-        port = await supervisor.control_port()
-        async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{port}", timeout=30) as client:
-            yield supervisor, client, overrides
-    finally:
-        await supervisor.stop()
 
 
 async def _start(client: httpx.AsyncClient, headers: dict | None = None, **body) -> str:
@@ -61,20 +28,6 @@ async def _start(client: httpx.AsyncClient, headers: dict | None = None, **body)
     )
     assert response.status_code == 201, response.text
     return response.json()["id"]
-
-
-async def _until(client: httpx.AsyncClient, episode: str, predicate, timeout: float = 150) -> dict:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        record = (await client.get(f"/episodes/{episode}")).json()
-        if predicate(record):
-            return record
-        await asyncio.sleep(0.2)
-    raise AssertionError(f"episode {episode}: condition not reached; last status {record['status']}")
-
-
-def _ended(record: dict) -> bool:
-    return record["status"] not in ("pending", "running")
 
 
 def _child(supervisor: Supervisor, service: str, instance: str):
@@ -87,7 +40,7 @@ async def _health(supervisor: Supervisor, service: str, instance: str):
 
 
 async def test_steps_images_events_and_metrics_are_served(tmp_path):
-    async with running(tmp_path, "planner.max_steps=4") as (_, client, _):
+    async with running_system(tmp_path, "planner.max_steps=4") as (_, client, _):
         episode = await _start(client)
         # Live server-sent events from the start to the finished event.
         kinds = []
@@ -101,7 +54,7 @@ async def test_steps_images_events_and_metrics_are_served(tmp_path):
         assert kinds[0] == "started" and kinds[-1] == "finished"
         for kind in ("step_started", "candidates", "scores", "chosen", "executed"):
             assert kind in kinds
-        record = await _until(client, episode, _ended)
+        record = await episode_until(client, episode, ended)
         step = (await client.get(f"/episodes/{episode}/steps/0")).json()
         assert step["index"] == 0 and step["candidates"] and step["timings_ms"]["filter_ms"] > 0
         for view in step["active_views"]:
@@ -143,7 +96,7 @@ async def test_steps_images_events_and_metrics_are_served(tmp_path):
 
 async def test_motion_endpoints_need_the_bearer_token_when_one_is_set(tmp_path, monkeypatch):
     monkeypatch.setenv("AG_API_TOKEN", TOKEN)
-    async with running(tmp_path, "planner.max_steps=60") as (_, client, _):
+    async with running_system(tmp_path, "planner.max_steps=60") as (_, client, _):
         body = {"task": "sponge_stacking", "seed": 2}
         assert (await client.post("/episodes", json=body)).status_code == 401
         wrong = await client.post("/episodes", json=body, headers={"Authorization": "Bearer nope"})
@@ -164,7 +117,7 @@ def test_control_refuses_to_start_without_a_token_when_auth_is_required(tmp_path
             sys.executable,
             "-m",
             "services.control",
-            *[a for o in _overrides(tmp_path, 'control.auth="required"') for a in ("--set", o)],
+            *[a for o in system_overrides(tmp_path, 'control.auth="required"') for a in ("--set", o)],
         ],
         env=env,
         capture_output=True,
@@ -175,9 +128,9 @@ def test_control_refuses_to_start_without_a_token_when_auth_is_required(tmp_path
 
 
 async def test_a_control_restart_mid_episode_loses_nothing_it_recorded(tmp_path):
-    async with running(tmp_path) as (supervisor, client, overrides):
+    async with running_system(tmp_path) as (supervisor, client, overrides):
         episode = await _start(client)
-        await _until(client, episode, lambda r: len(r["steps"]) >= 4)
+        await episode_until(client, episode, lambda r: len(r["steps"]) >= 4)
         control = _child(supervisor, "control", "main")
         control.process.send_signal(signal.SIGKILL)
         await control.process.wait()
@@ -205,13 +158,13 @@ async def test_a_control_restart_mid_episode_loses_nothing_it_recorded(tmp_path)
 
 
 async def test_killing_the_twin_mid_episode_fails_it_and_the_robot_stops(tmp_path):
-    async with running(tmp_path) as (supervisor, client, _):
+    async with running_system(tmp_path) as (supervisor, client, _):
         episode = await _start(client)
-        await _until(client, episode, lambda r: len(r["steps"]) >= 3)
+        await episode_until(client, episode, lambda r: len(r["steps"]) >= 3)
         twin = _child(supervisor, "twin", "main")
         twin.process.send_signal(signal.SIGKILL)
         await twin.process.wait()
-        record = await _until(client, episode, _ended, timeout=90)
+        record = await episode_until(client, episode, ended, timeout=90)
         assert record["status"] == "failed" and "twin" in record["reason"], record["reason"]
         executor = (await _health(supervisor, "executor", "main")).detail
         assert str(executor["halted"]).startswith("aborted")
@@ -220,16 +173,16 @@ async def test_killing_the_twin_mid_episode_fails_it_and_the_robot_stops(tmp_pat
 
 
 async def test_killed_render_and_evaluator_workers_do_not_end_the_episode(tmp_path):
-    async with running(tmp_path) as (supervisor, client, _):
+    async with running_system(tmp_path) as (supervisor, client, _):
         episode = await _start(client)
-        await _until(client, episode, lambda r: len(r["steps"]) >= 3)
+        await episode_until(client, episode, lambda r: len(r["steps"]) >= 3)
         worker = _child(supervisor, "render", "w0")
         worker.process.send_signal(signal.SIGKILL)
-        await _until(client, episode, lambda r: len(r["steps"]) >= 8)
+        await episode_until(client, episode, lambda r: len(r["steps"]) >= 8)
         oracle = _child(supervisor, "evaluator", "oracle")
         oracle.process.send_signal(signal.SIGKILL)
         killed_at = len((await client.get(f"/episodes/{episode}")).json()["steps"])
-        record = await _until(client, episode, _ended, timeout=200)
+        record = await episode_until(client, episode, ended, timeout=200)
         assert oracle.restarts == 1 and worker.restarts == 1  # ag up brought both back
         # The episode ran to its own end: the task done, or its step limit; not a failure caused by the kills.
         assert record["status"] == "succeeded" or "step limit" in record["reason"], record["reason"]
@@ -241,9 +194,9 @@ async def test_killed_render_and_evaluator_workers_do_not_end_the_episode(tmp_pa
 
 async def test_secrets_never_reach_the_store(tmp_path, monkeypatch):
     monkeypatch.setenv("AG_API_TOKEN", TOKEN)
-    async with running(tmp_path, "planner.max_steps=2") as (supervisor, client, _):
+    async with running_system(tmp_path, "planner.max_steps=2") as (supervisor, client, _):
         episode = await _start(client, headers={"Authorization": f"Bearer {TOKEN}"})
-        await _until(client, episode, _ended)
+        await episode_until(client, episode, ended)
         secrets = [TOKEN.encode(), supervisor.secret.encode()]
     files = [p for p in tmp_path.rglob("*") if p.is_file()]
     assert any(p.suffix == ".sqlite" for p in files)

@@ -8,7 +8,7 @@ import shutil
 import pytest
 from playwright.async_api import async_playwright
 
-from .test_control import running
+from .conftest import running_system
 
 pytestmark = pytest.mark.slow
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -27,7 +27,10 @@ FLAGS = [
 
 async def test_the_dashboard_starts_an_episode_and_shows_its_views_and_heatmap(tmp_path):
     assert CHROMIUM, "Debian's chromium is needed for this test: deploy/install.sh --test installs it"
-    async with running(tmp_path, "planner.max_steps=6") as (_, client, _), async_playwright() as playwright:
+    async with (
+        running_system(tmp_path, "planner.max_steps=6") as (_, client, _),
+        async_playwright() as playwright,
+    ):
         browser = await playwright.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
         try:
             page = await browser.new_page(viewport={"width": 1400, "height": 1000})

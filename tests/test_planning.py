@@ -4,19 +4,11 @@ than the eager one for the same decision."""
 
 from __future__ import annotations
 
-import asyncio
 import signal
-import time
-from pathlib import Path
 
-import httpx
 import pytest
 
-from services.cli import Supervisor
-from services.config import load_project_config
-from shared.config import PROJECT_ROOT
-
-from .conftest import free_port
+from .conftest import run_episode, running_system
 
 pytestmark = pytest.mark.slow
 
@@ -27,54 +19,17 @@ EVALUATORS = (
 )
 
 
-def _overrides(tmp_path: Path, *extra: str) -> list[str]:
-    return [
-        EVALUATORS,
-        f'zenoh.connect=["tcp/127.0.0.1:{free_port()}"]',
-        f"control.port={free_port()}",
-        f'control.store="{tmp_path}/episodes.sqlite"',
-        "render.workers=2",
-        "render.width=320",
-        "render.height=240",
-        "planner.max_steps=4",
-        'log_level="warning"',
-        *extra,
-    ]
-
-
-async def _run_episode(client: httpx.AsyncClient, body: dict) -> dict:
-    response = await client.post("/episodes", json=body)
-    assert response.status_code == 201, response.text
-    episode = response.json()["id"]
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline:
-        record = (await client.get(f"/episodes/{episode}")).json()
-        if record["status"] not in ("pending", "running"):
-            return record
-        await asyncio.sleep(0.2)
-    raise AssertionError(f"episode {episode} did not end")
-
-
 @pytest.fixture
 async def system(tmp_path):
-    overrides = _overrides(tmp_path)
-    config, path = load_project_config(PROJECT_ROOT / "configs" / "default.toml", overrides)
-    supervisor = Supervisor(config, path, overrides)
-    await supervisor.start()
-    try:
-        await supervisor.wait_ready(120)
-        port = await supervisor.control_port()
-        async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{port}", timeout=30) as client:
-            yield supervisor, client
-    finally:
-        await supervisor.stop()
+    async with running_system(tmp_path, EVALUATORS, "planner.max_steps=4") as (supervisor, client, _):
+        yield supervisor, client
 
 
 async def test_every_variant_runs_an_episode_with_its_own_behaviour(system):
     _, client = system
     records = {}
     for variant in ("full", "svt", "mvecw", "vgtg", "rcrm", "pivot"):
-        record = await _run_episode(
+        record = await run_episode(
             client, {"task": "sponge_stacking", "seed": 2, "variant": variant, "evaluators": ["o1"]}
         )
         assert record["status"] in ("succeeded", "failed"), record
@@ -110,7 +65,7 @@ async def test_a_dead_evaluator_out_of_three_does_not_stop_the_episode(system):
     dead = next(c for c in supervisor.children if c.service == "evaluator" and c.instance == "o3")
     dead.process.send_signal(signal.SIGKILL)
     await dead.process.wait()
-    record = await _run_episode(
+    record = await run_episode(
         client, {"task": "sponge_stacking", "seed": 2, "evaluators": ["o1", "o2", "o3"]}
     )
     assert record["status"] == "failed" and "step limit" in record["reason"], record["reason"]
@@ -127,19 +82,9 @@ async def test_a_dead_evaluator_out_of_three_does_not_stop_the_episode(system):
 async def test_lazy_view_ranking_asks_fewer_questions_than_eager(tmp_path):
     calls = {}
     for policy in ("eager", "lazy"):
-        overrides = _overrides(tmp_path / policy, f'fusion.unused_views="{policy}"', "planner.max_steps=2")
-        config, path = load_project_config(PROJECT_ROOT / "configs" / "default.toml", overrides)
-        supervisor = Supervisor(config, path, overrides)
-        await supervisor.start()
-        try:
-            await supervisor.wait_ready(120)
-            port = await supervisor.control_port()
-            async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{port}", timeout=30) as client:
-                record = await _run_episode(
-                    client, {"task": "sponge_stacking", "seed": 2, "evaluators": ["o1"]}
-                )
-        finally:
-            await supervisor.stop()
+        extra = (EVALUATORS, f'fusion.unused_views="{policy}"', "planner.max_steps=2")
+        async with running_system(tmp_path / policy, *extra) as (_, client, _):
+            record = await run_episode(client, {"task": "sponge_stacking", "seed": 2, "evaluators": ["o1"]})
         calls[policy] = [s["vlm_calls"] for s in record["steps"]]
     assert calls["eager"] == [9, 9]  # 8 ranking prompts + 1 assessment
     assert all(3 + 1 <= lazy < 9 for lazy in calls["lazy"]), calls

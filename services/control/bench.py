@@ -32,7 +32,7 @@ from services.control.episode import EpisodeRunner
 from services.control.records import EpisodeRecord
 from services.control.store import EpisodeStore
 from shared import keys, tasks
-from shared.bus import Bus
+from shared.bus import Bus, free_tcp_port
 from shared.config import PROJECT_ROOT, ZenohSettings
 from shared.errors import AGError, ConfigError
 from shared.messages import HealthRequest
@@ -46,14 +46,6 @@ class Job:
     variant: str
     evaluators: tuple[str, ...]
     seed: int
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def plan(args: argparse.Namespace, config: ProjectConfig) -> list[Job]:
@@ -105,7 +97,7 @@ class Progress:
 
 async def _run(args: argparse.Namespace) -> dict[str, Any]:
     out = Path(args.out)
-    hub_endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    hub_endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     common = [f'zenoh.connect=["{hub_endpoint}"]', 'log_level="warning"', *args.set]
     if args.no_render:
         common.append("fusion.render=false")

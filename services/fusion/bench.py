@@ -32,7 +32,7 @@ from services.control.config import PlannerConfig
 from services.control.planner import ProposalSampler, schedule
 from services.fusion.decider import Decider
 from shared import keys, tasks
-from shared.bus import Bus
+from shared.bus import Bus, free_tcp_port
 from shared.config import PROJECT_ROOT
 from shared.errors import AGError
 from shared.messages import (
@@ -47,14 +47,6 @@ from shared.messages import (
 )
 
 TIMEOUT = 120.0
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def _views_file(count: int, tmp: Path) -> Path:
@@ -75,8 +67,8 @@ def _overrides(
     )
     return [
         f"evaluators=[{tables}]",
-        f'zenoh.connect=["tcp/127.0.0.1:{_free_port()}"]',
-        f"control.port={_free_port()}",
+        f'zenoh.connect=["tcp/127.0.0.1:{free_tcp_port()}"]',
+        f"control.port={free_tcp_port()}",
         f'control.store="{store}"',
         f"render.workers={workers}",
         'fusion.unused_views="eager"',

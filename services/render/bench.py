@@ -28,24 +28,17 @@ from services.control.config import PlannerConfig
 from services.control.planner import ProposalSampler, schedule
 from services.render.farm import RenderFarm
 from shared import keys
+from shared.bus import free_tcp_port
 from shared.config import PROJECT_ROOT
 from shared.errors import AGError
 from shared.messages import FilterRequest, Proposal, RenderRequest, ResetRequest
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
 async def _run(args: argparse.Namespace) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="ag-bench-") as tmp:
         overrides = [
-            f'zenoh.connect=["tcp/127.0.0.1:{_free_port()}"]',
-            f"control.port={_free_port()}",
+            f'zenoh.connect=["tcp/127.0.0.1:{free_tcp_port()}"]',
+            f"control.port={free_tcp_port()}",
             f'control.store="{Path(tmp) / "episodes.sqlite"}"',
             f"render.workers={args.workers}",
             f'render.renderer="{args.renderer}"',
