@@ -117,11 +117,13 @@ def interpolate_segment(
     spacing: float,
     start_orientation: ArrayLike,
     end_orientation: ArrayLike | None,
+    max_angle: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Linear waypoints from ``start`` to ``end`` at most ``spacing`` apart (both ends included), with orientations.
 
     Ordinary motion keeps ``start_orientation``; with ``end_orientation`` the orientation is SLERPed along the
-    segment so that it is reached at the endpoint (paper §III-C).
+    segment so that it is reached at the endpoint (paper §III-C). With ``max_angle`` (radians) consecutive
+    orientations also turn by at most that much, so a turn in place (a pour) gets waypoints too.
     """
     start = np.asarray(start, dtype=np.float64)
     end = np.asarray(end, dtype=np.float64)
@@ -129,14 +131,47 @@ def interpolate_segment(
         raise ValueError("spacing must be > 0")
     length = float(np.linalg.norm(end - start))
     count = max(2, math.ceil(length / spacing) + 1)
+    if max_angle is not None and end_orientation is not None:
+        count = max(count, math.ceil(quat_angle(start_orientation, end_orientation) / max_angle) + 1)
     t = np.linspace(0.0, 1.0, count)
     waypoints = start[None, :] + t[:, None] * (end - start)[None, :]
     q0 = normalize(start_orientation)
     if end_orientation is None:
         orientations = np.repeat(q0[None, :], count, axis=0)
     else:
-        orientations = np.array([slerp(q0, end_orientation, float(s)) for s in t])
+        orientations = slerp_many(q0, end_orientation, t)
     return waypoints, orientations
+
+
+def slerp_many(a: ArrayLike, b: ArrayLike, t: np.ndarray) -> np.ndarray:
+    """``slerp(a, b, t_i)`` for every t_i at once, (len(t), 4)."""
+    a = normalize(a)
+    b = normalize(b)
+    dot = float(np.dot(a, b))
+    if dot < 0.0:  # take the short way round
+        b = -b
+        dot = -dot
+    t = np.asarray(t, dtype=np.float64)[:, None]
+    if dot > 0.9995:
+        out = a[None, :] + t * (b - a)[None, :]
+        return out / np.linalg.norm(out, axis=1, keepdims=True)
+    theta = math.acos(dot)
+    return (np.sin((1 - t) * theta) * a[None, :] + np.sin(t * theta) * b[None, :]) / math.sin(theta)
+
+
+def quats_to_matrices(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices (n, 3, 3) of unit quaternions (n, 4)."""
+    q = np.asarray(q, dtype=np.float64)
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], axis=1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], axis=1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=1),
+        ],
+        axis=1,
+    )
 
 
 def pose_matrix(position: ArrayLike, orientation: ArrayLike) -> np.ndarray:

@@ -36,3 +36,26 @@ class TwinConfig(ConfigModel):
     disturbance_tolerance: float = Field(
         0.01, gt=0, description="a non-target body moved farther fails validation"
     )
+    max_waypoint_turn_deg: float = Field(
+        4.0, gt=0, le=30, description="orientation change between consecutive waypoints, degrees"
+    )
+    tool_angular_speed: float = Field(
+        1.0, gt=0, le=3.0, description="fastest tool rotation validation executes, rad/s"
+    )
+    held_slack: float = Field(
+        0.005,
+        gt=0,
+        description="how far the TCP may leave a held link's joint axis (metres) before it detaches",
+    )
+    held_turn_slack_deg: float = Field(
+        3.0, gt=0, description="how far the TCP may turn while holding a link before it detaches, degrees"
+    )
+    carried_slide: float = Field(
+        0.03,
+        gt=0,
+        description="how far a body riding on a moved one (a screwdriver in a pulled drawer) may slide on it, metres",
+    )
+    reset_settle_steps: int = Field(30, ge=0, description="physics steps that let a fresh scene come to rest")
+    particle_settle_steps: int = Field(
+        600, ge=0, description="at most this many extra steps after an action until particles are at rest"
+    )

@@ -5,7 +5,9 @@ one thread (PyBullet clients are not thread-safe), which the service guarantees.
 
 Filter (paper §III-A): a pure kinematic sweep of every interpolated waypoint: IK and joint limits, self-collision,
 collision with non-target bodies and the table, penetration of the intended target beyond a tolerance, invalid held
-state. A segment is kept whole, or as the ordered prefix before its first violation, or dropped.
+state (a held body colliding, a held link leaving the gripper or its joint range, a body carried higher than its stage
+allows). A segment is kept whole, or as the ordered prefix before its first violation, or dropped. The sweep runs in
+a collision-only copy of the scene (``shared.sim.sweep``): the physics world is never touched by filtering.
 
 Validation (paper §III-C): the chosen segment is executed with physics (SLERP orientations as given, gripper action
 after arrival, settling); on any violation everything is restored to the pre-validation state, on success the state
@@ -15,16 +17,19 @@ is committed, the version increases and a token binding the exact segment is iss
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pybullet as pb
 
 from services.twin.config import TwinConfig
+from services.twin.real2sim import Real2SimImporter, same_geometry
 from shared import tasks, tokens
 from shared.errors import KinematicsError, StaleStateError, TaskError
-from shared.geometry import interpolate_segment
+from shared.geometry import interpolate_segment, invert, pose_matrix, quats_to_matrices
 from shared.messages import (
     FilterOutcome,
     FilterReply,
@@ -37,6 +42,8 @@ from shared.messages import (
     ValidateReply,
     ValidateRequest,
 )
+from shared.sim.shapes import half_height
+from shared.sim.sweep import SweepScene
 from shared.sim.world import ROBOT, Contact, World
 
 log = logging.getLogger("ag.twin")
@@ -60,30 +67,51 @@ class _Saved:
     poses: dict[str, tuple[np.ndarray, np.ndarray]]
 
 
+@dataclass(frozen=True)
+class _Context:
+    """What a validation is judged against: the intended contact and the held body's height limit."""
+
+    target: str
+    max_lift: float | None = None
+    rest_height: float | None = None
+
+
 class DigitalTwin:
     def __init__(self, config: TwinConfig, cell: str, secret: bytes) -> None:
         self.config = config
         self.cell = cell
         self._secret = secret
         self.world: World | None = None
+        self.sweeper: SweepScene | None = None
         self.task: tasks.TaskSpec | None = None
         self.scene: SceneSpec | None = None
         self.episode_id = ""
         self.version = 0
+        self._importer = Real2SimImporter()
 
     # ------------------------------------------------------------------------------------------- lifecycle
     def close(self) -> None:
         if self.world is not None:
             self.world.close()
             self.world = None
+        if self.sweeper is not None:
+            self.sweeper.close()
+            self.sweeper = None
 
     def reset(self, episode_id: str, task_name: str, seed: int) -> ResetReply:
         task = tasks.load_task(task_name)
-        scene = task.reset(seed)
+        return self.start(episode_id, task, task.reset(seed))
+
+    def start(self, episode_id: str, task: tasks.TaskSpec, scene: SceneSpec) -> ResetReply:
+        """Begin an episode on ``scene`` (a task's seeded reset, or an imported Real2Sim scene)."""
         self.load_scene(episode_id, task, scene)
+        return self._commit_start(episode_id, scene)
+
+    def _commit_start(self, episode_id: str, scene: SceneSpec) -> ResetReply:
         assert self.world is not None
         # Let resting contacts settle so the first committed state is already at rest.
-        self.world.step(30)
+        self.world.step(self.config.reset_settle_steps)
+        self.world.settle_particles(self.config.particle_settle_steps)
         self.version += 1
         state = self.snapshot()
         grant = tokens.issue(
@@ -98,9 +126,40 @@ class DigitalTwin:
         )
         return ResetReply(scene=scene, state=state, grant=grant)
 
+    def import_scene(self, episode_id: str, path: str | Path) -> ResetReply:
+        """Begin an episode on a Real2Sim scene file (``services.twin.real2sim``; format in configs/scenes/README.md).
+
+        The file is read and checked completely first: a bad file raises ``ConfigError`` naming the object and the
+        field and leaves the running twin as it was. A scene that differs from the current one only in poses (the
+        same meshes re-estimated) moves the bodies of the running world instead of rebuilding it.
+        """
+        imported = self._importer.load(path)
+        world = self.world
+        if (
+            world is None
+            or self.scene is None
+            or self.task is None
+            or self.task.name != imported.task.name
+            or not same_geometry(self.scene, imported.scene)
+        ):
+            return self.start(episode_id, imported.task, imported.scene)
+        assert self.sweeper is not None
+        scene = imported.scene
+        world.detach()
+        world.move_to(scene)
+        self.sweeper.place_all(scene)
+        self.scene, self.episode_id = scene, episode_id
+        return self._commit_start(episode_id, scene)
+
     def load_scene(self, episode_id: str, task: tasks.TaskSpec, scene: SceneSpec) -> None:
+        world = World(scene)
+        try:
+            sweeper = SweepScene(scene)
+        except BaseException:
+            world.close()
+            raise
         self.close()
-        self.world = World(scene)
+        self.world, self.sweeper = world, sweeper
         self.task = task
         self.scene = scene
         self.episode_id = episode_id
@@ -133,17 +192,15 @@ class DigitalTwin:
         started = time.perf_counter()
         self._check_version(request.episode_id, request.version)
         world = self._world()
+        assert self.sweeper is not None
         goal = self.stage_goal(request.stage)
         orientation_target = goal.tcp_orientation if request.orientation else None
         start_position, start_orientation = world.tcp()
-        start_q = world.q.copy()
-        with world.sweep() as bodies:
-            outcomes = [
-                self._sweep(
-                    proposal, start_q, start_position, start_orientation, orientation_target, goal, bodies
-                )
-                for proposal in request.proposals
-            ]
+        self.sweeper.sync(world)
+        outcomes = [
+            self._sweep(proposal, world.q, start_position, start_orientation, orientation_target, goal)
+            for proposal in request.proposals
+        ]
         return FilterReply(
             version=self.version,
             outcomes=outcomes,
@@ -166,6 +223,7 @@ class DigitalTwin:
             self.config.waypoint_spacing,
             start_orientation,
             orientation_target,
+            max_angle=math.radians(self.config.max_waypoint_turn_deg),
         )
         return Segment(id=proposal.id, waypoints=waypoints, orientations=orientations)
 
@@ -177,40 +235,43 @@ class DigitalTwin:
         start_orientation: np.ndarray,
         orientation_target: np.ndarray | None,
         goal: tasks.StageGoal,
-        bodies: list[int],
     ) -> FilterOutcome:
-        world = self._world()
+        world, sweeper = self._world(), self.sweeper
+        assert sweeper is not None
         segment = self.interpolate(proposal, start_position, start_orientation, orientation_target)
+        poses = _pose_matrices(segment)
         q = start_q.copy()
+        limit = goal.max_lift if goal.held is not None and goal.held == sweeper.held else None
         for index in range(1, len(segment.waypoints)):
-            reason = self._waypoint_violation(world, segment, index, q, bodies, goal)
-            if isinstance(reason, str):
+            world_tcp = poses[index]
+            solution = world.kin.ik_matrix(world_tcp, q, self.config.max_joint_step)
+            if solution is None:
+                unconstrained = world.kin.ik_matrix(world_tcp, q)
+                return self._truncate(segment, index, "ik" if unconstrained is None else "joint_jump")
+            q = solution
+            sweeper.set_arm(q)
+            held_reason = sweeper.place(
+                world_tcp, self.config.held_slack, math.radians(self.config.held_turn_slack_deg)
+            )
+            reason = self.classify(sweeper.contacts(), goal.target, sweeper.held)
+            if reason is None:
+                reason = held_reason
+            if reason is None and limit is not None and sweeper.grasp_in_tcp is not None:
+                assert goal.rest_height is not None
+                height = float((world_tcp @ sweeper.grasp_in_tcp)[2, 3]) - goal.rest_height
+                if height > limit:
+                    reason = f"lifted:{sweeper.held}"
+            if reason is not None:
                 return self._truncate(segment, index, reason)
-            q = reason
         return FilterOutcome(id=proposal.id, status="ok", reason="ok", segment=segment)
 
-    def _waypoint_violation(
-        self,
-        world: World,
-        segment: Segment,
-        index: int,
-        q_prev: np.ndarray,
-        bodies: list[int],
-        goal: tasks.StageGoal,
-    ) -> np.ndarray | str:
-        """The joint solution at waypoint ``index``, or the reason it is infeasible (checks in the paper's order)."""
-        position, orientation = segment.waypoints[index], segment.orientations[index]
-        q = world.kin.ik(position, orientation, q_prev, self.config.max_joint_step)
-        if q is None:
-            unconstrained = world.kin.ik(position, orientation, q_prev)
-            return "ik" if unconstrained is None else "joint_jump"
-        world.set_joints(q)
-        contacts = world.contacts(bodies)
-        reason = self.classify(world, contacts, goal.target)
-        return reason if reason is not None else q
-
     def classify(
-        self, world: World, contacts: list[Contact], target: str, physics: bool = False
+        self,
+        contacts: list[Contact],
+        target: str,
+        held: str | None,
+        physics: bool = False,
+        riders: frozenset[str] = frozenset(),
     ) -> str | None:
         """First violation among ``contacts`` in the paper's order, or None when the contacts are allowed.
 
@@ -219,14 +280,20 @@ class DigitalTwin:
         of a state the filter let the robot reach (observed: an episode stuck, every segment refused at waypoint 1);
         and it also counts a non-target contact pressing harder than ``max_contact_force``, because physics pushes
         bodies apart instead of letting them interpenetrate (a held object driven into the table stays shallow).
+        Contacts with particles (water) are never violations: a cup is meant to hold and pour them; nor are those of
+        the held body with ``riders``, the bodies resting in it (a drawer's walls push the screwdriver it carries).
         """
         margin = self.config.physics_margin if physics else 0.0
         slop, tolerance = self.config.contact_slop + margin, self.config.penetration_tolerance + margin
-        held = world.attached
+        liquid = self.world.particle_name if self.world is not None else None
         order = {"self_collision": 0, "collision": 1, "penetration": 2, "held_collision": 3}
         worst: tuple[int, str] | None = None
         for contact in contacts:
             a, b = contact.a, contact.b
+            if liquid is not None and liquid in (a, b):
+                continue
+            if held is not None and held in (a, b) and (b if a == held else a) in riders:
+                continue
             a_robot, b_robot = a.startswith(f"{ROBOT}:"), b.startswith(f"{ROBOT}:")
             pressing = physics and contact.force > self.config.max_contact_force
             deep = contact.distance < -slop or pressing
@@ -270,18 +337,19 @@ class DigitalTwin:
         started = time.perf_counter()
         self._check_version(request.episode_id, request.version)
         world = self._world()
-        goal_target = self._current_target()
+        context = self._context(world, request.segment)
         saved = self._save(world)
         grasped = released = None
         try:
             self._check_start(world, request.segment)
-            self._follow(world, request.segment, goal_target)
+            self._follow(world, request.segment, context)
             end_error = float(np.linalg.norm(world.tcp()[0] - request.segment.waypoints[-1]))
             if end_error > self.config.reach_tolerance:
                 raise Violation(f"target_not_reached:{end_error * 1000:.1f}mm")
             grasped, released = world.gripper_action(request.gripper, tasks.GRASP_REACH)
             world.step(self.config.settle_steps)
-            self._check_settled(world, saved, goal_target, grasped, released)
+            world.settle_particles(self.config.particle_settle_steps)
+            self._check_settled(world, saved, grasped, released)
         except Violation as violation:
             self._restore(world, saved)
             log.info("validation of T%d rejected: %s", request.segment.id, violation.reason)
@@ -319,33 +387,56 @@ class DigitalTwin:
         )
 
     def task_success(self) -> bool:
+        return self.task_outcome()[0]
+
+    def task_outcome(self) -> tuple[bool, str]:
+        """The task's success predicates on the twin's committed state, with the reason."""
         assert self.task is not None and self.scene is not None
         world = self._world()
         poses = {name: world.pose(name) for name in world.movable()}
-        return tasks.succeeded(self.task, self.scene, poses, world.attached)[0]
+        return tasks.succeeded(self.task, self.scene, poses, world.attached, world.particle_positions())
 
-    def _current_target(self) -> str:
-        """The body intended contact is allowed with: the target of the stage the held/free gripper is in."""
+    def _context(self, world: World, segment: Segment) -> _Context:
+        """The stage a validation belongs to, inferred from the state (the request names no stage).
+
+        Holding a body: the first stage that carries it. Free gripper: the grasp stage whose object is nearest the
+        segment's end (what the gripper is reaching for): its object is the intended contact.
+        """
         assert self.task is not None
-        world = self._world()
-        for stage in self.task.stages:
-            if stage.kind == "place" and world.attached == stage.object:
-                return stage.target or stage.object
-        for stage in self.task.stages:
-            if stage.kind == "grasp" and world.attached is None:
-                return stage.object
-        return self.task.stages[-1].target or self.task.stages[-1].object
+        stages = self.task.stages
+        if world.attached is not None:
+            for stage in stages:
+                if stage.kind != "grasp" and stage.object == world.attached:
+                    spec = world.specs[stage.object]
+                    rest = tasks.cell.TABLE_HEIGHT + half_height(spec)
+                    return _Context(stage.contact, stage.max_lift, rest)
+            return _Context(stages[-1].contact)
+        grasps = [stage for stage in stages if stage.kind == "grasp"]
+        if not grasps:
+            return _Context(stages[-1].contact)
+        end = segment.waypoints[-1]
+        nearest = min(grasps, key=lambda stage: world.distance_to(stage.object, end))
+        return _Context(nearest.contact)
 
     def _check_start(self, world: World, segment: Segment) -> None:
         start, _ = world.tcp()
         if float(np.linalg.norm(segment.waypoints[0] - start)) > 0.005:
             raise Violation("segment does not start at the current TCP")
 
-    def _follow(self, world: World, segment: Segment, target: str) -> None:
-        bodies = [world.robot] + ([world.ids[world.attached]] if world.attached else [])
+    def _follow(self, world: World, segment: Segment, context: _Context) -> None:
+        held = world.attached
+        bodies = [world.robot] + ([world.ids[held]] if held else [])
+        limit = (context.max_lift or 0.0) + self.config.physics_margin
+        riders = self._riders(world, held)
 
         def check(index: int) -> None:
-            reason = self.classify(world, world.current_contacts(bodies), target, physics=True)
+            reason = self.classify(
+                world.current_contacts(bodies), context.target, held, physics=True, riders=riders
+            )
+            if reason is None and held is not None and context.max_lift is not None:
+                assert context.rest_height is not None
+                if float(world.pose(held)[0][2]) - context.rest_height > limit:
+                    reason = f"lifted:{held}"
             if reason is not None:
                 raise Violation(f"{reason}@{index}")
 
@@ -356,23 +447,42 @@ class DigitalTwin:
                 substeps=world.substeps_for(segment.waypoints, self.config.tool_speed),
                 max_joint_step=self.config.max_joint_step,
                 check=check,
+                angular_speed=self.config.tool_angular_speed,
             )
         except KinematicsError as exc:
             raise Violation(str(exc)) from None
 
-    def _check_settled(
-        self, world: World, saved: _Saved, target: str, grasped: str | None, released: str | None
-    ) -> None:
+    def _riders(self, world: World, held: str | None) -> frozenset[str]:
+        """Bodies resting on a held articulated link (what a pulled drawer carries)."""
+        if held is None or world.specs[held].joint is None:
+            return frozenset()
+        contacts = world.contacts([world.ids[held]])
+        return frozenset(
+            (c.b if c.a == held else c.a)
+            for c in contacts
+            if held in (c.a, c.b)
+            and (c.b if c.a == held else c.a) in world.specs
+            and world.specs[c.b if c.a == held else c.a].mass > 0
+        )
+
+    def _check_settled(self, world: World, saved: _Saved, grasped: str | None, released: str | None) -> None:
+        """Nothing dropped, pushed away or still moving; the held body still where the grasp holds it.
+
+        The intended target is checked like any other body: touching it is allowed, pushing it away is not. A body
+        that rests on the held or released one (a screwdriver in a drawer being pulled) may move with it.
+        """
         floor = tasks.cell.TABLE_HEIGHT - 0.05
+        movers = [name for name in (world.attached, grasped, released) if name is not None]
         for name in world.movable():
             position, _ = world.pose(name)
             if position[2] < floor:
                 raise Violation(f"dropped:{name}")
-            # Touching the intended target is allowed; pushing it away is not (it is checked like any other body).
-            if name in (world.attached, grasped, released):
+            if name in movers:
                 continue
             before = saved.poses[name][0]
-            if float(np.linalg.norm(position - before)) > self.config.disturbance_tolerance:
+            if float(np.linalg.norm(position - before)) > self.config.disturbance_tolerance and not any(
+                self._rode_with(world, saved, name, mover) for mover in movers
+            ):
                 raise Violation(f"disturbed:{name}")
             linear, _ = world.velocity(name)
             if float(np.linalg.norm(linear)) > 0.05:
@@ -383,6 +493,11 @@ class DigitalTwin:
             actual, _ = world.pose(world.attached)
             if float(np.linalg.norm(actual - expected[:3, 3])) > 0.01:
                 raise Violation(f"slipped:{world.attached}")
+
+    def _rode_with(self, world: World, saved: _Saved, name: str, mover: str) -> bool:
+        before = invert(pose_matrix(*saved.poses[mover])) @ pose_matrix(*saved.poses[name])
+        after = invert(pose_matrix(*world.pose(mover))) @ pose_matrix(*world.pose(name))
+        return float(np.linalg.norm(after[:3, 3] - before[:3, 3])) <= self.config.carried_slide
 
     def _save(self, world: World) -> _Saved:
         return _Saved(
@@ -414,3 +529,12 @@ class DigitalTwin:
                 force=60,
                 physicsClientId=world.client,
             )
+
+
+def _pose_matrices(segment: Segment) -> np.ndarray:
+    """World TCP matrices (n, 4, 4) of every waypoint."""
+    out = np.zeros((len(segment.waypoints), 4, 4))
+    out[:, :3, :3] = quats_to_matrices(segment.orientations)
+    out[:, :3, 3] = segment.waypoints
+    out[:, 3, 3] = 1.0
+    return out

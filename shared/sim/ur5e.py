@@ -81,11 +81,12 @@ class UR5eKinematics:
         return matrix_pose(self.tcp_matrix(q))
 
     def solutions(self, position: np.ndarray, orientation: np.ndarray) -> list[np.ndarray]:
-        target = self.base_world @ pose_matrix(position, orientation) @ TCP_TO_FLANGE
-        return [
-            np.asarray(s, dtype=np.float64)
-            for s in ur_analytic_ik.ur5e.inverse_kinematics(np.ascontiguousarray(target))
-        ]
+        return list(self._solutions(pose_matrix(position, orientation)))
+
+    def _solutions(self, world_tcp: np.ndarray) -> np.ndarray:
+        """All analytic solutions for a TCP pose (4x4 world matrix), as a (k, 6) array."""
+        found = ur_analytic_ik.ur5e.inverse_kinematics(self.base_world @ world_tcp @ TCP_TO_FLANGE)
+        return np.array(found, dtype=np.float64) if found else np.zeros((0, 6))
 
     def ik(
         self,
@@ -100,25 +101,38 @@ class UR5eKinematics:
         answers in [-pi, pi], the joints turn +-2*pi). With ``max_step`` a solution that needs a larger jump of any
         joint (a wrist flip between consecutive waypoints) is rejected.
         """
-        near = np.asarray(near, dtype=np.float64)
-        best: np.ndarray | None = None
-        best_cost = math.inf
-        for solution in self.solutions(position, orientation):
-            if not np.all(np.isfinite(solution)):
-                continue
-            shifted = near + (solution - near + math.pi) % (2 * math.pi) - math.pi
-            if np.any(shifted < JOINT_LOWER) or np.any(shifted > JOINT_UPPER):
-                shifted = solution  # the unshifted one may still be inside the limits
-                if np.any(shifted < JOINT_LOWER) or np.any(shifted > JOINT_UPPER):
-                    continue
-            step = np.abs(shifted - near)
-            if max_step is not None and float(step.max()) > max_step:
-                continue
-            # Weight the big joints more: moving the shoulder to save a wrist turn is the wrong trade.
-            cost = float(step @ np.array([2.0, 2.0, 1.5, 1.0, 1.0, 0.5]))
-            if cost < best_cost:
-                best, best_cost = shifted, cost
-        return best
+        return self.ik_matrix(pose_matrix(position, orientation), near, max_step)
+
+    def ik_matrix(
+        self, world_tcp: np.ndarray, near: np.ndarray, max_step: float | None = None
+    ) -> np.ndarray | None:
+        """``ik`` for a TCP pose given as a 4x4 world matrix (vectorized over the analytic solutions).
+
+        Kept to a dozen array operations: it runs once per waypoint of every filtered candidate.
+        """
+        solutions = self._solutions(world_tcp)
+        if not len(solutions):
+            return None
+        delta = (solutions - near + math.pi) % _TWO_PI - math.pi  # NaN rows (degenerate solutions) stay NaN
+        shifted = near + delta
+        # A shift past a limit: the unshifted solution (within +-pi) is always inside the limits.
+        beyond = np.abs(shifted) > JOINT_UPPER
+        if beyond.any():
+            shifted = np.where(beyond, solutions, shifted)
+            delta = shifted - near
+        step = np.abs(delta)
+        cost = step @ _IK_WEIGHTS
+        if max_step is not None:
+            cost[step.max(axis=1) > max_step] = np.inf
+        cost[np.isnan(cost)] = np.inf
+        best = int(np.argmin(cost))
+        if cost[best] == np.inf:
+            return None
+        return shifted[best]
+
+
+_TWO_PI = 2 * math.pi
+_IK_WEIGHTS = np.array([2.0, 2.0, 1.5, 1.0, 1.0, 0.5])
 
 
 def _box(

@@ -1,16 +1,21 @@
-"""A PyBullet world holding one scene: fixtures, task objects and the UR5e with its gripper.
+"""A PyBullet world holding one scene: fixtures, task objects, articulated links, particles and the UR5e.
 
-One class serves every simulator user: the twin (kinematic sweeps and physics validation with rollback), the render
-mirrors and the oracle (apply a published ``TwinState``, no physics), and the executor's simulated world (physics,
-perturbed). Each ``World`` owns its own DIRECT client, so several live side by side in one process.
+One class serves every simulator user: the twin (physics validation with rollback), the render mirrors and the
+oracle (apply a published ``TwinState``, no physics), and the executor's simulated world (physics, perturbed).
+Each ``World`` owns its own DIRECT client, so several live side by side in one process. The twin's kinematic
+filter does not touch this world at all: it sweeps a collision-only copy (``shared.sim.sweep``).
+
+Bodies: primitives, compounds of primitives (``createCollisionShapeArray``), meshes (convex hull when dynamic, the
+exact triangles when static) and articulated links: a ``BodySpec`` with a ``joint`` becomes a link of its parent's
+multibody (a drawer on a prismatic joint with limits and sliding friction). Particles (a liquid) are small spheres in
+their own collision group: they collide with the scene and with each other, not with the robot.
 """
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,13 +23,18 @@ import pybullet as pb
 
 from shared.codec import encode
 from shared.errors import KinematicsError
-from shared.geometry import invert, matrix_pose, pose_matrix, quat_to_matrix
-from shared.messages import BodySpec, BodyState, Pose, SceneSpec, TwinState
+from shared.geometry import invert, matrix_pose, pose_matrix, quat_angle, quat_to_matrix
+from shared.messages import BodySpec, BodyState, PartSpec, Pose, SceneSpec, TwinState
 from shared.sim import cell, ur5e
-from shared.sim.shapes import signed_distance
+from shared.sim.shapes import grip_distance, grip_part
 
 ROBOT = "robot"
-PROXY_PARK = (0.0, 0.0, -50.0)  # where unused proxies wait, far below everything
+# Collision groups (Bullet: a pair collides when each one's group is in the other's mask).
+GROUP_DYNAMIC, GROUP_STATIC, GROUP_ROBOT, GROUP_PARTICLE = 1, 2, 8, 16
+MASK_ALL = -1
+MASK_STATIC = MASK_ALL ^ GROUP_STATIC  # static bodies are never tested against each other
+MASK_PARTICLE = MASK_ALL ^ GROUP_ROBOT  # water does not push the gripper
+DEFAULT_ANGULAR_SPEED = 1.0  # rad/s: the fastest the tool turns while following a segment
 
 
 def scene_id(scene: SceneSpec) -> str:
@@ -38,6 +48,97 @@ class Contact:
     b: str
     distance: float  # negative = penetration depth (the deepest point of the pair)
     force: float = 0.0  # total normal force, newtons (only meaningful after a physics step)
+
+
+def _primitive_args(shape: str, size: list[float]) -> dict[str, object]:
+    if shape == "box":
+        return {"shapeType": pb.GEOM_BOX, "halfExtents": [s / 2 for s in size]}
+    if shape == "cylinder":
+        return {"shapeType": pb.GEOM_CYLINDER, "radius": size[0], "height": size[1]}
+    return {"shapeType": pb.GEOM_SPHERE, "radius": size[0]}
+
+
+def collision_shape(client: int, body: BodySpec) -> int:
+    """The PyBullet collision shape of a body (shared by the physics world and the sweep's collision copy)."""
+    if body.shape == "compound":
+        return _shape_array(client, [p for p in body.parts if p.role != "visual"], None)
+    if body.shape == "mesh":
+        assert body.mesh is not None
+        vertices = [[float(v) for v in row] for row in body.mesh.vertices]
+        if body.mass <= 0 and body.joint is None:  # static: the exact (possibly concave) triangles
+            indices = [int(i) for i in body.mesh.faces.ravel()]
+            return pb.createCollisionShape(
+                pb.GEOM_MESH,
+                vertices=vertices,
+                indices=indices,
+                flags=pb.GEOM_FORCE_CONCAVE_TRIMESH,
+                physicsClientId=client,
+            )
+        return pb.createCollisionShape(pb.GEOM_MESH, vertices=vertices, physicsClientId=client)
+    args = _primitive_args(body.shape, body.size)
+    return pb.createCollisionShape(physicsClientId=client, **args)  # type: ignore[arg-type]
+
+
+def _visual_shape(client: int, body: BodySpec) -> int:
+    if body.shape == "compound":
+        return _shape_array(client, [p for p in body.parts if p.role != "collision"], body.color)
+    if body.shape == "mesh":
+        assert body.mesh is not None
+        return pb.createVisualShape(
+            pb.GEOM_MESH,
+            vertices=[[float(v) for v in row] for row in body.mesh.vertices],
+            indices=[int(i) for i in body.mesh.faces.ravel()],
+            rgbaColor=body.color,
+            physicsClientId=client,
+        )
+    args = _primitive_args(body.shape, body.size)
+    if body.shape == "cylinder":
+        args["length"] = args.pop("height")
+    return pb.createVisualShape(rgbaColor=body.color, physicsClientId=client, **args)  # type: ignore[arg-type]
+
+
+def _shape_array(client: int, parts: list[PartSpec], color: tuple[float, ...] | None) -> int:
+    types, halves, radii, lengths, positions, orientations, colors = [], [], [], [], [], [], []
+    for part in parts:
+        args = _primitive_args(part.shape, part.size)
+        types.append(args["shapeType"])
+        halves.append(args.get("halfExtents", [0.0, 0.0, 0.0]))
+        radii.append(args.get("radius", 0.0))
+        lengths.append(args.get("height", 0.0))
+        positions.append(list(part.pose.position))
+        orientations.append(list(part.pose.orientation))
+        colors.append(list(part.color or color or (0.6, 0.6, 0.6, 1.0)))
+    if color is None:
+        return pb.createCollisionShapeArray(
+            shapeTypes=types,
+            halfExtents=halves,
+            radii=radii,
+            lengths=lengths,
+            collisionFramePositions=positions,
+            collisionFrameOrientations=orientations,
+            physicsClientId=client,
+        )
+    return pb.createVisualShapeArray(
+        shapeTypes=types,
+        halfExtents=halves,
+        radii=radii,
+        lengths=lengths,
+        visualFramePositions=positions,
+        visualFrameOrientations=orientations,
+        rgbaColors=colors,
+        physicsClientId=client,
+    )
+
+
+def joint_frame(parent_pose: tuple[np.ndarray, np.ndarray], body: BodySpec, position: float) -> np.ndarray:
+    """World pose (4x4) of an articulated link at joint ``position``, its parent at ``parent_pose``."""
+    assert body.joint is not None
+    joint = body.joint
+    axis = np.asarray(joint.axis, dtype=np.float64)
+    axis = axis / np.linalg.norm(axis)
+    local = pose_matrix(joint.origin.position, joint.origin.orientation)
+    local[:3, 3] += axis * position
+    return pose_matrix(*parent_pose) @ local
 
 
 class World:
@@ -60,76 +161,138 @@ class World:
         pb.setGravity(0, 0, -9.81 if gravity else 0.0, physicsClientId=self.client)
         pb.setPhysicsEngineParameter(numSolverIterations=60, physicsClientId=self.client)
         self.specs: dict[str, BodySpec] = {}
-        self._shapes: dict[str, int] = {}
-        self.ids: dict[str, int] = {}
-        self.names: dict[int, str] = {}
+        self.ids: dict[str, int] = {}  # body name -> multibody id (a link: its parent's multibody)
+        self.links: dict[str, int] = {}  # body name -> link index (-1: the base)
+        self.names: dict[tuple[int, int], str] = {}
         self.attached: str | None = None
         self.grasp_in_tcp: np.ndarray | None = None  # object pose in the TCP frame (4x4) while attached
         self._constraint: int | None = None
         self.gripper_closed = False
         self.opening = ur5e.MAX_OPENING
-        self.proxies: dict[str, int] = {}  # graspable body -> its kinematic stand-in for sweeps
-        self._sweeping = False
+        self.particle_ids: list[int] = []
+        self.particle_name = scene.particles.name if scene.particles is not None else None
+        children: dict[str, list[BodySpec]] = {}
         for body in scene.bodies:
-            self._add_body(body)
+            if body.joint is not None:
+                children.setdefault(body.joint.parent, []).append(body)
+        for body in scene.bodies:
+            if body.joint is None:
+                self._add_body(body, children.get(body.name, []))
+        missing = set(children) - set(self.ids)
+        if missing:
+            raise ValueError(f"articulated links name parents that are not in the scene: {sorted(missing)}")
         self._load_robot(np.asarray(scene.robot_joints, dtype=np.float64))
-        for name in [n for n, s in self.specs.items() if s.graspable]:
-            self._add_proxy(name)
+        if scene.particles is not None:
+            self._add_particles()
 
     # ------------------------------------------------------------------------------------------ building
-    def _add_body(self, body: BodySpec) -> None:
+    def _add_body(self, body: BodySpec, links: list[BodySpec]) -> None:
         c = self.client
-        if body.shape == "box":
-            half = [s / 2 for s in body.size]
-            col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=c)
-            vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=half, rgbaColor=body.color, physicsClientId=c)
-        elif body.shape == "cylinder":
-            radius, height = body.size
-            col = pb.createCollisionShape(pb.GEOM_CYLINDER, radius=radius, height=height, physicsClientId=c)
-            vis = pb.createVisualShape(
-                pb.GEOM_CYLINDER, radius=radius, length=height, rgbaColor=body.color, physicsClientId=c
+        col, vis = collision_shape(c, body), _visual_shape(c, body)
+        link_args: dict[str, list[object]] = {
+            key: []
+            for key in (
+                "linkMasses",
+                "linkCollisionShapeIndices",
+                "linkVisualShapeIndices",
+                "linkPositions",
+                "linkOrientations",
+                "linkInertialFramePositions",
+                "linkInertialFrameOrientations",
+                "linkParentIndices",
+                "linkJointTypes",
+                "linkJointAxis",
             )
-        else:
-            col = pb.createCollisionShape(pb.GEOM_SPHERE, radius=body.size[0], physicsClientId=c)
-            vis = pb.createVisualShape(
-                pb.GEOM_SPHERE, radius=body.size[0], rgbaColor=body.color, physicsClientId=c
-            )
+        }
+        for link in links:
+            assert link.joint is not None
+            link_args["linkMasses"].append(link.mass)
+            link_args["linkCollisionShapeIndices"].append(collision_shape(c, link))
+            link_args["linkVisualShapeIndices"].append(_visual_shape(c, link))
+            link_args["linkPositions"].append(list(link.joint.origin.position))
+            link_args["linkOrientations"].append(list(link.joint.origin.orientation))
+            link_args["linkInertialFramePositions"].append(list(link.com or (0.0, 0.0, 0.0)))
+            link_args["linkInertialFrameOrientations"].append([0.0, 0.0, 0.0, 1.0])
+            link_args["linkParentIndices"].append(0)
+            link_args["linkJointTypes"].append(pb.JOINT_PRISMATIC)
+            link_args["linkJointAxis"].append(list(link.joint.axis))
         body_id = pb.createMultiBody(
             baseMass=body.mass,
             baseCollisionShapeIndex=col,
             baseVisualShapeIndex=vis,
             basePosition=body.pose.position,
             baseOrientation=body.pose.orientation,
+            baseInertialFramePosition=list(body.com or (0.0, 0.0, 0.0)),
             physicsClientId=c,
+            **(link_args if links else {}),
         )
-        pb.changeDynamics(body_id, -1, lateralFriction=body.friction, physicsClientId=c)
+        self._dynamics(body_id, -1, body)
+        self._register(body, body_id, -1)
+        for index, link in enumerate(links):
+            assert link.joint is not None
+            self._dynamics(body_id, index, link)
+            pb.changeDynamics(
+                body_id,
+                index,
+                jointLowerLimit=link.joint.lower,
+                jointUpperLimit=link.joint.upper,
+                physicsClientId=c,
+            )
+            pb.resetJointState(body_id, index, link.joint.position, 0.0, physicsClientId=c)
+            # Sliding friction: a velocity motor with a small force holds the drawer where it is left.
+            pb.setJointMotorControl2(
+                body_id,
+                index,
+                pb.VELOCITY_CONTROL,
+                targetVelocity=0.0,
+                force=link.joint.friction,
+                physicsClientId=c,
+            )
+            self._register(link, body_id, index)
+
+    def _dynamics(self, body_id: int, link: int, body: BodySpec) -> None:
+        extra: dict[str, object] = {}
+        if body.inertia is not None:
+            extra["localInertiaDiagonal"] = list(body.inertia)
+        pb.changeDynamics(body_id, link, lateralFriction=body.friction, physicsClientId=self.client, **extra)
+
+    def _register(self, body: BodySpec, body_id: int, link: int) -> None:
         self.specs[body.name] = body
         self.ids[body.name] = body_id
-        self.names[body_id] = body.name
-        self._shapes[body.name] = col
+        self.links[body.name] = link
+        self.names[(body_id, link)] = body.name
 
-    def _add_proxy(self, name: str) -> None:
-        """A massless, invisible copy of a graspable body's collision shape, parked out of the scene.
-
-        Kinematic sweeps carry the proxy instead of the held body, so filtering never teleports a dynamic body
-        (PyBullet renormalizes a reset quaternion and zeroes velocities: the state would not be restored exactly).
-        """
-        proxy = pb.createMultiBody(
-            baseMass=0,
-            baseCollisionShapeIndex=self._shapes[name],
-            baseVisualShapeIndex=-1,
-            basePosition=PROXY_PARK,
-            physicsClientId=self.client,
+    def _add_particles(self) -> None:
+        spec = self.scene.particles
+        assert spec is not None
+        c = self.client
+        col = pb.createCollisionShape(pb.GEOM_SPHERE, radius=spec.radius, physicsClientId=c)
+        vis = pb.createVisualShape(
+            pb.GEOM_SPHERE, radius=spec.radius, rgbaColor=spec.color, physicsClientId=c
         )
-        # A static body is not tested against static fixtures by default: give the proxy a dynamic body's filter.
-        pb.setCollisionFilterGroupMask(proxy, -1, 1, -1, physicsClientId=self.client)
-        pb.setCollisionFilterPair(proxy, self.ids[name], -1, -1, 0, physicsClientId=self.client)
-
-        for link in range(-1, pb.getNumJoints(self.robot, physicsClientId=self.client)):
-            if link in self.gripper_links:
-                pb.setCollisionFilterPair(proxy, self.robot, -1, link, 0, physicsClientId=self.client)
-        self.proxies[name] = proxy
-        self.names[proxy] = name  # contacts of the proxy read as contacts of the body it stands for
+        for position in spec.positions:
+            pid = pb.createMultiBody(
+                baseMass=spec.mass,
+                baseCollisionShapeIndex=col,
+                baseVisualShapeIndex=vis,
+                basePosition=position,
+                # A plain rigid body, not a one-link multibody: about half the cost per step for 100+ spheres.
+                useMaximalCoordinates=True,
+                physicsClientId=c,
+            )
+            # Rolling resistance: a puddle comes to rest instead of rolling about like marbles.
+            pb.changeDynamics(
+                pid,
+                -1,
+                lateralFriction=spec.friction,
+                rollingFriction=0.002,
+                spinningFriction=0.002,
+                restitution=0.0,
+                physicsClientId=c,
+            )
+            pb.setCollisionFilterGroupMask(pid, -1, GROUP_PARTICLE, MASK_PARTICLE, physicsClientId=c)
+            self.particle_ids.append(pid)
+            self.names[(pid, -1)] = spec.name
 
     def _load_robot(self, q: np.ndarray) -> None:
         c = self.client
@@ -143,7 +306,6 @@ class World:
             flags=flags,
             physicsClientId=c,
         )
-        self.names[self.robot] = ROBOT
         self.link_names: dict[int, str] = {-1: "base_link"}
         index_of: dict[str, int] = {}
         for j in range(pb.getNumJoints(self.robot, physicsClientId=c)):
@@ -161,6 +323,7 @@ class World:
                 pb.setCollisionFilterPair(self.robot, pedestal, link, -1, 0, physicsClientId=c)
         for j in range(-1, pb.getNumJoints(self.robot, physicsClientId=c)):
             pb.changeDynamics(self.robot, j, linearDamping=0.0, angularDamping=0.0, physicsClientId=c)
+            pb.setCollisionFilterGroupMask(self.robot, j, GROUP_ROBOT, MASK_ALL, physicsClientId=c)
         self.q = q.copy()
         self.set_joints(q)
         self.set_fingers(ur5e.MAX_OPENING)
@@ -175,49 +338,11 @@ class World:
 
     # --------------------------------------------------------------------------------------------- robot
     def set_joints(self, q: np.ndarray, velocities: np.ndarray | None = None) -> None:
-        """Teleport the arm (kinematic use: sweeps and mirrors); inside ``sweep()`` the held proxy follows."""
+        """Teleport the arm (kinematic use: mirrors, restoring a state)."""
         for k, j in enumerate(self.arm_joints):
             v = 0.0 if velocities is None else float(velocities[k])
             pb.resetJointState(self.robot, j, float(q[k]), v, physicsClientId=self.client)
         self.q = np.asarray(q, dtype=np.float64).copy()
-        if self._sweeping and self.attached is not None and self.grasp_in_tcp is not None:
-            position, orientation = matrix_pose(self.tcp_matrix() @ self.grasp_in_tcp)
-            pb.resetBasePositionAndOrientation(
-                self.proxies[self.attached],
-                [float(x) for x in position],
-                [float(x) for x in orientation],
-                physicsClientId=self.client,
-            )
-
-    @contextlib.contextmanager
-    def sweep(self) -> Iterator[list[int]]:
-        """A kinematic sweep: yields the bodies to check contacts for, and restores the arm exactly afterwards.
-
-        The held body stays where it is, out of the contact checks; its proxy rides with the gripper instead.
-        """
-        saved_q, saved_v = self.q.copy(), self.joint_velocities()
-        held = self.attached
-        robot_links = range(-1, pb.getNumJoints(self.robot, physicsClientId=self.client))
-        if held is not None:
-            for link in robot_links:
-                pb.setCollisionFilterPair(
-                    self.robot, self.ids[held], link, -1, 0, physicsClientId=self.client
-                )
-        self._sweeping = True
-        try:
-            yield [self.robot] + ([self.proxies[held]] if held is not None else [])
-        finally:
-            self._sweeping = False
-            self.set_joints(saved_q, saved_v)
-            if held is not None:
-                pb.resetBasePositionAndOrientation(
-                    self.proxies[held], PROXY_PARK, (0, 0, 0, 1), physicsClientId=self.client
-                )
-                for link in robot_links:
-                    if link not in self.gripper_links:
-                        pb.setCollisionFilterPair(
-                            self.robot, self.ids[held], link, -1, 1, physicsClientId=self.client
-                        )
 
     def joint_positions(self) -> np.ndarray:
         states = pb.getJointStates(self.robot, self.arm_joints, physicsClientId=self.client)
@@ -263,16 +388,36 @@ class World:
 
     # -------------------------------------------------------------------------------------------- bodies
     def pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
-        position, orientation = pb.getBasePositionAndOrientation(self.ids[name], physicsClientId=self.client)
-        return np.array(position), np.array(orientation)
+        body, link = self.ids[name], self.links[name]
+        if link >= 0:
+            state = pb.getLinkState(body, link, computeForwardKinematics=True, physicsClientId=self.client)
+            return np.array(state[4]), np.array(state[5])
+        position, orientation = pb.getBasePositionAndOrientation(body, physicsClientId=self.client)
+        com = self.specs[name].com
+        if com is None:
+            return np.array(position), np.array(orientation)
+        # PyBullet reports the base's centre of mass; the body frame is offset from it by ``com``.
+        return np.array(position) - quat_to_matrix(orientation) @ np.asarray(com), np.array(orientation)
 
     def set_pose(self, name: str, position: np.ndarray, orientation: np.ndarray) -> None:
+        """Place a body's base (an articulated link is moved through ``set_joint`` instead)."""
+        if self.links[name] >= 0:
+            raise ValueError(f"{name} is an articulated link: set its joint position instead")
+        com = self.specs[name].com
+        if com is not None:
+            position = np.asarray(position) + quat_to_matrix(orientation) @ np.asarray(com)
         pb.resetBasePositionAndOrientation(
             self.ids[name],
             [float(x) for x in position],
             [float(x) for x in orientation],
             physicsClientId=self.client,
         )
+
+    def joint(self, name: str) -> float:
+        return float(pb.getJointState(self.ids[name], self.links[name], physicsClientId=self.client)[0])
+
+    def set_joint(self, name: str, position: float, velocity: float = 0.0) -> None:
+        pb.resetJointState(self.ids[name], self.links[name], position, velocity, physicsClientId=self.client)
 
     def set_velocity(self, name: str, linear: np.ndarray, angular: np.ndarray) -> None:
         pb.resetBaseVelocity(
@@ -283,22 +428,47 @@ class World:
         )
 
     def velocity(self, name: str) -> tuple[np.ndarray, np.ndarray]:
-        linear, angular = pb.getBaseVelocity(self.ids[name], physicsClientId=self.client)
+        body, link = self.ids[name], self.links[name]
+        if link >= 0:
+            state = pb.getLinkState(body, link, computeLinkVelocity=True, physicsClientId=self.client)
+            return np.array(state[6]), np.array(state[7])
+        linear, angular = pb.getBaseVelocity(body, physicsClientId=self.client)
         return np.array(linear), np.array(angular)
 
     def movable(self) -> list[str]:
+        """Bodies that can move: every body with mass, articulated links included (particles are not bodies)."""
         return [name for name, spec in self.specs.items() if spec.mass > 0]
 
     def body_states(self) -> list[BodyState]:
         states = []
         for name in self.movable():
             position, orientation = self.pose(name)
-            states.append(BodyState(name=name, position=tuple(position), orientation=tuple(orientation)))
+            joint = self.joint(name) if self.links[name] >= 0 else None
+            states.append(
+                BodyState(name=name, position=tuple(position), orientation=tuple(orientation), joint=joint)
+            )
         return states
 
+    def particle_positions(self) -> np.ndarray:
+        """(n, 3) particle centres (empty without particles)."""
+        if not self.particle_ids:
+            return np.zeros((0, 3))
+        return np.array(
+            [pb.getBasePositionAndOrientation(p, physicsClientId=self.client)[0] for p in self.particle_ids]
+        )
+
+    def particle_speed(self) -> float:
+        if not self.particle_ids:
+            return 0.0
+        return max(
+            float(np.linalg.norm(pb.getBaseVelocity(p, physicsClientId=self.client)[0]))
+            for p in self.particle_ids
+        )
+
     def distance_to(self, name: str, point: np.ndarray) -> float:
+        """The grasp rule's distance from ``point`` to the body (``shapes.grip_distance``)."""
         position, orientation = self.pose(name)
-        return signed_distance(self.specs[name], position, orientation, point)
+        return grip_distance(self.specs[name], position, orientation, point)
 
     # ------------------------------------------------------------------------------------------- grasping
     def graspable_at(self, point: np.ndarray, reach: float) -> str | None:
@@ -312,6 +482,17 @@ class World:
                 best, best_distance = name, distance
         return best
 
+    def _gripper_pairs(self, name: str, enable: bool) -> None:
+        for link in self.gripper_links:
+            pb.setCollisionFilterPair(
+                self.robot,
+                self.ids[name],
+                link,
+                self.links[name],
+                1 if enable else 0,
+                physicsClientId=self.client,
+            )
+
     def attach(self, name: str, physical: bool) -> None:
         """Rigidly attach ``name`` at its current pose relative to the TCP (non-slipping grasp, paper Eq. 6)."""
         position, orientation = self.pose(name)
@@ -319,35 +500,52 @@ class World:
         self.grasp_in_tcp = invert(world_tcp) @ pose_matrix(position, orientation)
         self.attached = name
         self.gripper_closed = True
-        for link in self.gripper_links:
-            pb.setCollisionFilterPair(self.robot, self.ids[name], link, -1, 0, physicsClientId=self.client)
+        self._gripper_pairs(name, enable=False)
         self.set_fingers(self._jaw_width(name))
         if physical:
             self._make_constraint()
 
     def _jaw_width(self, name: str) -> float:
-        """Extent of the held body along the jaw axis: how far the fingers close on it."""
+        """Extent along the jaw axis of what the fingers close on: how far they close."""
         spec = self.specs[name]
-        _, tcp_orientation = self.tcp()
+        tcp_position, tcp_orientation = self.tcp()
         jaw_axis = quat_to_matrix(tcp_orientation)[:, 1]
-        _, orientation = self.pose(name)
-        local_axis = quat_to_matrix(orientation).T @ jaw_axis
-        if spec.shape == "box":
-            return float(np.sum(np.abs(local_axis) * np.asarray(spec.size)))
-        return 2 * spec.size[0]
+        position, orientation = self.pose(name)
+        rotation = quat_to_matrix(orientation)
+        part = grip_part(spec, position, orientation, tcp_position)
+        if part is not None:  # a compound held by one of its parts (a drawer's knob)
+            rotation = rotation @ quat_to_matrix(part.pose.orientation)
+            shape, size = part.shape, part.size
+        elif spec.shape == "compound":
+            shape, size = spec.envelope, spec.size
+        elif spec.shape == "mesh":
+            shape, size = "box", spec.size
+        else:
+            shape, size = spec.shape, spec.size
+        local_axis = rotation.T @ jaw_axis
+        if shape == "box":
+            return float(np.sum(np.abs(local_axis) * np.asarray(size)))
+        if shape == "cylinder":
+            return float(
+                2 * size[0] * math.hypot(local_axis[0], local_axis[1]) + size[1] * abs(local_axis[2])
+            )
+        return 2 * size[0]
 
     def _make_constraint(self) -> None:
         assert self.attached is not None and self.grasp_in_tcp is not None
         position, orientation = matrix_pose(self.grasp_in_tcp)
+        link = self.links[self.attached]
+        # The child's constraint frame is given relative to its centre of mass: put it on the body frame.
+        child_com = [-float(x) for x in (self.specs[self.attached].com or (0.0, 0.0, 0.0))]
         self._constraint = pb.createConstraint(
             self.robot,
             self.tcp_link,
             self.ids[self.attached],
-            -1,
+            link,
             pb.JOINT_FIXED,
             [0, 0, 0],
             parentFramePosition=[float(x) for x in position],
-            childFramePosition=[0, 0, 0],
+            childFramePosition=child_com,
             parentFrameOrientation=[float(x) for x in orientation],
             childFrameOrientation=[0, 0, 0, 1],
             physicsClientId=self.client,
@@ -360,10 +558,7 @@ class World:
             pb.removeConstraint(self._constraint, physicsClientId=self.client)
             self._constraint = None
         if released is not None:
-            for link in self.gripper_links:
-                pb.setCollisionFilterPair(
-                    self.robot, self.ids[released], link, -1, 1, physicsClientId=self.client
-                )
+            self._gripper_pairs(released, enable=True)
         self.attached = None
         self.grasp_in_tcp = None
         self.gripper_closed = False
@@ -392,17 +587,11 @@ class World:
             pb.removeConstraint(self._constraint, physicsClientId=self.client)
             self._constraint = None
         if self.attached is not None and self.attached != attached:
-            for link in self.gripper_links:
-                pb.setCollisionFilterPair(
-                    self.robot, self.ids[self.attached], link, -1, 1, physicsClientId=self.client
-                )
+            self._gripper_pairs(self.attached, enable=True)
         self.attached = attached
         self.grasp_in_tcp = None if grasp_in_tcp is None else grasp_in_tcp.copy()
         if attached is not None:
-            for link in self.gripper_links:
-                pb.setCollisionFilterPair(
-                    self.robot, self.ids[attached], link, -1, 0, physicsClientId=self.client
-                )
+            self._gripper_pairs(attached, enable=False)
             if physical:
                 self._make_constraint()
 
@@ -430,8 +619,8 @@ class World:
 
     def _contact_name(self, body: int, link: int) -> str:
         if body == self.robot:
-            return f"robot:{self.link_names.get(link, str(link))}"
-        return self.names.get(body, str(body))
+            return f"{ROBOT}:{self.link_names.get(link, str(link))}"
+        return self.names.get((body, link), self.names.get((body, -1), str(body)))
 
     # --------------------------------------------------------------------------------------------- physics
     def step(self, count: int = 1) -> None:
@@ -454,27 +643,41 @@ class World:
         max_joint_step: float,
         check: Callable[[int], None] | None = None,
         converge_steps: int = 40,
+        angular_speed: float = DEFAULT_ANGULAR_SPEED,
     ) -> None:
-        """Servo the TCP through the waypoints with physics (IK per waypoint, ``substeps`` steps each).
+        """Servo the TCP through the waypoints with physics (IK per waypoint, at least ``substeps`` steps each).
 
+        A waypoint that turns the tool gets as many more steps as keep its rotation under ``angular_speed``
+        (rad/s): a pour tilts the cup gently instead of flinging the water in a few steps.
         ``check(index)`` runs after every step and may raise to abort the motion (the twin's validation gate).
         Raises ``KinematicsError`` when a waypoint has no IK solution within ``max_joint_step`` of the last one.
         """
-        q = self.q.copy()
+        q = self.servo_target.copy()
         for index in range(1, len(waypoints)):
             solution = self.kin.ik(waypoints[index], orientations[index], q, max_joint_step)
             if solution is None:
                 raise KinematicsError(f"ik@{index}")
-            q = solution
-            self.hold(q)
-            for _ in range(substeps):
+            turn = quat_angle(orientations[index - 1], orientations[index])
+            steps = max(substeps, math.ceil(turn / (angular_speed * self.time_step)))
+            # Stream targets interpolated between waypoints, as a servo at a fixed rate does: a target that jumps
+            # a centimetre at a time jerks the arm (and whatever it carries) far harder than its speed suggests.
+            for k in range(1, steps + 1):
+                self.hold(q + (solution - q) * (k / steps))
                 self.step()
                 if check is not None:
                     check(index)
+            q = solution
         for _ in range(converge_steps):  # let the servo settle on the last waypoint
             if float(np.max(np.abs(self.q - q))) < 1e-3:
                 break
             self.step()
+
+    def settle_particles(self, max_steps: int, speed: float = 0.05) -> None:
+        """Step until every particle moves slower than ``speed`` (m/s), at most ``max_steps`` steps."""
+        for start in range(0, max_steps, 10):
+            if self.particle_speed() < speed:
+                return
+            self.step(min(10, max_steps - start))
 
     def gripper_action(self, command: str, reach: float) -> tuple[str | None, str | None]:
         """Close (attach the graspable body within ``reach`` of the TCP, or close on nothing) or open.
@@ -491,6 +694,27 @@ class World:
         if command == "open":
             return None, self.detach()
         return None, None
+
+    def move_to(self, scene: SceneSpec) -> None:
+        """Put every body, particle and the arm where ``scene`` has them, at rest (same bodies, new poses)."""
+        for body in scene.bodies:
+            if body.joint is not None:
+                self.set_joint(body.name, body.joint.position)
+            else:
+                self.set_pose(body.name, np.array(body.pose.position), np.array(body.pose.orientation))
+                if body.mass > 0:
+                    self.set_velocity(body.name, np.zeros(3), np.zeros(3))
+        if scene.particles is not None:
+            for pid, position in zip(self.particle_ids, scene.particles.positions, strict=False):
+                pb.resetBasePositionAndOrientation(
+                    pid, list(position), (0, 0, 0, 1), physicsClientId=self.client
+                )
+                pb.resetBaseVelocity(pid, (0, 0, 0), (0, 0, 0), physicsClientId=self.client)
+        q = np.asarray(scene.robot_joints, dtype=np.float64)
+        self.set_joints(q)
+        self.hold(q)
+        self.scene = scene
+        self.scene_id = scene_id(scene)
 
     # ---------------------------------------------------------------------------------------------- state
     def snapshot(self, episode_id: str, version: int) -> TwinState:
@@ -510,18 +734,26 @@ class World:
             attached=self.attached,
             grasp=grasp,
             bodies=self.body_states(),
+            particles=[tuple(float(v) for v in p) for p in self.particle_positions()],
         )
 
     def apply(self, state: TwinState) -> None:
-        """Mirror a published state exactly (render workers, oracle): poses, joints, jaw; no physics."""
+        """Mirror a published state exactly (render workers, oracle): poses, joints, jaw, particles; no physics."""
         self.attached = state.attached
         self.grasp_in_tcp = (
             None if state.grasp is None else pose_matrix(state.grasp.position, state.grasp.orientation)
         )
         self.gripper_closed = state.gripper_closed
         for body in state.bodies:
-            if body.name in self.ids:
+            if body.name not in self.ids:
+                continue
+            if self.links[body.name] >= 0:
+                if body.joint is not None:
+                    self.set_joint(body.name, body.joint)
+            else:
                 self.set_pose(body.name, np.array(body.position), np.array(body.orientation))
+        for pid, position in zip(self.particle_ids, state.particles, strict=False):
+            pb.resetBasePositionAndOrientation(pid, list(position), (0, 0, 0, 1), physicsClientId=self.client)
         self.q = np.asarray(state.joints, dtype=np.float64)
         for k, j in enumerate(self.arm_joints):
             pb.resetJointState(self.robot, j, float(self.q[k]), 0.0, physicsClientId=self.client)

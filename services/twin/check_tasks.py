@@ -1,0 +1,104 @@
+"""``ag check-tasks``: run every task's scripted reference solution over seeds and count the successes.
+
+    ag check-tasks [--seeds 20] [--start 0] [--task NAME ...] [--jobs 1] [--json] [--require 0.95]
+
+Each seed resets the task in a fresh in-process twin (``DigitalTwin``, no Zenoh), runs the reference solution
+(``services.twin.reference``: only filter and validate, as the control loop uses them) and judges the task's success
+predicate on the twin's committed state. ``--json`` prints ``{"<task>": {"successes": k, "seeds": n}, ...}`` on
+stdout; otherwise one line per task, and one per failed seed with its reason. The exit status is 1 when some task
+succeeds on fewer than ``--require`` of its seeds, 2 on bad arguments.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+
+from services.twin.config import TwinConfig
+from shared import tasks
+from shared.errors import AGError
+
+_SECRET = b"check-tasks-only-" + b"0" * 16  # tokens issued here are never verified by anyone
+
+
+def run_seeds(task: str, seeds: list[int]) -> list[tuple[int, bool, str, float]]:
+    """(seed, success, detail, seconds) for each seed, in one twin."""
+    from services.twin.reference import solve
+    from services.twin.twin import DigitalTwin
+
+    twin = DigitalTwin(TwinConfig(), "check", _SECRET)
+    results = []
+    try:
+        for seed in seeds:
+            started = time.perf_counter()
+            try:
+                run = solve(twin, task, seed, episode_id=f"check-{task}-{seed}")
+                results.append((seed, run.success, run.detail, time.perf_counter() - started))
+            except AGError as exc:
+                results.append((seed, False, f"{type(exc).__name__}: {exc}", time.perf_counter() - started))
+    finally:
+        twin.close()
+    return results
+
+
+def main(argv: list[str] | None = None, prog: str = "ag check-tasks") -> int:
+    parser = argparse.ArgumentParser(
+        prog=prog, description="Run every task's scripted reference solution over seeds."
+    )
+    parser.add_argument("--seeds", type=int, default=20, help="seeds per task (default 20)")
+    parser.add_argument("--start", type=int, default=0, help="first seed (default 0)")
+    parser.add_argument("--task", action="append", default=[], help="only this task (repeatable)")
+    parser.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
+    parser.add_argument("--json", action="store_true", help='print {"<task>": {"successes": k, "seeds": n}}')
+    parser.add_argument(
+        "--require", type=float, default=0.95, help="exit 1 if a task succeeds on fewer than this share"
+    )
+    args = parser.parse_args(argv)
+    if args.seeds < 1 or args.jobs < 1 or not 0 <= args.require <= 1:
+        print(f"{prog}: --seeds and --jobs must be >= 1, --require within 0..1", file=sys.stderr)
+        return 2
+    names = args.task or tasks.task_names()
+    unknown = [n for n in names if n not in tasks.task_names()]
+    if unknown:
+        print(
+            f"{prog}: unknown task(s) {', '.join(unknown)} (known: {', '.join(tasks.task_names())})",
+            file=sys.stderr,
+        )
+        return 2
+    for name in names:
+        try:
+            tasks.load_task(name)
+        except AGError as exc:
+            print(f"{prog}: {exc}", file=sys.stderr)
+            return 2
+    seeds = list(range(args.start, args.start + args.seeds))
+    # Split every task's seeds into chunks so that several workers share a slow task.
+    chunks = [(name, seeds[k :: args.jobs]) for name in names for k in range(min(args.jobs, len(seeds)))]
+    results: dict[str, list[tuple[int, bool, str, float]]] = {name: [] for name in names}
+    if args.jobs == 1:
+        for name, chunk in chunks:
+            results[name] += run_seeds(name, chunk)
+    else:
+        with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+            futures = [(name, pool.submit(run_seeds, name, chunk)) for name, chunk in chunks]
+            for name, future in futures:
+                results[name] += future.result()
+    summary = {name: {"successes": sum(r[1] for r in rs), "seeds": len(rs)} for name, rs in results.items()}
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        for name, rs in results.items():
+            seconds = sum(r[3] for r in rs) / max(1, len(rs))
+            print(f"{name:<22} {summary[name]['successes']:>3}/{len(rs)}  ({seconds:.1f} s per seed)")
+            for seed, ok, detail, _ in sorted(rs):
+                if not ok:
+                    print(f"    seed {seed}: {detail}")
+    failing = [n for n, s in summary.items() if s["successes"] < args.require * s["seeds"]]
+    return 1 if failing else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
