@@ -45,6 +45,7 @@ from shared.geometry import (
     yaw_of,
 )
 from shared.messages import (
+    MAX_PARTS,
     BodySpec,
     Gripper,
     JointSpec,
@@ -412,6 +413,14 @@ class CompoundObject(ObjectBase):
     parts_: list[CompoundPart] = Field(alias="parts", min_length=1)
     envelope_size: tuple[float, float, float] = Field(description="box extents bounding the parts, centred")
 
+    @model_validator(mode="after")
+    def _few_parts(self) -> CompoundObject:
+        if len(self.parts_) > MAX_PARTS:
+            raise ValueError(
+                f"parts: {len(self.parts_)} parts, at most {MAX_PARTS} (PyBullet's compound limit)"
+            )
+        return self
+
     def parts(self) -> list[PartSpec]:
         try:
             return [
@@ -571,7 +580,9 @@ class Stacked(_Predicate):
     top: str
     bottom: str
     xy_tolerance: float = Field(0.02, gt=0)
-    yaw_tolerance_deg: float | None = Field(10.0, gt=0, description="omit for round objects")
+    yaw_tolerance_deg: float | None = Field(
+        10.0, gt=0, description="yaw alignment (modulo the top's symmetry; round objects always pass)"
+    )
 
 
 class Inside(_Predicate):
@@ -605,7 +616,9 @@ class OnSupport(_Predicate):
     kind: Literal["on_support"]
     object: str
     support: str
-    margin: float = Field(0.0, description="how far the object's centre may be inside the support's edge")
+    margin: float = Field(
+        0.0, description="the object's centre stays at least this far inside the support's edge"
+    )
 
 
 class RelativePose(_Predicate):
@@ -686,6 +699,15 @@ class TaskSpec(ConfigModel):
                 board = objects.get(rule.board)
                 if not isinstance(board, BoardObject) or rule.slot not in {s.name for s in board.slots}:
                     raise ValueError(f"success.{i}.slot: {rule.board!r} has no slot {rule.slot!r}")
+        links = {o.drawer_name for o in self.objects if isinstance(o, DrawerObject)}
+        for i, rule in enumerate(self.success):
+            if isinstance(rule, JointOpen) and rule.body not in links:
+                raise ValueError(f"success.{i}.body: {rule.body!r} is not an articulated link (a drawer)")
+        for i, stage in enumerate(self.stages):
+            if stage.kind == "pull" and stage.object not in links:
+                raise ValueError(
+                    f"stages.{i}.object: a pull stage pulls an articulated link, not {stage.object!r}"
+                )
         if self.particles is not None and not isinstance(objects.get(self.particles.container), CupObject):
             raise ValueError(f"particles.container: {self.particles.container!r} is not a cup in this task")
         return self
@@ -726,7 +748,7 @@ class TaskSpec(ConfigModel):
                     f"task {self.name}: cannot place {obj.name} without overlap in its reset range"
                 )
             if parent is not None:
-                parent_spec = self.object(obj.relative_to or "") or self._link_owner(obj.relative_to or "")
+                parent_spec = self.object(obj.relative_to or "") or self.link_owner(obj.relative_to or "")
                 floor = _floor_in_frame(parent, parent_spec)
                 local = pose_matrix((x, y, floor + half_height(probe) + 1e-4), quat_from_yaw(yaw))
                 world = pose_matrix(parent.pose.position, parent.pose.orientation) @ local
@@ -751,7 +773,8 @@ class TaskSpec(ConfigModel):
             particles=particles,
         )
 
-    def _link_owner(self, name: str) -> ObjectBase | None:
+    def link_owner(self, name: str) -> ObjectBase | None:
+        """The object that builds the articulated link ``name`` (a drawer's cabinet), if any."""
         for o in self.objects:
             if isinstance(o, DrawerObject) and o.drawer_name == name:
                 return o
@@ -942,9 +965,6 @@ def body_spec(scene: SceneSpec, name: str) -> BodySpec:
     raise TaskError(f"scene has no body {name!r}")
 
 
-_body_spec = body_spec
-
-
 def body_pose(scene: SceneSpec, state: TwinState, name: str) -> tuple[np.ndarray, np.ndarray]:
     """A body's pose: from the state where it moves, from the scene where it is a fixture."""
     for body in state.bodies:
@@ -971,21 +991,17 @@ def _period(task: TaskSpec, spec: BodySpec) -> float | None:
     return math.pi if spec.shape in ("box", "mesh", "compound") else None
 
 
-def _symmetric_yaw(spec: BodySpec, desired: float, current: float) -> float:
-    """The yaw equivalent to ``desired`` under the body's symmetry that is nearest ``current``."""
-    period = math.pi / 2 if spec.shape == "box" and abs(spec.size[0] - spec.size[1]) < 1e-6 else math.pi
-    return _symmetric(desired, current, period)
-
-
 def grasp_axis(task: TaskSpec, spec: BodySpec) -> float | None:
     """The jaw's closing direction in the object's frame (radians from its x axis); None: any."""
     obj = task.object(spec.name)
     if obj is not None and obj.grasp_axis_deg is not None:
         return math.radians(obj.grasp_axis_deg)
-    if isinstance(task._link_owner(spec.name), DrawerObject):
+    if isinstance(task.link_owner(spec.name), DrawerObject):
         return math.pi / 2  # a drawer's knob: the jaw closes along the front panel, not into it
-    if spec.shape == "box" or (spec.shape == "compound" and spec.envelope == "box"):
-        return 0.0 if spec.size[1] > spec.size[0] else math.pi / 2  # across the short side
+    if spec.shape in ("box", "mesh") or (spec.shape == "compound" and spec.envelope == "box"):
+        return (
+            0.0 if spec.size[1] > spec.size[0] else math.pi / 2
+        )  # across the short side (of the bounding box)
     return None
 
 
@@ -1095,7 +1111,7 @@ def _grasp_point(task: TaskSpec, spec: BodySpec) -> tuple[float, float, float]:
     obj = task.object(spec.name)
     if obj is not None:
         return obj.grasp_point
-    owner = task._link_owner(spec.name)
+    owner = task.link_owner(spec.name)
     if isinstance(owner, DrawerObject):
         return tuple(float(v) for v in owner.geometry.knob_position())  # type: ignore[return-value]
     return (0.0, 0.0, 0.0)

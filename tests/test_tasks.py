@@ -107,7 +107,9 @@ def test_the_reference_solution_pours_the_water_into_the_bowl(twin):
 def test_check_tasks_prints_successes_per_task_as_json():
     out = io.StringIO()
     with redirect_stdout(out):
-        code = check_tasks.main(["--task", "sponge_stacking", "--task", "shape_matching", "--seeds", "2", "--json"])
+        code = check_tasks.main(
+            ["--task", "sponge_stacking", "--task", "shape_matching", "--seeds", "2", "--json"]
+        )
     assert code == 0
     assert json.loads(out.getvalue()) == {
         "sponge_stacking": {"successes": 2, "seeds": 2},
@@ -162,18 +164,36 @@ bottom = "base"
     [
         pytest.param(('target = "base"', 'target = "plinth"'), "stages.1.target", id="unknown-reference"),
         pytest.param(('target = "base"\n', ""), "stages.1", id="place-without-target"),
-        pytest.param(('size = [0.05, 0.05, 0.05]', "size = [0.05, 0.05]"), "objects.0.box.size", id="box-size"),
+        pytest.param(
+            ("size = [0.05, 0.05, 0.05]", "size = [0.05, 0.05]"), "objects.0.box.size", id="box-size"
+        ),
         pytest.param(('kind = "stacked"', 'kind = "levitating"'), "success.0", id="unknown-predicate"),
         pytest.param(('bottom = "base"', 'bottom = "moon"'), "success.0.bottom", id="predicate-reference"),
-        pytest.param(('graspable = true', "graspable = true\nwobble = 3"), "objects.0.box.wobble", id="unknown-key"),
-        pytest.param(('x = [0.0, 0.1]', "x = [0.1, 0.0]"), "objects.0.box", id="inverted-range"),
         pytest.param(
-            ('shape = "box"\nsize = [0.08, 0.08, 0.02]', 'shape = "ring"\nouter_radius = 0.02\ninner_radius = 0.03\nheight = 0.02'),
+            ("graspable = true", "graspable = true\nwobble = 3"), "objects.0.box.wobble", id="unknown-key"
+        ),
+        pytest.param(("x = [0.0, 0.1]", "x = [0.1, 0.0]"), "objects.0.box", id="inverted-range"),
+        pytest.param(
+            (
+                'shape = "box"\nsize = [0.08, 0.08, 0.02]',
+                'shape = "ring"\nouter_radius = 0.02\ninner_radius = 0.03\nheight = 0.02',
+            ),
             "objects.1.ring",
             id="ring-radii",
         ),
-        pytest.param(('name = "grasp"', 'name = "grasp"\nrelative_to = "x"'), "stages.0.relative_to", id="stage-unknown-key"),
-        pytest.param(('instruction = "x"', 'instruction = "x"\n[particles]\nname = "water"\nlabel = "w"\ncontainer = "cube"\ncount = 10\nradius = 0.004'), "particles.container", id="particles-not-in-a-cup"),
+        pytest.param(
+            ('name = "grasp"', 'name = "grasp"\nrelative_to = "x"'),
+            "stages.0.relative_to",
+            id="stage-unknown-key",
+        ),
+        pytest.param(
+            (
+                'instruction = "x"',
+                'instruction = "x"\n[particles]\nname = "water"\nlabel = "w"\ncontainer = "cube"\ncount = 10\nradius = 0.004',
+            ),
+            "particles.container",
+            id="particles-not-in-a-cup",
+        ),
     ],
 )
 def test_a_bad_task_file_is_refused_naming_the_file_and_the_field(tmp_path: Path, edit, field):
@@ -192,15 +212,16 @@ def test_the_good_example_loads(tmp_path: Path):
 
 
 def test_a_compound_with_more_parts_than_pybullet_takes_is_refused(tmp_path: Path):
-    parts = ",\n".join(f'{{ shape = "box", size = [0.01, 0.01, 0.01], position = [{k * 0.01}, 0, 0] }}' for k in range(17))
+    parts = ",\n".join(
+        f'{{ shape = "box", size = [0.01, 0.01, 0.01], position = [{k * 0.01}, 0, 0] }}' for k in range(17)
+    )
     text = GOOD.replace(
         'shape = "box"\nsize = [0.08, 0.08, 0.02]',
         f'shape = "compound"\nenvelope_size = [0.2, 0.02, 0.02]\nparts = [\n{parts}\n]',
     )
     (tmp_path / "bad.toml").write_text(text)
-    task = tasks.load_task("bad", directory=tmp_path)
-    with pytest.raises(ValueError, match="at most 16"):
-        task.reset(0)
+    with pytest.raises(TaskError, match=r"objects\.1\.compound: .*at most 16"):
+        tasks.load_task("bad", directory=tmp_path)
 
 
 # --------------------------------------------------------------------------------- semantics enforced
@@ -209,8 +230,12 @@ def test_the_maze_keeps_the_turtle_low_so_it_cannot_be_lifted_over_the_walls(twi
     _run_stages(twin, 1)
     assert twin.world.attached == "turtle"
     here = np.array(twin.snapshot().tcp.position)
+    # 35 mm of lift are allowed (the walls are 50 mm high): a rise is cut where it would exceed that.
     over_the_wall = _filter(twin, 1, here + [0.0, 0.0, 0.1])
-    assert over_the_wall.status == "prefix" and over_the_wall.reason.startswith("prefix:lifted:turtle@")
+    assert over_the_wall.reason == "prefix:lifted:turtle@4"
+    assert over_the_wall.segment.waypoints[-1][2] - here[2] <= 0.035
+    low = _filter(twin, 1, here + [0.08, 0.0, 0.005])
+    assert low.reason == "ok"
     into_the_wall = _filter(twin, 1, here + [0.0, 0.12, 0.005])  # toward the back wall of the start corridor
     assert "collision:maze" in into_the_wall.reason
 
@@ -239,25 +264,33 @@ def test_opening_the_drawer_carries_the_screwdriver_and_is_judged_by_the_joint(t
     assert 0.16 < state.body("drawer").joint < 0.18
     moved = np.linalg.norm(np.array(state.body("screwdriver").position) - before)
     assert moved > 0.12  # it rode out with the drawer
-    ok, detail = tasks.succeeded(twin.task, twin.scene, {n: twin.world.pose(n) for n in twin.world.movable()}, None)
+    ok, detail = tasks.succeeded(
+        twin.task, twin.scene, {n: twin.world.pose(n) for n in twin.world.movable()}, None
+    )
     assert not ok and "drawer open 1" in detail and "screwdriver not on mat" in detail
 
 
 def test_a_piece_turned_away_from_its_slot_does_not_drop_in(twin):
     twin.reset("shape", "shape_matching", 0)
     solver = _run_stages(twin, 1)
+    solver.rise(1, solver.safe_height(1))
     goal = twin.stage_goal(1)
-    # The right place, but turned 30 degrees: filter without the stage's orientation target (AG-RCRM style).
+    # The right place, but turned 30 degrees: segments built without the stage's orientation target.
     turned = quat_multiply(quat_from_yaw(math.radians(30)), goal.tcp_orientation)
     here = np.array(twin.snapshot().tcp.position)
     above = np.array([goal.tcp_position[0], goal.tcp_position[1], here[2]])
     for target, gripper in ((above, "none"), (goal.tcp_position, "open")):
         segment = twin.interpolate(Proposal(id=1, target=tuple(target)), *twin.world.tcp(), turned)
         reply = twin.validate(
-            ValidateRequest(episode_id=twin.episode_id, version=twin.version, segment=segment, gripper=gripper)
+            ValidateRequest(
+                episode_id=twin.episode_id, version=twin.version, segment=segment, gripper=gripper
+            )
         )
         assert reply.ok, reply.reason
-    ok, detail = tasks.succeeded(twin.task, twin.scene, {n: twin.world.pose(n) for n in twin.world.movable()}, None)
+    ok, detail = tasks.succeeded(
+        twin.task, twin.scene, {n: twin.world.pose(n) for n in twin.world.movable()}, None
+    )
+    assert not ok
     assert "bar" in detail and "not down in the slot" in detail.split(";")[0], detail
     assert solver.moves >= 3
 
@@ -278,9 +311,13 @@ def test_the_pour_target_is_the_cup_tilted_toward_the_bowl_by_rigid_transfer():
         assert float(axis[:2] @ toward) > 0.9  # tilted toward the bowl
         expected = rigid_transfer(goal.object_orientation, np.array(state.grasp.orientation))  # paper Eq. 6
         assert quat_angle(goal.tcp_orientation, expected) < 1e-9
-        signals = tasks.predict_signals(task, 2, twin.scene, state, goal, goal.tcp_position, goal.tcp_orientation)
+        signals = tasks.predict_signals(
+            task, 2, twin.scene, state, goal, goal.tcp_position, goal.tcp_orientation
+        )
         assert signals.task_complete and signals.gripper == "none"
-        early = tasks.predict_signals(task, 2, twin.scene, state, goal, goal.tcp_position, np.array(state.tcp.orientation))
+        early = tasks.predict_signals(
+            task, 2, twin.scene, state, goal, goal.tcp_position, np.array(state.tcp.orientation)
+        )
         assert not early.task_complete
     finally:
         twin.close()
@@ -346,6 +383,8 @@ def test_a_mirror_applying_a_state_shows_the_drawer_and_the_water_where_the_twin
             mirror.apply(state)
             for body in state.bodies:
                 np.testing.assert_allclose(mirror.pose(body.name)[0], body.position, atol=1e-9)
-            np.testing.assert_allclose(mirror.particle_positions().reshape(-1, 3), np.array(state.particles).reshape(-1, 3))
+            np.testing.assert_allclose(
+                mirror.particle_positions().reshape(-1, 3), np.array(state.particles).reshape(-1, 3)
+            )
         finally:
             mirror.close()

@@ -219,3 +219,36 @@ def test_the_scripted_solution_achieves_the_task_in_the_twin(twin):
         twin.task, twin.scene, {n: twin.world.pose(n) for n in twin.world.movable()}, None
     )
     assert ok, detail
+
+
+def test_a_segment_that_hits_the_table_at_waypoint_17_keeps_waypoints_0_to_16(twin):
+    # The fingertips are FINGERTIP_BELOW_TCP below the TCP: a contact deeper than the slop starts below this height.
+    limit = cell.TABLE_HEIGHT + ur5e.FINGERTIP_BELOW_TCP - twin.config.contact_slop
+    start = np.array(
+        [0.0, -0.05, limit + 16 * 0.01 + 0.005]
+    )  # waypoint 16 is 5 mm above it, waypoint 17 5 mm below
+    outcome = _filter(twin, start, orientation=False).outcomes[0]
+    reply = twin.validate(
+        ValidateRequest(episode_id="ep", version=twin.version, segment=outcome.segment, gripper="none")
+    )
+    assert reply.ok, reply.reason
+    here = np.array(twin.snapshot().tcp.position)
+    np.testing.assert_allclose(here, start, atol=1e-3)
+    target = here + [0.0, 0.0, -0.25]  # 26 waypoints straight down at 1 cm
+    outcome = _filter(twin, target, orientation=False).outcomes[0]
+    full = twin.interpolate(
+        Proposal(id=1, target=tuple(target)), here, np.array(twin.snapshot().tcp.orientation), None
+    )
+    assert len(full.waypoints) == 26
+    assert outcome.status == "prefix" and outcome.reason == "prefix:collision:table@17"
+    assert len(outcome.segment.waypoints) == 17
+    np.testing.assert_array_equal(outcome.segment.waypoints, full.waypoints[:17])
+
+
+def test_the_filter_benchmark_reports_its_median(capsys):
+    from services.twin import bench
+
+    assert bench.main(["--json", "--runs", "2"]) == 0
+    result = __import__("json").loads(capsys.readouterr().out)
+    assert result["filter_ms"] > 0 and result["candidates"] == 8 and result["waypoints_per_candidate"] == 20
+    assert result["validate_ms"] is None or result["validate_ms"] > 0

@@ -139,7 +139,7 @@ class SimWorldBackend(RobotBackend):
         world = self._world()
         assert self.task is not None and self.scene is not None
         poses = {name: world.pose(name) for name in world.movable()}
-        return tasks.succeeded(self.task, self.scene, poses, world.attached)
+        return tasks.succeeded(self.task, self.scene, poses, world.attached, world.particle_positions())
 
     def close(self) -> None:
         if self.world is not None:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -32,6 +33,7 @@ from shared.geometry import matrix_pose, quat_to_matrix, yaw_of
 from shared.messages import BodySpec, MeshSpec, Pose, SceneSpec
 from shared.sim import cell
 from shared.sim.meshes import load_mesh
+from shared.sim.shapes import envelope_shape
 
 ORTHONORMAL_TOLERANCE = 1e-3
 UPRIGHT_TOLERANCE_DEG = 10.0  # a task-model object (a drawer, a bin) must stand upright within this
@@ -276,7 +278,13 @@ def _snap(body: BodySpec) -> BodySpec:
     if body.shape == "mesh" and body.mesh is not None:
         lowest = float((body.mesh.vertices @ rotation.T)[:, 2].min())
     else:
-        half = np.asarray(body.size[:3] if len(body.size) == 3 else [body.size[0]] * 2 + [body.size[-1]]) / 2
+        shape = envelope_shape(body)
+        if shape == "box":
+            half = np.asarray(body.size) / 2
+        elif shape == "cylinder":
+            half = np.array([body.size[0], body.size[0], body.size[1] / 2])
+        else:
+            half = np.full(3, body.size[0])
         lowest = -float(np.abs(rotation[2, :]) @ half)
     bottom = body.pose.position[2] + lowest
     gap = bottom - cell.TABLE_HEIGHT
@@ -289,16 +297,14 @@ def _snap(body: BodySpec) -> BodySpec:
 
 
 def _name_objects(message: str, names: list[str]) -> str:
-    """Put the object's name beside its index in validation messages ("objects.2 (mug).rotation")."""
-    out = []
-    for line in message.splitlines():
-        for i, name in enumerate(names):
-            marker = f": objects.{i}."
-            if marker in line:
-                line = line.replace(marker, f": objects.{i} ({name}).", 1)
-                break
-        out.append(line)
-    return "\n".join(out)
+    """Put the object's name beside its index in validation messages ("objects.2 (mug).rotation: ...")."""
+
+    def named(match: re.Match[str]) -> str:
+        index = int(match.group(1))
+        name = names[index] if index < len(names) else "?"
+        return f": objects.{index} ({name}){match.group(2)}"
+
+    return re.sub(r": objects\.(\d+)([.:])", named, message).replace("Value error, ", "")
 
 
 def same_geometry(a: SceneSpec, b: SceneSpec) -> bool:
@@ -320,3 +326,29 @@ def same_geometry(a: SceneSpec, b: SceneSpec) -> bool:
         if any(getattr(x, f) != getattr(y, f) for f in fields):
             return False
     return True
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Check a scene file and print the world pose of every body: ``python -m services.twin.real2sim FILE``."""
+    import argparse
+    import sys
+
+    parser = argparse.ArgumentParser(prog="python -m services.twin.real2sim", description=main.__doc__)
+    parser.add_argument("file")
+    args = parser.parse_args(argv)
+    try:
+        imported = Real2SimImporter().load(args.file)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"{args.file}: task {imported.task.name}, {len(imported.scene.bodies)} bodies")
+    for body in imported.scene.bodies:
+        x, y, z = body.pose.position
+        print(
+            f"  {body.name:<20} {body.shape:<9} at ({x:+.4f}, {y:+.4f}, {z:+.4f}) yaw {math.degrees(yaw_of(body.pose.orientation)):+.1f} deg"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -64,8 +64,8 @@ def ring(
 
     It collides as a coarser polygon than it is drawn: contact cost grows with the boxes touching (every box on
     the table or on another roll is a manifold of up to four points), and stacking only needs flat faces. The
-    collision polygon is inscribed in the drawn circle's envelope by its faces, so a jaw around the drawn roll
-    clears it too (its corners reach ``outer_radius / cos(pi / collision_segments)``).
+    collision polygon's corners lie on the outer circle, so nothing of it reaches past the drawn roll and a jaw
+    around the roll keeps its full clearance.
     """
     if not 0 < inner_radius < outer_radius:
         raise ValueError("a ring needs 0 < inner_radius < outer_radius")
@@ -74,7 +74,12 @@ def ring(
         p.model_copy(update={"role": "visual"})
         for p in round_wall(outer_radius, thickness, height, 0.0, segments)
     ]
-    solid = round_wall(outer_radius, thickness, height, 0.0, collision_segments)
+    apothem = outer_radius * math.cos(math.pi / collision_segments)
+    if apothem <= inner_radius:
+        raise ValueError(
+            "the collision polygon leaves no wall: use more collision_segments or a thicker ring"
+        )
+    solid = round_wall(apothem, apothem - inner_radius, height, 0.0, collision_segments)
     return drawn + [p.model_copy(update={"role": "collision"}) for p in solid]
 
 
