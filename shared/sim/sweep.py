@@ -226,16 +226,6 @@ class SweepScene:
             self.ids[name], position.tolist(), orientation.tolist(), physicsClientId=self.client
         )
 
-    def restore(self, world: World) -> None:
-        """Put the held body and what rides on it back where the physics world has them."""
-        moved = [self.held, *self.carried] if self.held is not None else []
-        for name in moved:
-            assert name is not None
-            position, orientation = world.pose(name)
-            pb.resetBasePositionAndOrientation(
-                self.ids[name], position.tolist(), orientation.tolist(), physicsClientId=self.client
-            )
-
     def contacts(self) -> list[Contact]:
         """Contacts of the robot and the held body at the current configuration."""
         c = self.client
