@@ -222,19 +222,23 @@ def write_outputs(
     written.append(weights)
     if template is not None:
         version = f"{template['version']}-refined-{stamp}"
+        rationale = " ".join(str(template.get("rationale", "")).split())
         lines = [
             "# Revised by `ag refine` with a meta-evaluator. Not active: select it with the evaluator's",
             f'# templates.structured = "{version}".',
+            *[f"# rationale: {rationale[k : k + 100]}" for k in range(0, len(rationale), 100)],
             f'version = "{version}"',
             f'prompt = "{template["prompt"]}"',
             f'description = "{template.get("description", "")} (refined)"',
         ]
         for key in ("system", "view", "assess", "reask"):
             lines.append(f"{key} = {_toml_string(template[key])}")
-        lines.append(f"rationale = {_toml_string(template.get('rationale', ''))}")
         path = out / f"{version}.toml"
         path.write_text("\n".join(lines) + "\n")
-        tomllib.loads(path.read_text())  # what we wrote must load as a template file
+        # What we wrote must load as a template file, exactly as the evaluator will load it.
+        from services.evaluator.prompts import load_template
+
+        load_template(out, version, template["prompt"])
         written.append(path)
     return written
 

@@ -307,7 +307,13 @@ class Oracle:
 
     # ---------------------------------------------------------------------------------------- answering
     def _rng(self, request: AssessRequest, view: int) -> np.random.Generator:
-        text = f"{self.config.seed}|{request.seed}|{request.episode_id}|{request.step}|{view}|{request.kind}|{request.prompt}"
+        # Seeded by what the question is, not by the episode's random id: the same task, seed and step draw the
+        # same perception noise in every run, so benchmarks and replays are reproducible (and variants of one seed
+        # share their noise draws, which makes their comparison fairer).
+        text = (
+            f"{self.config.seed}|{request.task.task}|{request.seed}|{request.step}|{request.task.stage.index}|"
+            f"{view}|{request.kind}|{request.prompt}"
+        )
         return np.random.default_rng(int.from_bytes(hashlib.sha256(text.encode()).digest()[:8], "little"))
 
     def assess(

@@ -1,0 +1,223 @@
+"""The evaluation harness: Wilson intervals, a tiny benchmark over real service processes whose tables match its
+store, failure categories from records, replay reproducing recorded decisions, and offline refinement."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+import tomllib
+
+import pytest
+
+from services.control import report
+from services.control.records import EpisodeRecord, StepRecord
+from services.control.refine import refine_weights, samples, write_outputs
+from services.control.store import EpisodeStore
+from services.evaluator import prompts
+from shared import tasks
+from shared.config import PROJECT_ROOT
+
+from .conftest import subprocess_env
+from .test_evaluator_openai import KEY_ENV, ChatServer, Reply, evaluator
+
+AG = [sys.executable, "-m", "services.cli"]
+ACTIVE_TEMPLATE = PROJECT_ROOT / "configs" / "prompts" / "structured-v1.toml"
+NOISY = 'evaluators=[{name = "oracle", provider = "oracle", seed = 3, noise = 0.8}]'
+
+
+@pytest.mark.parametrize(
+    ("successes", "trials", "low", "high"),
+    [
+        pytest.param(0, 10, 0.0, 0.2775, id="0/10"),
+        pytest.param(1, 10, 0.0179, 0.4042, id="1/10"),
+        pytest.param(5, 10, 0.2366, 0.7634, id="5/10"),
+        pytest.param(10, 10, 0.7225, 1.0, id="10/10"),
+    ],
+)
+def test_wilson_interval_matches_published_values(successes, trials, low, high):
+    assert report.wilson(successes, trials) == pytest.approx((low, high), abs=5e-4)
+
+
+def _record(status: str, reason: str, steps: list[StepRecord] | None = None, **extra) -> EpisodeRecord:
+    return EpisodeRecord(
+        id="e",
+        task="sponge_stacking",
+        instruction="i",
+        seed=0,
+        variant="full",
+        evaluators=["oracle"],
+        backend="sim",
+        status=status,
+        reason=reason,
+        created_at=0.0,
+        steps=steps or [],
+        **extra,
+    )
+
+
+def _step(index: int, validation_ok: bool = True, reason: str = "ok") -> StepRecord:
+    return StepRecord(
+        index=index, stage=0, stage_name="grasp", stage_step=index, count=3, radius=0.1, theta_deg=30, version=index,
+        validation={"ok": validation_ok, "reason": reason},
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("reason", "steps", "category"),
+    [
+        pytest.param(
+            "executor stopped the episode: divergence from the twin: TCP 30 mm",
+            [],
+            "divergence",
+            id="divergence",
+        ),
+        pytest.param(
+            "6 barren steps in a row: no feasible candidate",
+            [],
+            "candidate generation — nothing feasible",
+            id="nothing-feasible",
+        ),
+        pytest.param(
+            "6 barren steps in a row: no decision: 0 of 1 evaluators",
+            [],
+            "evaluator assessment",
+            id="no-decision",
+        ),
+        pytest.param(
+            "the evaluators signalled completion but the task is not achieved: offset 30 mm",
+            [],
+            "evaluator assessment",
+            id="wrong-completion",
+        ),
+        pytest.param("RemoteError: ag/c0/twin/main/filter: stale_version", [], "twin/scene", id="twin"),
+        pytest.param(
+            "step limit of 80 reached",
+            [_step(0), _step(1, False, "dropped:yellow_sponge")],
+            "dropped object",
+            id="dropped",
+        ),
+        pytest.param(
+            "step limit of 80 reached",
+            [_step(i, i % 2 == 0, "collision:table@3") for i in range(10)],
+            "execution — validation rejected",
+            id="rejected",
+        ),
+        pytest.param(
+            "step limit of 80 reached", [_step(i) for i in range(10)], "step limit", id="step-limit"
+        ),
+    ],
+)
+def test_failed_episodes_are_categorized_from_their_own_records(reason, steps, category):
+    assert report.categorize(_record("failed", reason, steps))[0] == category
+
+
+@pytest.fixture(scope="module")
+def tiny_benchmark(tmp_path_factory):
+    """2 tasks x 2 episodes x 2 variants on two cells of real service processes, with a noisy oracle."""
+    out = tmp_path_factory.mktemp("bench")
+    # Two tasks the oracle-driven loop finishes within 60 steps often enough to give both outcomes.
+    names = ["sponge_stacking", "slipper_arrangement"]
+    assert set(names) <= set(tasks.task_names())
+    started = time.monotonic()
+    result = subprocess.run(
+        [*AG, "bench", "tasks", "--tasks", ",".join(names), "--variants", "full,mvecw", "--episodes", "2",
+         "--workers", "2", "--no-render", "--json", "--out", str(out), "--set", NOISY, "--set", "planner.max_steps=60"],
+        env=subprocess_env(), capture_output=True, text=True, timeout=900,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr[-3000:]
+    return out, json.loads(result.stdout.splitlines()[-1]), result.stderr, time.monotonic() - started
+
+
+@pytest.mark.slow
+def test_the_tiny_benchmark_tables_match_the_episodes_in_its_store(tiny_benchmark):
+    out, document, stderr, _ = tiny_benchmark
+    store = EpisodeStore(out / "episodes.sqlite")
+    try:
+        records = [store.get(r.id) for r in store.list(limit=1000)]
+    finally:
+        store.close()
+    assert len(records) == 8 and all(r.status in ("succeeded", "failed") for r in records)
+    for row in document["results"]:
+        mine = [r for r in records if r.task == row["task"] and r.variant == row["variant"]]
+        assert row["episodes"] == len(mine) == 2
+        assert row["successes"] == sum(r.status == "succeeded" for r in mine)
+        assert row["evaluators"] == "oracle"
+    assert {r.seed for r in records} == {0, 1}
+    markdown = (out / "report.md").read_text()
+    assert "Simulation results" in markdown and "oracle" in markdown
+    for row in document["results"]:
+        assert f"{row['successes']}/{row['episodes']}" in markdown
+    for plot in ("success_by_task_variant.png", "heatmap_fig3.png"):
+        assert (out / plot).read_bytes().startswith(b"\x89PNG")
+    assert "4/8 episodes" in stderr and "8/8 episodes" in stderr  # the progress bar
+
+
+@pytest.mark.slow
+def test_replaying_a_recorded_episode_with_its_evaluator_reproduces_every_decision(tiny_benchmark):
+    out, _, _, _ = tiny_benchmark
+    store = EpisodeStore(out / "episodes.sqlite")
+    try:
+        ids = [r.id for r in store.list(limit=1000) if r.variant == "full"]
+    finally:
+        store.close()
+    for episode in ids:
+        result = subprocess.run(
+            [*AG, "replay", episode, "--evaluator", "oracle", "--store", str(out / "episodes.sqlite"), "--set", NOISY, "--json"],
+            env=subprocess_env(), capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+        assert result.returncode == 0, result.stderr
+        replay = json.loads(result.stdout)
+        assert replay["decisions"] >= 1 and replay["differing"] == 0, replay
+    other = subprocess.run(
+        [*AG, "replay", ids[0], "--evaluator", "oracle", "--store", str(out / "episodes.sqlite"),
+         "--set", 'evaluators=[{name = "oracle", provider = "oracle", seed = 99, noise = 2.5}]', "--json"],
+        env=subprocess_env(), capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert json.loads(other.stdout)["differing"] >= 1  # another evaluator does decide differently
+
+
+@pytest.mark.slow
+async def test_refinement_fits_weights_and_a_meta_evaluator_writes_a_new_template_version(
+    tiny_benchmark, tmp_path, monkeypatch
+):
+    out, _, _, _ = tiny_benchmark
+    store = EpisodeStore(out / "episodes.sqlite")
+    try:
+        records = [store.get(r.id) for r in store.list(limit=1000)]
+    finally:
+        store.close()
+    data = samples(records)
+    assert data and all(s.scores.shape == (4,) for s in data)
+    assert {s.outcome for s in data} == {0.0, 1.0}, "the tiny benchmark should have both outcomes"
+    fitted = refine_weights(data, [0.25, 0.35, 0.20, 0.20])
+    assert fitted["log_loss_refined"] <= fitted["log_loss_current"]
+    assert sum(fitted["weights"]) == pytest.approx(1.0, abs=1e-3) and min(fitted["weights"]) >= 0
+
+    from services.control.refine import revise_wording
+    from services.evaluator.config import OpenAIEvaluatorConfig
+
+    server = ChatServer()
+    await server.start()
+    try:
+        template = tomllib.loads(ACTIVE_TEMPLATE.read_text())
+        revision = {
+            k: template[k].replace("Be strict and specific", "Be strict, specific and calibrated")
+            for k in ("system", "view", "assess")
+        }
+        server.script = [Reply(content=json.dumps({**revision, "rationale": "calibration"}))]
+        monkeypatch.setenv(KEY_ENV, "sk-test-meta-0123456789")
+        spec = OpenAIEvaluatorConfig.model_validate(evaluator(server, tmp_path, name="meta"))
+        revised = await revise_wording(spec, template, fitted)
+    finally:
+        await server.stop()
+    sent = json.dumps(server.seen[0].body)
+    assert "mismatches" in sent and "fitted_weights" in sent
+    written = write_outputs(tmp_path / "refined", fitted, "test", revised)
+    weights = tomllib.loads(written[0].read_text())
+    assert weights["weights"] == fitted["weights"]
+    new = prompts.load_template(tmp_path / "refined", "structured-v1-refined-test", "structured")
+    assert "calibrated" in new.system.template and new.version == "structured-v1-refined-test"
+    # The active prompt and weights are untouched.
+    assert "calibrated" not in ACTIVE_TEMPLATE.read_text()
