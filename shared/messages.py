@@ -421,6 +421,7 @@ class ExecuteRequest(Message):
 
 class Divergence(Message):
     tcp_m: float
+    tcp_rad: float = 0.0  # angle between the executed and the predicted TCP orientation
     objects_m: float = 0.0
     worst_object: str | None = None
 

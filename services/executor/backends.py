@@ -4,8 +4,11 @@
   configurable reality gap (object pose noise, friction and mass scaling, calibration offset). Task success is judged
   here, in the world, not in the twin. Results on it are simulation results.
 - ``DryRunBackend``: checks and records, moves nothing; the "robot" is wherever it was last commanded.
+- ``RtdeBackend`` (``rtde_backend.py``): the real UR5e over ur_rtde.
 
-The executor service calls a backend from one thread at a time.
+Every backend executes the same ``motion.Trajectory``: the validated waypoints timed by the executor (one sample
+per control period). The executor service calls a backend from one thread at a time, except ``stop``, which may come
+from any thread while a segment runs and must make it end early (``Observation.aborted``).
 """
 
 from __future__ import annotations
@@ -13,11 +16,13 @@ from __future__ import annotations
 import abc
 import hashlib
 import math
+import threading
 from dataclasses import dataclass
 
 import numpy as np
 
-from services.executor.config import SimWorldConfig
+from services.executor.config import ExecutorConfig, SimWorldConfig
+from services.executor.motion import Trajectory
 from shared import tasks
 from shared.errors import KinematicsError, SafetyError
 from shared.geometry import quat_from_yaw, quat_multiply
@@ -31,16 +36,28 @@ class Observation:
     tcp: Pose
     bodies: list[BodyState] | None  # None where the backend cannot see objects (a real robot, dry run)
     attached: str | None = None
+    joints: np.ndarray | None = None  # the arm's joints where known (the joint-speed check starts from them)
+    holding: bool | None = None  # the gripper holds something (after a close); None: not measured
+    aborted: str | None = None  # the segment ended early, and why (protective stop, abort, lost connection)
+    detail: str = ""
 
 
 class RobotBackend(abc.ABC):
     name: str
 
+    @property
+    def period(self) -> float:
+        """The control period the trajectory is sampled at, seconds."""
+        return 1.0 / 125.0
+
+    def kinematics(self) -> ur5e.UR5eKinematics:
+        return ur5e.UR5eKinematics(cell.ROBOT_BASE, cell.ROBOT_BASE_YAW)
+
     @abc.abstractmethod
     def begin(self, scene: SceneSpec) -> Observation: ...
 
     @abc.abstractmethod
-    def execute(self, segment: Segment, gripper: Gripper) -> Observation: ...
+    def execute(self, segment: Segment, gripper: Gripper, trajectory: Trajectory) -> Observation: ...
 
     @abc.abstractmethod
     def observe(self) -> Observation: ...
@@ -50,10 +67,13 @@ class RobotBackend(abc.ABC):
         return None
 
     def stop(self) -> None:
-        """Stop any motion now (abort)."""
+        """Stop any motion now (abort); callable from any thread."""
 
     def close(self) -> None:
         """Release the robot / world."""
+
+    def health(self) -> dict[str, str | int | float | bool | None]:
+        return {}
 
 
 def _seed(scene: SceneSpec) -> int:
@@ -89,16 +109,24 @@ def perturb(scene: SceneSpec, config: SimWorldConfig) -> SceneSpec:
 class SimWorldBackend(RobotBackend):
     name = "sim"
 
-    def __init__(self, config: SimWorldConfig, max_tool_speed: float, max_joint_step: float = 1.0) -> None:
+    def __init__(
+        self, config: SimWorldConfig, control_hz: float = 125.0, max_joint_step: float = 1.0
+    ) -> None:
         self.config = config
-        self.max_tool_speed = max_tool_speed
+        self.control_hz = control_hz
         self.max_joint_step = max_joint_step
         self.world: World | None = None
         self.task: tasks.TaskSpec | None = None
         self.scene: SceneSpec | None = None
+        self._stop = threading.Event()
+
+    @property
+    def period(self) -> float:
+        return 1.0 / self.control_hz
 
     def begin(self, scene: SceneSpec) -> Observation:
         self.close()
+        self._stop.clear()
         self.task = tasks.load_task(scene.task)
         self.scene = perturb(scene, self.config)
         self.world = World(self.scene)
@@ -110,30 +138,56 @@ class SimWorldBackend(RobotBackend):
             raise SafetyError("the simulated world has no episode: begin one first")
         return self.world
 
-    def execute(self, segment: Segment, gripper: Gripper) -> Observation:
+    def execute(self, segment: Segment, gripper: Gripper, trajectory: Trajectory) -> Observation:
         world = self._world()
-        substeps = world.substeps_for(segment.waypoints, self.max_tool_speed)
+        # The world's robot follows the same timed samples the real one would: one sample per control period.
+        substeps = max(1, round(trajectory.dt / world.time_step))
+        reached = [0]
+
+        def check(index: int) -> None:
+            reached[0] = index
+            if self._stop.is_set():
+                raise _Stopped
+
         try:
             world.follow(
-                segment.waypoints,
-                segment.orientations,
+                trajectory.positions,
+                trajectory.orientations,
                 substeps=substeps,
                 max_joint_step=self.max_joint_step,
+                check=check,
             )
         except KinematicsError as exc:
             raise SafetyError(f"the world robot cannot follow the segment: {exc}") from None
+        except _Stopped:
+            world.hold()  # stop where the arm is
+            world.step(self.config.settle_steps)
+            return self._observation(
+                aborted=f"abort requested: segment aborted after {reached[0]}/{len(trajectory) - 1} samples"
+            )
         world.gripper_action(gripper, tasks.GRASP_REACH)
         world.step(self.config.settle_steps)
-        return self.observe()
+        observation = self._observation(detail=f"{len(trajectory)} samples at {1 / trajectory.dt:.0f} Hz")
+        if gripper == "close":
+            observation.holding = world.attached is not None
+        return observation
 
-    def observe(self) -> Observation:
+    def _observation(self, **extra: object) -> Observation:
         world = self._world()
         position, orientation = world.tcp()
         return Observation(
             tcp=Pose(position=tuple(position), orientation=tuple(orientation)),
             bodies=world.body_states(),
             attached=world.attached,
+            joints=world.joint_positions(),
+            **extra,  # type: ignore[arg-type]
         )
+
+    def observe(self) -> Observation:
+        return self._observation()
+
+    def stop(self) -> None:
+        self._stop.set()
 
     def success(self) -> tuple[bool, str] | None:
         world = self._world()
@@ -147,36 +201,54 @@ class SimWorldBackend(RobotBackend):
             self.world = None
 
 
+class _Stopped(Exception):
+    pass
+
+
 class DryRunBackend(RobotBackend):
-    """Moves nothing: records what would have been executed."""
+    """Moves nothing: records what would have been executed (the segment and its timed samples)."""
 
     name = "dry-run"
 
-    def __init__(self) -> None:
+    def __init__(self, control_hz: float = 125.0) -> None:
+        self.control_hz = control_hz
         self.tcp: Pose | None = None
-        self.executed: list[tuple[Segment, Gripper]] = []
+        self.joints: np.ndarray | None = None
+        self.executed: list[tuple[Segment, Gripper, Trajectory]] = []
+
+    @property
+    def period(self) -> float:
+        return 1.0 / self.control_hz
 
     def begin(self, scene: SceneSpec) -> Observation:
-        kin = ur5e.UR5eKinematics(cell.ROBOT_BASE, cell.ROBOT_BASE_YAW)
-        position, orientation = kin.tcp_pose(scene.robot_joints)
+        kin = self.kinematics()
+        self.joints = np.array(scene.robot_joints, dtype=np.float64)
+        position, orientation = kin.tcp_pose(self.joints)
         self.tcp = Pose(position=tuple(position), orientation=tuple(orientation))
         self.executed = []
         return self.observe()
 
-    def execute(self, segment: Segment, gripper: Gripper) -> Observation:
-        self.executed.append((segment, gripper))
+    def execute(self, segment: Segment, gripper: Gripper, trajectory: Trajectory) -> Observation:
+        self.executed.append((segment, gripper, trajectory))
+        if self.joints is not None:
+            q = self.kinematics().ik(segment.waypoints[-1], segment.orientations[-1], self.joints)
+            self.joints = q if q is not None else None
         self.tcp = Pose(position=tuple(segment.waypoints[-1]), orientation=tuple(segment.orientations[-1]))
         return self.observe()
 
     def observe(self) -> Observation:
         if self.tcp is None:
             raise SafetyError("dry run has no episode: begin one first")
-        return Observation(tcp=self.tcp, bodies=None)
+        return Observation(tcp=self.tcp, bodies=None, joints=self.joints)
 
 
-def make_backend(name: str, sim: SimWorldConfig, max_tool_speed: float) -> RobotBackend:
+def make_backend(name: str, config: ExecutorConfig, secret_env: str = "AG_TOKEN_SECRET") -> RobotBackend:
     if name == "sim":
-        return SimWorldBackend(sim, max_tool_speed)
+        return SimWorldBackend(config.sim, config.control_hz)
     if name == "dry-run":
-        return DryRunBackend()
+        return DryRunBackend(config.control_hz)
+    if name == "rtde":
+        from services.executor.rtde_backend import RtdeBackend  # only where a robot is configured
+
+        return RtdeBackend(config, secret_env)
     raise SafetyError(f"unknown executor backend {name!r}")

@@ -3,24 +3,34 @@
 It never trusts a peer because it can publish on a key: a segment moves the robot only when its token verifies
 against the secret shared with the twin, continues the executor's own version chain (``from_version`` equals the
 version it last reached, so a replayed or out-of-order token is refused), carries an unused nonce, lies inside the
-workspace box and within the motion limits. After each segment the executed TCP (and, in the simulated world, every
-object) is compared with the twin's committed prediction; past the thresholds the episode is halted.
+workspace box and within the displacement limits, starts where the robot is, and, once timed for the robot (one
+sample per control period, ``motion.plan``), stays within the tool speed, acceleration, angular speed and joint
+speed limits. These checks sit in front of every backend. After each segment the executed TCP (the sim world's, or
+the robot's ``getActualTCPPose``) and, in the simulated world, every object are compared with the twin's committed
+prediction; past the thresholds the episode is halted.
+
+Abort: from the REST API (control sends ``abort``), or when the control instance that was alive when the episode
+began loses its liveliness token (control died, or its host vanished from the network): the backend stops the robot
+at once (a running segment ends early) and the episode is halted until the next begin.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import time
 from collections import deque
 
 import numpy as np
 
 from services.config import ProjectConfig
+from services.executor import motion
 from services.executor.backends import Observation, RobotBackend, make_backend
 from shared import keys, tokens
 from shared.bus import Bus
 from shared.errors import SafetyError, TokenError
+from shared.geometry import quat_angle
 from shared.messages import (
     AbortReply,
     AbortRequest,
@@ -29,6 +39,7 @@ from shared.messages import (
     Divergence,
     ExecuteReply,
     ExecuteRequest,
+    Segment,
     TwinState,
     ValidatedSegment,
 )
@@ -46,25 +57,57 @@ class ExecutorService(Service):
         self.config = config.executor
         self.security = config.security
         self._secret = tokens.load_secret(config.security)
+        self.limits = motion.MotionLimits(
+            tool_speed=self.config.max_tool_speed,
+            tool_acceleration=self.config.max_tool_acceleration,
+            tool_angular_speed=self.config.max_tool_angular_speed,
+            joint_speed=self.config.max_joint_speed,
+        )
         self.backend: RobotBackend | None = None
+        self._backends: dict[str, RobotBackend] = {}  # kept across episodes (a robot connection is expensive)
         self.episode_id: str | None = None
         self.version: int | None = None
         self.halted: str | None = None
         self.executed = 0
+        self.last: Observation | None = None
+        self.last_divergence: Divergence | None = None
         self._nonces: deque[str] = deque(maxlen=4096)
         self._motion = asyncio.Lock()
         self._worker = SerialWorker("executor-robot")
+        self._controllers_alive: set[str] = set()
+        self._controllers: set[str] = set()  # control instances the running episode depends on
 
     async def start(self) -> None:
         self.bus.serve(self.key(keys.EXEC_BEGIN), keys.EXEC_BEGIN, self.begin)
         self.bus.serve(self.key(keys.EXEC_EXECUTE), keys.EXEC_EXECUTE, self.execute)
         self.bus.serve(self.key(keys.EXEC_ABORT), keys.EXEC_ABORT, self.abort)
+        self.bus.watch_alive("control", self._on_control)
 
     async def stop(self) -> None:
-        if self.backend is not None:
-            await self._worker.run(self.backend.stop)
-            await self._worker.run(self.backend.close)
+        for backend in self._backends.values():
+            backend.stop()
+        for backend in self._backends.values():
+            await self._worker.run(backend.close)
         self._worker.shutdown()
+
+    # ------------------------------------------------------------------------------------------ liveliness
+    def _on_control(self, service: str, instance: str, alive: bool) -> None:
+        if alive:
+            self._controllers_alive.add(instance)
+            return
+        self._controllers_alive.discard(instance)
+        if instance in self._controllers and self.episode_id is not None and not self.halted:
+            self._halt(
+                f"aborted: the controlling service control/{instance} disappeared (liveliness token gone)"
+            )
+
+    def _halt(self, reason: str) -> None:
+        """Stop the robot now and refuse every later segment of this episode."""
+        self.halted = reason
+        for backend in self._backends.values():
+            # Not behind the motion lock: a stop must reach the robot while a segment is running.
+            backend.stop()
+        log.warning("episode %s halted: %s", self.episode_id, reason)
 
     # ------------------------------------------------------------------------------------------ checking
     def _verify(self, grant: ValidatedSegment, kind: str) -> None:
@@ -80,7 +123,7 @@ class ExecutorService(Service):
             log.warning("refused a grant for episode %s: %s", grant.episode_id, exc.message)
             raise
 
-    def _check_motion(self, grant: ValidatedSegment) -> None:
+    def _check_motion(self, grant: ValidatedSegment) -> Segment:
         segment = grant.segment
         if segment is None:
             raise SafetyError("a segment grant without a segment")
@@ -100,6 +143,31 @@ class ExecutorService(Service):
             raise SafetyError(
                 f"segment of {float(gaps.sum()):.3f} m exceeds {self.config.max_segment_length} m"
             )
+        rotation = math.degrees(quat_angle(segment.orientations[0], segment.orientations[-1]))
+        if rotation > self.config.max_segment_rotation_deg:
+            raise SafetyError(
+                f"segment turns the tool {rotation:.0f} deg, over executor.max_segment_rotation_deg = "
+                f"{self.config.max_segment_rotation_deg:.0f}"
+            )
+        return segment
+
+    def _plan(self, backend: RobotBackend, segment: Segment) -> tuple[motion.Trajectory, dict[str, float]]:
+        """Time the segment for this backend and check the timing, the start and the joints (runs on the worker)."""
+        if self.last is not None:
+            offset = float(np.linalg.norm(np.array(self.last.tcp.position) - segment.waypoints[0]))
+            if offset > self.config.max_start_offset:
+                raise SafetyError(
+                    f"the segment starts {offset * 1000:.0f} mm from the robot's TCP, over "
+                    f"executor.max_start_offset = {self.config.max_start_offset * 1000:.0f} mm"
+                )
+        return motion.plan_within_limits(
+            segment.waypoints,
+            segment.orientations,
+            self.limits,
+            backend.period,
+            backend.kinematics(),
+            None if self.last is None else self.last.joints,
+        )
 
     # ------------------------------------------------------------------------------------------ serving
     async def begin(self, request: BeginRequest) -> BeginReply:
@@ -116,14 +184,30 @@ class ExecutorService(Service):
             self._nonces.append(grant.nonce)
             if self.backend is not None:
                 await self._worker.run(self.backend.stop)
-                await self._worker.run(self.backend.close)
-            backend = make_backend(backend_name, self.config.sim, self.config.max_tool_speed)
+                if self.backend.name != backend_name:
+                    await self._worker.run(self.backend.close)
+                    self._backends.pop(self.backend.name, None)
+            self.backend = None
+            self.episode_id = None
+            backend = self._backends.get(backend_name)
+            if backend is None:
+                backend = make_backend(backend_name, self.config, self.security.token_secret_env)
+                self._backends[backend_name] = backend
             observation: Observation = await self._worker.run(backend.begin, request.scene)
             self.backend = backend
             self.episode_id = grant.episode_id
             self.version = grant.to_version
             self.halted = None
-        log.info("episode %s begins on backend %s at v%d", grant.episode_id, backend_name, grant.to_version)
+            self.last = observation
+            self.last_divergence = None
+            self._controllers = set(self._controllers_alive)
+        log.info(
+            "episode %s begins on backend %s at v%d (controlled by %s)",
+            grant.episode_id,
+            backend_name,
+            grant.to_version,
+            ", ".join(f"control/{c}" for c in sorted(self._controllers)) or "no control service",
+        )
         return BeginReply(backend=backend_name, tcp=observation.tcp)
 
     async def execute(self, request: ExecuteRequest) -> ExecuteReply:
@@ -145,33 +229,54 @@ class ExecutorService(Service):
                 raise TokenError(
                     f"the grant starts at v{grant.from_version}, the robot is at v{self.version} (stale or replayed)"
                 )
-            self._check_motion(grant)
+            segment = self._check_motion(grant)
+            backend = self.backend
+            trajectory, peaks = await self._worker.run(self._plan, backend, segment)
             self._nonces.append(grant.nonce)
-            assert grant.segment is not None
+            if self.halted:  # an abort arrived while the segment was being checked
+                raise SafetyError(f"episode {self.episode_id} is halted: {self.halted}")
             try:
                 observation: Observation = await self._worker.run(
-                    self.backend.execute, grant.segment, grant.gripper
+                    backend.execute, segment, grant.gripper, trajectory
                 )
             except SafetyError as exc:
-                self.halted = exc.message
+                self.halted = self.halted or exc.message
                 raise
+            self.last = observation
+            divergence = self._divergence(observation, request.predicted)
+            self.last_divergence = divergence
+            if observation.aborted:
+                # The robot stopped somewhere inside the segment: the twin's state no longer holds.
+                self.halted = self.halted or observation.aborted
+                log.warning("episode %s: %s", self.episode_id, observation.aborted)
+                return self._reply(False, observation.aborted, observation, divergence, None, started)
             self.version = grant.to_version
             self.executed += 1
-            divergence = self._divergence(observation, request.predicted)
-            outcome = await self._worker.run(self.backend.success)
-        reason = ""
-        ok = True
-        if (
-            divergence.tcp_m > self.config.divergence_tcp
-            or divergence.objects_m > self.config.divergence_objects
-        ):
-            ok = False
-            reason = (
-                f"divergence from the twin: TCP {divergence.tcp_m * 1000:.0f} mm, "
-                f"{divergence.worst_object or 'objects'} {divergence.objects_m * 1000:.0f} mm"
-            )
+            outcome = await self._worker.run(backend.success)
+        reason = self._diverged(divergence, observation, request.predicted)
+        if reason:
             self.halted = reason
             log.warning("episode %s halted: %s", self.episode_id, reason)
+        else:
+            log.debug(
+                "episode %s v%d: %s, peaks %s",
+                self.episode_id,
+                self.version,
+                observation.detail,
+                {k: round(v, 3) for k, v in peaks.items()},
+            )
+        return self._reply(not reason, reason, observation, divergence, outcome, started)
+
+    def _reply(
+        self,
+        ok: bool,
+        reason: str,
+        observation: Observation,
+        divergence: Divergence,
+        outcome: tuple[bool, str] | None,
+        started: float,
+    ) -> ExecuteReply:
+        assert self.backend is not None
         return ExecuteReply(
             ok=ok,
             reason=reason,
@@ -183,9 +288,31 @@ class ExecutorService(Service):
             elapsed_ms=(time.perf_counter() - started) * 1000,
         )
 
+    def _diverged(self, divergence: Divergence, observation: Observation, predicted: TwinState) -> str:
+        """Why the world no longer matches the twin's committed prediction, or ""."""
+        reasons = []
+        if (
+            divergence.tcp_m > self.config.divergence_tcp
+            or divergence.objects_m > self.config.divergence_objects
+        ):
+            reasons.append(
+                f"TCP {divergence.tcp_m * 1000:.0f} mm, "
+                f"{divergence.worst_object or 'objects'} {divergence.objects_m * 1000:.0f} mm"
+            )
+        if math.degrees(divergence.tcp_rad) > self.config.divergence_tcp_deg:
+            reasons.append(f"TCP orientation {math.degrees(divergence.tcp_rad):.1f} deg")
+        if observation.holding is not None and observation.holding != (predicted.attached is not None):
+            reasons.append(
+                f"the twin expects the gripper to hold {predicted.attached}, it closed on nothing"
+                if predicted.attached is not None
+                else "the gripper holds something the twin does not expect"
+            )
+        return ("divergence from the twin: " + "; ".join(reasons)) if reasons else ""
+
     @staticmethod
     def _divergence(observation: Observation, predicted: TwinState) -> Divergence:
         tcp = float(np.linalg.norm(np.array(observation.tcp.position) - np.array(predicted.tcp.position)))
+        turn = quat_angle(observation.tcp.orientation, predicted.tcp.orientation)
         worst, worst_name = 0.0, None
         if observation.bodies is not None:
             actual = {b.name: np.array(b.position) for b in observation.bodies}
@@ -194,23 +321,26 @@ class ExecutorService(Service):
                     error = float(np.linalg.norm(actual[body.name] - np.array(body.position)))
                     if error > worst:
                         worst, worst_name = error, body.name
-        return Divergence(tcp_m=tcp, objects_m=worst, worst_object=worst_name)
+        return Divergence(tcp_m=tcp, tcp_rad=turn, objects_m=worst, worst_object=worst_name)
 
     async def abort(self, request: AbortRequest) -> AbortReply:
         if self.episode_id is not None and request.episode_id not in (self.episode_id, "*"):
             return AbortReply(stopped=False, detail=f"the executor runs episode {self.episode_id}")
-        self.halted = f"aborted: {request.reason}"
-        if self.backend is not None:
-            # Not behind the motion lock: a stop must reach the robot while a segment is running.
-            self.backend.stop()
-        log.warning("episode %s aborted: %s", self.episode_id, request.reason)
-        return AbortReply(stopped=True, detail=self.halted)
+        self._halt(f"aborted: {request.reason}")
+        return AbortReply(stopped=True, detail=self.halted or "")
 
     def health_detail(self) -> dict[str, str | int | float | bool | None]:
-        return {
+        detail: dict[str, str | int | float | bool | None] = {
             "backend": None if self.backend is None else self.backend.name,
             "episode": self.episode_id,
             "version": self.version,
             "halted": self.halted,
             "executed": self.executed,
+            "divergence_tcp_m": None
+            if self.last_divergence is None
+            else round(self.last_divergence.tcp_m, 4),
+            "controllers": ",".join(sorted(self._controllers)) or None,
         }
+        if self.backend is not None:
+            detail.update(self.backend.health())
+        return detail

@@ -1,0 +1,331 @@
+"""The real UR5e: ur_rtde's RTDEControlInterface(host, 125.0) + RTDEReceiveInterface, in a driver process.
+
+The backend converts the executor's timed samples (world frame, quaternions) into the controller's base frame
+(rotation vectors, ``frames.BaseFrame``) and has the driver (``rtde_driver.py``) servo through them with servoL, one
+per period, paced by ur_rtde's ``initPeriod``/``waitPeriod``. Protective and emergency stops, a stopped control
+script or a lost connection end the segment early: ``execute`` returns an ``Observation`` with ``aborted`` set to
+the reason (the executor halts the episode). An abort sends ``stop`` to the driver, which stops within one period
+(servoStop, then stopL). The driver feeds the controller's RTDE watchdog whenever it is idle, so the robot stops when
+the executor dies.
+
+Reconnect: when the driver reports a lost connection (or dies, or stops answering), the next call starts a new
+driver, which connects again (``reconnect_attempts`` times, ``reconnect_interval_s`` apart). A lost connection
+between segments is thus invisible to the episode (the next segment starts from where the robot is, which the start
+checks verify); one during a segment aborts that segment.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+from itertools import count
+from typing import Any
+
+import numpy as np
+
+from services.executor.backends import Observation, RobotBackend
+from services.executor.config import ExecutorConfig
+from services.executor.frames import BaseFrame
+from services.executor.motion import Trajectory
+from shared.errors import SafetyError
+from shared.messages import Gripper, Pose, SceneSpec, Segment
+from shared.sim import ur5e
+
+log = logging.getLogger("ag.executor.rtde")
+
+
+class DriverProcess:
+    """One ``rtde_driver`` child and the socket pair to it."""
+
+    def __init__(self, config: ExecutorConfig, secret_env: str) -> None:
+        rtde = config.rtde
+        assert rtde.host is not None
+        parent, child = socket.socketpair()
+        command = [
+            sys.executable,
+            "-m",
+            "services.executor.rtde_driver",
+            f"--fd={child.fileno()}",
+            f"--host={rtde.host}",
+            f"--frequency={rtde.frequency_hz}",
+            f"--gripper={rtde.gripper}",
+            f"--gripper-port={rtde.gripper_port}",
+            f"--gripper-speed={rtde.gripper_speed}",
+            f"--gripper-force={rtde.gripper_force}",
+            f"--gripper-timeout={rtde.gripper_timeout_s}",
+            f"--watchdog={rtde.watchdog_hz}",
+            f"--stale-after={rtde.stale_after_s}",
+            f"--connect-timeout={rtde.connect_timeout_s}",
+            f"--deceleration={config.stop_deceleration}",
+            f"--log-level={logging.getLevelName(log.getEffectiveLevel()).lower()}",
+        ]
+        env = {
+            k: v for k, v in os.environ.items() if k != secret_env
+        }  # the driver never needs the token secret
+        self.process = subprocess.Popen(
+            command, pass_fds=(child.fileno(),), stdin=subprocess.DEVNULL, env=env
+        )
+        child.close()
+        self.sock = parent
+        self._lines = parent.makefile("rb")
+        self._send_lock = threading.Lock()
+        self._ids = count(1)
+        self.lost: str | None = None
+
+    def alive(self) -> bool:
+        return self.lost is None and self.process.poll() is None
+
+    def _send(self, message: dict[str, Any]) -> None:
+        with self._send_lock:
+            self.sock.sendall((json.dumps(message) + "\n").encode())
+
+    def request(self, op: str, timeout: float, **args: Any) -> dict[str, Any]:
+        ident = next(self._ids)
+        try:
+            self.sock.settimeout(timeout)
+            self._send({"id": ident, "op": op, **args})
+            while True:
+                line = self._lines.readline()
+                if not line:
+                    self.lost = self.lost or "the RTDE driver process ended"
+                    raise SafetyError(f"rtde {op}: {self.lost}")
+                message = json.loads(line)
+                if message.get("event") == "lost":
+                    self.lost = str(message.get("reason", "connection lost"))
+                    continue
+                if message.get("id") != ident:
+                    continue
+                if "error" in message:
+                    if message.get("kind") == "connection":
+                        self.lost = str(message["error"])
+                    raise SafetyError(f"rtde {op}: {message['error']}")
+                result: dict[str, Any] = message["result"]
+                return result
+        except (TimeoutError, OSError) as exc:
+            self.lost = f"the RTDE driver did not answer {op} within {timeout:.1f} s ({exc})"
+            self.kill()
+            raise SafetyError(f"rtde {op}: {self.lost}") from None
+
+    def stop(self) -> None:
+        """From any thread: the driver stops the motion within one period."""
+        try:
+            self._send({"op": "stop"})
+        except OSError:
+            pass
+
+    def close(self, timeout: float = 5.0) -> None:
+        if self.process.poll() is None:
+            try:
+                self.request("close", timeout)
+            except SafetyError:
+                pass
+        self.kill()
+
+    def kill(self) -> None:
+        if self.process.poll() is None:
+            self.process.kill()
+        try:
+            self.process.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            log.error("the RTDE driver process %d does not end", self.process.pid)
+        for closing in (self._lines, self.sock):
+            try:
+                closing.close()
+            except OSError:
+                pass
+
+
+def _corners(waypoints: np.ndarray) -> list[int]:
+    """Indices where a path starts, turns and ends (safety planes are half-spaces: checking these covers the rest)."""
+    deltas = np.diff(waypoints, axis=0)
+    lengths = np.linalg.norm(deltas, axis=1)
+    keep = [0]
+    previous: np.ndarray | None = None
+    for i, (delta, length) in enumerate(zip(deltas, lengths, strict=True)):
+        if length < 1e-12:
+            continue
+        direction = delta / length
+        if previous is not None and float(np.linalg.norm(direction - previous)) > 1e-6:
+            keep.append(i)
+        previous = direction
+    if keep[-1] != len(waypoints) - 1:
+        keep.append(len(waypoints) - 1)
+    return keep
+
+
+class RtdeBackend(RobotBackend):
+    name = "rtde"
+
+    def __init__(self, config: ExecutorConfig, secret_env: str = "AG_TOKEN_SECRET") -> None:
+        if not config.rtde.host:
+            raise SafetyError("the rtde backend needs executor.rtde.host (the robot controller's address)")
+        self.config = config
+        self.rtde = config.rtde
+        self.secret_env = secret_env
+        self.frame = BaseFrame(self.rtde.base_position, math.radians(self.rtde.base_yaw_deg))
+        self.kin = ur5e.UR5eKinematics(self.rtde.base_position, math.radians(self.rtde.base_yaw_deg))
+        self.driver: DriverProcess | None = None
+        self.connections = 0
+        self.last_status: dict[str, Any] | None = None
+
+    @property
+    def period(self) -> float:
+        return 1.0 / self.rtde.frequency_hz
+
+    def kinematics(self) -> ur5e.UR5eKinematics:
+        return self.kin
+
+    # -------------------------------------------------------------------------------------- connection
+    def _connected(self) -> DriverProcess:
+        """The live driver, started (and connected) when there is none: this is the reconnect."""
+        if self.driver is not None and self.driver.alive():
+            return self.driver
+        if self.driver is not None:
+            log.warning("reconnecting to the robot at %s: %s", self.rtde.host, self.driver.lost)
+            self.driver.kill()
+            self.driver = None
+        last = ""
+        for attempt in range(1, self.rtde.reconnect_attempts + 1):
+            driver = DriverProcess(self.config, self.secret_env)
+            try:
+                self.last_status = driver.request("connect", self.rtde.connect_timeout_s + 10.0)
+            except SafetyError as exc:
+                last = exc.message
+                driver.kill()
+                log.warning(
+                    "connection %d/%d to %s failed: %s",
+                    attempt,
+                    self.rtde.reconnect_attempts,
+                    self.rtde.host,
+                    last,
+                )
+                if attempt < self.rtde.reconnect_attempts:
+                    time.sleep(self.rtde.reconnect_interval_s)
+                continue
+            self.driver = driver
+            self.connections += 1
+            log.info(
+                "connected to the robot controller at %s (connection %d)", self.rtde.host, self.connections
+            )
+            return driver
+        raise SafetyError(
+            f"cannot connect to the robot at {self.rtde.host} ({self.rtde.reconnect_attempts} attempts): {last}"
+        )
+
+    def _observation(self, status: dict[str, Any], **extra: Any) -> Observation:
+        position, orientation = self.frame.to_world(status["tcp"])
+        return Observation(
+            tcp=Pose(position=tuple(position), orientation=tuple(orientation)),
+            bodies=None,
+            joints=np.array(status["q"], dtype=np.float64),
+            **extra,
+        )
+
+    # ----------------------------------------------------------------------------------------- backend
+    def begin(self, scene: SceneSpec) -> Observation:
+        driver = self._connected()
+        status = driver.request(
+            "prepare",
+            self.rtde.connect_timeout_s + self.rtde.gripper_timeout_s * 2 + 5.0,
+            tcp_offset=list(self.rtde.tcp_offset),
+            watchdog_hz=self.rtde.watchdog_hz,
+        )
+        self.last_status = status
+        start = np.array(scene.robot_joints, dtype=np.float64)
+        error = np.abs(np.array(status["q"]) - start)
+        if float(error.max()) > self.rtde.start_joint_tolerance:
+            worst = int(error.argmax())
+            raise SafetyError(
+                f"the robot is not at the scene's start pose: joint {worst + 1} is {math.degrees(float(error[worst])):.1f} deg "
+                f"away (limit {math.degrees(self.rtde.start_joint_tolerance):.1f} deg): move it there first"
+            )
+        return self._observation(status)
+
+    def execute(self, segment: Segment, gripper: Gripper, trajectory: Trajectory) -> Observation:
+        if gripper != "none" and self.rtde.gripper == "none":
+            raise SafetyError(
+                f'the segment commands the gripper to {gripper} but executor.rtde.gripper is "none"'
+            )
+        driver = self._connected()
+        poses = self.frame.to_ur_path(trajectory.positions, trajectory.orientations)
+        checks = (
+            [
+                self.frame.to_ur(segment.waypoints[i], segment.orientations[i]).tolist()
+                for i in _corners(segment.waypoints)
+            ]
+            if self.rtde.safety_limit_check
+            else []
+        )
+        timeout = trajectory.duration * 2 + self.rtde.settle_timeout_s + self.rtde.gripper_timeout_s + 10.0
+        reply = driver.request(
+            "execute",
+            timeout,
+            poses=poses.tolist(),
+            dt=trajectory.dt,
+            lookahead=self.rtde.servo_lookahead_s,
+            gain=self.rtde.servo_gain,
+            deceleration=self.config.stop_deceleration,
+            check_poses=checks,
+            start_tolerance=self.rtde.start_tolerance,
+            settle_tolerance=self.rtde.settle_tolerance,
+            settle_timeout_s=self.rtde.settle_timeout_s,
+            gripper=gripper,
+        )
+        completed, total = int(reply["completed"]), int(reply["total"])
+        detail = f"{completed}/{total} servo targets at {1 / trajectory.dt:.0f} Hz"
+        if reply.get("late_cycles"):
+            detail += f", {reply['late_cycles']} late cycles (slowest {reply['slowest_cycle_ms']:.1f} ms)"
+        grip = reply.get("gripper")
+        holding = None if grip is None else bool(grip["holding"])
+        aborted = reply.get("aborted")
+        if aborted:
+            progress = float(trajectory.progress[max(completed - 1, 0)])
+            aborted = (
+                f"{aborted}: segment aborted after {completed}/{total} servo targets "
+                f"(waypoint {progress:.1f} of {len(segment.waypoints) - 1})"
+            )
+        status = reply.get("status")
+        if status is None:  # the connection is gone: where the robot stopped is unknown here
+            self.last_status = None
+            last = self.frame.to_world(poses[max(completed - 1, 0)])
+            return Observation(
+                tcp=Pose(position=tuple(last[0]), orientation=tuple(last[1])),
+                bodies=None,
+                joints=None,
+                aborted=aborted or "the connection to the robot was lost",
+                detail=detail + " (TCP: the last commanded target; the connection was lost)",
+            )
+        self.last_status = status
+        return self._observation(status, holding=holding, aborted=aborted, detail=detail)
+
+    def observe(self) -> Observation:
+        driver = self._connected()
+        status = driver.request("status", 5.0)
+        self.last_status = status
+        return self._observation(status)
+
+    def stop(self) -> None:
+        driver = self.driver
+        if driver is not None:
+            driver.stop()
+
+    def close(self) -> None:
+        if self.driver is not None:
+            self.driver.close()
+            self.driver = None
+
+    def health(self) -> dict[str, str | int | float | bool | None]:
+        status = self.last_status or {}
+        return {
+            "rtde_connected": self.driver is not None and self.driver.alive(),
+            "rtde_connections": self.connections,
+            "rtde_safety_mode": status.get("safety_mode"),
+            "rtde_program_running": status.get("program_running"),
+        }

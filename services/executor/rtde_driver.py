@@ -1,0 +1,455 @@
+"""The process that owns the connection to the UR controller: ur_rtde's interfaces, the gripper, the 125 Hz loop.
+
+``RtdeBackend`` (``rtde_backend.py``) starts it as ``python -m services.executor.rtde_driver --fd N ...`` and talks
+to it over a socket pair, one JSON object per line (never pickle). Why a process of its own:
+
+- ur_rtde's constructors hold the GIL while they connect and wait for the controller (seconds on a real robot):
+  in the executor's process that would freeze its asyncio loop, abort handling included;
+- ur_rtde 1.6.5's control interface reconnects on its own after a receive error, and its reconnect re-arms a flag it
+  never clears: it reconnects again and again and re-uploads its script each time. The only clean way out of that
+  state is to end the process; the backend then starts a fresh one (the reconnect);
+- the controller's RTDE watchdog (``setWatchdog``) needs ``input_int_register_0`` refreshed at least every 100 ms,
+  between segments too: this process kicks it whenever it is idle, and the robot stops when it goes silent.
+
+Requests (``{"id", "op", ...}``): ``connect``, ``prepare`` (safety state, script re-upload after a person cleared a
+stop, TCP, watchdog, gripper activation), ``status``, ``execute`` (servoL through the given base-frame poses, one per
+period, then hold, servoStop, gripper), ``close``. ``{"op": "stop"}`` needs no id and gets no answer: it is read on
+its own thread and stops the running motion within one period (servoStop, then stopL). Answers carry the request's
+``id`` and either the result or ``{"error", "kind"}``. When the connection is lost the process answers what it was
+doing, says ``{"event": "lost"}`` and exits.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import queue
+import socket
+import sys
+import threading
+import time
+from typing import Any
+
+from shared.errors import SafetyError
+
+log = logging.getLogger("ag.executor.rtde-driver")
+
+RECEIVE_VARIABLES = [
+    "timestamp",
+    "actual_TCP_pose",
+    "actual_q",
+    "robot_mode",
+    "safety_mode",
+    "safety_status_bits",
+    "runtime_state",
+    "robot_status_bits",
+]
+ROBOT_MODES = {
+    -1: "NO_CONTROLLER",
+    0: "DISCONNECTED",
+    1: "CONFIRM_SAFETY",
+    2: "BOOTING",
+    3: "POWER_OFF",
+    4: "POWER_ON",
+    5: "IDLE",
+    6: "BACKDRIVE",
+    7: "RUNNING",
+    8: "UPDATING_FIRMWARE",
+}
+SAFETY_MODES = {
+    1: "NORMAL",
+    2: "REDUCED",
+    3: "PROTECTIVE_STOP",
+    4: "RECOVERY",
+    5: "SAFEGUARD_STOP",
+    6: "SYSTEM_EMERGENCY_STOP",
+    7: "ROBOT_EMERGENCY_STOP",
+    8: "VIOLATION",
+    9: "FAULT",
+    10: "VALIDATE_JOINT_ID",
+    11: "UNDEFINED_SAFETY_MODE",
+    12: "AUTOMATIC_MODE_SAFEGUARD_STOP",
+    13: "SYSTEM_THREE_POSITION_ENABLING_STOP",
+}
+RUNNING = 7
+SAFE_MODES = (1, 2)  # NORMAL, REDUCED
+
+
+class Refused(Exception):
+    """Nothing moved: the request is refused (answered with kind "safety")."""
+
+
+class Lost(Exception):
+    """The connection to the controller is gone (answered with kind "connection"; the process then exits)."""
+
+
+class Abort(Exception):
+    def __init__(self, reason: str, lost: bool = False) -> None:
+        super().__init__(reason)
+        self.reason = reason
+        self.lost = lost
+
+
+class Driver:
+    def __init__(self, args: argparse.Namespace, send: Any) -> None:
+        self.args = args
+        self.send = send
+        self.control: Any = None
+        self.receive: Any = None
+        self.gripper: Any = None
+        self.stop_requested = threading.Event()
+        self.watchdog_armed = False
+        self.last_kick = 0.0
+        self._stamp = (-1.0, time.monotonic())  # (controller timestamp, when it last changed)
+
+    # ------------------------------------------------------------------------------------------- state
+    def _fresh(self) -> bool:
+        stamp = float(self.receive.getTimestamp())
+        now = time.monotonic()
+        if stamp != self._stamp[0]:
+            self._stamp = (stamp, now)
+        return now - self._stamp[1] <= self.args.stale_after
+
+    def connected(self) -> bool:
+        return bool(self.control is not None and self.control.isConnected() and self.receive.isConnected())
+
+    def status(self) -> dict[str, Any]:
+        r = self.receive
+        return {
+            "connected": self.connected(),
+            "program_running": bool(self.control.isProgramRunning()),
+            "robot_mode": int(r.getRobotMode()),
+            "safety_mode": int(r.getSafetyMode()),
+            "safety_status_bits": int(r.getSafetyStatusBits()),
+            "protective_stop": bool(r.isProtectiveStopped()),
+            "emergency_stop": bool(r.isEmergencyStopped()),
+            "tcp": [float(v) for v in r.getActualTCPPose()],
+            "q": [float(v) for v in r.getActualQ()],
+            "timestamp": float(r.getTimestamp()),
+        }
+
+    def fault(self) -> Abort | None:
+        """Why the robot cannot (or can no longer) follow commands, or None."""
+        r = self.receive
+        if not self.connected() or not self._fresh():
+            return Abort("the connection to the robot controller was lost", lost=True)
+        if r.isEmergencyStopped():
+            return Abort("emergency stop (a person must release it, then power on and release the brakes)")
+        if r.isProtectiveStopped():
+            return Abort("protective stop (a person must inspect the cell and unlock it on the pendant)")
+        mode = int(r.getSafetyMode())
+        if mode not in SAFE_MODES:
+            return Abort(f"the controller is in safety mode {SAFETY_MODES.get(mode, mode)}")
+        if not self.control.isProgramRunning():
+            return Abort(
+                "the control script stopped on the controller (watchdog, a program stop or an error)"
+            )
+        return None
+
+    # ----------------------------------------------------------------------------------------- requests
+    def connect(self) -> dict[str, Any]:
+        import rtde_control
+        import rtde_receive
+
+        host, frequency = self.args.host, self.args.frequency
+        try:
+            self.receive = rtde_receive.RTDEReceiveInterface(host, frequency, RECEIVE_VARIABLES)
+            self.control = rtde_control.RTDEControlInterface(host, frequency)
+        except RuntimeError as exc:
+            raise Lost(f"cannot connect to the robot controller at {host}: {exc}") from None
+        if self.args.gripper == "robotiq":
+            from services.executor.robotiq import RobotiqGripper
+
+            self.gripper = RobotiqGripper(
+                host,
+                self.args.gripper_port,
+                speed=self.args.gripper_speed,
+                force=self.args.gripper_force,
+                timeout_s=self.args.gripper_timeout,
+            )
+        self._stamp = (-1.0, time.monotonic())
+        time.sleep(2 * self.args.stale_after / 3)  # a few state packets, so that freshness can be judged
+        return self.status()
+
+    def prepare(self, request: dict[str, Any]) -> dict[str, Any]:
+        """Everything an episode needs before the first segment; refuses while the robot is stopped by safety."""
+        self.stop_requested.clear()
+        r = self.receive
+        if not self.connected() or not self._fresh():
+            raise Lost("the connection to the robot controller was lost")
+        if r.isEmergencyStopped():
+            raise Refused(
+                "the robot is emergency-stopped: a person must release it, power on and release the brakes"
+            )
+        if r.isProtectiveStopped():
+            raise Refused(
+                "the robot is protective-stopped: a person must inspect the cell and unlock it (never done automatically)"
+            )
+        mode = int(r.getSafetyMode())
+        if mode not in SAFE_MODES:
+            raise Refused(f"the controller is in safety mode {SAFETY_MODES.get(mode, mode)}")
+        robot_mode = int(r.getRobotMode())
+        if robot_mode != RUNNING:
+            raise Refused(
+                f"the robot is in mode {ROBOT_MODES.get(robot_mode, robot_mode)}: power it on and release the brakes"
+            )
+        if not self.control.isProgramRunning():
+            # After a stop a person cleared, the controller runs no program: upload ur_rtde's control script again.
+            self.control.reuploadScript()
+            deadline = time.monotonic() + self.args.connect_timeout
+            while not self.control.isProgramRunning():
+                if time.monotonic() > deadline:
+                    raise Refused("the controller did not start ur_rtde's control script")
+                time.sleep(0.01)
+        if not self.control.setTcp(list(request["tcp_offset"])):
+            raise Refused("the controller refused setTcp")
+        if not self.control.setWatchdog(float(request["watchdog_hz"])):
+            raise Refused("the controller refused setWatchdog")
+        self.watchdog_armed = True
+        if self.gripper is not None:
+            self.gripper.activate(self.poll)
+        time.sleep(3.0 / self.args.frequency)  # the new TCP shows in the next state packets
+        return self.status()
+
+    def poll(self) -> None:
+        """Between commands inside a request: keep the watchdog fed, notice stops and faults."""
+        self.kick()
+        if self.stop_requested.is_set():
+            raise Abort("abort requested")
+        fault = self.fault()
+        if fault is not None:
+            raise fault
+
+    def kick(self) -> None:
+        if self.watchdog_armed and self.control.isProgramRunning():
+            self.control.kickWatchdog()
+            self.last_kick = time.monotonic()
+
+    def within_limits(self, poses: list[list[float]]) -> None:
+        for k, pose in enumerate(poses):
+            if not self.control.isPoseWithinSafetyLimits(list(pose)):
+                raise Refused(
+                    f"check pose {k} {[round(v, 4) for v in pose]} is outside the controller's safety limits"
+                )
+
+    def execute(self, request: dict[str, Any]) -> dict[str, Any]:
+        poses: list[list[float]] = request["poses"]
+        dt = float(request["dt"])
+        deceleration = float(request["deceleration"])
+        fault = self.fault()
+        if fault is not None:
+            if fault.lost:
+                raise Lost(fault.reason)
+            raise Refused(f"the robot cannot move: {fault.reason}")
+        if self.stop_requested.is_set():
+            raise Refused("a stop was requested: begin a new episode first")
+        self.within_limits(request.get("check_poses", []))
+        actual = self.receive.getActualTCPPose()
+        offset = sum((a - b) ** 2 for a, b in zip(actual[:3], poses[0][:3], strict=True)) ** 0.5
+        if offset > float(request["start_tolerance"]):
+            raise Refused(
+                f"the TCP is {offset * 1000:.1f} mm from the segment's first waypoint "
+                f"(limit {float(request['start_tolerance']) * 1000:.1f} mm)"
+            )
+        completed, late, slowest = 0, 0, 0.0
+        aborted: Abort | None = None
+        servo = (
+            0.5,
+            0.5,
+            dt,
+            float(request["lookahead"]),
+            float(request["gain"]),
+        )  # speed/acc: unused by servoL
+        try:
+            for pose in poses:
+                start = self.control.initPeriod()
+                began = time.perf_counter()
+                if self.stop_requested.is_set():
+                    raise Abort("abort requested")
+                fault = self.fault()
+                if fault is not None:
+                    raise fault
+                if not self.control.servoL(list(pose), *servo):
+                    raise self.fault() or Abort("the controller did not accept a servo target")
+                completed += 1
+                spent = time.perf_counter() - began
+                slowest = max(slowest, spent)
+                late += spent > dt
+                self.control.waitPeriod(start)
+            # Hold the last target until the arm is there (servoj's lookahead lags), then stop servoing.
+            deadline = time.monotonic() + float(request["settle_timeout_s"])
+            while time.monotonic() < deadline:
+                start = self.control.initPeriod()
+                actual = self.receive.getActualTCPPose()
+                gap = sum((a - b) ** 2 for a, b in zip(actual[:3], poses[-1][:3], strict=True)) ** 0.5
+                if gap <= float(request["settle_tolerance"]):
+                    break
+                self.poll()
+                if not self.control.servoL(list(poses[-1]), *servo):
+                    raise self.fault() or Abort("the controller did not accept a servo target")
+                self.control.waitPeriod(start)
+            self.control.servoStop(deceleration)
+        except Abort as exc:
+            aborted = exc
+            if not exc.lost and self.control.isProgramRunning():
+                # A controlled stop now: end the servo thread, then stopL (the robot-side script does both).
+                self.control.servoStop(deceleration)
+                self.control.stopL(deceleration)
+        gripper: dict[str, Any] | None = None
+        command = request.get("gripper", "none")
+        if aborted is None and command != "none":
+            if self.gripper is None:
+                raise Refused(f"the segment commands the gripper to {command}, no gripper is configured")
+            try:
+                result = self.gripper.close(self.poll) if command == "close" else self.gripper.open(self.poll)
+                gripper = {"holding": result.holding, "position": result.position, "detail": result.detail}
+            except Abort as exc:
+                aborted = exc
+                if not exc.lost and self.control.isProgramRunning():
+                    self.control.stopL(deceleration)
+            except (
+                SafetyError
+            ) as exc:  # the gripper failed (connection, fault, timeout): the segment is not done
+                aborted = Abort(f"gripper: {exc.message}")
+        reply: dict[str, Any] = {
+            "completed": completed,
+            "total": len(poses),
+            "aborted": None if aborted is None else aborted.reason,
+            "lost": bool(aborted is not None and aborted.lost),
+            "gripper": gripper,
+            "late_cycles": late,
+            "slowest_cycle_ms": slowest * 1000,
+        }
+        if aborted is None or not aborted.lost:
+            reply["status"] = self.status()
+        return reply
+
+    def idle(self) -> None:
+        """Between requests: feed the watchdog; notice a lost connection."""
+        if self.control is None:
+            return
+        if not self.connected() or not self._fresh():
+            raise Lost("the connection to the robot controller was lost")
+        if time.monotonic() - self.last_kick >= 0.5 / max(self.args.watchdog, 1.0):
+            self.kick()
+
+    def close(self) -> None:
+        if self.control is not None:
+            try:
+                if self.connected() and self.control.isProgramRunning():
+                    self.control.stopL(self.args.deceleration)
+                    self.control.stopScript()
+            finally:
+                self.control.disconnect()
+                self.receive.disconnect()
+        if self.gripper is not None:
+            self.gripper.disconnect()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m services.executor.rtde_driver", description=__doc__)
+    parser.add_argument("--fd", type=int, required=True, help="the socket to the executor")
+    parser.add_argument("--host", required=True)
+    parser.add_argument("--frequency", type=float, default=125.0)
+    parser.add_argument("--gripper", choices=("robotiq", "none"), default="none")
+    parser.add_argument("--gripper-port", type=int, default=63352)
+    parser.add_argument("--gripper-speed", type=float, default=0.5)
+    parser.add_argument("--gripper-force", type=float, default=0.5)
+    parser.add_argument("--gripper-timeout", type=float, default=5.0)
+    parser.add_argument("--watchdog", type=float, default=10.0)
+    parser.add_argument("--stale-after", type=float, default=0.1)
+    parser.add_argument("--connect-timeout", type=float, default=20.0)
+    parser.add_argument("--deceleration", type=float, default=4.0)
+    parser.add_argument("--log-level", default="info")
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=args.log_level.upper(), format="%(asctime)s %(levelname)s executor/rtde-driver %(message)s"
+    )
+    sock = socket.socket(fileno=args.fd)
+    send_lock = threading.Lock()
+
+    def send(message: dict[str, Any]) -> None:
+        with send_lock:
+            sock.sendall((json.dumps(message) + "\n").encode())
+
+    driver = Driver(args, send)
+    requests: queue.Queue[dict[str, Any]] = queue.Queue()
+
+    def read() -> None:
+        """Requests go to the driver's thread; a stop is acted on here, at once."""
+        for line in sock.makefile("rb"):
+            try:
+                message = json.loads(line)
+            except ValueError:
+                log.warning("ignored a line that is not JSON")
+                continue
+            if message.get("op") == "stop":
+                driver.stop_requested.set()
+            else:
+                requests.put(message)
+        driver.stop_requested.set()  # the executor is gone: stop whatever moves, then leave
+        requests.put({"op": "close"})
+
+    threading.Thread(target=read, name="rtde-driver-reader", daemon=True).start()
+    handlers = {
+        "connect": lambda r: driver.connect(),
+        "prepare": driver.prepare,
+        "status": lambda r: driver.status(),
+    }
+    handlers["execute"] = driver.execute
+    while True:
+        try:
+            request = requests.get(timeout=0.02)
+        except queue.Empty:
+            try:
+                driver.idle()
+            except Lost as exc:
+                log.warning("%s", exc)
+                _leave(send, str(exc))
+            continue
+        op, ident = request.get("op"), request.get("id")
+        if op == "close":
+            try:
+                driver.close()
+            finally:
+                if ident is not None:
+                    send({"id": ident, "result": {"closed": True}})
+                os._exit(0)
+        handler = handlers.get(op)  # type: ignore[arg-type]
+        try:
+            if handler is None:
+                raise Refused(f"unknown request {op!r}")
+            result = handler(request)
+            send({"id": ident, "result": result})
+            if op == "execute" and result.get("lost"):
+                _leave(send, str(result["aborted"]))
+        except Refused as exc:
+            send({"id": ident, "error": str(exc), "kind": "safety"})
+        except Lost as exc:
+            send({"id": ident, "error": str(exc), "kind": "connection"})
+            _leave(send, str(exc))
+        except SafetyError as exc:  # the gripper refused or failed while preparing
+            send({"id": ident, "error": exc.message, "kind": "safety"})
+        except Abort as exc:  # a stop or a fault while preparing (gripper activation)
+            send({"id": ident, "error": exc.reason, "kind": "connection" if exc.lost else "safety"})
+            if exc.lost:
+                _leave(send, exc.reason)
+        except Exception as exc:  # a driver bug must still answer and end cleanly
+            log.exception("request %s failed", op)
+            send({"id": ident, "error": f"{type(exc).__name__}: {exc}", "kind": "internal"})
+
+
+def _leave(send: Any, reason: str) -> None:
+    """Say why and end the process: its ur_rtde objects cannot be trusted after a lost connection."""
+    try:
+        send({"event": "lost", "reason": reason})
+    finally:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(3)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
