@@ -781,15 +781,15 @@ class Gripper:
         target = float(self.vars["PRE"])
         rate = 255.0 / 0.6 * max(self.vars["SPE"], 1) / 255.0  # full stroke in ~0.6 s at full speed
         step = math.copysign(min(abs(target - self.position), rate * dt), target - self.position)
-        blocked = self.object_at is not None and (
-            (step > 0 and self.position <= self.object_at <= self.position + step)
-            or (step < 0 and self.position + step <= self.object_at <= self.position)
+        # An object between the fingers stops them while closing (OBJ 2); opening releases it.
+        blocked = (
+            self.object_at is not None and step > 0 and self.position < self.object_at <= self.position + step
         )
         if blocked:
             assert self.object_at is not None
             self.position = self.object_at
             self.moving = False
-            self.vars["OBJ"] = 2 if step > 0 else 1  # 2: contact while closing, 1: while opening
+            self.vars["OBJ"] = 2
         else:
             self.position += step
             if abs(self.position - target) < 1e-6:
@@ -1013,7 +1013,6 @@ class FakeController:
                     "watchdog_max_gap": robot.watchdog_max_gap,
                     "program": robot.program is not None,
                     "gripper_position": self.gripper.position,
-                    "clients": len(self.clients),
                 }
             if op == "records":
                 return {"records": robot.records[int(args.get("since", 0)) :]}

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.errors import SafetyError
-from shared.geometry import quat_angle, slerp
+from shared.geometry import normalize, quat_conjugate, quat_multiply
 from shared.sim.ur5e import UR5eKinematics
 
 _SAME = 1e-6  # relative tolerance for "the same direction / the same rotation ratio"
@@ -53,6 +53,29 @@ class Trajectory:
     @property
     def duration(self) -> float:
         return (len(self.positions) - 1) * self.dt
+
+
+def angle_between(a: np.ndarray, b: np.ndarray) -> float:
+    """Rotation angle between two orientations, accurate for tiny angles too (acos is not: ~1e-8 rad of noise)."""
+    r = quat_multiply(quat_conjugate(normalize(a)), normalize(b))
+    return 2.0 * math.atan2(float(np.linalg.norm(r[:3])), abs(float(r[3])))
+
+
+def slerp_exact(a: np.ndarray, b: np.ndarray, f: float) -> np.ndarray:
+    """SLERP at constant angular rate for any angle (``shared.geometry.slerp`` normalises a lerp for close
+    orientations, which is what the twin's waypoints are; between two of them the exact rate keeps the angular
+    speed of the samples exactly what the time law says)."""
+    a, b = normalize(a), normalize(b)
+    r = quat_multiply(quat_conjugate(a), b)
+    if r[3] < 0:
+        r = -r
+    s = float(np.linalg.norm(r[:3]))
+    if s < 1e-15:
+        return a
+    angle = 2.0 * math.atan2(s, float(r[3]))
+    half = 0.5 * f * angle
+    step = np.concatenate([r[:3] / s * math.sin(half), [math.cos(half)]])
+    return quat_multiply(a, step)
 
 
 def _runs(
@@ -114,7 +137,7 @@ def plan(waypoints: np.ndarray, orientations: np.ndarray, limits: MotionLimits, 
     orientations = np.asarray(orientations, dtype=np.float64)
     deltas = np.diff(waypoints, axis=0)
     lengths = np.linalg.norm(deltas, axis=1)
-    angles = np.array([quat_angle(a, b) for a, b in itertools.pairwise(orientations)])
+    angles = np.array([angle_between(a, b) for a, b in itertools.pairwise(orientations)])
     directions = deltas / np.maximum(lengths, 1e-300)[:, None]
     # The time each interval needs at the limits: the path parameter u is "seconds at full speed".
     costs = np.maximum(lengths / limits.tool_speed, angles / limits.tool_angular_speed)
@@ -143,7 +166,7 @@ def plan(waypoints: np.ndarray, orientations: np.ndarray, limits: MotionLimits, 
             if j == len(run) - 1 and u >= edges[-1]:
                 f = 1.0
             positions.append(waypoints[i] + f * deltas[i] if f < 1.0 else waypoints[i + 1])
-            quats.append(slerp(orientations[i], orientations[i + 1], f) if f < 1.0 else orientations[i + 1])
+            quats.append(slerp_exact(orientations[i], orientations[i + 1], f) if f < 1.0 else orientations[i + 1])
             progress.append(i + f)
     if len(positions) == 1:  # nothing moves: the one pose is the last waypoint's
         positions, quats, progress = [waypoints[-1]], [orientations[-1]], [float(len(waypoints) - 1)]
@@ -164,7 +187,7 @@ def measured(trajectory: Trajectory) -> dict[str, float]:
     velocity = np.diff(padded, axis=0) / dt
     acceleration = np.diff(velocity, axis=0) / dt
     angles = [
-        quat_angle(a, b)
+        angle_between(a, b)
         for a, b in zip(trajectory.orientations[:-1], trajectory.orientations[1:], strict=True)
     ]
     return {

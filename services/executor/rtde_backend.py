@@ -174,6 +174,7 @@ class RtdeBackend(RobotBackend):
         self.driver: DriverProcess | None = None
         self.connections = 0
         self.last_status: dict[str, Any] | None = None
+        self._prepared = False  # an episode has begun: a reconnect prepares the new connection the same way
 
     @property
     def period(self) -> float:
@@ -183,12 +184,29 @@ class RtdeBackend(RobotBackend):
         return self.kin
 
     # -------------------------------------------------------------------------------------- connection
-    def _connected(self) -> DriverProcess:
-        """The live driver, started (and connected) when there is none: this is the reconnect."""
+    def _prepare(self, driver: DriverProcess) -> dict[str, Any]:
+        status = driver.request(
+            "prepare",
+            self.rtde.connect_timeout_s + self.rtde.gripper_timeout_s * 2 + 5.0,
+            tcp_offset=list(self.rtde.tcp_offset),
+            watchdog_hz=self.rtde.watchdog_hz,
+        )
+        self.last_status = status
+        return status
+
+    def _connected(self, prepare: bool = True) -> DriverProcess:
+        """The live driver, started (and connected) when there is none: this is the reconnect.
+
+        A new connection during an episode is prepared like the first one (safety state, script, TCP, watchdog):
+        the robot stood still meanwhile (the controller's watchdog stopped the script), and the start checks of the
+        next segment verify that it is where the twin believes it is.
+        """
         if self.driver is not None and self.driver.alive():
             return self.driver
         if self.driver is not None:
-            log.warning("reconnecting to the robot at %s: %s", self.rtde.host, self.driver.lost)
+            log.warning(
+                "reconnecting to the robot at %s: %s", self.rtde.host, self.driver.lost or "the driver process ended"
+            )
             self.driver.kill()
             self.driver = None
         last = ""
@@ -214,6 +232,8 @@ class RtdeBackend(RobotBackend):
             log.info(
                 "connected to the robot controller at %s (connection %d)", self.rtde.host, self.connections
             )
+            if prepare and self._prepared:
+                self._prepare(driver)
             return driver
         raise SafetyError(
             f"cannot connect to the robot at {self.rtde.host} ({self.rtde.reconnect_attempts} attempts): {last}"
@@ -230,14 +250,9 @@ class RtdeBackend(RobotBackend):
 
     # ----------------------------------------------------------------------------------------- backend
     def begin(self, scene: SceneSpec) -> Observation:
-        driver = self._connected()
-        status = driver.request(
-            "prepare",
-            self.rtde.connect_timeout_s + self.rtde.gripper_timeout_s * 2 + 5.0,
-            tcp_offset=list(self.rtde.tcp_offset),
-            watchdog_hz=self.rtde.watchdog_hz,
-        )
-        self.last_status = status
+        self._prepared = False
+        status = self._prepare(self._connected(prepare=False))
+        self._prepared = True
         start = np.array(scene.robot_joints, dtype=np.float64)
         error = np.abs(np.array(status["q"]) - start)
         if float(error.max()) > self.rtde.start_joint_tolerance:

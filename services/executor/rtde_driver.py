@@ -74,6 +74,7 @@ SAFETY_MODES = {
     13: "SYSTEM_THREE_POSITION_ENABLING_STOP",
 }
 RUNNING = 7
+PLAYING = 2  # runtime_state
 SAFE_MODES = (1, 2)  # NORMAL, REDUCED
 
 
@@ -113,13 +114,18 @@ class Driver:
         return now - self._stamp[1] <= self.args.stale_after
 
     def connected(self) -> bool:
-        return bool(self.control is not None and self.control.isConnected() and self.receive.isConnected())
+        if self.receive is None or not self.receive.isConnected():
+            return False
+        return self.control is None or bool(self.control.isConnected())
+
+    def program_running(self) -> bool:
+        return int(self.receive.getRuntimeState()) == PLAYING
 
     def status(self) -> dict[str, Any]:
         r = self.receive
         return {
             "connected": self.connected(),
-            "program_running": bool(self.control.isProgramRunning()),
+            "program_running": self.program_running(),
             "robot_mode": int(r.getRobotMode()),
             "safety_mode": int(r.getSafetyMode()),
             "safety_status_bits": int(r.getSafetyStatusBits()),
@@ -142,7 +148,7 @@ class Driver:
         mode = int(r.getSafetyMode())
         if mode not in SAFE_MODES:
             return Abort(f"the controller is in safety mode {SAFETY_MODES.get(mode, mode)}")
-        if not self.control.isProgramRunning():
+        if self.control is None or not self.program_running():
             return Abort(
                 "the control script stopped on the controller (watchdog, a program stop or an error)"
             )
@@ -150,13 +156,17 @@ class Driver:
 
     # ----------------------------------------------------------------------------------------- requests
     def connect(self) -> dict[str, Any]:
-        import rtde_control
+        """The receive interface and the gripper; the control interface waits for ``prepare``.
+
+        ur_rtde's control interface uploads its script when it connects and gives up after 5 s when the controller
+        does not start it, which is what a controller in a protective or emergency stop does: so the robot's state
+        is read first, and the control interface only connects once the robot can run a program.
+        """
         import rtde_receive
 
         host, frequency = self.args.host, self.args.frequency
         try:
             self.receive = rtde_receive.RTDEReceiveInterface(host, frequency, RECEIVE_VARIABLES)
-            self.control = rtde_control.RTDEControlInterface(host, frequency)
         except RuntimeError as exc:
             raise Lost(f"cannot connect to the robot controller at {host}: {exc}") from None
         if self.args.gripper == "robotiq":
@@ -172,6 +182,14 @@ class Driver:
         self._stamp = (-1.0, time.monotonic())
         time.sleep(2 * self.args.stale_after / 3)  # a few state packets, so that freshness can be judged
         return self.status()
+
+    def _connect_control(self) -> None:
+        import rtde_control
+
+        try:
+            self.control = rtde_control.RTDEControlInterface(self.args.host, self.args.frequency)
+        except RuntimeError as exc:
+            raise Lost(f"ur_rtde's control interface could not start at {self.args.host}: {exc}") from None
 
     def prepare(self, request: dict[str, Any]) -> dict[str, Any]:
         """Everything an episode needs before the first segment; refuses while the robot is stopped by safety."""
@@ -195,11 +213,13 @@ class Driver:
             raise Refused(
                 f"the robot is in mode {ROBOT_MODES.get(robot_mode, robot_mode)}: power it on and release the brakes"
             )
-        if not self.control.isProgramRunning():
+        if self.control is None:
+            self._connect_control()
+        elif not self.program_running():
             # After a stop a person cleared, the controller runs no program: upload ur_rtde's control script again.
             self.control.reuploadScript()
             deadline = time.monotonic() + self.args.connect_timeout
-            while not self.control.isProgramRunning():
+            while not self.program_running():
                 if time.monotonic() > deadline:
                     raise Refused("the controller did not start ur_rtde's control script")
                 time.sleep(0.01)
@@ -223,7 +243,7 @@ class Driver:
             raise fault
 
     def kick(self) -> None:
-        if self.watchdog_armed and self.control.isProgramRunning():
+        if self.watchdog_armed and self.control is not None and self.program_running():
             self.control.kickWatchdog()
             self.last_kick = time.monotonic()
 
@@ -271,8 +291,15 @@ class Driver:
                 fault = self.fault()
                 if fault is not None:
                     raise fault
+                sent = time.perf_counter()
                 if not self.control.servoL(list(pose), *servo):
                     raise self.fault() or Abort("the controller did not accept a servo target")
+                if time.perf_counter() - sent > self.args.stale_after:
+                    # ur_rtde reconnects inside a command when its socket broke (and re-uploads its script):
+                    # the motion is no longer the one that was started.
+                    raise Abort(
+                        "the connection to the robot controller was interrupted during the segment", lost=True
+                    )
                 completed += 1
                 spent = time.perf_counter() - began
                 slowest = max(slowest, spent)
@@ -293,7 +320,7 @@ class Driver:
             self.control.servoStop(deceleration)
         except Abort as exc:
             aborted = exc
-            if not exc.lost and self.control.isProgramRunning():
+            if not exc.lost and self.program_running():
                 # A controlled stop now: end the servo thread, then stopL (the robot-side script does both).
                 self.control.servoStop(deceleration)
                 self.control.stopL(deceleration)
@@ -307,7 +334,7 @@ class Driver:
                 gripper = {"holding": result.holding, "position": result.position, "detail": result.detail}
             except Abort as exc:
                 aborted = exc
-                if not exc.lost and self.control.isProgramRunning():
+                if not exc.lost and self.program_running():
                     self.control.stopL(deceleration)
             except (
                 SafetyError
@@ -338,12 +365,13 @@ class Driver:
     def close(self) -> None:
         if self.control is not None:
             try:
-                if self.connected() and self.control.isProgramRunning():
+                if self.connected() and self.program_running():
                     self.control.stopL(self.args.deceleration)
                     self.control.stopScript()
             finally:
                 self.control.disconnect()
-                self.receive.disconnect()
+        if self.receive is not None:
+            self.receive.disconnect()
         if self.gripper is not None:
             self.gripper.disconnect()
 

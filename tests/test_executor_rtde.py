@@ -1,0 +1,422 @@
+"""The executor's rtde backend: the real ur_rtde library against the fake UR controller (``tests/fake_ur.py``).
+
+Real parts throughout: the twin validates the segments over Zenoh, the executor service runs its rtde backend (the
+ur_rtde driver process), the fake controller runs in its own process on a loopback address of its own and records
+what the library commanded. Proved here: the commanded path is the validated one, at 125 Hz; forged, replayed and
+out-of-box segments never reach the robot; a protective stop mid-path aborts the segment with its reason and
+recovery works once a person unlocked the robot; an abort (REST or the controller's liveliness) stops the robot with
+stopL; a dropped connection is reconnected; an emergency stop blocks episodes until it is released; the divergence
+monitor reads the robot's actual TCP pose (and the gripper's object detection).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services.executor.robotiq import RobotiqGripper
+from services.executor.service import ExecutorService
+from services.twin.service import TwinService
+from shared import keys, tasks
+from shared.bus import Bus
+from shared.config import ZenohSettings
+from shared.errors import RemoteError, SafetyError
+from shared.geometry import matrix_to_quat, pose_matrix, quat_angle, quat_from_yaw, slerp
+from shared.messages import (
+    AbortRequest,
+    BeginRequest,
+    ExecuteRequest,
+    FilterRequest,
+    HealthRequest,
+    Proposal,
+    ResetRequest,
+    ValidateRequest,
+)
+from shared.sim import cell, ur5e
+from tests import fake_ur
+from tests.conftest import make_config
+from tests.fake_ur import FakeUR
+
+SEED = 1
+TIMEOUT = 30.0
+DT = 1 / 125
+
+
+@pytest.fixture
+def scene():
+    return tasks.load_task("sponge_stacking").reset(SEED)
+
+
+@pytest.fixture
+def fake(scene) -> Iterator[FakeUR]:
+    with FakeUR.start(joints=scene.robot_joints, unlock_delay_s=0.3) as ur:
+        yield ur
+
+
+@pytest.fixture
+def rtde(tmp_path: Path, endpoint: str, secret: str, fake: FakeUR) -> Callable[..., object]:
+    """The project config with the rtde backend pointed at the fake (extra ``--set`` overrides on top)."""
+
+    def build(*extra: str):
+        return make_config(
+            tmp_path,
+            endpoint,
+            'executor.backends=["sim", "rtde", "dry-run"]',
+            f'executor.rtde.host="{fake.host}"',
+            # 2 shared cores: leave the freshness check room for scheduling hiccups of the test machine
+            "executor.rtde.stale_after_s=0.5",
+            *extra,
+        )
+
+    return build
+
+
+async def reset(bus: Bus, episode: str = "ep1"):
+    return await bus.request(
+        keys.TWIN_RESET.key("c0", "main"),
+        keys.TWIN_RESET,
+        ResetRequest(episode_id=episode, task="sponge_stacking", seed=SEED),
+        TIMEOUT,
+    )
+
+
+async def begin(bus: Bus, grant_reply, backend: str = "rtde"):
+    return await bus.request(
+        keys.EXEC_BEGIN.key("c0", "main"),
+        keys.EXEC_BEGIN,
+        BeginRequest(grant=grant_reply.grant, scene=grant_reply.scene, backend=backend),
+        TIMEOUT,
+    )
+
+
+async def validated(bus: Bus, state, offset, episode: str = "ep1", gripper: str = "none"):
+    """Filter one proposal at ``offset`` from the TCP and validate it: the twin's grant for that segment."""
+    target = tuple(np.array(state.tcp.position) + np.array(offset))
+    filtered = await bus.request(
+        keys.TWIN_FILTER.key("c0", "main"),
+        keys.TWIN_FILTER,
+        FilterRequest(
+            episode_id=episode, version=state.version, stage=0, proposals=[Proposal(id=1, target=target)]
+        ),
+        TIMEOUT,
+    )
+    assert filtered.outcomes[0].status == "ok", filtered.outcomes[0].reason
+    reply = await bus.request(
+        keys.TWIN_VALIDATE.key("c0", "main"),
+        keys.TWIN_VALIDATE,
+        ValidateRequest(
+            episode_id=episode, version=state.version, segment=filtered.outcomes[0].segment, gripper=gripper
+        ),
+        TIMEOUT,
+    )
+    assert reply.ok, reply.reason
+    return reply
+
+
+async def execute(bus: Bus, reply):
+    return await bus.request(
+        keys.EXEC_EXECUTE.key("c0", "main"),
+        keys.EXEC_EXECUTE,
+        ExecuteRequest(validated=reply.validated, predicted=reply.state),
+        TIMEOUT,
+    )
+
+
+def world_path(records: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+    """The commanded servoL poses (the controller's base frame, rotation vectors) in the world frame, computed
+    independently of the executor's own conversion: the cell's base pose and the fake's Rodrigues formula."""
+    world_base = pose_matrix(cell.ROBOT_BASE, quat_from_yaw(cell.ROBOT_BASE_YAW))
+    positions, orientations = [], []
+    for record in records:
+        t = world_base @ fake_ur.pose_to_matrix(record["pose"])
+        positions.append(t[:3, 3])
+        orientations.append(matrix_to_quat(t[:3, :3]))
+    return np.array(positions), np.array(orientations)
+
+
+def project(point: np.ndarray, waypoints: np.ndarray) -> tuple[float, int, float]:
+    best = (math.inf, 0, 0.0)
+    for i in range(len(waypoints) - 1):
+        span = waypoints[i + 1] - waypoints[i]
+        f = min(1.0, max(0.0, float((point - waypoints[i]) @ span) / float(span @ span)))
+        distance = float(np.linalg.norm(waypoints[i] + f * span - point))
+        if distance < best[0] - 1e-12:
+            best = (distance, i, f)
+    return best
+
+
+async def wait_for_servo(fake: FakeUR, count: int, timeout: float = 10.0) -> None:
+    deadline = asyncio.get_running_loop().time() + timeout
+    while len(await asyncio.to_thread(fake.records, "servoL")) < count:
+        assert asyncio.get_running_loop().time() < deadline, "the robot never moved"
+        await asyncio.sleep(0.02)
+
+
+async def test_the_validated_waypoints_are_servoed_exactly_at_125_hz_and_nothing_else_reaches_the_robot(
+    fake, rtde, start_service, client_bus
+):
+    await start_service(TwinService, "main")
+    executor = await start_service(ExecutorService, "main", rtde())
+    await asyncio.sleep(0.3)
+    first = await reset(client_bus)
+    started = await begin(client_bus, first)
+    assert started.backend == "rtde"
+    np.testing.assert_allclose(
+        started.tcp.position, first.state.tcp.position, atol=1e-5
+    )  # twin: settled physics
+    state = fake.state()
+    np.testing.assert_allclose(state["tcp_offset"], [0, 0, ur5e.TCP_OFFSET, 0, 0, 0], atol=1e-12)
+    assert state["watchdog_hz"] >= 10
+
+    step = await validated(client_bus, first.state, (0.06, 0.03, -0.05))
+    segment = step.validated.segment
+    # A forged segment (one waypoint moved) never reaches the robot.
+    moved = segment.waypoints.copy()
+    moved[-1, 2] -= 0.05
+    forged = step.model_copy(
+        update={
+            "validated": step.validated.model_copy(
+                update={"segment": segment.model_copy(update={"waypoints": moved})}
+            )
+        }
+    )
+    with pytest.raises(RemoteError) as caught:
+        await execute(client_bus, forged)
+    assert caught.value.code == "bad_token"
+    assert fake.records("servoL") == []
+
+    reply = await execute(client_bus, step)
+    assert reply.ok and reply.backend == "rtde", reply.reason
+    # getActualTCPPose after the segment: the validated endpoint (the fake tracks perfectly)
+    np.testing.assert_allclose(reply.tcp.position, segment.waypoints[-1], atol=1e-9)
+    assert reply.divergence.tcp_m < 0.005
+
+    servo = fake.records("servoL")
+    positions, orientations = world_path(servo)
+    waypoints, quats = segment.waypoints, segment.orientations
+    np.testing.assert_allclose(positions[0], waypoints[0], atol=1e-9)
+    np.testing.assert_allclose(positions[-1], waypoints[-1], atol=1e-9)
+    assert quat_angle(orientations[-1], quats[-1]) < 1e-7
+    progress = []
+    for p, q in zip(positions, orientations, strict=True):
+        distance, i, f = project(p, waypoints)
+        assert distance < 1e-9  # on the validated polyline
+        assert quat_angle(q, slerp(quats[i], quats[i + 1], f)) < 1e-6  # with the validated SLERP orientation
+        progress.append(i + f)
+    assert np.all(np.diff(progress) >= -1e-9)  # forward through every waypoint, in order
+    steps = np.linalg.norm(np.diff(positions, axis=0), axis=1)
+    assert steps.max() <= executor.config.max_tool_speed * DT * (1 + 1e-6)
+    # 125 Hz: one target per 8 ms period (the fake's clock; 2 shared cores, so the median, not every gap).
+    intervals = np.diff([r["t"] for r in servo])
+    assert 0.0075 < float(np.median(intervals)) < 0.0085
+    assert all(r["time"] == pytest.approx(DT) for r in servo)
+    kinds = [r["kind"] for r in fake.records()]
+    first_servo = kinds.index("servoL")
+    assert "isPoseWithinSafetyLimits" in kinds[:first_servo]
+    assert "servoStop" in kinds[first_servo:]
+    assert fake.state()["watchdog_max_gap"] < 0.1
+
+    # A replay of the executed grant, and a validated segment that leaves the workspace box, are refused.
+    with pytest.raises(RemoteError) as caught:
+        await execute(client_bus, step)
+    assert caught.value.code == "bad_token"
+    high = await validated(client_bus, step.state, (0.0, 0.32, 0.0))
+    with pytest.raises(RemoteError) as caught:
+        await execute(client_bus, high)
+    assert caught.value.code == "unsafe" and "workspace box" in caught.value.remote_message
+    assert len(fake.records("servoL")) == len(servo)
+
+
+async def test_a_protective_stop_mid_path_aborts_the_segment_and_recovery_needs_a_person(
+    fake, rtde, start_service, client_bus, scene
+):
+    await start_service(TwinService, "main")
+    await start_service(ExecutorService, "main", rtde())
+    await asyncio.sleep(0.3)
+    first = await reset(client_bus)
+    await begin(client_bus, first)
+    step = await validated(client_bus, first.state, (0.08, 0.0, -0.04))
+    fake.call("protective_stop_after", servo_targets=12)
+    reply = await execute(client_bus, step)
+    assert not reply.ok
+    assert "protective stop" in reply.reason and "segment aborted after" in reply.reason
+    assert len(fake.records("servoL")) == 12  # nothing was executed after the stop
+    # The episode is halted; the next grant is refused without touching the robot.
+    after = await validated(client_bus, step.state, (0.02, 0.0, 0.0))
+    with pytest.raises(RemoteError) as caught:
+        await execute(client_bus, after)
+    assert caught.value.code == "unsafe" and "halted" in caught.value.remote_message
+    # A new episode cannot begin while the robot is protective-stopped, and the executor never unlocks it.
+    second = await reset(client_bus, "ep2")
+    with pytest.raises(RemoteError) as caught:
+        await begin(client_bus, second)
+    assert "protective-stopped" in caught.value.remote_message
+    assert fake.state()["safety_mode"] == fake_ur.PROTECTIVE_STOP
+    assert not [r for r in fake.records("dashboard") if "unlock" in r["command"]]
+
+    # A person inspects the cell, unlocks the stop, and jogs the arm back to the start pose.
+    await asyncio.sleep(0.3)
+    assert fake.dashboard("unlock protective stop") == "Protective stop releasing"
+    fake.call("set", joints=scene.robot_joints)
+    programs = len(fake.records("program"))
+    third = await reset(client_bus, "ep3")
+    await begin(client_bus, third)
+    assert len(fake.records("program")) == programs + 1  # ur_rtde's control script uploaded again
+    again = await validated(client_bus, third.state, (0.05, 0.0, -0.03), episode="ep3")
+    reply = await execute(client_bus, again)
+    assert reply.ok, reply.reason
+
+
+@pytest.mark.parametrize("trigger", ["abort", "liveliness"])
+async def test_an_abort_stops_the_robot_mid_segment_with_stopl(
+    fake, rtde, start_service, client_bus, peer: Callable[[], ZenohSettings], trigger
+):
+    await start_service(TwinService, "main")
+    executor = await start_service(ExecutorService, "main", rtde("executor.max_tool_speed=0.04"))
+    controller = await Bus.connect(peer(), "c0")
+    try:
+        controller.declare_alive("control", "main")  # plays the control service the episode depends on
+        await asyncio.sleep(0.5)
+        first = await reset(client_bus)
+        await begin(client_bus, first)
+        step = await validated(client_bus, first.state, (0.08, 0.0, 0.0))
+        running = asyncio.create_task(execute(client_bus, step))
+        await wait_for_servo(fake, 15)
+        if trigger == "abort":
+            stopped = await client_bus.request(
+                keys.EXEC_ABORT.key("c0", "main"),
+                keys.EXEC_ABORT,
+                AbortRequest(episode_id="ep1", reason="operator"),
+                TIMEOUT,
+            )
+            assert stopped.stopped
+        else:
+            await controller.close()  # control vanishes: its liveliness token goes with its session
+        reply = await running
+    finally:
+        await controller.close()
+    assert not reply.ok and "abort requested" in reply.reason, reply.reason
+    assert ("aborted: operator" if trigger == "abort" else "control/main disappeared") in executor.halted
+    records = fake.records()
+    kinds = [r["kind"] for r in records]
+    last_servo = len(kinds) - 1 - kinds[::-1].index("servoL")
+    assert kinds[last_servo:].count("servoStop") == 1 and kinds[last_servo:].count("stopL") == 1
+    total = int(reply.reason.split("aborted after ")[1].split("/")[1].split(" ")[0])
+    assert len(fake.records("servoL")) < total
+
+
+async def test_a_dropped_connection_is_reconnected_between_segments_and_aborts_a_running_one(
+    fake, rtde, start_service, client_bus, scene
+):
+    await start_service(TwinService, "main")
+    executor = await start_service(ExecutorService, "main", rtde("executor.max_tool_speed=0.05"))
+    await asyncio.sleep(0.3)
+    first = await reset(client_bus)
+    await begin(client_bus, first)
+    assert executor.backend.connections == 1
+    fake.call("drop_connections")  # between segments
+    await asyncio.sleep(0.3)
+    step = await validated(client_bus, first.state, (0.03, 0.0, -0.02))
+    reply = await execute(client_bus, step)
+    assert reply.ok, reply.reason
+    assert executor.backend.connections == 2
+
+    nxt = await validated(client_bus, step.state, (0.06, 0.0, 0.0))
+    running = asyncio.create_task(execute(client_bus, nxt))
+    await wait_for_servo(fake, len(fake.records("servoL")) + 10)
+    fake.call("drop_connections")  # during a segment
+    reply = await running
+    assert not reply.ok and "connection" in reply.reason, reply.reason
+    # The robot stops on its own (the RTDE watchdog), a person brings it back; the next episode reconnects.
+    fake.wait_for(lambda s: s["runtime_state"] != fake_ur.PLAYING, timeout=5)
+    fake.call("set", joints=scene.robot_joints)
+    second = await reset(client_bus, "ep2")
+    await begin(client_bus, second)
+    assert executor.backend.connections == 3
+    health = await client_bus.request(
+        keys.health("executor").key("c0", "main"), keys.health("executor"), HealthRequest(), TIMEOUT
+    )
+    assert health.detail["rtde_connected"] and health.detail["rtde_connections"] == 3
+
+
+async def test_an_emergency_stop_blocks_episodes_until_released_powered_and_brakes_released(
+    fake, rtde, start_service, client_bus
+):
+    await start_service(TwinService, "main")
+    await start_service(ExecutorService, "main", rtde())
+    await asyncio.sleep(0.3)
+    fake.call("emergency_stop")
+    with pytest.raises(RemoteError) as caught:
+        await begin(client_bus, await reset(client_bus))
+    assert "emergency-stopped" in caught.value.remote_message
+    fake.call("release_emergency_stop")
+    with pytest.raises(RemoteError) as caught:
+        await begin(client_bus, await reset(client_bus, "ep2"))
+    assert "POWER_OFF" in caught.value.remote_message
+    assert fake.dashboard("power on") == "Powering on"
+    assert fake.dashboard("brake release") == "Brake releasing"
+    third = await reset(client_bus, "ep3")
+    await begin(client_bus, third)
+    reply = await execute(
+        client_bus, await validated(client_bus, third.state, (0.03, 0.0, 0.0), episode="ep3")
+    )
+    assert reply.ok, reply.reason
+
+
+@pytest.mark.parametrize("gap", ["tcp", "grasp"])
+async def test_the_divergence_monitor_reads_the_robot_and_halts_the_episode(
+    fake, rtde, start_service, client_bus, gap
+):
+    await start_service(TwinService, "main")
+    await start_service(ExecutorService, "main", rtde("executor.divergence_tcp=0.002"))
+    await asyncio.sleep(0.3)
+    first = await reset(client_bus)
+    await begin(client_bus, first)
+    if gap == "tcp":
+        fake.call(
+            "set", reported_error=[0.0025, 0, 0, 0, 0, 0]
+        )  # a calibration gap: the robot is not where commanded
+        step = await validated(client_bus, first.state, (0.03, 0.0, -0.02))
+    else:
+        fake.call("set", gripper_object_at=160)  # something between the fingers the twin does not know about
+        step = await validated(client_bus, first.state, (0.03, 0.0, -0.02), gripper="close")
+        assert step.grasped is None
+    reply = await execute(client_bus, step)
+    assert not reply.ok and "divergence from the twin" in reply.reason
+    if gap == "tcp":
+        assert reply.divergence.tcp_m == pytest.approx(0.0025, abs=1e-4)
+    else:
+        assert "does not expect" in reply.reason
+    with pytest.raises(RemoteError) as caught:
+        await execute(client_bus, await validated(client_bus, step.state, (0.01, 0.0, 0.0)))
+    assert "halted" in caught.value.remote_message
+
+
+def test_the_robotiq_driver_speaks_the_urcap_protocol(fake):
+    polls = []
+    gripper = RobotiqGripper(fake.host, fake_ur.GRIPPER_PORT, speed=1.0, force=0.5, timeout_s=5.0)
+    try:
+        gripper.activate(lambda: polls.append(1))
+        assert gripper.get("STA") == 3
+        fake.call("set", gripper_object_at=180)
+        closed = gripper.close(lambda: polls.append(1))
+        assert closed.holding and closed.position == 180
+        opened = gripper.open(lambda: polls.append(1))
+        assert not opened.holding and opened.position == 0
+        fake.call("set", gripper_object_at=None)
+        empty = gripper.close(lambda: polls.append(1))
+        assert (
+            not empty.holding and empty.position == 255 and empty.detail == "reached the requested position"
+        )
+        assert polls  # the caller's poll runs while the fingers travel (the watchdog is fed there)
+        with pytest.raises(SafetyError, match="refused"):
+            gripper.set(XYZ=1)
+    finally:
+        gripper.disconnect()
+    commands = [r["command"] for r in fake.records("gripper")]
+    assert commands[:2] == ["SET ACT 0", "SET ACT 1"] and "SET POS 255 SPE 255 FOR 128 GTO 1" in commands
