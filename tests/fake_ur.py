@@ -278,6 +278,11 @@ def inverse_kinematics(flange: np.ndarray, near: np.ndarray) -> np.ndarray | Non
     return best
 
 
+def _move_time(distance: float, v: float, a: float) -> float:
+    """Duration of a rest-to-rest trapezoid (or triangle) over ``distance`` at speed ``v``, acceleration ``a``."""
+    return 2 * math.sqrt(distance / a) if distance < v * v / a else distance / v + v / a
+
+
 # ------------------------------------------------------------------------------------------------ the robot
 class Controller:
     """The controller's state and the emulated rtde_control script; every method runs under ``self.lock``."""
@@ -522,6 +527,15 @@ class Controller:
                 self.protective_after = None
                 self.protective_stop("injected")
             return True
+        if cmd == 1:  # moveJ to joint positions
+            target = np.array(self.reg_pose(), dtype=float)
+            v, a = (
+                max(self.in_double[self.reg_offset + 6], 1e-3),
+                max(self.in_double[self.reg_offset + 7], 1e-3),
+            )
+            self.record(name, q=target.tolist(), v=v, a=a)
+            self.start_motion([(target, _move_time(float(np.abs(target - self.q).max()), v, a))])
+            return True
         if cmd in (3, 45):  # moveL to a pose, or the injected movel path
             moves = (
                 [(self.reg_pose(), self.in_double[self.reg_offset + 7], self.in_double[self.reg_offset + 6])]
@@ -529,7 +543,18 @@ class Controller:
                 else self.path
             )
             self.record(name, moves=[{"pose": p, "a": a, "v": v} for p, a, v in moves])
-            self.start_motion(moves)
+            plan: list[tuple[np.ndarray, float]] = []
+            q = self.q
+            for pose, a, v in moves:
+                target = self.ik(pose)
+                if target is None:
+                    self.record("script_error", error="movel: no IK solution", pose=pose)
+                    self.stop_program("script error")
+                    return True
+                distance = float(np.linalg.norm(self.tcp_matrix(target)[:3, 3] - self.tcp_matrix(q)[:3, 3]))
+                plan.append((target, _move_time(distance, max(v, 1e-3), max(a, 1e-3))))
+                q = target
+            self.start_motion(plan)
             return True
         if cmd in (16, 33, 34, 15):  # servoStop / stopL / stopJ / speedStop: a controlled stop
             self.record(name, deceleration=self.in_double[self.reg_offset], servoing=self.servoing)
@@ -562,20 +587,12 @@ class Controller:
         self.record(name)
         return True
 
-    def start_motion(self, moves: list[tuple[list[float], float, float]]) -> None:
-        """A blocking move: joints interpolated over the time each movel takes at its speed and acceleration."""
+    def start_motion(self, moves: list[tuple[np.ndarray, float]]) -> None:
+        """A blocking move: joints interpolated towards each target over the time the move takes."""
         plan: list[tuple[float, float, np.ndarray, np.ndarray]] = []
         t = time.monotonic()
         q = self.q
-        for pose, a, v in moves:
-            target = self.ik(pose)
-            if target is None:
-                self.record("script_error", error="movel: no IK solution", pose=pose)
-                self.stop_program("script error")
-                return
-            distance = float(np.linalg.norm(self.tcp_matrix(target)[:3, 3] - self.tcp_matrix(q)[:3, 3]))
-            v, a = max(v, 1e-3), max(a, 1e-3)
-            duration = 2 * math.sqrt(distance / a) if distance < v * v / a else distance / v + v / a
+        for target, duration in moves:
             plan.append((t, t + max(duration, CYCLE_S), q, target))
             t += max(duration, CYCLE_S)
             q = target

@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import asyncio
 import math
+import subprocess
+import sys
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -420,3 +422,27 @@ def test_the_robotiq_driver_speaks_the_urcap_protocol(fake):
         gripper.disconnect()
     commands = [r["command"] for r in fake.records("gripper")]
     assert commands[:2] == ["SET ACT 0", "SET ACT 1"] and "SET POS 255 SPE 255 FOR 128 GTO 1" in commands
+
+
+def test_the_home_tool_moves_the_arm_to_a_scene_start_only_when_told_to(fake):
+    target = tasks.load_task("sponge_stacking").reset(SEED + 1).robot_joints  # another seed: another start
+    command = [
+        sys.executable,
+        "-m",
+        "services.executor.home",
+        "--set",
+        f'executor.rtde.host="{fake.host}"',
+        "--task",
+        "sponge_stacking",
+        "--seed",
+        str(SEED + 1),
+    ]
+    dry = subprocess.run(command, capture_output=True, text=True, timeout=60)
+    assert dry.returncode == 1 and "--yes" in dry.stderr
+    assert fake.records("moveJ") == []
+    moved = subprocess.run([*command, "--yes"], capture_output=True, text=True, timeout=60)
+    assert moved.returncode == 0, moved.stderr
+    (move,) = fake.records("moveJ")
+    np.testing.assert_allclose(move["q"], target, atol=1e-12)
+    assert move["v"] == pytest.approx(0.3)
+    np.testing.assert_allclose(fake.state()["q"], target, atol=1e-9)

@@ -166,7 +166,9 @@ def plan(waypoints: np.ndarray, orientations: np.ndarray, limits: MotionLimits, 
             if j == len(run) - 1 and u >= edges[-1]:
                 f = 1.0
             positions.append(waypoints[i] + f * deltas[i] if f < 1.0 else waypoints[i + 1])
-            quats.append(slerp_exact(orientations[i], orientations[i + 1], f) if f < 1.0 else orientations[i + 1])
+            quats.append(
+                slerp_exact(orientations[i], orientations[i + 1], f) if f < 1.0 else orientations[i + 1]
+            )
             progress.append(i + f)
     if len(positions) == 1:  # nothing moves: the one pose is the last waypoint's
         positions, quats, progress = [waypoints[-1]], [orientations[-1]], [float(len(waypoints) - 1)]

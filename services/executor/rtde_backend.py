@@ -205,7 +205,9 @@ class RtdeBackend(RobotBackend):
             return self.driver
         if self.driver is not None:
             log.warning(
-                "reconnecting to the robot at %s: %s", self.rtde.host, self.driver.lost or "the driver process ended"
+                "reconnecting to the robot at %s: %s",
+                self.rtde.host,
+                self.driver.lost or "the driver process ended",
             )
             self.driver.kill()
             self.driver = None
