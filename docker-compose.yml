@@ -8,7 +8,8 @@
 # read-only, so a config change needs only a restart, not a rebuild. The services are Zenoh peers: they dial
 # the router (tcp/zenoh:7447, retrying in the background until it is up) and then mesh with each other.
 # Scale the render farm with `docker compose up --scale render=N` (each replica names itself host-pid).
-# tests/test_compose.py starts the services of this file as local processes (there is no Docker engine in CI).
+# tests/test_compose.py starts the services of this file as local processes (there is no Docker engine in CI);
+# like `docker compose up`, it leaves out services of profiles (ursim).
 
 name: antigrounding
 
@@ -99,5 +100,22 @@ services:
       start_period: 30s
       retries: 3
 
+  # Opt-in: `docker compose --profile ursim up` adds Universal Robots' URSim, a simulated UR5e controller with
+  # PolyScope in the browser (http://localhost:6080/vnc.html). Episodes that ask for the "rtde" backend drive it:
+  # the executor reaches it as host "ursim" (configs/compose.toml, [executor.rtde]). README: "A simulated UR5e".
+  ursim:
+    image: universalrobots/ursim_e-series:5.21.0
+    profiles: ["ursim"]
+    init: true
+    environment:
+      ROBOT_MODEL: UR5  # in the e-series image: the UR5e
+    ports:
+      # Loopback only: the controller's interfaces have no authentication.
+      - "127.0.0.1:6080:6080"  # PolyScope (noVNC)
+      - "127.0.0.1:29999:29999"  # dashboard server (power on, brake release, unlock protective stop)
+    volumes:
+      - ursim-programs:/ursim/programs
+
 volumes:
   control-store:
+  ursim-programs:

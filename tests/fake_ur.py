@@ -1029,6 +1029,7 @@ class FakeController:
                     "watchdog_hz": robot.watchdog_hz,
                     "watchdog_max_gap": robot.watchdog_max_gap,
                     "program": robot.program is not None,
+                    "boot": robot.boot,  # time.monotonic() of the fake at t = 0 of its records
                     "gripper_position": self.gripper.position,
                 }
             if op == "records":

@@ -163,7 +163,7 @@ def plan(compose: dict[str, Any], hub: str, control_port: int, store: Path, logd
     host_env = {key: os.environ[key] for key in HOST_ENV if key in os.environ}
     runs = []
     for name, service in compose["services"].items():
-        if name == "zenoh":
+        if name == "zenoh" or service.get("profiles"):  # compose starts profile services only when asked
             continue
         command = list(service["command"])
         assert command[:2] == ["python", "-m"], f"{name}: command {command} is not `python -m ...`"
@@ -266,6 +266,9 @@ def test_compose_file_shape() -> None:
     assert "zenoh" in services
     for name, service in services.items():
         if name == "zenoh":
+            continue
+        if service.get("profiles"):  # opt-in extras (URSim): a pinned image, never started by default
+            assert ":" in service["image"] and not service["image"].endswith(":latest"), name
             continue
         assert service["build"] == {"context": ".", "dockerfile": "deploy/Dockerfile"}, name
         assert "./configs:/app/configs:ro" in service["volumes"], name

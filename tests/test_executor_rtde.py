@@ -15,6 +15,7 @@ import asyncio
 import math
 import subprocess
 import sys
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -289,6 +290,7 @@ async def test_an_abort_stops_the_robot_mid_segment_with_stopl(
         step = await validated(client_bus, first.state, (0.08, 0.0, 0.0))
         running = asyncio.create_task(execute(client_bus, step))
         await wait_for_servo(fake, 15)
+        asked = time.monotonic()  # the same clock as the fake's (CLOCK_MONOTONIC is system-wide)
         if trigger == "abort":
             stopped = await client_bus.request(
                 keys.EXEC_ABORT.key("c0", "main"),
@@ -310,6 +312,9 @@ async def test_an_abort_stops_the_robot_mid_segment_with_stopl(
     assert kinds[last_servo:].count("servoStop") == 1 and kinds[last_servo:].count("stopL") == 1
     total = int(reply.reason.split("aborted after ")[1].split("/")[1].split(" ")[0])
     assert len(fake.records("servoL")) < total
+    # "At once": the last target reaches the robot soon after the stop was asked for (loose: 2 shared cores).
+    last = fake.state()["boot"] + records[last_servo]["t"]
+    assert last - asked < 0.5
 
 
 async def test_a_dropped_connection_is_reconnected_between_segments_and_aborts_a_running_one(
