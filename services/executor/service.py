@@ -69,6 +69,7 @@ class ExecutorService(Service):
         self.version: int | None = None
         self.halted: str | None = None
         self.executed = 0
+        self.moving = False  # a segment is being executed by the backend right now
         self.last: Observation | None = None
         self.last_divergence: Divergence | None = None
         self._nonces: deque[str] = deque(maxlen=4096)
@@ -235,6 +236,7 @@ class ExecutorService(Service):
             self._nonces.append(grant.nonce)
             if self.halted:  # an abort arrived while the segment was being checked
                 raise SafetyError(f"episode {self.episode_id} is halted: {self.halted}")
+            self.moving = True
             try:
                 observation: Observation = await self._worker.run(
                     backend.execute, segment, grant.gripper, trajectory
@@ -242,6 +244,8 @@ class ExecutorService(Service):
             except SafetyError as exc:
                 self.halted = self.halted or exc.message
                 raise
+            finally:
+                self.moving = False
             self.last = observation
             divergence = self._divergence(observation, request.predicted)
             self.last_divergence = divergence
@@ -336,6 +340,7 @@ class ExecutorService(Service):
             "version": self.version,
             "halted": self.halted,
             "executed": self.executed,
+            "moving": self.moving,
             "divergence_tcp_m": None
             if self.last_divergence is None
             else round(self.last_divergence.tcp_m, 4),
