@@ -322,6 +322,9 @@ class Controller:
         self.servo_count = 0
         self.records: list[dict[str, Any]] = []
         self.input_owner: dict[str, int] = {}
+        # The RTDE sockets of the sessions with input recipes: a real controller reads its inputs in real time,
+        # this process may fall behind on a loaded machine; input still unread is not the client's silence.
+        self.input_sockets: set[socket.socket] = set()
         self.drop_sockets: Callable[[], None] = lambda: None
 
     # ---- clock and records
@@ -389,6 +392,17 @@ class Controller:
             elif name.startswith("input_double_register_"):
                 self.in_double[int(name.rsplit("_", 1)[1])] = float(value)
         self.step(arrival=True)
+
+    def inputs_waiting(self) -> bool:
+        for sock in list(self.input_sockets):
+            try:
+                if sock.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT):
+                    return True
+            except (BlockingIOError, InterruptedError):
+                continue
+            except OSError:
+                self.input_sockets.discard(sock)
+        return False
 
     def reg_pose(self, first: int = 0) -> list[float]:
         return [self.in_double[self.reg_offset + first + i] for i in range(6)]
@@ -470,7 +484,11 @@ class Controller:
         now = time.monotonic()
         if self.runtime_state != PLAYING or now < self.program_ready_at:
             return
-        if self.watchdog_hz > 0 and now - self.last_int0 > 1.0 / self.watchdog_hz:
+        if (
+            self.watchdog_hz > 0
+            and now - self.last_int0 > 1.0 / self.watchdog_hz
+            and not self.inputs_waiting()
+        ):
             self.record("watchdog", gap=now - self.last_int0, min_frequency=self.watchdog_hz)
             self.stop_program("rtde watchdog: input_int_register_0 not updated")
             return
@@ -650,6 +668,7 @@ class RtdeSession:
             self.closed.set()
             self.streaming.clear()
             with self.robot.lock:
+                self.robot.input_sockets.discard(self.sock)
                 for name in [n for n, owner in self.robot.input_owner.items() if owner == self.ident]:
                     del self.robot.input_owner[name]
             with contextlib.suppress(OSError):
@@ -686,6 +705,7 @@ class RtdeSession:
                 ok = all(t in TYPE_FORMATS for t in types)
                 recipe = len(self.inputs) + 1 if ok else 0
                 if ok:
+                    robot.input_sockets.add(self.sock)
                     for name in names:
                         robot.input_owner[name] = self.ident
                     self.inputs[recipe] = (

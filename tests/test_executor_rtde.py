@@ -222,7 +222,7 @@ async def test_the_validated_waypoints_are_servoed_exactly_at_125_hz_and_nothing
     first_servo = kinds.index("servoL")
     assert "isPoseWithinSafetyLimits" in kinds[:first_servo]
     assert "servoStop" in kinds[first_servo:]
-    assert fake.state()["watchdog_max_gap"] < 0.1
+    assert fake.records("watchdog") == []  # the driver kept the controller's RTDE watchdog fed
 
     # A replay of the executed grant, and a validated segment that leaves the workspace box, are refused.
     with pytest.raises(RemoteError) as caught:
@@ -326,6 +326,12 @@ async def test_a_dropped_connection_is_reconnected_between_segments_and_aborts_a
     first = await reset(client_bus)
     await begin(client_bus, first)
     assert executor.backend.connections == 1
+    # Mid-episode the gripper may hold what the episode grasped: a reconnect must not mistake that for a
+    # closed gripper at an episode's start.
+    fake.call("set", gripper_object_at=150)
+    holding = RobotiqGripper(fake.host, fake_ur.GRIPPER_PORT, speed=1.0)
+    assert holding.close(lambda: None).holding
+    holding.disconnect()
     fake.call("drop_connections")  # between segments
     await asyncio.sleep(0.3)
     step = await validated(client_bus, first.state, (0.03, 0.0, -0.02))
@@ -341,7 +347,10 @@ async def test_a_dropped_connection_is_reconnected_between_segments_and_aborts_a
     assert not reply.ok and "connection" in reply.reason, reply.reason
     # The robot stops on its own (the RTDE watchdog), a person brings it back; the next episode reconnects.
     fake.wait_for(lambda s: s["runtime_state"] != fake_ur.PLAYING, timeout=5)
-    fake.call("set", joints=scene.robot_joints)
+    fake.call("set", joints=scene.robot_joints, gripper_object_at=None)
+    opening = RobotiqGripper(fake.host, fake_ur.GRIPPER_PORT, speed=1.0)
+    opening.open(lambda: None)
+    opening.disconnect()
     second = await reset(client_bus, "ep2")
     await begin(client_bus, second)
     assert executor.backend.connections == 3
@@ -429,6 +438,34 @@ def test_the_robotiq_driver_speaks_the_urcap_protocol(fake):
     assert commands[:2] == ["SET ACT 0", "SET ACT 1"] and "SET POS 255 SPE 255 FOR 128 GTO 1" in commands
 
 
+async def test_a_closed_gripper_blocks_the_episode_and_the_home_tool_opens_it(
+    fake, rtde, start_service, client_bus
+):
+    closing = RobotiqGripper(fake.host, fake_ur.GRIPPER_PORT, speed=1.0)
+    closing.activate(lambda: None)
+    closing.close(lambda: None)  # left closed by an earlier episode
+    closing.disconnect()
+    await start_service(TwinService, "main")
+    await start_service(ExecutorService, "main", rtde("executor.rtde.release_after_s=1"))
+    await asyncio.sleep(0.3)
+    with pytest.raises(RemoteError) as caught:
+        await begin(client_bus, await reset(client_bus))
+    assert "gripper is closed" in caught.value.remote_message
+    assert fake.state()["gripper_position"] == 255  # the executor opened nothing
+    await asyncio.sleep(2.5)  # the executor lets go of the idle robot: the tool can connect
+    home = await asyncio.to_thread(
+        subprocess.run,
+        [sys.executable, "-m", "services.executor.home", "--set", f'executor.rtde.host="{fake.host}"']
+        + ["--task", "sponge_stacking", "--seed", str(SEED), "--yes"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert home.returncode == 0, home.stderr
+    assert fake.state()["gripper_position"] == 0
+    await begin(client_bus, await reset(client_bus, "ep2"))
+
+
 def test_the_home_tool_moves_the_arm_to_a_scene_start_only_when_told_to(fake):
     target = tasks.load_task("sponge_stacking").reset(SEED + 1).robot_joints  # another seed: another start
     command = [
@@ -451,3 +488,25 @@ def test_the_home_tool_moves_the_arm_to_a_scene_start_only_when_told_to(fake):
     np.testing.assert_allclose(move["q"], target, atol=1e-12)
     assert move["v"] == pytest.approx(0.3)
     np.testing.assert_allclose(fake.state()["q"], target, atol=1e-9)
+
+
+async def test_the_robot_is_released_when_idle_and_taken_again_for_the_next_segment(
+    fake, rtde, start_service, client_bus
+):
+    await start_service(TwinService, "main")
+    executor = await start_service(ExecutorService, "main", rtde("executor.rtde.release_after_s=0.5"))
+    await asyncio.sleep(0.3)
+    first = await reset(client_bus)
+    await begin(client_bus, first)
+    step = await validated(client_bus, first.state, (0.03, 0.0, -0.02))
+    # Idle: the driver gives the robot back (stopL, stopScript, disconnect; ur_rtde's disconnects take ~1 s).
+    for _ in range(250):
+        if not executor.backend.driver.alive():
+            break
+        await asyncio.sleep(0.02)
+    assert not executor.backend.driver.alive()
+    assert fake.state()["runtime_state"] != fake_ur.PLAYING
+    reply = await execute(client_bus, step)  # connects and prepares again, then runs the segment
+    assert reply.ok, reply.reason
+    assert executor.backend.connections == 2
+    assert len(fake.records("setTcp")) == 2 and len(fake.records("setWatchdog")) == 2

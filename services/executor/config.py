@@ -92,6 +92,11 @@ class RtdeConfig(ConfigModel):
         3, ge=1, description="connection attempts before a begin or execute fails"
     )
     reconnect_interval_s: float = Field(1.0, ge=0, description="pause between connection attempts")
+    release_after_s: float = Field(
+        30.0,
+        gt=0,
+        description="idle time after which the robot is given back (reconnected on the next request)",
+    )
     safety_limit_check: bool = Field(
         True,
         description="ask the controller (isPoseWithinSafetyLimits) about a segment's ends and corners first",

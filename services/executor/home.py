@@ -1,8 +1,8 @@
-"""``python -m services.executor.home --task T --seed S --yes``: move the UR5e to a scene's start pose (moveJ).
+"""``python -m services.executor.home --task T --seed S --yes``: the UR5e to a scene's start (moveJ, jaw open).
 
 The rtde backend begins an episode only with the arm at the scene's start joints (the twin plans from them), and
 every seed has its own start. This is the operator's way to get there without the teach pendant: one moveJ at a
-low joint speed from wherever the arm is. It is not a twin-validated motion: the path between the current and the
+low joint speed from wherever the arm is, then the gripper opened (with ``gripper = "robotiq"``). It is not a twin-validated motion: the path between the current and the
 start pose is not collision-checked, so run it only with the cell clear, watching the robot, hand on the e-stop.
 ``--yes`` says so; without it the tool prints the move and exits. It refuses while the robot is stopped by safety
 (a person clears that on the pendant first) and never unlocks anything.
@@ -15,6 +15,7 @@ import math
 import sys
 
 from services.config import load_project_config
+from services.executor.robotiq import RobotiqGripper
 from shared import tasks
 from shared.errors import AGError, ConfigError
 
@@ -59,7 +60,17 @@ def main(argv: list[str] | None = None) -> int:
                 file=sys.stderr,
             )
             return 3
-        control = rtde_control.RTDEControlInterface(rtde.host, rtde.frequency_hz)
+        try:
+            control = rtde_control.RTDEControlInterface(rtde.host, rtde.frequency_hz)
+        except RuntimeError as exc:
+            if "in use" in str(exc).lower():
+                print(
+                    "error: another RTDE client holds the robot's inputs (the executor, during an episode: it "
+                    f"lets go after executor.rtde.release_after_s = {rtde.release_after_s:.0f} s idle)",
+                    file=sys.stderr,
+                )
+                return 4
+            raise
         try:
             control.setTcp(list(rtde.tcp_offset))
             if not control.moveJ(target, args.speed, 0.5):
@@ -73,12 +84,21 @@ def main(argv: list[str] | None = None) -> int:
                     file=sys.stderr,
                 )
                 return 3
+            if rtde.gripper == "robotiq":  # every episode starts with the jaw open
+                gripper = RobotiqGripper(
+                    rtde.host, rtde.gripper_port, speed=rtde.gripper_speed, force=rtde.gripper_force
+                )
+                try:
+                    gripper.activate(control.kickWatchdog)
+                    gripper.open(control.kickWatchdog)
+                finally:
+                    gripper.disconnect()
         finally:
             control.stopScript()
             control.disconnect()
     finally:
         receive.disconnect()
-    print("at the start pose")
+    print("at the start pose" + (", gripper open" if rtde.gripper == "robotiq" else ""))
     return 0
 
 

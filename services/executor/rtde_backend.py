@@ -9,7 +9,9 @@ the reason (the executor halts the episode). An abort sends ``stop`` to the driv
 the executor dies.
 
 Reconnect: when the driver reports a lost connection (or dies, or stops answering), the next call starts a new
-driver, which connects again (``reconnect_attempts`` times, ``reconnect_interval_s`` apart). A lost connection
+driver, which connects again (``reconnect_attempts`` times, ``reconnect_interval_s`` apart). The driver also gives
+the robot back after ``release_after_s`` without a request (a person may need the controller: the pendant, the
+``home`` tool); the next call connects again the same way. A lost connection
 between segments is thus invisible to the episode (the next segment starts from where the robot is, which the start
 checks verify); one during a segment aborts that segment.
 """
@@ -34,6 +36,7 @@ from services.executor.backends import Observation, RobotBackend
 from services.executor.config import ExecutorConfig
 from services.executor.frames import BaseFrame
 from services.executor.motion import Trajectory
+from services.executor.rtde_driver import RELEASED
 from shared.errors import SafetyError
 from shared.messages import Gripper, Pose, SceneSpec, Segment
 from shared.sim import ur5e
@@ -64,6 +67,7 @@ class DriverProcess:
             f"--stale-after={rtde.stale_after_s}",
             f"--connect-timeout={rtde.connect_timeout_s}",
             f"--deceleration={config.stop_deceleration}",
+            f"--release-after={rtde.release_after_s}",
             f"--log-level={logging.getLevelName(log.getEffectiveLevel()).lower()}",
         ]
         env = {
@@ -81,6 +85,13 @@ class DriverProcess:
 
     def alive(self) -> bool:
         return self.lost is None and self.process.poll() is None
+
+    def released(self) -> bool:
+        """The driver ended itself after being idle: it took no request after deciding to."""
+        try:
+            return self.process.wait(timeout=2.0) == RELEASED
+        except subprocess.TimeoutExpired:
+            return False
 
     def _send(self, message: dict[str, Any]) -> None:
         with self._send_lock:
@@ -184,13 +195,14 @@ class RtdeBackend(RobotBackend):
         return self.kin
 
     # -------------------------------------------------------------------------------------- connection
-    def _prepare(self, driver: DriverProcess) -> dict[str, Any]:
-        status = driver.request(
-            "prepare",
-            self.rtde.connect_timeout_s + self.rtde.gripper_timeout_s * 2 + 5.0,
-            tcp_offset=list(self.rtde.tcp_offset),
-            watchdog_hz=self.rtde.watchdog_hz,
-        )
+    def _prepare(self, driver: DriverProcess | None = None) -> dict[str, Any]:
+        """At an episode's start (no ``driver``: connect as needed) or on a new connection during one (the gripper
+        may then hold what the episode grasped)."""
+        timeout = self.rtde.connect_timeout_s + self.rtde.gripper_timeout_s * 2 + 5.0
+        settings = {"tcp_offset": list(self.rtde.tcp_offset), "watchdog_hz": self.rtde.watchdog_hz}
+        if driver is None:
+            return self._request("prepare", timeout, prepare=False, episode_start=True, **settings)
+        status = driver.request("prepare", timeout, episode_start=False, **settings)
         self.last_status = status
         return status
 
@@ -241,6 +253,18 @@ class RtdeBackend(RobotBackend):
             f"cannot connect to the robot at {self.rtde.host} ({self.rtde.reconnect_attempts} attempts): {last}"
         )
 
+    def _request(self, op: str, timeout: float, prepare: bool = True, **args: Any) -> dict[str, Any]:
+        """A request to a live driver; when the driver had just released the robot (idle), connect again and
+        send it once more (the released driver took no request, so nothing ran twice)."""
+        driver = self._connected(prepare)
+        try:
+            return driver.request(op, timeout, **args)
+        except SafetyError:
+            if driver.alive() or not driver.released():  # a refusal, or a real loss: the caller decides
+                raise
+        log.info("the robot was released while idle: connecting again for %s", op)
+        return self._connected(prepare).request(op, timeout, **args)
+
     def _observation(self, status: dict[str, Any], **extra: Any) -> Observation:
         position, orientation = self.frame.to_world(status["tcp"])
         return Observation(
@@ -253,7 +277,8 @@ class RtdeBackend(RobotBackend):
     # ----------------------------------------------------------------------------------------- backend
     def begin(self, scene: SceneSpec) -> Observation:
         self._prepared = False
-        status = self._prepare(self._connected(prepare=False))
+        status = self._prepare()
+        self.last_status = status
         self._prepared = True
         start = np.array(scene.robot_joints, dtype=np.float64)
         error = np.abs(np.array(status["q"]) - start)
@@ -270,7 +295,6 @@ class RtdeBackend(RobotBackend):
             raise SafetyError(
                 f'the segment commands the gripper to {gripper} but executor.rtde.gripper is "none"'
             )
-        driver = self._connected()
         poses = self.frame.to_ur_path(trajectory.positions, trajectory.orientations)
         checks = (
             [
@@ -281,7 +305,7 @@ class RtdeBackend(RobotBackend):
             else []
         )
         timeout = trajectory.duration * 2 + self.rtde.settle_timeout_s + self.rtde.gripper_timeout_s + 10.0
-        reply = driver.request(
+        reply = self._request(
             "execute",
             timeout,
             poses=poses.tolist(),
@@ -323,8 +347,7 @@ class RtdeBackend(RobotBackend):
         return self._observation(status, holding=holding, aborted=aborted, detail=detail)
 
     def observe(self) -> Observation:
-        driver = self._connected()
-        status = driver.request("status", 5.0)
+        status = self._request("status", 5.0)
         self.last_status = status
         return self._observation(status)
 
@@ -339,9 +362,10 @@ class RtdeBackend(RobotBackend):
             self.driver = None
 
     def health(self) -> dict[str, str | int | float | bool | None]:
-        status = self.last_status or {}
+        connected = self.driver is not None and self.driver.alive()
+        status = (self.last_status or {}) if connected else {}  # nothing stale while released or lost
         return {
-            "rtde_connected": self.driver is not None and self.driver.alive(),
+            "rtde_connected": connected,
             "rtde_connections": self.connections,
             "rtde_safety_mode": status.get("safety_mode"),
             "rtde_program_running": status.get("program_running"),

@@ -76,6 +76,8 @@ SAFETY_MODES = {
 RUNNING = 7
 PLAYING = 2  # runtime_state
 SAFE_MODES = (1, 2)  # NORMAL, REDUCED
+OPEN_TOLERANCE = 10  # Robotiq position units (0 open .. 255 closed) that still count as open
+RELEASED = 4  # exit status: the driver gave the robot back after being idle (no request was taken)
 
 
 class Refused(Exception):
@@ -102,7 +104,6 @@ class Driver:
         self.gripper: Any = None
         self.stop_requested = threading.Event()
         self.watchdog_armed = False
-        self.last_kick = 0.0
         self._stamp = (-1.0, time.monotonic())  # (controller timestamp, when it last changed)
 
     # ------------------------------------------------------------------------------------------- state
@@ -230,6 +231,13 @@ class Driver:
         self.watchdog_armed = True
         if self.gripper is not None:
             self.gripper.activate(self.poll)
+            position = self.gripper.get("POS")
+            if request.get("episode_start", True) and position > OPEN_TOLERANCE:
+                # The twin begins every episode with the jaw open; opening it here could drop what it holds.
+                raise Refused(
+                    f"the gripper is closed ({position}/255): an episode starts with it open "
+                    "(take out what it holds and open it; python -m services.executor.home does)"
+                )
         time.sleep(3.0 / self.args.frequency)  # the new TCP shows in the next state packets
         return self.status()
 
@@ -245,7 +253,6 @@ class Driver:
     def kick(self) -> None:
         if self.watchdog_armed and self.control is not None and self.program_running():
             self.control.kickWatchdog()
-            self.last_kick = time.monotonic()
 
     def within_limits(self, poses: list[list[float]]) -> None:
         for k, pose in enumerate(poses):
@@ -353,14 +360,18 @@ class Driver:
             reply["status"] = self.status()
         return reply
 
-    def idle(self) -> None:
-        """Between requests: feed the watchdog; notice a lost connection."""
+    def idle(self, quiet_for: float) -> bool:
+        """Between requests: feed the watchdog, notice a lost connection; True: time to release the robot."""
+        if self.receive is not None and quiet_for > self.args.release_after:
+            return True
         if self.control is None:
-            return
+            return False
         if not self.connected() or not self._fresh():
             raise Lost("the connection to the robot controller was lost")
-        if time.monotonic() - self.last_kick >= 0.5 / max(self.args.watchdog, 1.0):
-            self.kick()
+        # Every idle pass (~20 ms): the controller stops the script after 1/watchdog_hz of silence, and a loaded
+        # machine can hold this process off the CPU for tens of milliseconds.
+        self.kick()
+        return False
 
     def close(self) -> None:
         if self.control is not None:
@@ -390,6 +401,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--stale-after", type=float, default=0.1)
     parser.add_argument("--connect-timeout", type=float, default=20.0)
     parser.add_argument("--deceleration", type=float, default=4.0)
+    parser.add_argument(
+        "--release-after", type=float, default=30.0, help="idle seconds before releasing the robot"
+    )
     parser.add_argument("--log-level", default="info")
     args = parser.parse_args(argv)
     logging.basicConfig(
@@ -427,16 +441,25 @@ def main(argv: list[str] | None = None) -> int:
         "status": lambda r: driver.status(),
     }
     handlers["execute"] = driver.execute
+    last_request = time.monotonic()
     while True:
         try:
             request = requests.get(timeout=0.02)
         except queue.Empty:
             try:
-                driver.idle()
+                release = driver.idle(time.monotonic() - last_request)
             except Lost as exc:
                 log.warning("%s", exc)
                 _leave(send, str(exc))
+            if release and requests.empty():
+                # Idle long enough: give the robot back (the pendant, the home tool, another RTDE client may
+                # need its inputs); the executor connects again on its next request. Nothing queued is lost:
+                # a request that arrives now finds the process gone and is sent again to the new connection.
+                log.info("idle for %.0f s: releasing the robot", args.release_after)
+                driver.close()
+                os._exit(RELEASED)
             continue
+        last_request = time.monotonic()
         op, ident = request.get("op"), request.get("id")
         if op == "close":
             try:
