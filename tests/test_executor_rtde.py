@@ -510,3 +510,27 @@ async def test_the_robot_is_released_when_idle_and_taken_again_for_the_next_segm
     assert reply.ok, reply.reason
     assert executor.backend.connections == 2
     assert len(fake.records("setTcp")) == 2 and len(fake.records("setWatchdog")) == 2
+
+
+async def test_without_a_reachable_controller_begin_fails_naming_the_host(
+    tmp_path: Path, endpoint: str, secret: str, start_service, client_bus
+):
+    host = "127.254.254.254"  # nothing listens there
+    project = make_config(
+        tmp_path,
+        endpoint,
+        'executor.backends=["sim", "rtde"]',
+        f'executor.rtde.host="{host}"',
+        "executor.rtde.reconnect_attempts=2",
+        "executor.rtde.reconnect_interval_s=0.1",
+    )
+    await start_service(TwinService, "main")
+    await start_service(ExecutorService, "main", project)
+    await asyncio.sleep(0.3)
+    with pytest.raises(RemoteError) as caught:
+        await begin(client_bus, await reset(client_bus))
+    assert caught.value.code == "unsafe"
+    assert f"cannot connect to the robot at {host} (2 attempts)" in caught.value.remote_message
+    # The sim backend is still there for the next episode.
+    started = await begin(client_bus, await reset(client_bus, "ep2"), backend="sim")
+    assert started.backend == "sim"
