@@ -1,6 +1,8 @@
 # AntiGrounding in docker compose: a Zenoh router and the six services, each in its own container.
 #
-#   AG_TOKEN_SECRET=$(python -c 'import secrets; print(secrets.token_urlsafe(32))') docker compose up --build
+#   export AG_TOKEN_SECRET=$(python -c 'import secrets; print(secrets.token_urlsafe(32))')
+#   export AG_API_TOKEN=$(python -c 'import secrets; print(secrets.token_urlsafe(24))')
+#   docker compose up --build
 #   curl localhost:8080/health
 #   curl -X POST localhost:8080/episodes -H 'content-type: application/json' -d '{"task": "sponge_stacking", "seed": 0}'
 #
@@ -8,7 +10,8 @@
 # read-only, so a config change needs only a restart, not a rebuild. The services are Zenoh peers: they dial
 # the router (tcp/zenoh:7447, retrying in the background until it is up) and then mesh with each other.
 # Scale the render farm with `docker compose up --scale render=N` (each replica names itself host-pid).
-# tests/test_compose.py starts the services of this file as local processes (there is no Docker engine in CI).
+# tests/test_compose.py starts the services of this file as local processes (there is no Docker engine in CI);
+# like `docker compose up`, it leaves out services of profiles (secure, ursim).
 #
 # The `secure` profile is the same system over mutual TLS with an access-control policy (README.md, "The secure
 # profile"): a router that accepts only TLS links from certificates of the deployment's CA, services that are Zenoh
@@ -112,6 +115,10 @@ services:
   control:
     <<: *service
     command: ["python", "-m", "services.control", "--config", "/app/configs/compose.toml"]
+    environment:
+      <<: *env
+      # compose.toml enables the rtde backend: the endpoints that start or stop motion then require this token.
+      AG_API_TOKEN: ${AG_API_TOKEN:?set AG_API_TOKEN, the REST bearer token for POST /episodes and abort (16+ characters)}
     ports:
       - "8080:8080"
     volumes:
@@ -204,6 +211,9 @@ services:
   control-secure:
     <<: *secure-service
     command: ["python", "-m", "services.control", "--config", "/app/configs/compose-secure.toml"]
+    environment:
+      <<: *secure-env
+      AG_API_TOKEN: ${AG_API_TOKEN:?set AG_API_TOKEN, the REST bearer token for POST /episodes and abort (16+ characters)}
     ports:
       - "8081:8080"
     volumes:
@@ -229,9 +239,26 @@ services:
       start_period: 30s
       retries: 3
 
+  # Opt-in: `docker compose --profile ursim up` adds Universal Robots' URSim, a simulated UR5e controller with
+  # PolyScope in the browser (http://localhost:6080/vnc.html). Episodes that ask for the "rtde" backend drive it:
+  # the executor reaches it as host "ursim" (configs/compose.toml, [executor.rtde]). README: "A simulated UR5e".
+  ursim:
+    image: universalrobots/ursim_e-series:5.21.0
+    profiles: ["ursim"]
+    init: true
+    environment:
+      ROBOT_MODEL: UR5  # in the e-series image: the UR5e
+    ports:
+      # Loopback only: the controller's interfaces have no authentication.
+      - "127.0.0.1:6080:6080"  # PolyScope (noVNC)
+      - "127.0.0.1:29999:29999"  # dashboard server (power on, brake release, unlock protective stop)
+    volumes:
+      - ursim-programs:/ursim/programs
+
 volumes:
   control-store:
   control-store-secure:
+  ursim-programs:
 
 networks:
   secure:

@@ -35,6 +35,7 @@ REPO = Path(__file__).resolve().parents[1]
 COMPOSE_FILE = REPO / "docker-compose.yml"
 CONTAINER_ROOT = "/app"  # WORKDIR of deploy/Dockerfile, where the image holds a copy of this checkout
 SECRET_ENV = "AG_TOKEN_SECRET"
+API_TOKEN_ENV = "AG_API_TOKEN"
 SECRET_HOLDERS = {"twin", "executor"}
 # What a container gets from the host is only what the compose file gives it; a process here needs a few more.
 HOST_ENV = ("PATH", "HOME", "TMPDIR", "LANG", "LC_ALL", "LC_CTYPE", "TZ")
@@ -257,8 +258,9 @@ def wait_ready(client: httpx.Client, procs: list[Proc], expected: set[tuple[str,
     pytest.fail(f"not ready within {READY_TIMEOUT_S:.0f} s; last /health: {last}\n{logs(procs)}")
 
 
-def run_episode(client: httpx.Client, procs: list[Proc]) -> dict:
-    response = client.post("/episodes", json={"task": "sponge_stacking", "seed": 2})
+def run_episode(client: httpx.Client, procs: list[Proc], token: str | None = None) -> dict:
+    headers = {"Authorization": f"Bearer {token}"} if token else None
+    response = client.post("/episodes", json={"task": "sponge_stacking", "seed": 2}, headers=headers)
     assert response.status_code == 201, response.text
     created = response.json()
     assert {"id", "status"} <= created.keys(), created
@@ -292,12 +294,15 @@ def test_compose_file_shape() -> None:
     """The file itself: the secret is required and reaches only the twin and the executor; configs that exist."""
     with pytest.raises(InterpolationError, match=SECRET_ENV):
         load_compose({})
-    compose = load_compose({SECRET_ENV: "s" * 32})
+    compose = load_compose({SECRET_ENV: "s" * 32, API_TOKEN_ENV: "t" * 32})
     services = services_of(compose)  # the default services; the secure profile: tests/test_security.py
     assert "zenoh" in services
     assert all(is_router(s) == (n == "zenoh") for n, s in services.items())
     for name, service in services.items():
         if name == "zenoh":
+            continue
+        if service.get("profiles"):  # opt-in extras (URSim): a pinned image, never started by default
+            assert ":" in service["image"] and not service["image"].endswith(":latest"), name
             continue
         assert service["build"] == {"context": ".", "dockerfile": "deploy/Dockerfile"}, name
         assert "./configs:/app/configs:ro" in service["volumes"], name
@@ -320,7 +325,8 @@ def test_compose_file_shape() -> None:
 @pytest.mark.timeout(300)
 def test_compose_services_run_an_episode(tmp_path: Path) -> None:
     secret = "compose-test-" + os.urandom(12).hex()
-    compose = load_compose({**os.environ, SECRET_ENV: secret})
+    token = "compose-api-" + os.urandom(12).hex()
+    compose = load_compose({**os.environ, SECRET_ENV: secret, API_TOKEN_ENV: token})
     hub = f"tcp/127.0.0.1:{free_port()}"
     control_port = free_port()
     runs = plan(compose, hub, control_port, tmp_path / "episodes.sqlite", tmp_path)
@@ -341,7 +347,7 @@ def test_compose_services_run_an_episode(tmp_path: Path) -> None:
             # Every replica answers under its own instance (deploy.replicas copies of the render service).
             renders = sorted(i["instance"] for i in health["instances"] if i["service"] == "render")
             assert renders == sorted(i for s, i in expected_instances(runs) if s == "render"), renders
-            record = run_episode(client, procs)
+            record = run_episode(client, procs, token)
         assert record["status"] == "succeeded", f"{record['status']}: {record.get('reason')}\n{logs(procs)}"
         assert record["steps"], record
 

@@ -342,7 +342,7 @@ def test_a_missing_certificate_is_a_config_error_naming_the_key(tmp_path: Path) 
 
 
 def test_the_compose_secure_profile_mounts_each_service_its_own_identity_only() -> None:
-    compose = compose_run.load_compose({"AG_TOKEN_SECRET": "s" * 32})
+    compose = compose_run.load_compose({"AG_TOKEN_SECRET": "s" * 32, "AG_API_TOKEN": "t" * 32})
     secure = compose_run.services_of(compose, "secure")
     default = compose_run.services_of(compose)
     assert {name.removesuffix("-secure") for name in secure} == {name for name in default}
@@ -532,7 +532,10 @@ def test_the_secure_profile_runs_an_episode(certs: Path, tmp_path: Path) -> None
     """The secure services of docker-compose.yml as local processes (tests/test_compose.py does the same for the
     default ones), each with its own certificate, through a router opened here with the profile's config."""
     secret = "secure-test-" + os.urandom(12).hex()
-    compose = compose_run.load_compose({**os.environ, "AG_TOKEN_SECRET": secret, "AG_CERTS_DIR": str(certs)})
+    token = "secure-api-" + os.urandom(12).hex()
+    compose = compose_run.load_compose(
+        {**os.environ, "AG_TOKEN_SECRET": secret, "AG_API_TOKEN": token, "AG_CERTS_DIR": str(certs)}
+    )
     router_service = compose_run.services_of(compose, "secure")["zenoh-secure"]
     assert "7448:7448" in router_service["ports"]
     port = free_port()
@@ -573,7 +576,7 @@ def test_the_secure_profile_runs_an_episode(certs: Path, tmp_path: Path) -> None
             health = compose_run.wait_ready(client, procs, compose_run.expected_instances(runs))
             renders = sorted(i["instance"] for i in health["instances"] if i["service"] == "render")
             assert renders == ["render-0", "render-1"], renders
-            record = compose_run.run_episode(client, procs)
+            record = compose_run.run_episode(client, procs, token)
         assert record["status"] == "succeeded", (
             f"{record['status']}: {record.get('reason')}\n{compose_run.logs(procs)}"
         )
