@@ -20,6 +20,7 @@ destination: an orientation target by rigid transfer, paper Eq. 6).
 
 from __future__ import annotations
 
+import abc
 import functools
 import math
 from dataclasses import dataclass
@@ -107,8 +108,9 @@ class ObjectBase(ConfigModel):
         """The compound's parts (None: a primitive)."""
         return None
 
+    @abc.abstractmethod
     def envelope(self) -> tuple[str, list[float]]:
-        raise NotImplementedError
+        """The primitive (shape, size) the object's reset placement and grasp rule measure."""
 
     def bodies(self, position: tuple[float, float, float], yaw: float) -> list[BodySpec]:
         shape, size = self.envelope()

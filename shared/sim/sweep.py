@@ -25,7 +25,6 @@ from shared.messages import BodySpec, SceneSpec
 from shared.sim import cell, ur5e
 from shared.sim.world import (
     GROUP_DYNAMIC,
-    GROUP_ROBOT,
     GROUP_STATIC,
     MASK_ALL,
     MASK_STATIC,
@@ -33,6 +32,7 @@ from shared.sim.world import (
     Contact,
     World,
     collision_shape,
+    load_robot,
 )
 
 CARRY_DISTANCE = 0.003  # a body this close to a held link at the sweep's start rides along with it
@@ -77,30 +77,13 @@ class SweepScene:
             self.specs[body.name] = body
             self.ids[body.name] = body_id
             self.names[body_id] = body.name
-        flags = pb.URDF_USE_SELF_COLLISION | pb.URDF_USE_SELF_COLLISION_EXCLUDE_PARENT
-        self.robot = pb.loadURDF(
-            str(ur5e.urdf_path()),
-            cell.ROBOT_BASE,
-            pb.getQuaternionFromEuler((0, 0, cell.ROBOT_BASE_YAW)),
-            useFixedBase=True,
-            flags=flags,
-            physicsClientId=c,
+        robot = load_robot(c, self.ids.get("pedestal"))
+        self.robot, self.link_names = robot.body, robot.link_names
+        self.arm_joints, self.finger_joints, self.gripper_links = (
+            robot.arm_joints,
+            robot.finger_joints,
+            robot.gripper_links,
         )
-        self.link_names: dict[int, str] = {-1: "base_link"}
-        index_of: dict[str, int] = {}
-        for j in range(pb.getNumJoints(self.robot, physicsClientId=c)):
-            info = pb.getJointInfo(self.robot, j, physicsClientId=c)
-            self.link_names[j] = info[12].decode()
-            index_of[info[1].decode()] = j
-        self.arm_joints = [index_of[name] for name in ur5e.JOINT_NAMES]
-        self.finger_joints = [index_of["finger_left_joint"], index_of["finger_right_joint"]]
-        self.gripper_links = {index_of["flange_joint"], *self.finger_joints, index_of["tcp_joint"]}
-        for j in range(-1, pb.getNumJoints(self.robot, physicsClientId=c)):
-            pb.setCollisionFilterGroupMask(self.robot, j, GROUP_ROBOT, MASK_ALL, physicsClientId=c)
-        pedestal = self.ids.get("pedestal")
-        if pedestal is not None:
-            for link in (-1, self.arm_joints[0]):
-                pb.setCollisionFilterPair(self.robot, pedestal, link, -1, 0, physicsClientId=c)
         self.held: str | None = None
         self.grasp_in_tcp: np.ndarray | None = None
         self.held_link: HeldLink | None = None

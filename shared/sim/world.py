@@ -141,6 +141,56 @@ def joint_frame(parent_pose: tuple[np.ndarray, np.ndarray], body: BodySpec, posi
     return pose_matrix(*parent_pose) @ local
 
 
+@dataclass(frozen=True)
+class RobotBody:
+    """The UR5e as loaded into one PyBullet client: its body id and the links and joints the code addresses."""
+
+    body: int
+    link_names: dict[int, str]
+    arm_joints: list[int]
+    finger_joints: list[int]
+    tcp_link: int
+    gripper_links: set[int]
+
+
+def load_robot(client: int, pedestal: int | None) -> RobotBody:
+    """Load the generated UR5e URDF at the cell's base pose, with self-collision and the robot's collision group.
+
+    Its base stands on the pedestal: that contact is the mount, not a collision, so the pair is filtered out.
+    """
+    flags = pb.URDF_USE_SELF_COLLISION | pb.URDF_USE_SELF_COLLISION_EXCLUDE_PARENT
+    robot = pb.loadURDF(
+        str(ur5e.urdf_path()),
+        cell.ROBOT_BASE,
+        pb.getQuaternionFromEuler((0, 0, cell.ROBOT_BASE_YAW)),
+        useFixedBase=True,
+        flags=flags,
+        physicsClientId=client,
+    )
+    link_names: dict[int, str] = {-1: "base_link"}
+    index_of: dict[str, int] = {}
+    for j in range(pb.getNumJoints(robot, physicsClientId=client)):
+        info = pb.getJointInfo(robot, j, physicsClientId=client)
+        link_names[j] = info[12].decode()
+        index_of[info[1].decode()] = j
+    arm_joints = [index_of[name] for name in ur5e.JOINT_NAMES]
+    finger_joints = [index_of["finger_left_joint"], index_of["finger_right_joint"]]
+    tcp_link = index_of["tcp_joint"]
+    for j in range(-1, pb.getNumJoints(robot, physicsClientId=client)):
+        pb.setCollisionFilterGroupMask(robot, j, GROUP_ROBOT, MASK_ALL, physicsClientId=client)
+    if pedestal is not None:
+        for link in (-1, arm_joints[0]):
+            pb.setCollisionFilterPair(robot, pedestal, link, -1, 0, physicsClientId=client)
+    return RobotBody(
+        robot,
+        link_names,
+        arm_joints,
+        finger_joints,
+        tcp_link,
+        {index_of["flange_joint"], *finger_joints, tcp_link},
+    )
+
+
 class World:
     def __init__(
         self,
@@ -295,35 +345,14 @@ class World:
             self.names[(pid, -1)] = spec.name
 
     def _load_robot(self, q: np.ndarray) -> None:
-        c = self.client
-        flags = pb.URDF_USE_SELF_COLLISION | pb.URDF_USE_SELF_COLLISION_EXCLUDE_PARENT
-        base_orientation = pb.getQuaternionFromEuler((0, 0, cell.ROBOT_BASE_YAW))
-        self.robot = pb.loadURDF(
-            str(ur5e.urdf_path()),
-            cell.ROBOT_BASE,
-            base_orientation,
-            useFixedBase=True,
-            flags=flags,
-            physicsClientId=c,
-        )
-        self.link_names: dict[int, str] = {-1: "base_link"}
-        index_of: dict[str, int] = {}
-        for j in range(pb.getNumJoints(self.robot, physicsClientId=c)):
-            info = pb.getJointInfo(self.robot, j, physicsClientId=c)
-            self.link_names[j] = info[12].decode()
-            index_of[info[1].decode()] = j
-        self.arm_joints = [index_of[name] for name in ur5e.JOINT_NAMES]
-        self.finger_joints = [index_of["finger_left_joint"], index_of["finger_right_joint"]]
-        self.tcp_link = index_of["tcp_joint"]
-        self.gripper_links = {index_of["flange_joint"], *self.finger_joints, self.tcp_link}
-        # The base stands on the pedestal: that contact is the mount, not a collision.
-        pedestal = self.ids.get("pedestal")
-        if pedestal is not None:
-            for link in (-1, self.arm_joints[0]):
-                pb.setCollisionFilterPair(self.robot, pedestal, link, -1, 0, physicsClientId=c)
-        for j in range(-1, pb.getNumJoints(self.robot, physicsClientId=c)):
-            pb.changeDynamics(self.robot, j, linearDamping=0.0, angularDamping=0.0, physicsClientId=c)
-            pb.setCollisionFilterGroupMask(self.robot, j, GROUP_ROBOT, MASK_ALL, physicsClientId=c)
+        robot = load_robot(self.client, self.ids.get("pedestal"))
+        self.robot, self.link_names = robot.body, robot.link_names
+        self.arm_joints, self.finger_joints = robot.arm_joints, robot.finger_joints
+        self.tcp_link, self.gripper_links = robot.tcp_link, robot.gripper_links
+        for j in range(-1, pb.getNumJoints(self.robot, physicsClientId=self.client)):
+            pb.changeDynamics(
+                self.robot, j, linearDamping=0.0, angularDamping=0.0, physicsClientId=self.client
+            )
         self.q = q.copy()
         self.set_joints(q)
         self.set_fingers(ur5e.MAX_OPENING)
