@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import hashlib
 import math
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -170,9 +172,29 @@ class Oracle:
         self.width = width
         self.height = height
         self.kin = ur5e.UR5eKinematics(cell.ROBOT_BASE, cell.ROBOT_BASE_YAW)
+        # One decision step asks the same candidates about the same state once per view (8 ranking prompts and the
+        # assessment): the true scores do not depend on the view, so they are computed once per step.
+        self._truth: OrderedDict[bytes, tuple[dict[int, np.ndarray], tasks.StageGoal]] = OrderedDict()
+        self._truth_lock = threading.Lock()
 
     # -------------------------------------------------------------------------------------- true scores
     def true_scores(
+        self, task: tasks.TaskSpec, scene: SceneSpec, state: TwinState, stage: int, segments: list[Segment]
+    ) -> tuple[dict[int, np.ndarray], tasks.StageGoal]:
+        digest = hashlib.sha256(f"{task.name}|{state.scene_id}|{state.version}|{stage}".encode())
+        for segment in segments:
+            digest.update(segment.id.to_bytes(4, "little"))
+            digest.update(np.ascontiguousarray(segment.waypoints).tobytes())
+            digest.update(np.ascontiguousarray(segment.orientations).tobytes())
+        key = digest.digest()
+        with self._truth_lock:  # requests of one step arrive together, on worker threads: compute once
+            if key not in self._truth:
+                self._truth[key] = self._compute_truth(task, scene, state, stage, segments)
+                while len(self._truth) > 16:
+                    self._truth.popitem(last=False)
+            return self._truth[key]
+
+    def _compute_truth(
         self, task: tasks.TaskSpec, scene: SceneSpec, state: TwinState, stage: int, segments: list[Segment]
     ) -> tuple[dict[int, np.ndarray], tasks.StageGoal]:
         goal = tasks.stage_goal(task, stage, scene, state)
