@@ -93,6 +93,12 @@ def _step(index: int, validation_ok: bool = True, reason: str = "ok") -> StepRec
         ),
         pytest.param("RemoteError: ag/c0/twin/main/filter: stale_version", [], "twin/scene", id="twin"),
         pytest.param(
+            "aborted: RemoteError: ag/c0/executor/main/execute: unsafe: segment turns the tool 128 deg",
+            [],
+            "execution — refused by the executor",
+            id="executor-refused",
+        ),
+        pytest.param(
             "step limit of 80 reached",
             [_step(0), _step(1, False, "dropped:yellow_sponge")],
             "dropped object",

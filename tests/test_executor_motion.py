@@ -136,6 +136,14 @@ def test_joint_speeds_slow_the_tool_down_and_a_path_without_ik_is_refused():
     assert peaks["max_joint_speed"] <= strict.joint_speed * (1 + 1e-6)
     assert slowed.duration > free.duration
     assert np.array_equal(slowed.positions[-1], waypoints[-1])
+    # A short segment never leaves its acceleration phase: one rescale must still bring its joints within limits.
+    short, short_orientations = interpolate_segment(
+        start, start + np.array([0.0, 0.0, 0.03]), 0.01, orientation, None
+    )
+    quick = motion.joint_speed(motion.plan(short, short_orientations, LIMITS, 1 / 125), kin, q0)
+    tenth = motion.MotionLimits(0.25, 1.0, 1.0, joint_speed=quick / 10)
+    _, peaks = motion.plan_within_limits(short, short_orientations, tenth, 1 / 125, kin, q0, attempts=2)
+    assert peaks["max_joint_speed"] <= tenth.joint_speed * (1 + 1e-6)
     far = np.array([start, start + np.array([0.0, 0.0, 2.0])])  # 2 m up: out of reach
     with pytest.raises(SafetyError, match="no IK solution"):
         motion.plan_within_limits(far, np.tile(orientation, (2, 1)), LIMITS, 1 / 125, kin, q0)

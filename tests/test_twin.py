@@ -11,6 +11,7 @@ from services.twin.config import TwinConfig
 from services.twin.twin import DigitalTwin
 from shared import tasks, tokens
 from shared.errors import StaleStateError, TokenError
+from shared.geometry import quat_angle, quat_from_yaw, quat_multiply
 from shared.messages import FilterRequest, Proposal, Segment, ValidateRequest
 from shared.sim import cell, ur5e
 
@@ -95,6 +96,18 @@ def test_a_segment_into_the_table_keeps_the_prefix_before_the_first_violation(tw
     assert outcome.status == "prefix"
     assert outcome.reason == f"prefix:collision:table@{first_bad}"
     np.testing.assert_array_equal(outcome.segment.waypoints, full.waypoints[:first_bad])
+
+
+def test_a_turn_larger_than_one_segment_may_make_is_split_over_steps(twin):
+    start = np.array(twin.snapshot().tcp.position)
+    here = np.array(twin.snapshot().tcp.orientation)
+    target = quat_multiply(quat_from_yaw(np.radians(150)), here)
+    proposal = Proposal(id=1, target=tuple(start + [0.05, 0, 0]))
+    first = twin.interpolate(proposal, start, here, target)
+    assert np.degrees(quat_angle(here, first.orientations[-1])) == pytest.approx(120, abs=1e-3)
+    assert np.degrees(quat_angle(first.orientations[-1], target)) == pytest.approx(30, abs=1e-3)
+    rest = twin.interpolate(proposal, first.waypoints[-1], first.orientations[-1], target)
+    assert quat_angle(rest.orientations[-1], target) < 1e-9
 
 
 def test_a_segment_blocked_at_once_is_dropped_and_every_candidate_keeps_its_id(twin):

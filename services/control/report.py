@@ -23,6 +23,7 @@ CATEGORIES = (
     "twin/scene",
     "candidate generation — nothing feasible",
     "execution — validation rejected",
+    "execution — refused by the executor",
     "divergence",
     "dropped object",
     "step limit",
@@ -72,6 +73,8 @@ def categorize(record: EpisodeRecord) -> tuple[str, int | None]:
         return "candidate generation — nothing feasible", last
     if "barren steps" in reason or "signalled completion" in reason:
         return "evaluator assessment", last
+    if "/executor/" in reason:  # a remote error from the executor's keys: a safety check or the robot refused
+        return "execution — refused by the executor", last
     if "twin" in reason or "TaskError" in reason or "StaleStateError" in reason:
         return "twin/scene", last
     if dropped:

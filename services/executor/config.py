@@ -37,7 +37,10 @@ class SimWorldConfig(ConfigModel):
     calibration_offset: tuple[float, float, float] = Field(
         (0.0, 0.0, 0.0), description="robot base offset, metres"
     )
-    settle_steps: int = Field(60, ge=0)
+    settle_steps: int = Field(60, ge=0, description="physics steps after a gripper action or a stop")
+    particle_settle_steps: int = Field(
+        600, ge=0, description="at most this many extra steps after a segment until particles are at rest"
+    )
 
 
 class RtdeConfig(ConfigModel):

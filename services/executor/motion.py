@@ -257,10 +257,12 @@ def plan_within_limits(
         peaks["max_joint_speed"] = peak
         if peak <= limits.joint_speed * (1 + _TOLERANCE):
             return trajectory, peaks
+        # Speeds by f and the acceleration by f² stretch the whole timing by 1/f, so every joint speed scales by f
+        # (an acceleration scaled by f alone leaves a short, accelerating segment's speeds at only √f).
         factor = 0.98 * limits.joint_speed / peak
         scaled = MotionLimits(
             tool_speed=scaled.tool_speed * factor,
-            tool_acceleration=scaled.tool_acceleration * factor,
+            tool_acceleration=scaled.tool_acceleration * factor**2,
             tool_angular_speed=scaled.tool_angular_speed * factor,
             joint_speed=limits.joint_speed,
         )

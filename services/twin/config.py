@@ -39,6 +39,13 @@ class TwinConfig(ConfigModel):
     max_waypoint_turn_deg: float = Field(
         4.0, gt=0, le=30, description="orientation change between consecutive waypoints, degrees"
     )
+    max_segment_turn_deg: float = Field(
+        120.0,
+        gt=0,
+        le=180,
+        description="a segment turns the tool at most this far towards the stage's orientation target, degrees "
+        "(the executor's max_segment_rotation_deg should not be smaller)",
+    )
     tool_angular_speed: float = Field(
         1.0, gt=0, le=3.0, description="fastest tool rotation validation executes, rad/s"
     )

@@ -29,7 +29,7 @@ from services.twin.config import TwinConfig
 from services.twin.real2sim import Real2SimImporter, same_geometry
 from shared import tasks, tokens
 from shared.errors import KinematicsError, StaleStateError, TaskError
-from shared.geometry import interpolate_segment, invert, pose_matrix, quats_to_matrices
+from shared.geometry import interpolate_segment, invert, pose_matrix, quat_angle, quats_to_matrices, slerp
 from shared.messages import (
     AxisGoal,
     FilterOutcome,
@@ -221,6 +221,13 @@ class DigitalTwin:
         start_orientation: np.ndarray,
         orientation_target: np.ndarray | None,
     ) -> Segment:
+        if orientation_target is not None:
+            # The executor refuses a segment that turns the tool too far; a larger turn is split over steps (the
+            # next step's target is the rest of the turn, measured from the orientation reached).
+            turn = quat_angle(start_orientation, orientation_target)
+            limit = math.radians(self.config.max_segment_turn_deg) * (1 - 1e-6)  # strictly within the limit
+            if turn > limit:
+                orientation_target = slerp(start_orientation, orientation_target, limit / turn)
         waypoints, orientations = interpolate_segment(
             start_position,
             np.array(proposal.target),
@@ -351,7 +358,9 @@ class DigitalTwin:
             if end_error > self.config.reach_tolerance:
                 raise Violation(f"target_not_reached:{end_error * 1000:.1f}mm")
             grasped, released = world.gripper_action(request.gripper, tasks.GRASP_REACH)
-            world.step(self.config.settle_steps)
+            # The arm has converged on its target already; only a jaw's new contacts need a fixed settle.
+            if request.gripper != "none":
+                world.step(self.config.settle_steps)
             world.settle_particles(self.config.particle_settle_steps)
             self._check_settled(world, saved, grasped, released)
         except Violation as violation:
