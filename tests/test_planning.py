@@ -88,3 +88,25 @@ async def test_lazy_view_ranking_asks_fewer_questions_than_eager(tmp_path):
         calls[policy] = [s["vlm_calls"] for s in record["steps"]]
     assert calls["eager"] == [9, 9]  # 8 ranking prompts + 1 assessment
     assert all(3 + 1 <= lazy < 9 for lazy in calls["lazy"]), calls
+
+
+async def test_nothing_feasible_gives_up_after_the_barren_budget_without_waiting(tmp_path):
+    # Every target is clipped into a box 2.8 m from the robot and no prefix is long enough to keep: nothing is
+    # feasible. The twin has answered, so the loop resamples at once; only an unanswered step backs off.
+    extra = (
+        "planner.sample_box_min=[2.0, 2.0, 0.8]",
+        "planner.sample_box_max=[2.1, 2.1, 0.9]",
+        "twin.min_prefix_waypoints=1000",
+        "planner.max_barren_steps=3",
+        "planner.barren_backoff_s=60",
+    )
+    async with running_system(tmp_path, *extra) as (_, client, _):
+        record = await run_episode(client, {"task": "sponge_stacking", "seed": 2})
+    assert record["status"] == "failed"
+    assert record["reason"] == "3 barren steps in a row: no feasible candidate", record["reason"]
+    assert [s["outcome"] for s in record["steps"]] == ["no feasible candidate"] * 3
+    assert all(
+        s["candidates"] and all(o["status"] == "dropped" for o in s["candidates"]) for s in record["steps"]
+    )
+    # A backoff would have slept 5 s (the cap) after each of the first two steps.
+    assert record["finished_at"] - record["created_at"] < 5.0

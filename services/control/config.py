@@ -58,7 +58,8 @@ class PlannerConfig(ConfigModel):
     barren_backoff_s: float = Field(
         0.5,
         ge=0,
-        description="wait this many seconds times the barren-step count before the next step (cap 5 s)",
+        description="after a step no evaluator answered, wait this many seconds times the barren-step count "
+        "(cap 5 s); a step with nothing feasible does not wait",
     )
     sample_box_min: tuple[float, float, float] = (-0.50, -0.28, 0.705)
     sample_box_max: tuple[float, float, float] = (0.50, 0.28, 1.20)

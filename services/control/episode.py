@@ -50,6 +50,9 @@ log = logging.getLogger("ag.control")
 @dataclass
 class _Outcome:
     kind: str  # barren | rejected | moved | halted
+    # A barren step caused by services (no evaluator answered) waits before the next; "nothing feasible" is the
+    # twin's answer about the geometry, and the next step's new sample needs no wait.
+    backoff: bool = False
     state: TwinState | None = None
     prior: DirectionalPrior | None = None
     transition: bool = False
@@ -192,9 +195,10 @@ class EpisodeRunner:
                 prior, stage_step = None, 0  # fall back to the stage's initial R and θ, no guidance
                 if barren >= planner.max_barren_steps:
                     return "failed", f"{barren} barren steps in a row: {step.outcome}"
-                # Back off before trying again: a barren step is often a service that is restarting
-                # (an evaluator, a render worker); retrying at once would spend the whole budget in a second.
-                await asyncio.sleep(min(planner.barren_backoff_s * barren, 5.0))
+                if outcome.backoff:
+                    # A service that is restarting (an evaluator, a render worker) would have the whole barren
+                    # budget spent in a second by retrying at once.
+                    await asyncio.sleep(min(planner.barren_backoff_s * barren, 5.0))
                 continue
             barren = 0
             active_views = step.active_views or active_views
@@ -359,7 +363,7 @@ class EpisodeRunner:
         origin = np.array(state.tcp.position)
         if record.variant == "pivot":
             segments, pivot_decision = await self._pivot_rounds(step, state, plan, origin)
-            if not segments or pivot_decision is None:
+            if not segments or pivot_decision is None:  # no decision only comes with no segments
                 step.outcome = "no feasible candidate"
                 return _Outcome("barren")
             decision = pivot_decision
@@ -371,7 +375,7 @@ class EpisodeRunner:
             decision = await self._decide(step, state, segments, active_views, view_prior)
         if decision.chosen is None:
             step.outcome = f"no decision: {decision.reason}"
-            return _Outcome("barren")
+            return _Outcome("barren", backoff=True)
         chosen = next(s for s in segments if s.id == decision.chosen)
         self.event("chosen", step.index, id=decision.chosen, score=step.chosen_score, signals=step.signals)
         scores = {s.id: s.score for s in decision.scores}
