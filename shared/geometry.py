@@ -99,16 +99,7 @@ def wrap_angle(angle: float) -> float:
 
 
 def slerp(a: ArrayLike, b: ArrayLike, t: float) -> np.ndarray:
-    a = normalize(a)
-    b = normalize(b)
-    dot = float(np.dot(a, b))
-    if dot < 0.0:  # take the short way round
-        b = -b
-        dot = -dot
-    if dot > 0.9995:
-        return normalize(a + t * (b - a))
-    theta = math.acos(dot)
-    return (math.sin((1 - t) * theta) * a + math.sin(t * theta) * b) / math.sin(theta)
+    return slerp_many(a, b, np.array([t]))[0]
 
 
 def interpolate_segment(

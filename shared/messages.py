@@ -53,6 +53,12 @@ SIZE_COUNT = {"box": 3, "cylinder": 2, "sphere": 1}
 MAX_PARTS = 16  # PyBullet builds at most 16 primitives into one compound shape (more crash the client)
 
 
+def _positive_sizes(value: list[float]) -> list[float]:
+    if not value or any(not (v > 0) for v in value):
+        raise ValueError("every size component must be > 0")
+    return value
+
+
 def _check_size(shape: str, size: list[float]) -> None:
     if len(size) != SIZE_COUNT[shape]:
         raise ValueError(f"a {shape} needs {SIZE_COUNT[shape]} size values, got {len(size)}")
@@ -69,12 +75,7 @@ class PartSpec(Message):
     # "visual": drawn only (a smooth outline over a coarser collision polygon); "collision": collides only
     role: Literal["both", "visual", "collision"] = "both"
 
-    @field_validator("size")
-    @classmethod
-    def _positive(cls, value: list[float]) -> list[float]:
-        if not value or any(not (v > 0) for v in value):
-            raise ValueError("every size component must be > 0")
-        return value
+    _positive = field_validator("size")(_positive_sizes)
 
     @model_validator(mode="after")
     def _size_matches_shape(self) -> PartSpec:
@@ -169,12 +170,7 @@ class BodySpec(Message):
         None  # principal moments about the centre of mass, kg m^2 (default: from the shape)
     )
 
-    @field_validator("size")
-    @classmethod
-    def _positive(cls, value: list[float]) -> list[float]:
-        if not value or any(not (v > 0) for v in value):
-            raise ValueError("every size component must be > 0")
-        return value
+    _positive = field_validator("size")(_positive_sizes)
 
     @model_validator(mode="after")
     def _size_matches_shape(self) -> BodySpec:

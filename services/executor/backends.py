@@ -165,12 +165,9 @@ class SimWorldBackend(RobotBackend):
             return self._observation(
                 aborted=f"abort requested: segment aborted after {reached[0]}/{len(trajectory) - 1} samples"
             )
-        world.gripper_action(gripper, tasks.GRASP_REACH)
-        # As the twin does: a fixed settle only where the jaw acted (the arm has already converged on its last
-        # target); water comes to rest adaptively. With 120 particles a physics step costs ~4 ms.
-        if gripper != "none":
-            world.step(self.config.settle_steps)
-        world.settle_particles(self.config.particle_settle_steps)
+        world.finish_segment(
+            gripper, tasks.GRASP_REACH, self.config.settle_steps, self.config.particle_settle_steps
+        )
         observation = self._observation(detail=f"{len(trajectory)} samples at {1 / trajectory.dt:.0f} Hz")
         if gripper == "close":
             observation.holding = world.attached is not None

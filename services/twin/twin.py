@@ -357,11 +357,12 @@ class DigitalTwin:
             end_error = float(np.linalg.norm(world.tcp()[0] - request.segment.waypoints[-1]))
             if end_error > self.config.reach_tolerance:
                 raise Violation(f"target_not_reached:{end_error * 1000:.1f}mm")
-            grasped, released = world.gripper_action(request.gripper, tasks.GRASP_REACH)
-            # The arm has converged on its target already; only a jaw's new contacts need a fixed settle.
-            if request.gripper != "none":
-                world.step(self.config.settle_steps)
-            world.settle_particles(self.config.particle_settle_steps)
+            grasped, released = world.finish_segment(
+                request.gripper,
+                tasks.GRASP_REACH,
+                self.config.settle_steps,
+                self.config.particle_settle_steps,
+            )
             self._check_settled(world, saved, grasped, released)
         except Violation as violation:
             self._restore(world, saved)

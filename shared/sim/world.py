@@ -724,6 +724,19 @@ class World:
             return None, self.detach()
         return None, None
 
+    def finish_segment(
+        self, gripper: str, reach: float, settle_steps: int, particle_settle_steps: int
+    ) -> tuple[str | None, str | None]:
+        """How a segment ends, the same in the twin's validation and the simulated world: the gripper action, a
+        fixed settle only where the jaw acted (the arm has converged on its last target already), then the
+        particles come to rest adaptively (with 120 of them a physics step costs ~4 ms). Returns (grasped,
+        released) as ``gripper_action`` does."""
+        grasped, released = self.gripper_action(gripper, reach)
+        if gripper != "none":
+            self.step(settle_steps)
+        self.settle_particles(particle_settle_steps)
+        return grasped, released
+
     def move_to(self, scene: SceneSpec) -> None:
         """Put every body, particle and the arm where ``scene`` has them, at rest (same bodies, new poses)."""
         for body in scene.bodies:
