@@ -290,6 +290,15 @@ def stop_all(procs: list[Proc]) -> dict[str, int | None]:
     return codes
 
 
+def kill_all(procs: list[Proc]) -> None:
+    """Whatever is still running after a test (a failed one included) is killed and its log closed."""
+    for proc in procs:
+        if proc.popen.poll() is None:
+            proc.popen.kill()
+            proc.popen.wait(timeout=10)
+        proc.close()
+
+
 def test_compose_file_shape() -> None:
     """The file itself: the secret is required and reaches only the twin and the executor; configs that exist."""
     with pytest.raises(InterpolationError, match=SECRET_ENV):
@@ -357,10 +366,6 @@ def test_compose_services_run_an_episode(tmp_path: Path) -> None:
             f"not a clean exit on SIGTERM (None: still running after {STOP_TIMEOUT_S:.0f} s): {bad}\n{logs(procs)}"
         )
     finally:
-        for proc in procs:
-            if proc.popen.poll() is None:
-                proc.popen.kill()
-                proc.popen.wait(timeout=10)
-            proc.close()
+        kill_all(procs)
         if session is not None:
             session.close()

@@ -30,7 +30,7 @@ from shared.messages import (
 from shared.sim import cell
 from shared.sim.world import World
 
-from .conftest import free_port
+from .conftest import system_overrides
 
 VIEWS = load_views()
 W, H = 320, 240
@@ -170,16 +170,7 @@ def test_set_of_marks_numbers_the_movable_bodies_in_scene_order():
 
 @pytest.mark.slow
 async def test_a_frozen_worker_costs_a_retry_on_another_worker_not_the_step(tmp_path):
-    overrides = [
-        f'zenoh.connect=["tcp/127.0.0.1:{free_port()}"]',
-        f"control.port={free_port()}",
-        f'control.store="{tmp_path}/episodes.sqlite"',
-        "render.workers=2",
-        "render.width=320",
-        "render.height=240",
-        "render.timeout_s=2.0",
-        'log_level="warning"',
-    ]
+    overrides = system_overrides(tmp_path, "render.timeout_s=2.0")
     config, path = load_project_config(PROJECT_ROOT / "configs" / "default.toml", overrides)
     supervisor = Supervisor(config, path, overrides)
     await supervisor.start()

@@ -583,10 +583,6 @@ def test_the_secure_profile_runs_an_episode(certs: Path, tmp_path: Path) -> None
         codes = compose_run.stop_all(procs)
         assert all(code == 0 for code in codes.values()), f"{codes}\n{compose_run.logs(procs)}"
     finally:
-        for proc in procs:
-            if proc.popen.poll() is None:
-                proc.popen.kill()
-                proc.popen.wait(timeout=10)
-            proc.close()
+        compose_run.kill_all(procs)
         if router is not None:
             router.close()
