@@ -16,6 +16,7 @@ import numpy as np
 import pybullet as pb
 import pytest
 
+from services.evaluator.signals import predict_signals
 from services.twin import check_tasks
 from services.twin.config import TwinConfig
 from services.twin.reference import ReferenceSolver, solve
@@ -311,11 +312,9 @@ def test_the_pour_target_is_the_cup_tilted_toward_the_bowl_by_rigid_transfer():
         assert float(axis[:2] @ toward) > 0.9  # tilted toward the bowl
         expected = rigid_transfer(goal.object_orientation, np.array(state.grasp.orientation))  # paper Eq. 6
         assert quat_angle(goal.tcp_orientation, expected) < 1e-9
-        signals = tasks.predict_signals(
-            task, 2, twin.scene, state, goal, goal.tcp_position, goal.tcp_orientation
-        )
+        signals = predict_signals(task, 2, twin.scene, state, goal, goal.tcp_position, goal.tcp_orientation)
         assert signals.task_complete and signals.gripper == "none"
-        early = tasks.predict_signals(
+        early = predict_signals(
             task, 2, twin.scene, state, goal, goal.tcp_position, np.array(state.tcp.orientation)
         )
         assert not early.task_complete

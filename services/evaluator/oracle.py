@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.evaluator.config import OracleEvaluatorConfig
+from services.evaluator.signals import predict_signals
 from shared import tasks
 from shared.cameras import Camera, ViewSpec
 from shared.geometry import densify, path_length, quat_to_matrix
@@ -415,10 +416,10 @@ class Oracle:
     ) -> Signals:
         """Gripper, stage transition and completion, judged for the best candidate's endpoint.
 
-        What would happen there is the task's own semantics (``shared.tasks.predict_signals``); the oracle only
+        What would happen there is the task's own semantics (``services.evaluator.signals``); the oracle only
         decides which candidate it judges.
         """
-        predicted = tasks.predict_signals(
+        predicted = predict_signals(
             task, stage, scene, state, goal, best.waypoints[-1], best.orientations[-1]
         )
         return Signals(

@@ -7,7 +7,7 @@ Filter (paper §III-A): a pure kinematic sweep of every interpolated waypoint: I
 collision with non-target bodies and the table, penetration of the intended target beyond a tolerance, invalid held
 state (a held body colliding, a held link leaving the gripper or its joint range, a body carried higher than its stage
 allows). A segment is kept whole, or as the ordered prefix before its first violation, or dropped. The sweep runs in
-a collision-only copy of the scene (``shared.sim.sweep``): the physics world is never touched by filtering.
+a collision-only copy of the scene (``services.twin.sweep``): the physics world is never touched by filtering.
 
 Validation (paper §III-C): the chosen segment is executed with physics (SLERP orientations as given, gripper action
 after arrival, settling); on any violation everything is restored to the pre-validation state, on success the state
@@ -27,6 +27,7 @@ import pybullet as pb
 
 from services.twin.config import TwinConfig
 from services.twin.real2sim import Real2SimImporter, same_geometry
+from services.twin.sweep import SweepScene
 from shared import tasks, tokens
 from shared.errors import KinematicsError, StaleStateError, TaskError
 from shared.geometry import interpolate_segment, invert, pose_matrix, quat_angle, quats_to_matrices, slerp
@@ -43,8 +44,8 @@ from shared.messages import (
     ValidateReply,
     ValidateRequest,
 )
+from shared.sim import cell
 from shared.sim.shapes import half_height
-from shared.sim.sweep import SweepScene
 from shared.sim.world import ROBOT, Contact, World
 
 log = logging.getLogger("ag.twin")
@@ -422,7 +423,7 @@ class DigitalTwin:
             for stage in stages:
                 if stage.kind != "grasp" and stage.object == world.attached:
                     spec = world.specs[stage.object]
-                    rest = tasks.cell.TABLE_HEIGHT + half_height(spec)
+                    rest = cell.TABLE_HEIGHT + half_height(spec)
                     return _Context(stage.contact, stage.max_lift, rest)
             return _Context(stages[-1].contact)
         grasps = [stage for stage in stages if stage.kind == "grasp"]
@@ -485,7 +486,7 @@ class DigitalTwin:
         The intended target is checked like any other body: touching it is allowed, pushing it away is not. A body
         that rests on the held or released one (a screwdriver in a drawer being pulled) may move with it.
         """
-        floor = tasks.cell.TABLE_HEIGHT - 0.05
+        floor = cell.TABLE_HEIGHT - 0.05
         movers = [name for name in (world.attached, grasped, released) if name is not None]
         for name in world.movable():
             position, _ = world.pose(name)

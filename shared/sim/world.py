@@ -3,7 +3,7 @@
 One class serves every simulator user: the twin (physics validation with rollback), the render mirrors and the
 oracle (apply a published ``TwinState``, no physics), and the executor's simulated world (physics, perturbed).
 Each ``World`` owns its own DIRECT client, so several live side by side in one process. The twin's kinematic
-filter does not touch this world at all: it sweeps a collision-only copy (``shared.sim.sweep``).
+filter does not touch this world at all: it sweeps a collision-only copy (``services.twin.sweep``).
 
 Bodies: primitives, compounds of primitives (``createCollisionShapeArray``), meshes (convex hull when dynamic, the
 exact triangles when static) and articulated links: a ``BodySpec`` with a ``joint`` becomes a link of its parent's
