@@ -1,15 +1,15 @@
 #!/usr/bin/env bash
 # Install AntiGrounding into ./.venv on a Debian-like machine with Python 3.11.
-#   deploy/install.sh          the project
-#   deploy/install.sh --test   the project and its test dependencies
+#   deploy/install.sh          the project with its tools (the `bench` extra: the report's plots)
+#   deploy/install.sh --test   the same and the test dependencies
 # System packages (offscreen rendering, python3-venv) come from apt-get when they are missing; everything else
 # comes from PyPI into the virtual environment. Safe to run again.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-extras=""
-if [ "${1:-}" = "--test" ]; then extras="[test]"; fi
-testing=${extras:+yes}
+extras="[bench]"
+testing=""
+if [ "${1:-}" = "--test" ]; then extras="[bench,test]"; testing=yes; fi
 
 python=${PYTHON:-python3}
 if ! command -v "$python" >/dev/null 2>&1; then

@@ -27,7 +27,15 @@ import zenoh
 
 from shared.codec import Message, decode, encode
 from shared.config import ZenohSettings
-from shared.errors import AGError, ConfigError, MessageError, NoResponder, RemoteError, RequestTimeout
+from shared.errors import (
+    AGError,
+    BusError,
+    ConfigError,
+    MessageError,
+    NoResponder,
+    RemoteError,
+    RequestTimeout,
+)
 from shared.keys import Endpoint, Topic, alive_key, alive_pattern, parse_alive_key
 from shared.messages import ErrorReply
 
@@ -71,7 +79,7 @@ def _check_tls_files(config: zenoh.Config, source: str) -> None:
 
 
 def free_tcp_port(host: str = "127.0.0.1") -> int:
-    """A TCP port free right now on ``host`` (Zenoh cannot report the port it picked for ``:0``; notes/zenoh.md)."""
+    """A TCP port free right now on ``host`` (Zenoh cannot report the port it picked for ``:0``; docs/zenoh.md)."""
     with socket.socket() as sock:
         sock.bind((host, 0))
         return sock.getsockname()[1]
@@ -134,7 +142,13 @@ class Bus:
     async def connect(cls, settings: ZenohSettings, cell: str) -> Bus:
         config = zenoh_config(settings)
         # zenoh.open blocks while it dials the connect endpoints; keep the loop responsive meanwhile.
-        session = await asyncio.to_thread(zenoh.open, config)
+        try:
+            session = await asyncio.to_thread(zenoh.open, config)
+        except zenoh.ZError as exc:  # an endpoint that cannot be listened on or dialled
+            raise BusError(
+                f"cannot open a Zenoh session (mode {settings.mode}, connect {settings.connect}, "
+                f"listen {settings.listen}): {exc}"
+            ) from None
         return cls(session, cell, asyncio.get_running_loop())
 
     @classmethod
@@ -207,7 +221,7 @@ class Bus:
     def publish(self, key: str, topic: Topic[M], message: M) -> None:
         if not isinstance(message, topic.message):
             raise TypeError(f"{key} carries {topic.message.__name__}, not {type(message).__name__}")
-        # BLOCK: state publications must arrive (DROP lost 12-35% of a burst here, notes/zenoh.md).
+        # BLOCK: state publications must arrive (DROP lost 12-35% of a burst here, docs/zenoh.md).
         self.session.put(key, encode(message), congestion_control=zenoh.CongestionControl.BLOCK)
 
     def publish_raw(self, key: str, message: Message) -> None:
@@ -243,8 +257,7 @@ class Bus:
         first = outcomes[0]
         if first.error is not None:
             raise first.error
-        assert first.value is not None
-        return first.value  # type: ignore[return-value]
+        return first.value  # type: ignore[return-value]  # an Outcome has its value or its error
 
     async def request_all(
         self, pattern: str, endpoint: Endpoint[Req, Rep], message: Req, timeout: float

@@ -12,6 +12,8 @@ side as ``RemoteError`` with the same code, so a caller can branch on ``code`` w
     │   └── NoResponder        nobody serves the key (the service is not running)
     ├── RemoteError            the peer answered with an error (``code`` says which kind)
     ├── TaskError              unknown task, bad task definition
+    ├── NotFoundError          a named thing (an episode, an image) that does not exist
+    ├── StateError             an operation the object's state does not allow (no scene yet, closed, not started)
     ├── KinematicsError        no IK solution / joint limits
     ├── StaleStateError        a request names a state version the receiver does not hold
     ├── TokenError             a validation token that does not verify (forged, altered, replayed, stale)
@@ -24,9 +26,14 @@ from __future__ import annotations
 
 
 class AGError(Exception):
-    """Base of every deliberate error. ``code`` is the stable machine-readable kind sent over Zenoh."""
+    """Base of every deliberate error. ``code`` is the stable machine-readable kind sent over Zenoh.
+
+    ``exit_code`` is what an ``ag`` command exits with when the error stops it: 2 for bad input (a bad config or
+    flag, an unknown task or episode: the user can fix the command), 1 for a run that failed.
+    """
 
     code = "internal"
+    exit_code = 1
 
     def __init__(self, message: str, *, code: str | None = None) -> None:
         super().__init__(message)
@@ -40,10 +47,12 @@ class AGError(Exception):
 
 class ConfigError(AGError):
     code = "bad_config"
+    exit_code = 2
 
 
 class MessageError(AGError):
     code = "bad_request"
+    exit_code = 2
 
 
 class BusError(AGError):
@@ -69,6 +78,18 @@ class RemoteError(AGError):
 
 class TaskError(AGError):
     code = "bad_task"
+    exit_code = 2
+
+
+class NotFoundError(AGError):
+    code = "not_found"
+    exit_code = 2
+
+
+class StateError(AGError):
+    """An operation the object's current state does not allow: a bug in the caller, or a request out of order."""
+
+    code = "bad_state"
 
 
 class KinematicsError(AGError):

@@ -1,4 +1,4 @@
-"""Geometry helpers: quaternions (x, y, z, w), SLERP, segment interpolation, rigid transfer (paper Eq. 6).
+"""Geometry helpers: quaternions (x, y, z, w), SLERP, segment interpolation, rigid transfer (paper Eq. 4).
 
 Pure numpy, no simulator: the twin, the render farm, the oracle and the executor all use these, so the interpolated
 waypoints and orientations a candidate is filtered, drawn, validated and executed with are computed once, one way.
@@ -184,7 +184,7 @@ def invert(t: np.ndarray) -> np.ndarray:
 
 
 def rigid_transfer(world_object_target: ArrayLike, object_in_ee: ArrayLike) -> np.ndarray:
-    """Paper Eq. 6: W_R_E* = W_R_O* · O_R_E, with O_R_E fixed by a non-slipping grasp.
+    """Paper Eq. 4: W_R_E* = W_R_O* · O_R_E, with O_R_E fixed by a non-slipping grasp.
 
     ``object_in_ee`` is the object's orientation in the end-effector frame (E_R_O), as the twin records it at grasp
     time, so O_R_E is its inverse.

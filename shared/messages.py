@@ -8,18 +8,36 @@ planning step; an id's colour comes from ``shared.palette`` so that it is the sa
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import numpy as np
 from pydantic import Field, field_validator, model_validator
 
 from shared.codec import Message, NDArray, shaped
+from shared.errors import MessageError
 
 Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
 Gripper = Literal["open", "close", "none"]
+# The method (full) and its ablations (paper Table II), and the PIVOT-style baseline (DESIGN.md §5).
 Variant = Literal["full", "svt", "mvecw", "vgtg", "rcrm", "pivot"]
+VARIANTS: tuple[str, ...] = get_args(Variant)
+# The prompt an evaluator is asked: four criteria (the method), one holistic score (AG-SVT), ranked picks (PIVOT).
+PromptKind = Literal["structured", "holistic", "pivot"]
+PROMPT_KINDS: tuple[str, ...] = get_args(PromptKind)
+# The four criteria in the paper's order (``CandidateScores`` fields), and the paper's weights in that order (§III-B).
+CRITERIA = ("safety", "alignment", "efficiency", "plausibility")
+PAPER_WEIGHTS = (0.25, 0.35, 0.20, 0.20)
 EpisodeStatus = Literal["pending", "running", "succeeded", "failed", "aborted", "interrupted"]
+
+
+def prompt_for(variant: str) -> PromptKind:
+    """The prompt a variant asks its evaluators: AG-SVT the holistic score, the PIVOT baseline its picks."""
+    if variant == "svt":
+        return "holistic"
+    if variant == "pivot":
+        return "pivot"
+    return "structured"
 
 
 # --------------------------------------------------------------------------------------------------- common
@@ -196,6 +214,18 @@ class BodySpec(Message):
             raise ValueError("an articulated link needs a mass > 0")
         return self
 
+    def mesh_spec(self) -> MeshSpec:
+        """The triangles of a ``mesh`` body (validation guarantees them)."""
+        if self.mesh is None:
+            raise MessageError(f"body {self.name!r} is a {self.shape}, not a mesh with triangles")
+        return self.mesh
+
+    def joint_spec(self) -> JointSpec:
+        """The joint of an articulated link."""
+        if self.joint is None:
+            raise MessageError(f"body {self.name!r} is not an articulated link (it has no joint)")
+        return self.joint
+
 
 class ParticleSpec(Message):
     """Small spheres standing in for a liquid (water pouring): they collide with the scene but not the robot."""
@@ -240,7 +270,7 @@ class TwinState(Message):
     opening: float = 0.085  # jaw opening in metres (what the mirrors draw)
     attached: str | None = None
     grasp: Pose | None = (
-        None  # object pose in the TCP frame while attached: the O_T_E of paper Eq. 6, inverted
+        None  # object pose in the TCP frame while attached: the O_T_E of paper Eq. 4, inverted
     )
     bodies: list[BodyState]
     particles: list[Vec3] = Field(default_factory=list)  # liquid particle centres (water pouring)
@@ -297,7 +327,7 @@ class FilterRequest(Message):
     version: int
     stage: int = Field(ge=0)
     proposals: list[Proposal] = Field(min_length=1, max_length=64)
-    # Apply the stage's orientation target (rigid transfer, paper Eq. 6); False is ablation AG-RCRM.
+    # Apply the stage's orientation target (rigid transfer, paper Eq. 4); False is ablation AG-RCRM.
     orientation: bool = True
 
 
@@ -318,7 +348,7 @@ class FilterOutcome(Message):
 class FilterReply(Message):
     version: int
     outcomes: list[FilterOutcome]
-    orientation_target: Quat | None = None  # the TCP's target (W_R_E*, Eq. 6) every segment SLERPs to
+    orientation_target: Quat | None = None  # the TCP's target (W_R_E*, Eq. 4) every segment SLERPs to
     axis_goal: AxisGoal | None = None  # the object orientation behind it, for the renders
     elapsed_ms: float
 
@@ -433,7 +463,7 @@ class AssessRequest(Message):
     step: int
     version: int
     kind: Literal["view", "assess"]
-    prompt: Literal["structured", "holistic", "pivot"] = "structured"
+    prompt: PromptKind = "structured"
     task: TaskContext
     segments: list[Segment] = Field(min_length=1)
     views: list[int] = Field(min_length=1)
@@ -521,8 +551,8 @@ class ViewScore(Message):
     view: int
     rank_score: float | None = None  # s_v (Eq. 1); None when the view was not scored this step
     clarity: float | None = None  # q_v
-    sigma: float | None = None  # sigma_v (Eq. 5)
-    alpha: float | None = None  # alpha_v (Eq. 5), only for active views
+    sigma: float | None = None  # sigma_v (Eq. 7)
+    alpha: float | None = None  # alpha_v (Eq. 2), only for active views
     active: bool = False
 
 

@@ -14,7 +14,7 @@ from typing import Any
 import httpx
 import pytest
 
-from services.cli import Supervisor
+from services.cli.supervisor import Supervisor
 from services.config import ProjectConfig, load_project_config
 from shared.bus import Bus, free_tcp_port
 from shared.config import PROJECT_ROOT, ZenohSettings

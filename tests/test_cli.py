@@ -14,6 +14,8 @@ from pathlib import Path
 import httpx
 import pytest
 
+from services.control.store import EpisodeStore
+
 from .conftest import free_port, subprocess_env
 
 pytestmark = pytest.mark.slow
@@ -55,7 +57,11 @@ def test_ag_demo_runs_one_episode_and_exits_0_on_success(tmp_path):
     steps = [line for line in result.stdout.splitlines() if line.startswith("step ")]
     assert len(steps) >= 3
     assert all("feasible" in s and "chosen" in s and " s |" in s for s in steps)
-    assert "succeeded" in result.stdout.splitlines()[-1]
+    last = result.stdout.splitlines()[-1]
+    assert "succeeded" in last
+    assert (
+        "backend sim (simulated world)" in last and "oracle (oracle, not a VLM)" in last
+    )  # what actually ran
 
 
 def _ag_up(tmp_path: Path) -> tuple[subprocess.Popen[str], int]:
@@ -185,3 +191,47 @@ def test_orphans_are_impossible_even_if_ag_is_killed(tmp_path):
             break
         time.sleep(0.2)
     assert not alive, f"children outlived a killed ag: {alive}"
+
+
+@pytest.mark.parametrize(
+    ("command", "named"),
+    [
+        pytest.param(["bench", "tasks", "--tasks", "nosuch"], "nosuch", id="bench-tasks-unknown-task"),
+        pytest.param(
+            ["bench", "render", "--config", "/nonexistent.toml"],
+            "/nonexistent.toml",
+            id="bench-render-no-config",
+        ),
+        pytest.param(["bench", "latency", "--task", "nosuch"], "nosuch", id="bench-latency-unknown-task"),
+        pytest.param(["export", "nosuch"], "nosuch", id="export-unknown-episode"),
+        pytest.param(["replay", "nosuch"], "nosuch", id="replay-unknown-episode"),
+        pytest.param(["refine", "--episodes", "nosuch"], "nosuch", id="refine-unknown-episode"),
+        pytest.param(["check-tasks", "--task", "nosuch"], "nosuch", id="check-tasks-unknown-task"),
+        pytest.param(["demo", "--task", "nosuch"], "nosuch", id="demo-unknown-task"),
+        pytest.param(["real2sim", "/nonexistent.toml"], "/nonexistent.toml", id="real2sim-no-file"),
+        pytest.param(
+            ["home", "--task", "sponge_stacking", "--seed", "0"], "executor.rtde.host", id="home-no-robot"
+        ),
+        pytest.param(["nosuch"], "nosuch", id="unknown-command"),
+    ],
+)
+def test_bad_input_exits_2_with_one_line_naming_it_and_no_traceback(tmp_path, command, named):
+    # An empty store exists, so an unknown episode is the error (not a missing store).
+    store = tmp_path / "episodes.sqlite"
+    EpisodeStore(store).close()
+    setting = [] if command[0] in ("nosuch", "real2sim") else ["--set", f'control.store="{store}"']
+    result = subprocess.run(
+        [*AG, *command, *setting], env=subprocess_env(), capture_output=True, text=True, timeout=120
+    )
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert named in result.stderr and "Traceback" not in result.stderr
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) <= 2, result.stderr  # the error line (argparse adds its usage line before its own)
+
+
+@pytest.mark.parametrize("command", [["up"], ["demo"], ["bench", "tasks"], ["replay"], ["export"], ["home"]])
+def test_every_command_has_help_naming_config_and_set(command):
+    result = subprocess.run(
+        [*AG, *command, "--help"], env=subprocess_env(), capture_output=True, text=True, timeout=60
+    )
+    assert result.returncode == 0 and "--config" in result.stdout and "--set" in result.stdout, result.stdout

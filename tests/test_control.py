@@ -12,7 +12,7 @@ import sys
 import httpx
 import pytest
 
-from services.cli import Supervisor
+from services.cli.supervisor import Supervisor
 from shared import keys
 from shared.messages import HealthRequest
 

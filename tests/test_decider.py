@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from services.cli.bench.latency import serialized
 from services.fusion.config import FusionConfig
 from services.fusion.decider import Decider
 from shared.errors import RequestTimeout
@@ -166,6 +167,6 @@ async def test_eager_asks_every_view_lazy_stops_at_the_first_non_improvement():
 async def test_the_sequential_reference_decides_the_same():
     ask = Scripted({"a": uniform({1: 3, 2: 7, 3: 5}), "b": uniform({1: 4, 2: 6, 3: 8})})
     parallel = await Decider(FusionConfig(), VIEWS, render, ask).decide(REQUEST)
-    sequential = await Decider(FusionConfig(), VIEWS, render, ask, concurrent=False).decide(REQUEST)
+    sequential = await Decider(FusionConfig(), VIEWS, *serialized(render, ask)).decide(REQUEST)
     assert parallel.chosen == sequential.chosen
     assert [s.score for s in parallel.scores] == pytest.approx([s.score for s in sequential.scores])

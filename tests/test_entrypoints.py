@@ -78,6 +78,9 @@ async def test_service_announces_itself_and_stops_cleanly(
         output = (await process.stdout.read()).decode()
         assert code == 0, output
         assert "stopping" in output
+        assert (
+            "pybullet build time" not in output
+        )  # shared.sim.bullet keeps PyBullet's banner out of the logs
     finally:
         if process.returncode is None:
             process.kill()

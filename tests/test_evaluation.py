@@ -1,5 +1,6 @@
 """The evaluation harness: Wilson intervals, a tiny benchmark over real service processes whose tables match its
-store, failure categories from records, replay reproducing recorded decisions, and offline refinement."""
+store, failure categories from records, replay reproducing recorded decisions (one evaluator, and three that
+disagree), runs that report only their own episodes and repeat themselves exactly, and offline refinement."""
 
 from __future__ import annotations
 
@@ -11,9 +12,9 @@ import tomllib
 
 import pytest
 
-from services.control import report
+from services.cli import report
+from services.cli.refine import refine_weights, samples, write_outputs
 from services.control.records import EpisodeRecord, StepRecord
-from services.control.refine import refine_weights, samples, write_outputs
 from services.control.store import EpisodeStore
 from services.evaluator import prompts
 from shared import tasks
@@ -25,6 +26,12 @@ from .test_evaluator_openai import KEY_ENV, ChatServer, Reply, evaluator
 AG = [sys.executable, "-m", "services.cli"]
 ACTIVE_TEMPLATE = PROJECT_ROOT / "configs" / "prompts" / "structured-v1.toml"
 NOISY = 'evaluators=[{name = "oracle", provider = "oracle", seed = 3, noise = 0.8}]'
+# Three oracles perceiving with independent noise: their scores disagree, so σ_v > 0 (paper Eq. 7) in every view.
+TRIO = (
+    "evaluators=["
+    + ", ".join(f'{{name = "o{k}", provider = "oracle", seed = {k}, noise = 1.0}}' for k in (1, 2, 3))
+    + "]"
+)
 
 
 @pytest.mark.parametrize(
@@ -139,11 +146,8 @@ def tiny_benchmark(tmp_path_factory):
 @pytest.mark.slow
 def test_the_tiny_benchmark_tables_match_the_episodes_in_its_store(tiny_benchmark):
     out, document, stderr, _ = tiny_benchmark
-    store = EpisodeStore(out / "episodes.sqlite")
-    try:
-        records = [store.get(r.id) for r in store.list(limit=1000)]
-    finally:
-        store.close()
+    with EpisodeStore.existing(out / "episodes.sqlite") as store:
+        records = [store.require(r.id) for r in store.list(limit=1000)]
     assert len(records) == 8 and all(r.status in ("succeeded", "failed") for r in records)
     for row in document["results"]:
         mine = [r for r in records if r.task == row["task"] and r.variant == row["variant"]]
@@ -163,11 +167,8 @@ def test_the_tiny_benchmark_tables_match_the_episodes_in_its_store(tiny_benchmar
 @pytest.mark.slow
 def test_replaying_a_recorded_episode_with_its_evaluator_reproduces_every_decision(tiny_benchmark):
     out, _, _, _ = tiny_benchmark
-    store = EpisodeStore(out / "episodes.sqlite")
-    try:
+    with EpisodeStore.existing(out / "episodes.sqlite") as store:
         ids = [r.id for r in store.list(limit=1000) if r.variant == "full"]
-    finally:
-        store.close()
     for episode in ids:
         result = subprocess.run(
             [*AG, "replay", episode, "--evaluator", "oracle", "--store", str(out / "episodes.sqlite"), "--set", NOISY, "--json"],
@@ -189,11 +190,8 @@ async def test_refinement_fits_weights_and_a_meta_evaluator_writes_a_new_templat
     tiny_benchmark, tmp_path, monkeypatch
 ):
     out, _, _, _ = tiny_benchmark
-    store = EpisodeStore(out / "episodes.sqlite")
-    try:
-        records = [store.get(r.id) for r in store.list(limit=1000)]
-    finally:
-        store.close()
+    with EpisodeStore.existing(out / "episodes.sqlite") as store:
+        records = [store.require(r.id) for r in store.list(limit=1000)]
     data = samples(records)
     assert data and all(s.scores.shape == (4,) for s in data)
     assert {s.outcome for s in data} == {0.0, 1.0}, "the tiny benchmark should have both outcomes"
@@ -201,7 +199,7 @@ async def test_refinement_fits_weights_and_a_meta_evaluator_writes_a_new_templat
     assert fitted["log_loss_refined"] <= fitted["log_loss_current"]
     assert sum(fitted["weights"]) == pytest.approx(1.0, abs=1e-3) and min(fitted["weights"]) >= 0
 
-    from services.control.refine import revise_wording
+    from services.cli.refine import revise_wording
     from services.evaluator.config import OpenAIEvaluatorConfig
 
     server = ChatServer()
@@ -227,3 +225,58 @@ async def test_refinement_fits_weights_and_a_meta_evaluator_writes_a_new_templat
     assert "calibrated" in new.system.template and new.version == "structured-v1-refined-test"
     # The active prompt and weights are untouched.
     assert "calibrated" not in ACTIVE_TEMPLATE.read_text()
+
+
+@pytest.fixture(scope="module")
+def two_runs_of_a_trio(tmp_path_factory):
+    """The same seeded 2-episode run twice into one folder, with three disagreeing oracles, short episodes."""
+    out = tmp_path_factory.mktemp("trio")
+    command = [*AG, "bench", "tasks", "--tasks", "sponge_stacking,waste_sorting", "--episodes", "1", "--seed", "5",
+               "--workers", "2", "--no-render", "--json", "--out", str(out), "--set", TRIO,
+               "--set", "planner.max_steps=8"]  # fmt: skip
+    documents = []
+    for _ in range(2):
+        result = subprocess.run(command, env=subprocess_env(), capture_output=True, text=True, timeout=600)
+        assert result.returncode == 0, result.stderr[-3000:]
+        documents.append(json.loads(result.stdout.splitlines()[-1]))
+    return out, documents
+
+
+def _steps_of(store: EpisodeStore, run: str) -> dict[tuple[str, int], list[tuple[int | None, str]]]:
+    """(task, seed) -> every step's choice and outcome, for the episodes of one run."""
+    return {
+        (r.task, r.seed): [(s.chosen, s.outcome) for s in r.steps]
+        for r in (store.require(e.id) for e in store.list(limit=100) if e.run == run)
+    }
+
+
+@pytest.mark.slow
+def test_each_run_reports_its_own_episodes_and_a_seeded_run_repeats_itself(two_runs_of_a_trio):
+    out, (first, second) = two_runs_of_a_trio
+    assert first["run"]["run"] != second["run"]["run"]
+    for document in (first, second):
+        assert document["episodes"] == 2  # the second run's report does not count the first run's episodes
+        assert sum(row["episodes"] for row in document["results"]) == 2
+    with EpisodeStore.existing(out / "episodes.sqlite") as store:
+        assert len(store.list(limit=100)) == 4
+        once, again = _steps_of(store, first["run"]["run"]), _steps_of(store, second["run"]["run"])
+    assert once == again and len(once) == 2 and all(once.values())
+
+
+@pytest.mark.slow
+def test_replay_with_three_disagreeing_evaluators_reproduces_every_decision(two_runs_of_a_trio):
+    out, (first, _) = two_runs_of_a_trio
+    with EpisodeStore.existing(out / "episodes.sqlite") as store:
+        ids = [r.id for r in store.list(limit=100) if r.run == first["run"]["run"]]
+    sigmas = []
+    for episode in ids:
+        result = subprocess.run(
+            [*AG, "replay", episode, "--store", str(out / "episodes.sqlite"), "--set", TRIO, "--json"],
+            env=subprocess_env(), capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+        assert result.returncode == 0, result.stderr
+        replay = json.loads(result.stdout)
+        assert replay["evaluators"] == ["o1", "o2", "o3"]
+        assert replay["decisions"] >= 1 and replay["differing"] == 0, replay
+        sigmas += [value for row in replay["steps"] for value in row["sigma"].values()]
+    assert sigmas and min(sigmas) > 0  # the evaluators disagreed: Eq. 7's penalty was part of every decision

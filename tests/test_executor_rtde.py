@@ -455,7 +455,7 @@ async def test_a_closed_gripper_blocks_the_episode_and_the_home_tool_opens_it(
     await asyncio.sleep(2.5)  # the executor lets go of the idle robot: the tool can connect
     home = await asyncio.to_thread(
         subprocess.run,
-        [sys.executable, "-m", "services.executor.home", "--set", f'executor.rtde.host="{fake.host}"']
+        [sys.executable, "-m", "services.cli", "home", "--set", f'executor.rtde.host="{fake.host}"']
         + ["--task", "sponge_stacking", "--seed", str(SEED), "--yes"],
         capture_output=True,
         text=True,
@@ -471,7 +471,8 @@ def test_the_home_tool_moves_the_arm_to_a_scene_start_only_when_told_to(fake):
     command = [
         sys.executable,
         "-m",
-        "services.executor.home",
+        "services.cli",
+        "home",
         "--set",
         f'executor.rtde.host="{fake.host}"',
         "--task",
@@ -480,7 +481,7 @@ def test_the_home_tool_moves_the_arm_to_a_scene_start_only_when_told_to(fake):
         str(SEED + 1),
     ]
     dry = subprocess.run(command, capture_output=True, text=True, timeout=60)
-    assert dry.returncode == 1 and "--yes" in dry.stderr
+    assert dry.returncode == 2 and "--yes" in dry.stderr
     assert fake.records("moveJ") == []
     moved = subprocess.run([*command, "--yes"], capture_output=True, text=True, timeout=60)
     assert moved.returncode == 0, moved.stderr

@@ -12,10 +12,10 @@ import numpy as np
 import pybullet as pb
 import pytest
 
-from services.twin import real2sim
+from services.cli import real2sim
+from services.cli.reference import ReferenceSolver
 from services.twin.config import TwinConfig
 from services.twin.real2sim import Real2SimImporter
-from services.twin.reference import ReferenceSolver
 from services.twin.twin import DigitalTwin
 from shared.errors import ConfigError
 from shared.geometry import (
@@ -309,7 +309,7 @@ def test_a_bad_scene_file_is_refused_naming_the_object_and_field_and_the_twin_is
 
 
 def test_the_checker_prints_world_poses_and_fails_on_a_bad_file(tmp_path: Path, capsys):
-    assert real2sim.main([str(EXAMPLE)]) == 0
+    assert real2sim.main([str(EXAMPLE)], prog="ag real2sim") == 0
     out = capsys.readouterr().out
     assert "yellow_sponge" in out and "mesh" in out
-    assert real2sim.main([str(tmp_path / "nothing.toml")]) == 2
+    assert real2sim.main([str(tmp_path / "nothing.toml")], prog="ag real2sim") == 2

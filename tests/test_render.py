@@ -9,7 +9,7 @@ import numpy as np
 import pybullet as pb
 import pytest
 
-from services.cli import Supervisor
+from services.cli.supervisor import Supervisor
 from services.config import load_project_config
 from services.render.renderer import SceneMirror
 from shared import keys, palette, tasks

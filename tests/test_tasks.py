@@ -16,10 +16,10 @@ import numpy as np
 import pybullet as pb
 import pytest
 
+from services.cli import check_tasks
+from services.cli.reference import ReferenceSolver, solve
 from services.evaluator.signals import predict_signals
-from services.twin import check_tasks
 from services.twin.config import TwinConfig
-from services.twin.reference import ReferenceSolver, solve
 from services.twin.twin import DigitalTwin
 from shared import tasks
 from shared.errors import TaskError
@@ -310,7 +310,7 @@ def test_the_pour_target_is_the_cup_tilted_toward_the_bowl_by_rigid_transfer():
         assert math.degrees(math.acos(axis[2])) == pytest.approx(task.stages[2].tilt_deg, abs=1e-6)
         toward = (bowl - cup)[:2] / np.linalg.norm((bowl - cup)[:2])
         assert float(axis[:2] @ toward) > 0.9  # tilted toward the bowl
-        expected = rigid_transfer(goal.object_orientation, np.array(state.grasp.orientation))  # paper Eq. 6
+        expected = rigid_transfer(goal.object_orientation, np.array(state.grasp.orientation))  # paper Eq. 4
         assert quat_angle(goal.tcp_orientation, expected) < 1e-9
         signals = predict_signals(task, 2, twin.scene, state, goal, goal.tcp_position, goal.tcp_orientation)
         assert signals.task_complete and signals.gripper == "none"

@@ -3,10 +3,13 @@ gate with bit-identical rollback, and validation tokens that bind exactly what w
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pybullet as pb
 import pytest
 
+from services.cli.bench import filter as filter_bench
 from services.twin.config import TwinConfig
 from services.twin.twin import DigitalTwin
 from shared import tasks, tokens
@@ -259,9 +262,7 @@ def test_a_segment_that_hits_the_table_at_waypoint_17_keeps_waypoints_0_to_16(tw
 
 
 def test_the_filter_benchmark_reports_its_median(capsys):
-    from services.twin import bench
-
-    assert bench.main(["--json", "--runs", "2"]) == 0
-    result = __import__("json").loads(capsys.readouterr().out)
+    assert filter_bench.main(["--json", "--runs", "2"]) == 0
+    result = json.loads(capsys.readouterr().out)
     assert result["filter_ms"] > 0 and result["candidates"] == 8 and result["waypoints_per_candidate"] == 20
     assert result["validate_ms"] is None or result["validate_ms"] > 0

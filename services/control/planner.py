@@ -25,7 +25,7 @@ class Schedule:
 
 
 def schedule(config: PlannerConfig, stage_step: int) -> Schedule:
-    """N, R and θ at semantic-stage step t' (Appendix A, Eq. 7-8; N follows R's decay, rounded half up)."""
+    """N, R and θ at semantic-stage step t' (Appendix A, Eq. 5-6; N follows R's decay, rounded half up)."""
     decay_r = math.exp(-config.lambda_r * stage_step)
     decay_theta = math.exp(-config.lambda_theta * stage_step)
     radius = config.r_min + (config.r0 - config.r_min) * decay_r

@@ -87,6 +87,7 @@ class EpisodeRecord(BaseModel):
     backend: str
     status: EpisodeStatus
     reason: str = ""
+    run: str | None = None  # the benchmark run that started it (``ag bench tasks``); None from the REST API
     created_at: float
     finished_at: float | None = None
     stage: int = 0

@@ -1,8 +1,13 @@
 """The episode store: SQLite in WAL mode, images as content-addressed files beside it.
 
 A step is committed before its segment is sent to the executor, so a crash never loses a step that moved the robot.
-On open, episodes still marked ``running`` (their control process died) become ``interrupted`` with their steps
-intact. Nothing secret is stored: records hold the names of evaluators, never their keys.
+When the control service opens it, episodes still marked ``running`` (their control process died) become
+``interrupted`` with their steps intact; a tool that only reads (``EpisodeStore.existing``) changes nothing, so it
+can read the store of a running system. Nothing secret is stored: records hold the names of evaluators, never
+their keys.
+
+    with EpisodeStore.existing(Path("var/episodes.sqlite")) as store:
+        record = store.require("948fceeb63a1")
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ import time
 from pathlib import Path
 
 from services.control.records import EpisodeRecord, StepRecord
+from shared.errors import NotFoundError
 from shared.messages import EpisodeEvent
 
 SCHEMA = """
@@ -42,7 +48,8 @@ CREATE INDEX IF NOT EXISTS episodes_status ON episodes(status, created_at);
 
 
 class EpisodeStore:
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, *, recover: bool = True) -> None:
+        """Open (or create) the store at ``path``; ``recover`` marks episodes left running as interrupted."""
         self.path = path
         self.images = path.parent / f"{path.stem}-images"
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -52,11 +59,24 @@ class EpisodeStore:
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=NORMAL")
         self._db.executescript(SCHEMA)
-        self.interrupted = self._mark_interrupted()
+        self.interrupted = self._mark_interrupted() if recover else []
+
+    @classmethod
+    def existing(cls, path: Path) -> EpisodeStore:
+        """A store that must exist already, opened for reading: nothing is recovered or created."""
+        if not path.is_file():
+            raise NotFoundError(f"no episode store at {path}")
+        return cls(path, recover=False)
 
     def close(self) -> None:
         with self._lock:
             self._db.close()
+
+    def __enter__(self) -> EpisodeStore:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     def _mark_interrupted(self) -> list[str]:
         with self._lock:
@@ -131,6 +151,13 @@ class EpisodeStore:
             ).fetchall()
         record = EpisodeRecord.model_validate_json(row[0])
         record.steps = [StepRecord.model_validate_json(s[0]) for s in steps]
+        return record
+
+    def require(self, episode_id: str) -> EpisodeRecord:
+        """The episode, or ``NotFoundError`` naming it and the store."""
+        record = self.get(episode_id)
+        if record is None:
+            raise NotFoundError(f"no episode {episode_id!r} in {self.path}")
         return record
 
     def list(

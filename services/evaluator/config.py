@@ -12,7 +12,7 @@
     api_key_env = "GEMINI_API_KEY"      # the key itself is never in a file, a log, a cache entry or a reply
 
 Server differences are data (``quirks``), not code paths: GLM-4V's raw base64 images, servers without
-``response_format`` (Hunyuan), models that want ``max_completion_tokens``. ``notes/vlm-apis.md`` lists what is known.
+``response_format`` (Hunyuan), models that want ``max_completion_tokens``. ``docs/vlm-apis.md`` lists what is known.
 """
 
 from __future__ import annotations

@@ -33,6 +33,7 @@ from shared import tasks
 from shared.cameras import Camera, ViewSpec
 from shared.geometry import densify, path_length, quat_to_matrix
 from shared.messages import (
+    PAPER_WEIGHTS,
     AssessReply,
     AssessRequest,
     BodySpec,
@@ -47,7 +48,7 @@ from shared.sim import cell, ur5e
 from shared.sim.shapes import half_height, signed_distance
 
 TEMPLATE_VERSION = "oracle-v2"
-DEFAULT_WEIGHTS = np.array([0.25, 0.35, 0.20, 0.20])
+DEFAULT_WEIGHTS = np.array(PAPER_WEIGHTS)  # the oracle weighs its own best candidate as the paper does
 NOISE_GROWTH = 2.0  # a view of clarity 0 perceives with (1 + NOISE_GROWTH) times the noise of a perfect one
 RAY_STEP = 0.01  # metres between occlusion samples along a line of sight
 ARM_RADIUS = 0.045  # the UR5e links as capsules between DH frame origins

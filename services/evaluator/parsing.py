@@ -1,6 +1,6 @@
 """From a model's text to validated ``ViewAssessment``s: extract, repair, validate types and meaning.
 
-The chain (``notes/vlm-apis.md``): strip code fences and prose, ``json.loads``, else ``raw_decode`` from the first
+The chain (``docs/vlm-apis.md``): strip code fences and prose, ``json.loads``, else ``raw_decode`` from the first
 ``{``, else a repair pass (trailing commas, single quotes, Python literals, comments, bare keys and words, raw
 newlines in strings) and, for an answer cut off mid-object, closing what is open at the last complete value. Then
 every asked view is checked on its own: every drawn id present exactly once and no other, every criterion a number
@@ -18,9 +18,9 @@ import re
 from dataclasses import dataclass, field
 from typing import Any
 
-from services.evaluator.prompts import CRITERIA, GRIPPER, Expectation
+from services.evaluator.prompts import ANSWER_KEYS, GRIPPER, Expectation
 from shared import palette
-from shared.messages import CandidateScores, Signals, ViewAssessment
+from shared.messages import CRITERIA, CandidateScores, Signals, ViewAssessment
 
 _FENCE = re.compile(r"```[ \t]*(?:json|JSON|json5|javascript)?[ \t]*\r?\n?(.*?)(?:```|$)", re.S)
 _NUMBER = re.compile(r"^\s*([-+]?\d+(?:\.\d+)?)\s*(?:/\s*10(?:\.0+)?)?\s*$")
@@ -431,11 +431,9 @@ def _criteria(item: dict[str, Any], where: str, expect: Expectation) -> tuple[di
             return {}, [f"{where}: score must be a number from 1 to 10, got {raw!r}"]
         if not 1 <= value <= 10:
             return {}, [f"{where}: score is {raw}, expected 1 to 10"]
-        return dict.fromkeys(("safety", "alignment", "efficiency", "plausibility"), value), []
+        return dict.fromkeys(CRITERIA, value), []
     values: dict[str, float] = {}
-    for criterion, field_name in zip(
-        CRITERIA, ("safety", "alignment", "efficiency", "plausibility"), strict=True
-    ):
+    for field_name, criterion in ANSWER_KEYS.items():
         found, raw = _lookup(item, _ALIASES[criterion])
         value = _number(raw)
         if not found:
@@ -474,9 +472,8 @@ def _signals(data: dict[str, Any]) -> tuple[Signals | None, list[str]]:
             errors.append(f"{name} must be true or false, got {raw!r}")
         else:
             flags[name] = value
-    if errors:
+    if errors or gripper not in GRIPPER:  # the loop above names an unknown gripper command
         return None, errors
-    assert gripper in GRIPPER
     return Signals(gripper=gripper, **flags), []  # type: ignore[arg-type]
 
 

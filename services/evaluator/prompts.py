@@ -21,17 +21,19 @@ from __future__ import annotations
 import string
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 from shared import palette
 from shared.config import read_toml
 from shared.errors import ConfigError
-from shared.messages import AssessRequest
+from shared.messages import CRITERIA, AssessRequest, Gripper, PromptKind
 
-PromptKind = Literal["structured", "holistic", "pivot"]
 SHAPES = ("view", "assess")
-CRITERIA = ("safety", "task_alignment", "efficiency", "physical_plausibility")
-GRIPPER = ("open", "close", "none")
+# The JSON key the model answers each criterion with (the wording a model reads best), in the paper's order.
+ANSWER_KEYS: dict[str, str] = dict(
+    zip(CRITERIA, ("safety", "task_alignment", "efficiency", "physical_plausibility"), strict=True)
+)
+GRIPPER: tuple[str, ...] = get_args(Gripper)
 MAX_PICKS = 3
 REQUIRED_KEYS = ("version", "prompt", "system", "view", "assess", "reask")
 PLACEHOLDERS = {
@@ -149,7 +151,7 @@ def _view_example(prompt: PromptKind, view: int, ids: tuple[int, ...], max_picks
     if prompt == "holistic":
         rows = [f'        {{"id": {i}, "score": <integer 1-10>}}' for i in ids]
     else:
-        fields = ", ".join(f'"{c}": <integer 1-10>' for c in CRITERIA)
+        fields = ", ".join(f'"{c}": <integer 1-10>' for c in ANSWER_KEYS.values())
         rows = [f'        {{"id": {i}, {fields}}}' for i in ids]
     body = ",\n".join(rows)
     return f'    {{"view": {view}, "view_clarity": <number 0-10>, "candidates": [\n{body}\n    ]}}'
@@ -199,7 +201,7 @@ def answer_schema(expectation: Expectation, bounds: bool = True) -> dict[str, An
     if expectation.prompt == "pivot":
         view_fields["picks"] = array(candidate_id, 1, expectation.max_picks)
     else:
-        scores = ("score",) if expectation.prompt == "holistic" else CRITERIA
+        scores = ("score",) if expectation.prompt == "holistic" else tuple(ANSWER_KEYS.values())
         candidate = _object({"id": candidate_id, **{c: number("integer", 1, 10) for c in scores}})
         view_fields["candidates"] = array(candidate, len(ids), len(ids))
     count = len(expectation.views)

@@ -1,7 +1,7 @@
 """The providers behind an evaluator worker: the oracle (privileged state) and any OpenAI-compatible VLM.
 
 Both answer an ``AssessRequest`` with an ``AssessReply`` in the same schema. The VLM provider runs the chain of
-``notes/vlm-apis.md`` for every question:
+``docs/vlm-apis.md`` for every question:
 
 1. render the versioned template (``prompts``) and ask, with the strict schema where the server takes one;
 2. an answer cut off at the token limit (``finish_reason == "length"``) is asked again with ``max_tokens_retry``;
@@ -33,9 +33,9 @@ from shared import tasks
 from shared.bus import Bus
 from shared.cameras import ViewSpec
 from shared.config import resolve_path
-from shared.errors import CacheMiss, ConfigError, ProviderError
+from shared.errors import CacheMiss, ConfigError, ProviderError, StateError
 from shared.logging import redact
-from shared.messages import AssessReply, AssessRequest, Signals, Usage, ViewAssessment
+from shared.messages import PROMPT_KINDS, AssessReply, AssessRequest, Signals, Usage, ViewAssessment
 from shared.mirror import StateFollower
 
 log = logging.getLogger("ag.evaluator")
@@ -102,7 +102,7 @@ class OpenAIProvider:
         directory = resolve_path(spec.templates.dir)
         self.templates = {
             kind: prompts.load_template(directory, getattr(spec.templates, kind), kind)
-            for kind in ("structured", "holistic", "pivot")
+            for kind in PROMPT_KINDS
         }
         self.cache = ResponseCache(resolve_path(spec.cache_dir), spec.cache) if spec.cache != "off" else None
         self.client: ChatClient | None = None
@@ -144,7 +144,9 @@ class OpenAIProvider:
         }
 
     async def assess(self, request: AssessRequest) -> AssessReply:
-        assert self.client is not None, "OpenAIProvider.start() was not awaited"
+        client = self.client
+        if client is None:
+            raise StateError(f"evaluator {self.spec.name}: assess() before start()")
         loop = asyncio.get_running_loop()
         # Answer a little before fusion's own deadline so that it gets our reason rather than a bare timeout.
         deadline = loop.time() + self.spec.timeout_s - min(1.0, 0.1 * self.spec.timeout_s)
@@ -160,8 +162,7 @@ class OpenAIProvider:
 
         async def ask(conversation: list[Message], max_tokens: int) -> ChatResult:
             nonlocal cached
-            assert self.client is not None
-            result = await self.client.complete(
+            result = await client.complete(
                 conversation,
                 max_tokens=max_tokens,
                 schema=prompt.schema,

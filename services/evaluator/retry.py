@@ -1,4 +1,4 @@
-"""The retry policy of the official openai-python SDK, as pure functions (``notes/vlm-apis.md``).
+"""The retry policy of the official openai-python SDK, as pure functions (``docs/vlm-apis.md``).
 
 - retried: 408, 409, 429, every 5xx, connect errors and timeouts; never 400, 401, 403, 422 (an answer that will
   not change); other statuses are not retried either;

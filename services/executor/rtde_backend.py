@@ -37,7 +37,7 @@ from services.executor.config import ExecutorConfig
 from services.executor.frames import BaseFrame
 from services.executor.motion import Trajectory
 from services.executor.rtde_driver import RELEASED
-from shared.errors import SafetyError
+from shared.errors import ConfigError, SafetyError
 from shared.messages import Gripper, Pose, SceneSpec, Segment
 from shared.sim import ur5e
 
@@ -49,7 +49,8 @@ class DriverProcess:
 
     def __init__(self, config: ExecutorConfig, secret_env: str) -> None:
         rtde = config.rtde
-        assert rtde.host is not None
+        if not rtde.host:
+            raise ConfigError("executor.rtde.host is not set: which robot?")
         parent, child = socket.socketpair()
         command = [
             sys.executable,

@@ -236,7 +236,7 @@ class Driver:
                 # The twin begins every episode with the jaw open; opening it here could drop what it holds.
                 raise Refused(
                     f"the gripper is closed ({position}/255): an episode starts with it open "
-                    "(take out what it holds and open it; python -m services.executor.home does)"
+                    "(take out what it holds and open it; ag home does)"
                 )
         time.sleep(3.0 / self.args.frequency)  # the new TCP shows in the next state packets
         return self.status()

@@ -44,7 +44,7 @@ from shared.messages import (
     ValidatedSegment,
 )
 from shared.service import SerialWorker, Service
-from shared.sim.world import scene_id
+from shared.sim.bodies import scene_id
 
 log = logging.getLogger("ag.executor")
 
@@ -253,7 +253,9 @@ class ExecutorService(Service):
                 # The robot stopped somewhere inside the segment: the twin's state no longer holds.
                 self.halted = self.halted or observation.aborted
                 log.warning("episode %s: %s", self.episode_id, observation.aborted)
-                return self._reply(False, observation.aborted, observation, divergence, None, started)
+                return self._reply(
+                    backend, False, observation.aborted, observation, divergence, None, started
+                )
             self.version = grant.to_version
             self.executed += 1
             outcome = await self._worker.run(backend.success)
@@ -269,10 +271,11 @@ class ExecutorService(Service):
                 observation.detail,
                 {k: round(v, 3) for k, v in peaks.items()},
             )
-        return self._reply(not reason, reason, observation, divergence, outcome, started)
+        return self._reply(backend, not reason, reason, observation, divergence, outcome, started)
 
     def _reply(
         self,
+        backend: RobotBackend,
         ok: bool,
         reason: str,
         observation: Observation,
@@ -280,11 +283,10 @@ class ExecutorService(Service):
         outcome: tuple[bool, str] | None,
         started: float,
     ) -> ExecuteReply:
-        assert self.backend is not None
         return ExecuteReply(
             ok=ok,
             reason=reason,
-            backend=self.backend.name,
+            backend=backend.name,
             tcp=observation.tcp,
             divergence=divergence,
             task_success=None if outcome is None else outcome[0],

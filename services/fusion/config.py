@@ -16,7 +16,7 @@ class FusionConfig(ConfigModel):
         DEFAULT_WEIGHTS,
         description="criterion weights: safety, task alignment, efficiency, physical plausibility",
     )
-    lambda_c: float = Field(0.5, ge=0, description="disagreement penalty of Eq. 5")
+    lambda_c: float = Field(0.5, ge=0, description="disagreement penalty of Eq. 2 (σ_v of Eq. 7)")
     active_views: int = Field(3, ge=1, le=8, description="views kept active and fused per step")
     initial_views: list[int] = Field(
         default_factory=lambda: [1, 4, 7], description="active views of an episode's first step"

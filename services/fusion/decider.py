@@ -1,23 +1,23 @@
 """One decision step: render the views, rank them, replace views, assess the active layout, fuse, choose.
 
 ``Decider`` takes its two collaborators as async callables (render some views, ask one evaluator), so the same
-logic runs behind the Zenoh service and in a benchmark's sequential reference. Every evaluator call of one round is
-issued concurrently; a failing or slow evaluator is left out of the step with its reason, and with fewer than
-``quorum`` valid evaluators the step returns ``chosen=None``: the robot does not move.
+logic runs behind the Zenoh service and in a benchmark that serializes the calls (``ag bench latency``'s sequential
+reference). Every evaluator call of one round is issued concurrently; a failing or slow evaluator is left out of
+the step with its reason, and with fewer than ``quorum`` valid evaluators the step returns ``chosen=None``: the
+robot does not move. The fusion itself is ``services.fusion.fuse``, which ``ag replay`` uses too.
 """
 
 from __future__ import annotations
 
 import asyncio
 import time
-from collections import Counter
 from collections.abc import Awaitable, Callable
-from typing import TypeVar
 
 import numpy as np
 
 from services.fusion import equations as eq
 from services.fusion.config import FusionConfig
+from services.fusion.fuse import fuse, score_matrix
 from shared.errors import AGError
 from shared.imaging import compose_layout, decode_png, encode_png
 from shared.messages import (
@@ -28,13 +28,12 @@ from shared.messages import (
     DecideReply,
     DecideRequest,
     EvaluatorOutcome,
-    Signals,
-    ViewAssessment,
+    PromptKind,
     ViewImage,
     ViewScore,
+    prompt_for,
 )
 
-T = TypeVar("T")
 RenderFn = Callable[[DecideRequest, list[int]], Awaitable[dict[int, ViewImage]]]
 AskFn = Callable[[str, AssessRequest], Awaitable[AssessReply]]
 
@@ -79,31 +78,15 @@ def _question(
     )
 
 
-def _valid(answer: ViewAssessment, ids: set[int], prompt: str) -> bool:
-    if not answer.valid:
-        return False
-    if prompt == "pivot":
-        return bool(answer.picks) and set(answer.picks) <= ids
-    return {s.id for s in answer.scores} == ids and len(answer.scores) == len(ids)
-
-
 class Decider:
-    """One decision step. ``concurrent=False`` issues every request one at a time (the benchmark's reference)."""
+    """One decision step, every render and evaluator call of a round issued at once."""
 
-    def __init__(
-        self, config: FusionConfig, views: list[int], render: RenderFn, ask: AskFn, concurrent: bool = True
-    ) -> None:
+    def __init__(self, config: FusionConfig, views: list[int], render: RenderFn, ask: AskFn) -> None:
         self.config = config
         self.views = sorted(views)
         self.weights = eq.check_weights(config.weights)
         self._render = render
         self._ask = ask
-        self.concurrent = concurrent
-
-    async def _gather(self, *calls: Awaitable[T]) -> list[T]:
-        if self.concurrent:
-            return list(await asyncio.gather(*calls))
-        return [await call for call in calls]
 
     def _start_views(self, request: DecideRequest) -> list[int]:
         active = [v for v in request.active_views if v in self.views] or [
@@ -123,7 +106,7 @@ class Decider:
         ids = [s.id for s in request.segments]
         id_set = set(ids)
         ledger = _Ledger(request.evaluators)
-        prompt = {"svt": "holistic", "pivot": "pivot"}.get(request.variant, "structured")
+        prompt = prompt_for(request.variant)
         # AG-MVECW and the PIVOT-style baseline look through one canonical view: no ranking, no replacement.
         single_view = request.variant in ("mvecw", "pivot")
         lazy = self.config.unused_views == "lazy"
@@ -160,7 +143,7 @@ class Decider:
         timings["assess_ms"] = (time.perf_counter() - t) * 1000
 
         t = time.perf_counter()
-        reply = self._fuse(request, ids, id_set, active, rank, swaps, answers, ledger, prompt)
+        reply = self._fuse(request, ids, active, rank, swaps, answers, ledger, prompt)
         timings["fuse_ms"] = (time.perf_counter() - t) * 1000
         timings["total_ms"] = (time.perf_counter() - started) * 1000
         reply.timings_ms = timings
@@ -184,7 +167,7 @@ class Decider:
             ledger.record(name, reply, None, (time.perf_counter() - t) * 1000)
             return name, reply
 
-        results = await self._gather(*(one(name) for name in evaluators))
+        results = await asyncio.gather(*(one(name) for name in evaluators))
         return {name: reply for name, reply in results if reply is not None}
 
     async def _rank(
@@ -198,7 +181,7 @@ class Decider:
     ) -> dict[int, float]:
         """Eq. 1 for each of ``views``: single-view prompts to every evaluator, all concurrently."""
 
-        per_view = await self._gather(
+        per_view = await asyncio.gather(
             *(
                 self._ask_all(
                     request.evaluators,
@@ -211,7 +194,7 @@ class Decider:
         rank: dict[int, float] = {}
         ids = sorted(id_set)
         for view, answers in zip(views, per_view, strict=True):
-            stack = [self._matrix(a, view, ids, prompt) for a in answers.values()]
+            stack = [score_matrix(a, view, ids, prompt) for a in answers.values()]
             stack = [m for m in stack if m is not None]
             if stack:
                 rank[view] = eq.view_rank(np.stack(stack), self.weights)
@@ -253,117 +236,51 @@ class Decider:
             swaps.append((worst, view))
         return active, swaps
 
-    @staticmethod
-    def _matrix(reply: AssessReply, view: int, ids: list[int], prompt: str) -> np.ndarray | None:
-        """(|F|, 4) scores of one evaluator in one view, or None when that answer is not valid."""
-        for answer in reply.views:
-            if answer.view != view:
-                continue
-            if prompt == "pivot" or not _valid(answer, set(ids), prompt):
-                return None
-            by_id = {s.id: s.as_vector() for s in answer.scores}
-            return np.stack([by_id[i] for i in ids])
-        return None
-
     # -------------------------------------------------------------------------------------------- fusion
     def _fuse(
         self,
         request: DecideRequest,
         ids: list[int],
-        id_set: set[int],
         active: list[int],
         rank: dict[int, float],
         swaps: list[tuple[int, int]],
         answers: dict[str, AssessReply],
         ledger: _Ledger,
-        prompt: str,
+        prompt: PromptKind,
     ) -> DecideReply:
-        for name, reply in answers.items():
-            if not any(_valid(a, id_set, prompt) for a in reply.views if a.view in active):
-                ledger.outcomes[name].ok = False
-                ledger.outcomes[name].reason = (
-                    ledger.outcomes[name].reason or "no valid view in its assessment"
-                )
-        valid_evaluators = [n for n, r in answers.items() if ledger.outcomes[n].ok]
-        view_scores = [ViewScore(view=v, rank_score=rank.get(v), active=v in active) for v in self.views]
-        base = dict(
-            views=view_scores,
+        fused = fuse(
+            ids,
+            active,
+            answers,
+            asked=request.evaluators,
+            weights=self.weights,
+            lambda_c=self.config.lambda_c,
+            prompt=prompt,
+            quorum=self.config.quorum,
+            failed={o.evaluator: o.reason for o in ledger.outcomes.values() if not o.ok},
+        )
+        for name, why in fused.invalid.items():
+            ledger.outcomes[name].ok = False
+            ledger.outcomes[name].reason = ledger.outcomes[name].reason or why
+        views = [
+            ViewScore(
+                view=v,
+                rank_score=rank.get(v),
+                active=v in active,
+                clarity=fused.clarity.get(v),
+                sigma=fused.sigma.get(v),
+                alpha=fused.alpha.get(v),
+            )
+            for v in self.views
+        ]
+        return DecideReply(
+            chosen=fused.chosen,
+            scores=[CandidateScore(id=i, score=s) for i, s in fused.scores.items()],
+            signals=fused.signals,
+            reason=fused.reason,
+            views=views,
             active_views=active,
             replacements=swaps,
             evaluators=list(ledger.outcomes.values()),
             assessments=ledger.replies,
-        )
-        if len(valid_evaluators) < self.config.quorum:
-            reasons = "; ".join(
-                f"{o.evaluator}: {o.reason or 'no answer'}" for o in ledger.outcomes.values() if not o.ok
-            )
-            return DecideReply(
-                chosen=None,
-                scores=[],
-                signals=Signals(),
-                reason=f"{len(valid_evaluators)} of {len(request.evaluators)} evaluators gave valid answers, "
-                f"quorum is {self.config.quorum} ({reasons})",
-                **base,
-            )
-        if prompt == "pivot":
-            return self._pivot(ids, answers, valid_evaluators, base)
-
-        per_view: dict[int, np.ndarray] = {}
-        clarity: dict[int, float] = {}
-        sigma: dict[int, float] = {}
-        for view in active:
-            stack, qs = [], []
-            for name in valid_evaluators:
-                matrix = self._matrix(answers[name], view, ids, prompt)
-                if matrix is None:
-                    continue
-                stack.append(matrix)
-                qs.append(next(a.clarity for a in answers[name].views if a.view == view))
-            if stack:
-                per_view[view] = np.stack(stack)
-                clarity[view] = float(np.mean(qs))
-                sigma[view] = eq.disagreement(per_view[view], self.weights)
-        alpha = eq.fusion_weights(clarity, sigma, self.config.lambda_c)
-        scores = eq.final_scores(per_view, alpha, self.weights)
-        chosen = ids[int(np.argmax(scores))]
-        for vs in view_scores:
-            if vs.view in per_view:
-                vs.clarity, vs.sigma, vs.alpha = clarity[vs.view], sigma[vs.view], alpha[vs.view]
-        return DecideReply(
-            chosen=chosen,
-            scores=[CandidateScore(id=i, score=float(s)) for i, s in zip(ids, scores, strict=True)],
-            signals=self._vote([answers[n].signals for n in valid_evaluators]),
-            **base,
-        )
-
-    def _pivot(
-        self, ids: list[int], answers: dict[str, AssessReply], valid: list[str], base: dict
-    ) -> DecideReply:
-        """PIVOT-style selection: Borda count of the evaluators' ranked picks."""
-        points: Counter[int] = Counter()
-        for name in valid:
-            for answer in answers[name].views:
-                for rank, cid in enumerate(answer.picks):
-                    points[cid] += len(answer.picks) - rank
-        chosen = max(ids, key=lambda c: (points[c], -c))
-        return DecideReply(
-            chosen=chosen,
-            scores=[CandidateScore(id=i, score=float(points[i])) for i in ids],
-            signals=self._vote([answers[n].signals for n in valid]),
-            **base,
-        )
-
-    @staticmethod
-    def _vote(signals: list[Signals | None]) -> Signals:
-        """Majority of the evaluators' global signals; a tie keeps the gripper still and the stage as it is."""
-        present = [s for s in signals if s is not None]
-        if not present:
-            return Signals()
-        gripper = Counter(s.gripper for s in present).most_common()
-        top = gripper[0][0] if len(gripper) == 1 or gripper[0][1] > gripper[1][1] else "none"
-        half = len(present) / 2
-        return Signals(
-            gripper=top,
-            stage_transition=sum(s.stage_transition for s in present) > half,
-            task_complete=sum(s.task_complete for s in present) > half,
         )

@@ -1,15 +1,16 @@
 """The paper's fusion equations, as pure functions over score arrays.
 
 Notation (paper §III-B, Appendix A): ``s[m, j, k]`` is evaluator m's score of candidate j on criterion k in one view,
-``w`` the criterion weights (non-negative, summing to 1), ``q_v`` a view's clarity/usefulness answer.
+``w`` the criterion weights (non-negative, summing to 1), ``q_v`` a view's clarity/usefulness answer. The equation
+numbers are the paper's:
 
 - Eq. 1  view ranking      s_v = 1/(|F| M) Σ_j Σ_m Σ_k w_k s[m, j, k]
-- Eq. 5  disagreement      σ_v = sqrt( 1/|F| Σ_j Var_m( Σ_k w_k s[m, j, k] ) ),  σ_v = 0 for M = 1
-- Eq. 5  fusion weights    α_v = (q_v / (1 + λ_C σ_v)) / Σ_u (q_u / (1 + λ_C σ_u))
+- Eq. 2  fusion weights    α_v = (q_v / (1 + λ_C σ_v)) / Σ_u (q_u / (1 + λ_C σ_u))
 - Eq. 3  final score       S_j = Σ_v α_v Σ_k w_k (1/M Σ_m s[m, j, k])
+- Eq. 7  disagreement      σ_v = sqrt( 1/|F| Σ_j Var_m( Σ_k w_k s[m, j, k] ) ),  σ_v = 0 for M = 1
 
 Edge cases, defined rather than accidental: an empty feasible set has no view score (``ValueError``: there is
-nothing to rank); when every retained view answers q = 0 (the denominator of Eq. 5 is not positive) the views are
+nothing to rank); when every retained view answers q = 0 (the denominator of Eq. 2 is not positive) the views are
 weighted equally; a view with no valid answer does not enter fusion at all (its α is 0 and the others renormalize).
 """
 
@@ -17,8 +18,9 @@ from __future__ import annotations
 
 import numpy as np
 
-DEFAULT_WEIGHTS = (0.25, 0.35, 0.20, 0.20)
-CRITERIA = ("safety", "alignment", "efficiency", "plausibility")
+from shared.messages import PAPER_WEIGHTS
+
+DEFAULT_WEIGHTS = PAPER_WEIGHTS
 
 
 def check_weights(weights: tuple[float, ...] | list[float] | np.ndarray) -> np.ndarray:
@@ -42,7 +44,7 @@ def view_rank(scores: np.ndarray, weights: np.ndarray) -> float:
 
 
 def disagreement(scores: np.ndarray, weights: np.ndarray) -> float:
-    """Eq. 5 (σ_v) for one view: population variance across evaluators, averaged over candidates, square-rooted."""
+    """Eq. 7 (σ_v) for one view: population variance across evaluators, averaged over candidates, square-rooted."""
     scores = np.asarray(scores, dtype=np.float64)
     if scores.shape[0] <= 1:
         return 0.0
@@ -51,7 +53,7 @@ def disagreement(scores: np.ndarray, weights: np.ndarray) -> float:
 
 
 def fusion_weights(clarity: dict[int, float], sigma: dict[int, float], lambda_c: float) -> dict[int, float]:
-    """Eq. 5 (α_v) over the retained views; equal weights when no view has positive clarity."""
+    """Eq. 2 (α_v) over the retained views; equal weights when no view has positive clarity."""
     if not clarity:
         return {}
     raw = {v: max(0.0, clarity[v]) / (1.0 + lambda_c * sigma.get(v, 0.0)) for v in clarity}

@@ -13,13 +13,14 @@ import logging
 
 import cv2
 import numpy as np
-import pybullet as pb
 
 from shared import palette
 from shared.cameras import Camera, ViewSpec
+from shared.errors import StateError
 from shared.geometry import densify, quat_to_matrix
 from shared.imaging import encode_png, put_label, set_of_marks
 from shared.messages import AxisGoal, SceneSpec, Segment, TwinState
+from shared.sim.bullet import pb
 from shared.sim.world import World
 
 log = logging.getLogger("ag.render")
@@ -49,6 +50,11 @@ class SceneMirror:
     def version(self) -> int | None:
         return None if self.state is None else self.state.version
 
+    def _world(self) -> World:
+        if self.world is None:
+            raise StateError("the render mirror holds no scene yet")
+        return self.world
+
     def load(self, scene: SceneSpec) -> None:
         if self.world is not None:
             self.world.close()
@@ -67,8 +73,7 @@ class SceneMirror:
             log.warning("EGL renderer requested but the plugin did not load: falling back to TinyRenderer")
 
     def apply(self, state: TwinState) -> None:
-        assert self.world is not None
-        self.world.apply(state)
+        self._world().apply(state)
         self.state = state
 
     def close(self) -> None:
@@ -87,7 +92,9 @@ class SceneMirror:
         axes: list[str],
         axis_goals: list[AxisGoal] | None = None,
     ) -> bytes:
-        assert self.world is not None and self.state is not None
+        world = self._world()
+        if self.state is None:
+            raise StateError("the render mirror has no state of its scene yet")
         camera = Camera(spec, width, height)
         _, _, rgba, depth_buffer, _ = pb.getCameraImage(
             width,
@@ -96,20 +103,20 @@ class SceneMirror:
             camera.projection_list,
             renderer=self._pb_renderer,
             flags=pb.ER_NO_SEGMENTATION_MASK,
-            physicsClientId=self.world.client,
+            physicsClientId=world.client,
         )
         image = np.ascontiguousarray(np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3])
         depth = camera.depth_from_buffer(np.asarray(depth_buffer, dtype=np.float64).reshape(height, width))
         if marks:
             self._draw_marks(image, camera)
         for name in axes:
-            position, orientation = self.world.pose(name) if name in self.world.ids else (None, None)
+            position, orientation = world.pose(name) if name in world.ids else (None, None)
             if position is not None:
                 self._draw_triad(image, camera, position, orientation, 0.07, 2, solid=True)
         for goal in axis_goals or []:
-            if goal.body in self.world.ids:
+            if goal.body in world.ids:
                 # The target orientation, drawn at the body, thinner and dashed: the evaluator compares the two.
-                position, _ = self.world.pose(goal.body)
+                position, _ = world.pose(goal.body)
                 self._draw_triad(image, camera, position, np.array(goal.orientation), 0.09, 1, solid=False)
         for segment in segments:
             self._draw_path(image, camera, depth, segment)
@@ -158,9 +165,9 @@ class SceneMirror:
         put_label(image, palette.label(segment.id), (u + 8, v - 6), rgb)
 
     def _draw_marks(self, image: np.ndarray, camera: Camera) -> None:
-        assert self.world is not None
-        for number, name, _ in set_of_marks(self.world.scene):
-            position, _ = self.world.pose(name)
+        world = self._world()
+        for number, name, _ in set_of_marks(world.scene):
+            position, _ = world.pose(name)
             pixels, distances = camera.project(position[None, :])
             if distances[0] <= 0.05:
                 continue

@@ -326,29 +326,3 @@ def same_geometry(a: SceneSpec, b: SceneSpec) -> bool:
         if any(getattr(x, f) != getattr(y, f) for f in fields):
             return False
     return True
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Check a scene file and print the world pose of every body: ``python -m services.twin.real2sim FILE``."""
-    import argparse
-    import sys
-
-    parser = argparse.ArgumentParser(prog="python -m services.twin.real2sim", description=main.__doc__)
-    parser.add_argument("file")
-    args = parser.parse_args(argv)
-    try:
-        imported = Real2SimImporter().load(args.file)
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    print(f"{args.file}: task {imported.task.name}, {len(imported.scene.bodies)} bodies")
-    for body in imported.scene.bodies:
-        x, y, z = body.pose.position
-        print(
-            f"  {body.name:<20} {body.shape:<9} at ({x:+.4f}, {y:+.4f}, {z:+.4f}) yaw {math.degrees(yaw_of(body.pose.orientation)):+.1f} deg"
-        )
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -18,22 +18,22 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import pybullet as pb
 
 from shared.geometry import invert, matrix_pose, pose_matrix, quat_to_matrix
 from shared.messages import BodySpec, SceneSpec
 from shared.sim import cell, ur5e
-from shared.sim.world import (
+from shared.sim.bodies import (
     GROUP_DYNAMIC,
     GROUP_STATIC,
     MASK_ALL,
     MASK_STATIC,
     ROBOT,
     Contact,
-    World,
     collision_shape,
     load_robot,
 )
+from shared.sim.bullet import connect_direct, pb
+from shared.sim.world import World
 
 CARRY_DISTANCE = 0.003  # a body this close to a held link at the sweep's start rides along with it
 
@@ -55,7 +55,7 @@ class SweepScene:
     """The robot and static copies of a scene's bodies, for contact queries at kinematic configurations."""
 
     def __init__(self, scene: SceneSpec) -> None:
-        self.client = pb.connect(pb.DIRECT)
+        self.client = connect_direct()
         c = self.client
         self.kin = ur5e.UR5eKinematics(cell.ROBOT_BASE, cell.ROBOT_BASE_YAW)
         self.specs: dict[str, BodySpec] = {}

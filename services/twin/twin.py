@@ -23,7 +23,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import pybullet as pb
 
 from services.twin.config import TwinConfig
 from services.twin.real2sim import Real2SimImporter, same_geometry
@@ -45,8 +44,10 @@ from shared.messages import (
     ValidateRequest,
 )
 from shared.sim import cell
+from shared.sim.bodies import ROBOT, Contact
+from shared.sim.bullet import pb
 from shared.sim.shapes import half_height
-from shared.sim.world import ROBOT, Contact, World
+from shared.sim.world import World
 
 log = logging.getLogger("ag.twin")
 

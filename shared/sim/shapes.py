@@ -52,8 +52,7 @@ def signed_distance(
     if body.shape == "compound":
         return min(_part_distance(part, local) for part in solid_parts(body))
     if body.shape == "mesh":
-        assert body.mesh is not None
-        return mesh_signed_distance(body.mesh, local)
+        return mesh_signed_distance(body.mesh_spec(), local)
     return _primitive(body.shape, body.size, local)
 
 
@@ -72,8 +71,7 @@ def grip_distance(body: BodySpec, position: np.ndarray, orientation: np.ndarray,
         parts = [p for p in solid_parts(body) if p.grip] or solid_parts(body)
         return min(_part_distance(part, local) for part in parts)
     if body.shape == "mesh":
-        assert body.mesh is not None
-        return mesh_signed_distance(body.mesh, local)
+        return mesh_signed_distance(body.mesh_spec(), local)
     return _primitive(body.shape, body.size, local)
 
 

@@ -19,7 +19,7 @@ import ur_analytic_ik
 
 from shared.geometry import invert, matrix_pose, pose_matrix
 
-# Universal Robots' published DH parameters for the UR5e (notes/robot.md).
+# Universal Robots' published DH parameters for the UR5e (docs/robot.md).
 DH_A = (0.0, -0.425, -0.3922, 0.0, 0.0, 0.0)
 DH_D = (0.1625, 0.0, 0.0, 0.1333, 0.0997, 0.0996)
 DH_ALPHA = (math.pi / 2, 0.0, 0.0, math.pi / 2, -math.pi / 2, 0.0)

@@ -13,182 +13,29 @@ their own collision group: they collide with the scene and with each other, not 
 
 from __future__ import annotations
 
-import hashlib
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import numpy as np
-import pybullet as pb
 
-from shared.codec import encode
-from shared.errors import KinematicsError
+from shared.errors import KinematicsError, StateError
 from shared.geometry import invert, matrix_pose, pose_matrix, quat_angle, quat_to_matrix
-from shared.messages import BodySpec, BodyState, PartSpec, Pose, SceneSpec, TwinState
+from shared.messages import BodySpec, BodyState, Pose, SceneSpec, TwinState
 from shared.sim import cell, ur5e
+from shared.sim.bodies import (
+    GROUP_PARTICLE,
+    MASK_PARTICLE,
+    ROBOT,
+    Contact,
+    collision_shape,
+    load_robot,
+    scene_id,
+    visual_shape,
+)
+from shared.sim.bullet import connect_direct, pb
 from shared.sim.shapes import grip_distance, grip_part
 
-ROBOT = "robot"
-# Collision groups (Bullet: a pair collides when each one's group is in the other's mask).
-GROUP_DYNAMIC, GROUP_STATIC, GROUP_ROBOT, GROUP_PARTICLE = 1, 2, 8, 16
-MASK_ALL = -1
-MASK_STATIC = MASK_ALL ^ GROUP_STATIC  # static bodies are never tested against each other
-MASK_PARTICLE = MASK_ALL ^ GROUP_ROBOT  # water does not push the gripper
 DEFAULT_ANGULAR_SPEED = 1.0  # rad/s: the fastest the tool turns while following a segment
-
-
-def scene_id(scene: SceneSpec) -> str:
-    """Content hash of a scene: mirrors rebuild only when it changes, tokens bind to it."""
-    return hashlib.sha256(encode(scene)).hexdigest()[:16]
-
-
-@dataclass(frozen=True)
-class Contact:
-    a: str  # "robot:<link>" or a body name
-    b: str
-    distance: float  # negative = penetration depth (the deepest point of the pair)
-    force: float = 0.0  # total normal force, newtons (only meaningful after a physics step)
-
-
-def _primitive_args(shape: str, size: list[float]) -> dict[str, object]:
-    if shape == "box":
-        return {"shapeType": pb.GEOM_BOX, "halfExtents": [s / 2 for s in size]}
-    if shape == "cylinder":
-        return {"shapeType": pb.GEOM_CYLINDER, "radius": size[0], "height": size[1]}
-    return {"shapeType": pb.GEOM_SPHERE, "radius": size[0]}
-
-
-def collision_shape(client: int, body: BodySpec) -> int:
-    """The PyBullet collision shape of a body (shared by the physics world and the sweep's collision copy)."""
-    if body.shape == "compound":
-        return _shape_array(client, [p for p in body.parts if p.role != "visual"], None)
-    if body.shape == "mesh":
-        assert body.mesh is not None
-        vertices = [[float(v) for v in row] for row in body.mesh.vertices]
-        if body.mass <= 0 and body.joint is None:  # static: the exact (possibly concave) triangles
-            indices = [int(i) for i in body.mesh.faces.ravel()]
-            return pb.createCollisionShape(
-                pb.GEOM_MESH,
-                vertices=vertices,
-                indices=indices,
-                flags=pb.GEOM_FORCE_CONCAVE_TRIMESH,
-                physicsClientId=client,
-            )
-        return pb.createCollisionShape(pb.GEOM_MESH, vertices=vertices, physicsClientId=client)
-    args = _primitive_args(body.shape, body.size)
-    return pb.createCollisionShape(physicsClientId=client, **args)  # type: ignore[arg-type]
-
-
-def _visual_shape(client: int, body: BodySpec) -> int:
-    if body.shape == "compound":
-        return _shape_array(client, [p for p in body.parts if p.role != "collision"], body.color)
-    if body.shape == "mesh":
-        assert body.mesh is not None
-        return pb.createVisualShape(
-            pb.GEOM_MESH,
-            vertices=[[float(v) for v in row] for row in body.mesh.vertices],
-            indices=[int(i) for i in body.mesh.faces.ravel()],
-            rgbaColor=body.color,
-            physicsClientId=client,
-        )
-    args = _primitive_args(body.shape, body.size)
-    if body.shape == "cylinder":
-        args["length"] = args.pop("height")
-    return pb.createVisualShape(rgbaColor=body.color, physicsClientId=client, **args)  # type: ignore[arg-type]
-
-
-def _shape_array(client: int, parts: list[PartSpec], color: tuple[float, ...] | None) -> int:
-    types, halves, radii, lengths, positions, orientations, colors = [], [], [], [], [], [], []
-    for part in parts:
-        args = _primitive_args(part.shape, part.size)
-        types.append(args["shapeType"])
-        halves.append(args.get("halfExtents", [0.0, 0.0, 0.0]))
-        radii.append(args.get("radius", 0.0))
-        lengths.append(args.get("height", 0.0))
-        positions.append(list(part.pose.position))
-        orientations.append(list(part.pose.orientation))
-        colors.append(list(part.color or color or (0.6, 0.6, 0.6, 1.0)))
-    if color is None:
-        return pb.createCollisionShapeArray(
-            shapeTypes=types,
-            halfExtents=halves,
-            radii=radii,
-            lengths=lengths,
-            collisionFramePositions=positions,
-            collisionFrameOrientations=orientations,
-            physicsClientId=client,
-        )
-    return pb.createVisualShapeArray(
-        shapeTypes=types,
-        halfExtents=halves,
-        radii=radii,
-        lengths=lengths,
-        visualFramePositions=positions,
-        visualFrameOrientations=orientations,
-        rgbaColors=colors,
-        physicsClientId=client,
-    )
-
-
-def joint_frame(parent_pose: tuple[np.ndarray, np.ndarray], body: BodySpec, position: float) -> np.ndarray:
-    """World pose (4x4) of an articulated link at joint ``position``, its parent at ``parent_pose``."""
-    assert body.joint is not None
-    joint = body.joint
-    axis = np.asarray(joint.axis, dtype=np.float64)
-    axis = axis / np.linalg.norm(axis)
-    local = pose_matrix(joint.origin.position, joint.origin.orientation)
-    local[:3, 3] += axis * position
-    return pose_matrix(*parent_pose) @ local
-
-
-@dataclass(frozen=True)
-class RobotBody:
-    """The UR5e as loaded into one PyBullet client: its body id and the links and joints the code addresses."""
-
-    body: int
-    link_names: dict[int, str]
-    arm_joints: list[int]
-    finger_joints: list[int]
-    tcp_link: int
-    gripper_links: set[int]
-
-
-def load_robot(client: int, pedestal: int | None) -> RobotBody:
-    """Load the generated UR5e URDF at the cell's base pose, with self-collision and the robot's collision group.
-
-    Its base stands on the pedestal: that contact is the mount, not a collision, so the pair is filtered out.
-    """
-    flags = pb.URDF_USE_SELF_COLLISION | pb.URDF_USE_SELF_COLLISION_EXCLUDE_PARENT
-    robot = pb.loadURDF(
-        str(ur5e.urdf_path()),
-        cell.ROBOT_BASE,
-        pb.getQuaternionFromEuler((0, 0, cell.ROBOT_BASE_YAW)),
-        useFixedBase=True,
-        flags=flags,
-        physicsClientId=client,
-    )
-    link_names: dict[int, str] = {-1: "base_link"}
-    index_of: dict[str, int] = {}
-    for j in range(pb.getNumJoints(robot, physicsClientId=client)):
-        info = pb.getJointInfo(robot, j, physicsClientId=client)
-        link_names[j] = info[12].decode()
-        index_of[info[1].decode()] = j
-    arm_joints = [index_of[name] for name in ur5e.JOINT_NAMES]
-    finger_joints = [index_of["finger_left_joint"], index_of["finger_right_joint"]]
-    tcp_link = index_of["tcp_joint"]
-    for j in range(-1, pb.getNumJoints(robot, physicsClientId=client)):
-        pb.setCollisionFilterGroupMask(robot, j, GROUP_ROBOT, MASK_ALL, physicsClientId=client)
-    if pedestal is not None:
-        for link in (-1, arm_joints[0]):
-            pb.setCollisionFilterPair(robot, pedestal, link, -1, 0, physicsClientId=client)
-    return RobotBody(
-        robot,
-        link_names,
-        arm_joints,
-        finger_joints,
-        tcp_link,
-        {index_of["flange_joint"], *finger_joints, tcp_link},
-    )
 
 
 class World:
@@ -200,7 +47,7 @@ class World:
         gravity: bool = True,
         on_connect: Callable[[int], None] | None = None,
     ) -> None:
-        self.client = pb.connect(pb.DIRECT)
+        self.client = connect_direct()
         if on_connect is not None:
             on_connect(self.client)  # e.g. a renderer plugin, which only sees bodies created after it loads
         self.scene = scene
@@ -238,7 +85,7 @@ class World:
     # ------------------------------------------------------------------------------------------ building
     def _add_body(self, body: BodySpec, links: list[BodySpec]) -> None:
         c = self.client
-        col, vis = collision_shape(c, body), _visual_shape(c, body)
+        col, vis = collision_shape(c, body), visual_shape(c, body)
         link_args: dict[str, list[object]] = {
             key: []
             for key in (
@@ -255,17 +102,17 @@ class World:
             )
         }
         for link in links:
-            assert link.joint is not None
+            joint = link.joint_spec()
             link_args["linkMasses"].append(link.mass)
             link_args["linkCollisionShapeIndices"].append(collision_shape(c, link))
-            link_args["linkVisualShapeIndices"].append(_visual_shape(c, link))
-            link_args["linkPositions"].append(list(link.joint.origin.position))
-            link_args["linkOrientations"].append(list(link.joint.origin.orientation))
+            link_args["linkVisualShapeIndices"].append(visual_shape(c, link))
+            link_args["linkPositions"].append(list(joint.origin.position))
+            link_args["linkOrientations"].append(list(joint.origin.orientation))
             link_args["linkInertialFramePositions"].append(list(link.com or (0.0, 0.0, 0.0)))
             link_args["linkInertialFrameOrientations"].append([0.0, 0.0, 0.0, 1.0])
             link_args["linkParentIndices"].append(0)
             link_args["linkJointTypes"].append(pb.JOINT_PRISMATIC)
-            link_args["linkJointAxis"].append(list(link.joint.axis))
+            link_args["linkJointAxis"].append(list(joint.axis))
         body_id = pb.createMultiBody(
             baseMass=body.mass,
             baseCollisionShapeIndex=col,
@@ -279,23 +126,23 @@ class World:
         self._dynamics(body_id, -1, body)
         self._register(body, body_id, -1)
         for index, link in enumerate(links):
-            assert link.joint is not None
+            joint = link.joint_spec()
             self._dynamics(body_id, index, link)
             pb.changeDynamics(
                 body_id,
                 index,
-                jointLowerLimit=link.joint.lower,
-                jointUpperLimit=link.joint.upper,
+                jointLowerLimit=joint.lower,
+                jointUpperLimit=joint.upper,
                 physicsClientId=c,
             )
-            pb.resetJointState(body_id, index, link.joint.position, 0.0, physicsClientId=c)
+            pb.resetJointState(body_id, index, joint.position, 0.0, physicsClientId=c)
             # Sliding friction: a velocity motor with a small force holds the drawer where it is left.
             pb.setJointMotorControl2(
                 body_id,
                 index,
                 pb.VELOCITY_CONTROL,
                 targetVelocity=0.0,
-                force=link.joint.friction,
+                force=joint.friction,
                 physicsClientId=c,
             )
             self._register(link, body_id, index)
@@ -314,7 +161,8 @@ class World:
 
     def _add_particles(self) -> None:
         spec = self.scene.particles
-        assert spec is not None
+        if spec is None:
+            return
         c = self.client
         col = pb.createCollisionShape(pb.GEOM_SPHERE, radius=spec.radius, physicsClientId=c)
         vis = pb.createVisualShape(
@@ -523,16 +371,17 @@ class World:
             )
 
     def attach(self, name: str, physical: bool) -> None:
-        """Rigidly attach ``name`` at its current pose relative to the TCP (non-slipping grasp, paper Eq. 6)."""
+        """Rigidly attach ``name`` at its current pose relative to the TCP (non-slipping grasp, paper Eq. 4)."""
         position, orientation = self.pose(name)
         world_tcp = self.tcp_matrix()
-        self.grasp_in_tcp = invert(world_tcp) @ pose_matrix(position, orientation)
+        grasp_in_tcp = invert(world_tcp) @ pose_matrix(position, orientation)
+        self.grasp_in_tcp = grasp_in_tcp
         self.attached = name
         self.gripper_closed = True
         self._gripper_pairs(name, enable=False)
         self.set_fingers(self._jaw_width(name))
         if physical:
-            self._make_constraint()
+            self._make_constraint(name, grasp_in_tcp)
 
     def _jaw_width(self, name: str) -> float:
         """Extent along the jaw axis of what the fingers close on: how far they close."""
@@ -560,16 +409,16 @@ class World:
             )
         return 2 * size[0]
 
-    def _make_constraint(self) -> None:
-        assert self.attached is not None and self.grasp_in_tcp is not None
-        position, orientation = matrix_pose(self.grasp_in_tcp)
-        link = self.links[self.attached]
+    def _make_constraint(self, name: str, grasp_in_tcp: np.ndarray) -> None:
+        """The fixed constraint that holds ``name`` at ``grasp_in_tcp`` (its pose in the TCP frame)."""
+        position, orientation = matrix_pose(grasp_in_tcp)
+        link = self.links[name]
         # The child's constraint frame is given relative to its centre of mass: put it on the body frame.
-        child_com = [-float(x) for x in (self.specs[self.attached].com or (0.0, 0.0, 0.0))]
+        child_com = [-float(x) for x in (self.specs[name].com or (0.0, 0.0, 0.0))]
         self._constraint = pb.createConstraint(
             self.robot,
             self.tcp_link,
-            self.ids[self.attached],
+            self.ids[name],
             link,
             pb.JOINT_FIXED,
             [0, 0, 0],
@@ -602,6 +451,8 @@ class World:
         self, attached: str | None, grasp_in_tcp: np.ndarray | None, physical: bool
     ) -> None:
         """Make the attachment exactly ``attached``/``grasp_in_tcp`` again (after a rollback)."""
+        if attached is not None and grasp_in_tcp is None:
+            raise StateError(f"restoring the grasp of {attached!r} needs its pose in the TCP frame")
         unchanged = attached == self.attached and (
             (grasp_in_tcp is None and self.grasp_in_tcp is None)
             or (
@@ -621,8 +472,8 @@ class World:
         self.grasp_in_tcp = None if grasp_in_tcp is None else grasp_in_tcp.copy()
         if attached is not None:
             self._gripper_pairs(attached, enable=False)
-            if physical:
-                self._make_constraint()
+            if physical and grasp_in_tcp is not None:  # checked above: an attachment has its transform
+                self._make_constraint(attached, grasp_in_tcp)
 
     # -------------------------------------------------------------------------------------------- contacts
     def contacts(self, bodies: list[int]) -> list[Contact]:

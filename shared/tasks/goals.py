@@ -93,7 +93,7 @@ def support_top(scene: SceneSpec, state: TwinState, name: str) -> float:
 def _carried_tcp(
     state: TwinState, goal_position: np.ndarray, goal_orientation: np.ndarray | None
 ) -> tuple[np.ndarray, np.ndarray | None]:
-    """The TCP pose that puts the held object at the goal (rigid transfer, paper Eq. 6), and its orientation target.
+    """The TCP pose that puts the held object at the goal (rigid transfer, paper Eq. 4), and its orientation target.
 
     Without a goal orientation the TCP keeps its orientation: the object keeps its orientation as grasped.
     """

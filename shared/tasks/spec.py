@@ -127,7 +127,7 @@ class TaskSpec(ConfigModel):
         home = np.array(cell.HOME_TCP) + np.array(
             [rng.uniform(-jitter, jitter), rng.uniform(-jitter, jitter), 0.0]
         )
-        particles = self._particles(by_name) if self.particles is not None else None
+        particles = self._particles(self.particles, by_name) if self.particles is not None else None
         return SceneSpec(
             task=self.name,
             seed=seed,
@@ -143,12 +143,11 @@ class TaskSpec(ConfigModel):
                 return o
         return None
 
-    def _particles(self, bodies: dict[str, BodySpec]) -> ParticleSpec:
+    def _particles(self, spec: ParticlesSpec, bodies: dict[str, BodySpec]) -> ParticleSpec:
         """Particles on a square lattice inside the container's cavity, layer on layer from its floor."""
-        spec = self.particles
-        assert spec is not None
         container = self.object(spec.container)
-        assert isinstance(container, CupObject)
+        if not isinstance(container, CupObject):  # the task's validation requires a cup
+            raise TaskError(f"task {self.name}: particles.container {spec.container!r} is not a cup")
         body = bodies[spec.container]
         pitch = 2 * spec.radius + 0.0005
         # The cavity of a polygonal wall: its inner faces are at the inner radius (the apothem).
@@ -239,10 +238,8 @@ class Footprint:
             box, circle = (other, self) if self.half is None else (self, other)
             local = np.array([circle.x - box.x, circle.y - box.y])
             u, v = box._axes()
-            assert box.half is not None
-            nearest = np.clip(
-                [local @ u, local @ v], [-box.half[0], -box.half[1]], [box.half[0], box.half[1]]
-            )
+            half = box.half or (0.0, 0.0)  # set: of a circle and a rectangle, ``box`` is the rectangle
+            nearest = np.clip([local @ u, local @ v], [-half[0], -half[1]], [half[0], half[1]])
             return float(np.linalg.norm(np.array([local @ u, local @ v]) - nearest)) <= circle.radius + margin
         return all(
             abs(float(delta @ axis)) <= self._extent(axis) + other._extent(axis) + margin for axis in axes

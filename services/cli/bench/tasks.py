@@ -3,6 +3,11 @@
     ag bench tasks --tasks all --variants full,svt,mvecw,vgtg,rcrm,pivot --episodes 10 --seed 0 \\
         [--evaluators oracle,a,a+b] [--workers 2] [--join CELL,...] [--no-render] [--json] [--out DIR]
 
+Every run has a run id (``<UTC time>-<random>``) and, by default, a folder of its own, ``var/bench/<run id>``
+(``var/bench/latest`` points at the newest); with ``--out DIR`` several runs may share a store, and each report
+counts only its own run's episodes. The same command twice gives the same per-episode outcomes: every episode is
+seeded (its reset, its proposals, the oracle's perception) and independent of which cell runs it.
+
 Each worker is a cell of its own: twin, executor (simulated world), fusion, the evaluators (and render workers
 unless ``--no-render``) as separate processes under a cell name of their own, all meeting on one Zenoh hub. The
 driver runs the control service's own episode loop (``EpisodeRunner``) for one episode per cell at a time, records
@@ -18,6 +23,7 @@ import asyncio
 import json
 import os
 import random
+import shlex
 import sys
 import time
 import uuid
@@ -25,9 +31,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from services.cli import Supervisor
+from services.cli import report
+from services.cli.common import EXIT_OK, add_config_args, run, tool_parser
+from services.cli.supervisor import Supervisor
 from services.config import ProjectConfig, load_project_config
-from services.control import report
 from services.control.episode import EpisodeRunner
 from services.control.records import EpisodeRecord
 from services.control.store import EpisodeStore
@@ -35,9 +42,13 @@ from shared import keys, tasks
 from shared.bus import Bus, free_tcp_port
 from shared.config import PROJECT_ROOT, ZenohSettings
 from shared.errors import AGError, ConfigError
-from shared.messages import HealthRequest
+from shared.messages import VARIANTS, HealthRequest
 
-VARIANTS = ("full", "svt", "mvecw", "vgtg", "rcrm", "pivot")
+BENCH_DIR = PROJECT_ROOT / "var" / "bench"
+
+
+def new_run_id() -> str:
+    return time.strftime("%Y%m%d-%H%M%S", time.gmtime()) + "-" + uuid.uuid4().hex[:4]
 
 
 @dataclass(frozen=True)
@@ -95,8 +106,7 @@ class Progress:
         print(("\r" + line) if self.tty else line, end="" if self.tty else "\n", file=sys.stderr, flush=True)
 
 
-async def _run(args: argparse.Namespace) -> dict[str, Any]:
-    out = Path(args.out)
+async def _run(args: argparse.Namespace, run_id: str, out: Path) -> dict[str, Any]:
     hub_endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     common = [f'zenoh.connect=["{hub_endpoint}"]', 'log_level="warning"', *args.set]
     if args.no_render:
@@ -104,47 +114,68 @@ async def _run(args: argparse.Namespace) -> dict[str, Any]:
     base, path = load_project_config(args.config, common)
     jobs = plan(args, base)
     random.Random(args.seed).shuffle(jobs)  # mix tasks over cells: no cell gets all the slow ones
-    store = EpisodeStore(out / "episodes.sqlite")
-    hub = await Bus.connect(ZenohSettings(mode="peer", connect=[], listen=[hub_endpoint]), "bench")
+    described = {
+        "run": run_id,
+        "command": "ag bench tasks " + shlex.join(args.argv),
+        "config": str(path),
+        "episodes": len(jobs),
+        "machine": f"{os.cpu_count()} cores",
+        "started": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
+    }
     services = ("twin", "executor", "evaluator", "fusion") + (() if args.no_render else ("render",))
     cells: list[tuple[ProjectConfig, Supervisor | None]] = []
-    try:
-        for k in range(args.workers):
-            name = f"bench{k}-{uuid.uuid4().hex[:4]}"
-            overrides = [*common, f'cell="{name}"', "render.workers=1"]
-            config, _ = load_project_config(path, overrides)
-            supervisor = Supervisor(config, path.resolve(), overrides, services=services, listen_hub=False)
-            await supervisor.start()
-            cells.append((config, supervisor))
-        for name in [n.strip() for n in (args.join or "").split(",") if n.strip()]:
-            config, _ = load_project_config(path, [*common, f'cell="{name}"'])
-            cells.append((config, None))
-        for _, supervisor in cells:
-            if supervisor is not None:
-                await supervisor.wait_ready(180)
-        print(f"{len(jobs)} episodes on {len(cells)} cells -> {out}", file=sys.stderr, flush=True)
-        queue: asyncio.Queue[Job] = asyncio.Queue()
-        for job in jobs:
-            queue.put_nowait(job)
-        progress = Progress(len(jobs))
-        await asyncio.gather(*(_worker(config, queue, store, progress, args.backend) for config, _ in cells))
-        print(file=sys.stderr)
-    finally:
-        for _, supervisor in cells:
-            if supervisor is not None:
-                await supervisor.stop()
-        await hub.close()
-    records = [store.get(r.id) for r in store.list(limit=10**6)]
-    store.close()
-    document = report.write([r for r in records if r is not None], out)
+    with EpisodeStore(out / "episodes.sqlite") as store:
+        hub = await Bus.connect(ZenohSettings(mode="peer", connect=[], listen=[hub_endpoint]), "bench")
+        try:
+            for k in range(args.workers):
+                name = f"bench{k}-{uuid.uuid4().hex[:4]}"
+                overrides = [*common, f'cell="{name}"', "render.workers=1"]
+                config, _ = load_project_config(path, overrides)
+                supervisor = Supervisor(
+                    config, path.resolve(), overrides, services=services, listen_hub=False
+                )
+                cells.append((config, supervisor))
+                await supervisor.start()
+            for name in [n.strip() for n in (args.join or "").split(",") if n.strip()]:
+                config, _ = load_project_config(path, [*common, f'cell="{name}"'])
+                cells.append((config, None))
+            for _, supervisor in cells:
+                if supervisor is not None:
+                    await supervisor.wait_ready(180)
+            print(
+                f"run {run_id}: {len(jobs)} episodes on {len(cells)} cells -> {out}",
+                file=sys.stderr,
+                flush=True,
+            )
+            queue: asyncio.Queue[Job] = asyncio.Queue()
+            for job in jobs:
+                queue.put_nowait(job)
+            progress = Progress(len(jobs))
+            await asyncio.gather(
+                *(_worker(config, queue, store, progress, args.backend, run_id) for config, _ in cells)
+            )
+            print(file=sys.stderr)
+        finally:
+            for _, supervisor in cells:
+                if supervisor is not None:
+                    await supervisor.stop()
+            await hub.close()
+        mine = [r.id for r in store.list(limit=10**6) if r.run == run_id]
+        records = [store.require(i) for i in mine]
+    document = report.write(records, out, run=described)
     document["out"] = str(out)
-    document["episodes"] = len(jobs)
-    document["machine"] = f"{os.cpu_count()} cores"
+    document["episodes"] = len(records)
+    document["machine"] = described["machine"]
     return document
 
 
 async def _worker(
-    config: ProjectConfig, queue: asyncio.Queue[Job], store: EpisodeStore, progress: Progress, backend: str
+    config: ProjectConfig,
+    queue: asyncio.Queue[Job],
+    store: EpisodeStore,
+    progress: Progress,
+    backend: str,
+    run_id: str,
 ) -> None:
     bus = await Bus.connect(config.zenoh.model_copy(update={"listen": ["tcp/127.0.0.1:0"]}), config.cell)
     try:
@@ -162,6 +193,7 @@ async def _worker(
                 backend=backend,
                 status="pending",
                 created_at=time.time(),
+                run=run_id,
             )
             store.save_episode(record)
             runner = EpisodeRunner(bus, config, store, record, store.save_event)
@@ -192,13 +224,8 @@ async def _reachable(bus: Bus, config: ProjectConfig, timeout: float = 60.0) -> 
 
 
 def main(argv: list[str], prog: str = "ag bench tasks") -> int:
-    parser = argparse.ArgumentParser(
-        prog=prog, description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--config", default=str(PROJECT_ROOT / "configs" / "default.toml"))
-    parser.add_argument(
-        "--set", action="append", default=[], metavar="KEY=VALUE", help="config override for every cell"
-    )
+    parser = tool_parser(prog, __doc__)
+    add_config_args(parser)
     parser.add_argument("--tasks", default="all", help="comma-separated task names, or all")
     parser.add_argument("--variants", default="full", help=f"comma-separated: {','.join(VARIANTS)}")
     parser.add_argument(
@@ -217,23 +244,27 @@ def main(argv: list[str], prog: str = "ag bench tasks") -> int:
     )
     parser.add_argument("--no-render", action="store_true", help="oracle studies only: no views are rendered")
     parser.add_argument(
-        "--out", default="var/bench", help="folder for the store, report.md, results.json and plots"
+        "--out", help="folder for the store, report.md, results.json and plots (default: var/bench/<run id>)"
     )
-    parser.add_argument("--json", action="store_true", help='print {"results": [...]} as JSON on stdout')
+    parser.add_argument("--json", action="store_true", help='print {"results": [...], ...} as JSON on stdout')
     args = parser.parse_args(argv)
+    args.argv = list(argv)
     if args.episodes < 1 or args.workers < 0 or (args.workers == 0 and not args.join):
         parser.error("--episodes must be >= 1, and there must be at least one cell (--workers or --join)")
-    try:
-        document = asyncio.run(_run(args))
-    except AGError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    if args.json:
-        print(
-            json.dumps(
-                {"results": document["results"], "out": document["out"], "summary": document["summary"]}
-            )
-        )
-    else:
-        print(Path(document["out"], "report.md").read_text())
-    return 0
+
+    def body() -> int:
+        run_id = new_run_id()
+        out = Path(args.out) if args.out else BENCH_DIR / run_id
+        document = asyncio.run(_run(args, run_id, out))
+        if not args.out:
+            latest = BENCH_DIR / "latest"
+            latest.unlink(missing_ok=True)
+            latest.symlink_to(run_id)
+        if args.json:
+            keep = ("run", "results", "out", "summary", "episodes")
+            print(json.dumps({key: document[key] for key in keep}))
+        else:
+            print(Path(document["out"], "report.md").read_text())
+        return EXIT_OK
+
+    return run(prog, body)

@@ -17,6 +17,7 @@ import numpy as np
 
 from services.twin.twin import DigitalTwin
 from shared import tasks
+from shared.errors import StateError
 from shared.messages import FilterRequest, Gripper, Proposal, ValidateReply, ValidateRequest
 from shared.sim import cell, ur5e
 from shared.sim.shapes import half_height
@@ -44,7 +45,8 @@ class ReferenceSolver:
     """Runs one task's reference solution on a twin that was just reset."""
 
     def __init__(self, twin: DigitalTwin) -> None:
-        assert twin.task is not None and twin.scene is not None
+        if twin.task is None or twin.scene is None:
+            raise StateError("a reference solution runs on a twin that was just reset (it holds no scene)")
         self.twin = twin
         self.task = twin.task
         self.scene = twin.scene

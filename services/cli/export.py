@@ -1,4 +1,6 @@
-"""``ag export EPISODE [--out DIR] [--config FILE]``: one episode of the store as a self-contained folder.
+"""``ag export EPISODE``: one episode of the store as a self-contained folder.
+
+    ag export EPISODE [--out DIR] [--store PATH] [--config FILE] [--set KEY=VALUE]
 
     <out>/<episode>/episode.json     the episode record with every step (what the REST API serves)
     <out>/<episode>/events.jsonl     its events, one JSON object per line
@@ -9,22 +11,17 @@ The folder is what replay and offline prompt refinement read; it holds names of 
 
 from __future__ import annotations
 
-import argparse
 import json
 import shutil
-import sys
 from pathlib import Path
 
-from services.config import load_project_config
+from services.cli.common import EXIT_OK, add_config_args, load_config, run, tool_parser
 from services.control.store import EpisodeStore
 from shared.config import resolve_path
-from shared.errors import AGError
 
 
 def export_episode(store: EpisodeStore, episode_id: str, out: Path) -> Path:
-    record = store.get(episode_id)
-    if record is None:
-        raise AGError(f"no episode {episode_id!r} in {store.path}")
+    record = store.require(episode_id)
     folder = out / episode_id
     images = folder / "images"
     images.mkdir(parents=True, exist_ok=True)
@@ -41,25 +38,19 @@ def export_episode(store: EpisodeStore, episode_id: str, out: Path) -> Path:
 
 
 def main(argv: list[str], prog: str = "ag export") -> int:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
+    parser = tool_parser(prog, __doc__)
     parser.add_argument("episode", help="episode id")
     parser.add_argument(
         "--out", default="exports", help="folder to write <episode>/ into (default ./exports)"
     )
-    parser.add_argument(
-        "--config", help="config file naming the store (default: $AG_CONFIG or configs/default.toml)"
-    )
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--store", help="episode store (default: [control] store)")
+    add_config_args(parser)
     args = parser.parse_args(argv)
-    try:
-        config, _ = load_project_config(args.config, args.set)
-        store = EpisodeStore(resolve_path(config.control.store))
-        try:
-            folder = export_episode(store, args.episode, Path(args.out))
-        finally:
-            store.close()
-    except AGError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    print(folder)
-    return 0
+
+    def body() -> int:
+        config, _ = load_config(args)
+        with EpisodeStore.existing(resolve_path(args.store or config.control.store)) as store:
+            print(export_episode(store, args.episode, Path(args.out)))
+        return EXIT_OK
+
+    return run(prog, body)

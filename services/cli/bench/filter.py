@@ -20,9 +20,10 @@ import time
 
 import numpy as np
 
-from services.twin.config import TwinConfig
+from services.cli.common import EXIT_OK, add_config_args, load_config, run, tool_parser
 from services.twin.twin import DigitalTwin
 from shared import tasks
+from shared.errors import AGError
 from shared.geometry import quat_from_yaw
 from shared.messages import BodySpec, FilterRequest, Pose, Proposal, ValidateRequest
 from shared.sim import assets, cell
@@ -121,21 +122,21 @@ def _setup(twin: DigitalTwin, candidates: int, waypoints: int) -> FilterRequest:
     )
 
 
-def main(argv: list[str] | None = None, prog: str = "ag bench filter") -> int:
-    parser = argparse.ArgumentParser(
-        prog=prog, description="Median wall time of the twin's feasibility filter."
-    )
+def main(argv: list[str], prog: str = "ag bench filter") -> int:
+    parser = tool_parser(prog, __doc__)
+    add_config_args(parser)
     parser.add_argument("--json", action="store_true", help='print {"filter_ms": ..., ...}')
-    parser.add_argument("--runs", type=int, default=40)
-    parser.add_argument("--candidates", type=int, default=8)
-    parser.add_argument("--waypoints", type=int, default=20)
+    parser.add_argument("--runs", type=int, default=40, help="filter requests measured")
+    parser.add_argument("--candidates", type=int, default=8, help="candidates per request")
+    parser.add_argument("--waypoints", type=int, default=20, help="waypoints per candidate")
     args = parser.parse_args(argv)
     if args.runs < 1 or not 1 <= args.candidates <= 64 or args.waypoints < 2:
-        print(
-            f"{prog}: --runs >= 1, 1 <= --candidates <= 64, --waypoints >= 2", file=__import__("sys").stderr
-        )
-        return 2
-    config = TwinConfig()
+        parser.error("--runs >= 1, 1 <= --candidates <= 64, --waypoints >= 2")
+    return run(prog, lambda: _bench(args))
+
+
+def _bench(args: argparse.Namespace) -> int:
+    config = load_config(args)[0].twin
     twin = DigitalTwin(config, "bench", _SECRET)
     try:
         request = _setup(twin, args.candidates, args.waypoints)
@@ -154,7 +155,10 @@ def main(argv: list[str] | None = None, prog: str = "ag bench filter") -> int:
             # A fresh identical state each time: a successful validation commits and moves the robot.
             request = _setup(twin, args.candidates, args.waypoints)
             segment = next(o.segment for o in twin.filter(request).outcomes if o.id == chosen[0])
-            assert segment is not None
+            if segment is None:
+                raise AGError(
+                    f"T{chosen[0]} was feasible and is not in an identical state: the filter is not deterministic"
+                )
             started = time.perf_counter()
             twin.validate(ValidateRequest(episode_id="bench", version=twin.version, segment=segment))
             validate_times.append((time.perf_counter() - started) * 1000)
@@ -176,8 +180,4 @@ def main(argv: list[str] | None = None, prog: str = "ag bench filter") -> int:
             f"waypoints ({swept} swept; {result_json['outcomes']}), validate one segment: {result_json['validate_ms']} ms "
             "(2 shared cores: noisy)"
         )
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+    return EXIT_OK

@@ -4,7 +4,8 @@
 
 Starts the services as processes (``ag up``'s supervisor) with M oracle evaluators whose answers are delayed by the
 given latency, so they stand in for slow VLMs, then runs the same decision steps twice: through the fusion service
-(every render and evaluator call concurrent) and through the same ``Decider`` issuing every request one at a time.
+(every render and evaluator call concurrent) and through the same ``Decider`` with its render and evaluator calls
+serialized by one lock here (the sequential reference: one request at a time).
 The critical path is the sum of the serial stages the protocol cannot avoid: the filter, one render round (the
 slowest worker's share of the views), the two VLM rounds (view ranking, then the assessment of the active views)
 and the fusion arithmetic. Medians over the steps are printed.
@@ -14,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import math
 import os
 import statistics
@@ -26,16 +26,17 @@ from typing import Any
 
 import numpy as np
 
-from services.cli import Supervisor
-from services.config import load_project_config
+from services.cli.common import EXIT_OK, add_config_args, load_config, print_result, run, tool_parser
+from services.cli.supervisor import Supervisor
 from services.control.config import PlannerConfig
 from services.control.planner import ProposalSampler, schedule
-from services.fusion.decider import Decider
+from services.fusion.decider import AskFn, Decider, RenderFn
 from shared import keys, tasks
 from shared.bus import Bus, free_tcp_port
 from shared.config import PROJECT_ROOT
 from shared.errors import AGError
 from shared.messages import (
+    AssessReply,
     AssessRequest,
     DecideReply,
     DecideRequest,
@@ -47,6 +48,22 @@ from shared.messages import (
 )
 
 TIMEOUT = 120.0
+
+
+def serialized(render: RenderFn, ask: AskFn) -> tuple[RenderFn, AskFn]:
+    """The sequential reference's collaborators: the decider issues a round's calls at once, one lock lets one
+    through at a time, so the same decisions come from one request after another."""
+    lock = asyncio.Lock()
+
+    async def render_serially(request: DecideRequest, wanted: list[int]) -> dict[int, ViewImage]:
+        async with lock:
+            return await render(request, wanted)
+
+    async def ask_serially(name: str, request: AssessRequest) -> AssessReply:
+        async with lock:
+            return await ask(name, request)
+
+    return render_serially, ask_serially
 
 
 def _views_file(count: int, tmp: Path) -> Path:
@@ -92,15 +109,14 @@ async def _run(args: argparse.Namespace) -> dict[str, Any]:
             views_file,
             args.views,
         )
-        config, path = load_project_config(args.config, overrides)
+        config, path = load_config(args, overrides)
         views = list(range(1, args.views + 1))
         fusion_config = config.fusion
         supervisor = Supervisor(config, path.resolve(), overrides)
         await supervisor.start()
         try:
             await supervisor.wait_ready(120)
-            assert supervisor.hub is not None
-            return await _measure(supervisor.hub, config, fusion_config, views, args)
+            return await _measure(supervisor.require_hub(), config, fusion_config, views, args)
         finally:
             await supervisor.stop()
 
@@ -140,10 +156,10 @@ async def _measure(
             images.update({i.view: i for i in reply.images})
         return images
 
-    async def ask(name: str, request: AssessRequest):
+    async def ask(name: str, request: AssessRequest) -> AssessReply:
         return await bus.request(keys.EVAL_ASSESS.key(cell, name), keys.EVAL_ASSESS, request, TIMEOUT)
 
-    sequential = Decider(fusion_config, views, render_one_at_a_time, ask, concurrent=False)
+    sequential = Decider(fusion_config, views, *serialized(render_one_at_a_time, ask))
     rows = []
     for step in range(args.steps):
         proposals = sampler.propose(np.array(state.tcp.position), schedule(PlannerConfig(), 0), None, rng)
@@ -226,8 +242,8 @@ async def _measure(
 
 
 def main(argv: list[str], prog: str = "ag bench latency") -> int:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
-    parser.add_argument("--config", default=str(PROJECT_ROOT / "configs" / "default.toml"))
+    parser = tool_parser(prog, __doc__)
+    add_config_args(parser)
     parser.add_argument("--evaluators", type=int, default=3, help="oracle evaluators standing in for VLMs")
     parser.add_argument(
         "--views", type=int, default=8, help="views ranked per step (the first N of the views file)"
@@ -235,16 +251,17 @@ def main(argv: list[str], prog: str = "ag bench latency") -> int:
     parser.add_argument("--vlm-latency", type=float, default=1.0, help="seconds each evaluator call takes")
     parser.add_argument("--workers", type=int, default=2, help="render workers")
     parser.add_argument("--steps", type=int, default=3, help="decision steps measured")
-    parser.add_argument("--task", default="sponge_stacking")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--task", default="sponge_stacking", help="the task whose scene the steps plan in")
+    parser.add_argument("--seed", type=int, default=0, help="its reset seed")
     parser.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
     args = parser.parse_args(argv)
     if not (1 <= args.evaluators <= 8 and 1 <= args.views <= 8 and args.steps >= 1 and args.vlm_latency >= 0):
         parser.error("--evaluators and --views must be 1..8, --steps >= 1, --vlm-latency >= 0")
-    try:
+
+    def body() -> int:
+        tasks.load_task(args.task)
         result = asyncio.run(_run(args))
-    except AGError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    print(json.dumps(result) if args.json else "\n".join(f"{k}: {v}" for k, v in result.items()))
-    return 0
+        print_result(result, args.json)
+        return EXIT_OK
+
+    return run(prog, body)

@@ -16,8 +16,9 @@ from pathlib import Path
 from typing import Any
 
 from services.control.records import EpisodeRecord, StepRecord
+from shared.errors import ConfigError
+from shared.messages import CRITERIA, VARIANTS
 
-CRITERIA = ("safety", "alignment", "efficiency", "plausibility")
 CATEGORIES = (
     "evaluator assessment",
     "twin/scene",
@@ -103,12 +104,22 @@ def _step_summaries(records: list[EpisodeRecord]) -> dict[str, float]:
     }
 
 
+def _median(values: list[float]) -> float | None:
+    return round(float(statistics.median(values)), 2) if values else None
+
+
 def results(records: list[EpisodeRecord]) -> list[dict[str, Any]]:
+    """One row per (evaluators, variant, task): successes, the Wilson interval, and what a success cost."""
+    successes_of: dict[Cell, list[EpisodeRecord]] = defaultdict(list)
+    for record in records:
+        if record.status == "succeeded":
+            successes_of[Cell(evaluator_label(record), record.variant, record.task)].append(record)
     rows = []
     for cell, (successes, episodes) in sorted(
         tally(records).items(), key=lambda kv: (kv[0].evaluators, kv[0].variant, kv[0].task)
     ):
         low, high = wilson(successes, episodes)
+        won = successes_of[cell]
         rows.append(
             {
                 "task": cell.task,
@@ -117,6 +128,8 @@ def results(records: list[EpisodeRecord]) -> list[dict[str, Any]]:
                 "successes": successes,
                 "episodes": episodes,
                 "wilson95": [round(low, 4), round(high, 4)],
+                "steps_per_success_median": _median([len(r.steps) for r in won]),
+                "vlm_calls_per_success_median": _median([r.vlm_calls for r in won]),
             }
         )
     return rows
@@ -126,12 +139,10 @@ def _pct(successes: int, episodes: int) -> str:
     return f"{100 * successes / episodes:.2f}" if episodes else "–"
 
 
-def markdown(records: list[EpisodeRecord], link: str = "") -> str:
+def markdown(records: list[EpisodeRecord], link: str = "", run: dict[str, Any] | None = None) -> str:
     counts = tally(records)
     tasks = sorted({c.task for c in counts})
-    variants = [
-        v for v in ("full", "svt", "mvecw", "vgtg", "rcrm", "pivot") if any(c.variant == v for c in counts)
-    ]
+    variants = [v for v in VARIANTS if any(c.variant == v for c in counts)]
     configs = sorted({c.evaluators for c in counts})
     lines = [
         "# AntiGrounding simulation study",
@@ -141,6 +152,10 @@ def markdown(records: list[EpisodeRecord], link: str = "") -> str:
         "state), not a VLM. These are not the paper's real-robot numbers.",
         "",
     ]
+    if run:
+        lines += ["## Run", "", "| | |", "|---|---|"]
+        lines += [f"| {key} | `{value}` |" for key, value in run.items()]
+        lines.append("")
     for config in configs:
         main = "full" if "full" in variants else variants[0]
         row = [counts.get(Cell(config, main, t), (0, 0)) for t in tasks]
@@ -184,6 +199,20 @@ def markdown(records: list[EpisodeRecord], link: str = "") -> str:
             s = sum(v[0] for c, v in counts.items() if c.evaluators == config)
             n = sum(v[1] for c, v in counts.items() if c.evaluators == config)
             lines.append(f"| {config} | {s}/{n} | {_pct(s, n)} |")
+        lines.append("")
+    rows = [r for r in results(records) if r["successes"]]
+    if rows:
+        lines += [
+            "## Cost of a success — median steps and evaluator calls per successful episode",
+            "",
+            "| Evaluators | Variant | Task | Successes | Steps | Evaluator calls |",
+            "|---|---|---|---|---|---|",
+        ]
+        lines += [
+            f"| {r['evaluators']} | {r['variant']} | {r['task']} | {r['successes']}/{r['episodes']} | "
+            f"{r['steps_per_success_median']} | {r['vlm_calls_per_success_median']} |"
+            for r in rows
+        ]
         lines.append("")
     summary = _step_summaries(records)
     if summary:
@@ -238,8 +267,13 @@ def heatmap_step(records: list[EpisodeRecord]) -> tuple[EpisodeRecord, StepRecor
 
 
 def plots(records: list[EpisodeRecord], out: Path) -> list[Path]:
-    import matplotlib
-
+    """The plots (success by task and variant, the Fig. 3 heatmap, the failure pie): matplotlib, the bench extra."""
+    try:
+        import matplotlib
+    except ImportError:
+        raise ConfigError(
+            "the report's plots need matplotlib: pip install 'antigrounding[bench]' (deploy/install.sh does)"
+        ) from None
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
@@ -309,10 +343,18 @@ def plots(records: list[EpisodeRecord], out: Path) -> list[Path]:
     return written
 
 
-def write(records: list[EpisodeRecord], out: Path, link: str = "") -> dict[str, Any]:
+def write(
+    records: list[EpisodeRecord], out: Path, link: str = "", run: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """``report.md``, ``results.json`` and the plots in ``out``, from exactly ``records``; ``run`` says what ran."""
     out.mkdir(parents=True, exist_ok=True)
-    document = {"results": results(records), "summary": _step_summaries(records), "simulation": True}
+    document = {
+        "run": run or {},
+        "results": results(records),
+        "summary": _step_summaries(records),
+        "simulation": True,
+    }
     (out / "results.json").write_text(json.dumps(document, indent=2))
-    (out / "report.md").write_text(markdown(records, link))
+    (out / "report.md").write_text(markdown(records, link, run))
     document["plots"] = [str(p) for p in plots(records, out)]
     return document

@@ -15,11 +15,9 @@ weights change only when the user selects them (``--set fusion.weights=[...]``, 
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import json
 import os
-import sys
 import time
 import tomllib
 from dataclasses import dataclass
@@ -28,14 +26,15 @@ from typing import Any
 
 import numpy as np
 
-from services.config import load_project_config
+from services.cli.common import EXIT_OK, add_config_args, load_config, run, tool_parser
 from services.control.records import EpisodeRecord
 from services.control.store import EpisodeStore
+from services.evaluator.chat import ChatClient, Message
 from services.evaluator.config import OpenAIEvaluatorConfig
+from services.evaluator.prompts import load_template
 from shared.config import PROJECT_ROOT, resolve_path
-from shared.errors import AGError
-
-CRITERION_KEYS = ("safety", "alignment", "efficiency", "plausibility")
+from shared.errors import AGError, ConfigError
+from shared.messages import CRITERIA
 
 
 @dataclass(frozen=True)
@@ -55,7 +54,7 @@ def samples(records: list[EpisodeRecord]) -> list[Sample]:
             if step.chosen is None or not step.execution.get("ok"):
                 continue  # not executed: no outcome (the paper's rule)
             vectors = [
-                [s[k] for k in CRITERION_KEYS]
+                [s[k] for k in CRITERIA]
                 for answer in step.assessments
                 if answer.get("kind") == "assess"
                 for view in answer["views"]
@@ -126,7 +125,7 @@ def refine_weights(data: list[Sample], current: np.ndarray) -> dict[str, Any]:
     mismatches = sorted(
         (
             {"episode": s.episode, "step": s.step, "predicted": round(float(p), 3), "outcome": int(s.outcome),
-             "scores": dict(zip(CRITERION_KEYS, np.round(s.scores, 2).tolist(), strict=True))}
+             "scores": dict(zip(CRITERIA, np.round(s.scores, 2).tolist(), strict=True))}
             for s, p in zip(data, predicted, strict=True)
             if abs(p - s.outcome) > 0.5
         ),
@@ -147,8 +146,6 @@ async def revise_wording(
     spec: OpenAIEvaluatorConfig, template: dict[str, Any], fitted: dict[str, Any]
 ) -> dict[str, Any]:
     """Ask the meta-evaluator for revised question wording; returns the template's fields with new text."""
-    from services.evaluator.chat import ChatClient, Message
-
     key = os.environ.get(spec.api_key_env or "", "") or None
     client = ChatClient(spec, key, None)
     try:
@@ -162,7 +159,7 @@ async def revise_wording(
         )
         payload = {
             "current": {k: template[k] for k in ("system", "view", "assess")},
-            "fitted_weights": dict(zip(CRITERION_KEYS, fitted["weights"], strict=True)),
+            "fitted_weights": dict(zip(CRITERIA, fitted["weights"], strict=True)),
             "mismatches": fitted["mismatches"][:20],
         }
         loop = asyncio.get_running_loop()
@@ -236,17 +233,13 @@ def write_outputs(
         path = out / f"{version}.toml"
         path.write_text("\n".join(lines) + "\n")
         # What we wrote must load as a template file, exactly as the evaluator will load it.
-        from services.evaluator.prompts import load_template
-
         load_template(out, version, template["prompt"])
         written.append(path)
     return written
 
 
 def main(argv: list[str], prog: str = "ag refine") -> int:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
-    parser.add_argument("--config", help="config (default: $AG_CONFIG or configs/default.toml)")
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    parser = tool_parser(prog, __doc__)
     parser.add_argument("--store", help="episode store (default: [control] store)")
     parser.add_argument(
         "--episodes", help="comma-separated episode ids (default: every episode in the store)"
@@ -258,35 +251,31 @@ def main(argv: list[str], prog: str = "ag refine") -> int:
     parser.add_argument(
         "--out", default=str(PROJECT_ROOT / "configs" / "refined"), help="where the new files go"
     )
-    parser.add_argument("--json", action="store_true")
+    parser.add_argument("--json", action="store_true", help="print the fit as JSON on stdout")
+    add_config_args(parser)
     args = parser.parse_args(argv)
-    try:
-        config, _ = load_project_config(args.config, args.set)
-        store = EpisodeStore(resolve_path(args.store or config.control.store))
-        try:
+
+    def body() -> int:
+        config, _ = load_config(args)
+        with EpisodeStore.existing(resolve_path(args.store or config.control.store)) as store:
             wanted = [e.strip() for e in args.episodes.split(",")] if args.episodes else None
             ids = wanted or [r.id for r in store.list(limit=10**6)]
-            records = [r for r in (store.get(i) for i in ids) if r is not None]
-            if wanted and len(records) != len(wanted):
-                raise AGError(f"--episodes: {len(wanted) - len(records)} of the ids are not in {store.path}")
-        finally:
-            store.close()
+            records = [store.require(i) for i in ids]
         fitted = refine_weights(samples(records), np.array(config.fusion.weights))
         template = None
         if args.meta_evaluator:
             spec = config.evaluator(args.meta_evaluator)
             if not isinstance(spec, OpenAIEvaluatorConfig):
-                raise AGError(f"--meta-evaluator: {spec.name} is not a VLM (provider {spec.provider})")
+                raise ConfigError(f"--meta-evaluator: {spec.name} is not a VLM (provider {spec.provider})")
             path = resolve_path(spec.templates.dir) / f"{args.template}.toml"
+            if not path.is_file():
+                raise ConfigError(f"--template: no prompt template {path}")
             template = asyncio.run(revise_wording(spec, tomllib.loads(path.read_text()), fitted))
         written = write_outputs(Path(args.out), fitted, time.strftime("%Y%m%d-%H%M%S"), template)
-    except AGError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    fitted["written"] = [str(p) for p in written]
-    if args.json:
-        print(json.dumps(fitted))
-    else:
+        fitted["written"] = [str(p) for p in written]
+        if args.json:
+            print(json.dumps(fitted))
+            return EXIT_OK
         print(
             f"{fitted['samples']} executed steps from {fitted['episodes']} episodes: log-loss "
             f"{fitted['log_loss_current']} with weights {fitted['current_weights']} -> {fitted['log_loss_refined']} "
@@ -294,4 +283,6 @@ def main(argv: list[str], prog: str = "ag refine") -> int:
         )
         for path in written:
             print(f"wrote {path} (not active until you select it)")
-    return 0
+        return EXIT_OK
+
+    return run(prog, body)

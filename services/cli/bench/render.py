@@ -11,10 +11,8 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import os
 import statistics
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -22,14 +20,13 @@ from typing import Any
 
 import numpy as np
 
-from services.cli import Supervisor
-from services.config import load_project_config
+from services.cli.common import EXIT_OK, add_config_args, load_config, print_result, run, tool_parser
+from services.cli.supervisor import Supervisor
 from services.control.config import PlannerConfig
 from services.control.planner import ProposalSampler, schedule
 from services.render.farm import RenderFarm
-from shared import keys
+from shared import keys, tasks
 from shared.bus import free_tcp_port
-from shared.config import PROJECT_ROOT
 from shared.errors import AGError
 from shared.messages import FilterRequest, Proposal, RenderRequest, ResetRequest
 
@@ -44,13 +41,12 @@ async def _run(args: argparse.Namespace) -> dict[str, Any]:
             f'render.renderer="{args.renderer}"',
             'log_level="warning"',
         ]
-        config, path = load_project_config(args.config, overrides)
+        config, path = load_config(args, overrides)
         supervisor = Supervisor(config, path.resolve(), overrides)
         await supervisor.start()
         try:
             await supervisor.wait_ready(120)
-            assert supervisor.hub is not None
-            bus = supervisor.hub
+            bus = supervisor.require_hub()
             farm = RenderFarm(bus, config.render, retries=0)
             farm.watch()
             reset = await bus.request(
@@ -117,25 +113,26 @@ async def _run(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def main(argv: list[str], prog: str = "ag bench render") -> int:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
-    parser.add_argument("--config", default=str(PROJECT_ROOT / "configs" / "default.toml"))
-    parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--views", type=int, default=8)
-    parser.add_argument("--candidates", type=int, default=8)
+    parser = tool_parser(prog, __doc__)
+    add_config_args(parser)
+    parser.add_argument("--workers", type=int, default=2, help="render workers")
+    parser.add_argument("--views", type=int, default=8, help="views per request")
+    parser.add_argument("--candidates", type=int, default=8, help="candidates drawn in every view")
     parser.add_argument("--width", type=int, default=640)
     parser.add_argument("--height", type=int, default=480)
     parser.add_argument("--renderer", choices=["tiny", "egl", "auto"], default="tiny")
-    parser.add_argument("--repeats", type=int, default=15)
-    parser.add_argument("--task", default="sponge_stacking")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--json", action="store_true")
+    parser.add_argument("--repeats", type=int, default=15, help="requests measured")
+    parser.add_argument("--task", default="sponge_stacking", help="the task whose scene is drawn")
+    parser.add_argument("--seed", type=int, default=0, help="its reset seed")
+    parser.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
     args = parser.parse_args(argv)
     if not (1 <= args.workers <= 32 and 1 <= args.views <= 8 and args.repeats >= 1):
         parser.error("--workers 1..32, --views 1..8, --repeats >= 1")
-    try:
+
+    def body() -> int:
+        tasks.load_task(args.task)
         result = asyncio.run(_run(args))
-    except AGError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    print(json.dumps(result) if args.json else "\n".join(f"{k}: {v}" for k, v in result.items()))
-    return 0
+        print_result(result, args.json)
+        return EXIT_OK
+
+    return run(prog, body)

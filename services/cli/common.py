@@ -1,0 +1,73 @@
+"""What every ``ag`` command shares: its config flags, one exit-code convention, one error line.
+
+Exit codes (README, "Exit codes"):
+
+    0    success
+    1    the run failed: an episode, a benchmark's target, a service that did not come up, a robot that refused
+    2    bad input: a bad flag, config file or value, an unknown task or episode (one line names it)
+    130  interrupted (Ctrl+C)
+
+An expected error is one line on stderr, ``<prog>: error: <what>``, never a traceback. Every command takes
+``--config FILE`` (default ``$AG_CONFIG``, else ``configs/default.toml``) and ``--set KEY=VALUE``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from services.config import ProjectConfig, load_project_config
+from shared.errors import AGError
+
+EXIT_OK = 0
+EXIT_FAILED = 1
+EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
+
+
+def tool_parser(prog: str, doc: str | None) -> argparse.ArgumentParser:
+    """A parser whose description is the module docstring's first paragraph and whose epilog is the rest."""
+    head, _, rest = (doc or "").strip().partition("\n\n")
+    return argparse.ArgumentParser(
+        prog=prog,
+        description=head,
+        epilog=rest or None,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+
+
+def add_config_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", help="TOML config file (default: $AG_CONFIG, else configs/default.toml)")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config key with a TOML value (repeatable)",
+    )
+
+
+def load_config(args: argparse.Namespace, extra: Sequence[str] = ()) -> tuple[ProjectConfig, Path]:
+    """The config of ``--config``/``$AG_CONFIG``, with the tool's own ``extra`` overrides, then the user's ``--set``."""
+    return load_project_config(args.config, [*extra, *args.set])
+
+
+def run(prog: str, body: Callable[[], int]) -> int:
+    """Run a command's body under the exit-code convention."""
+    try:
+        return body()
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except AGError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+
+
+def print_result(result: dict[str, Any], as_json: bool) -> None:
+    """A benchmark's result on stdout: one JSON object (``--json``), or one ``key: value`` line per field."""
+    print(json.dumps(result) if as_json else "\n".join(f"{key}: {value}" for key, value in result.items()))

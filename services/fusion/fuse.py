@@ -1,0 +1,144 @@
+"""The fusion of one step's assessment answers into a choice: pure, so the decider and ``ag replay`` share it.
+
+Given every evaluator's answer to the assessment question (the active views, side by side), ``fuse`` checks each
+answer's validity, leaves out evaluators without a valid view, and fuses the rest with the paper's equations
+(``services.fusion.equations``: Eq. 7 σ_v, Eq. 2 α_v, Eq. 3 S_j), or, for the PIVOT-style baseline, counts the
+evaluators' ranked picks (Borda). The global signals are the evaluators' majority. With fewer than ``quorum`` valid
+evaluators nothing is chosen: the robot does not move.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from services.fusion import equations as eq
+from shared.messages import AssessReply, PromptKind, Signals, ViewAssessment
+
+NO_VALID_VIEW = "no valid view in its assessment"
+
+
+def valid_answer(answer: ViewAssessment, ids: set[int], prompt: PromptKind) -> bool:
+    """An answer fusion can use: marked valid, and scoring exactly the step's candidates (or picking among them)."""
+    if not answer.valid:
+        return False
+    if prompt == "pivot":
+        return bool(answer.picks) and set(answer.picks) <= ids
+    return {s.id for s in answer.scores} == ids and len(answer.scores) == len(ids)
+
+
+def score_matrix(reply: AssessReply, view: int, ids: list[int], prompt: PromptKind) -> np.ndarray | None:
+    """(|F|, 4) scores of one evaluator in one view, rows in ``ids`` order, or None when that answer is not valid."""
+    for answer in reply.views:
+        if answer.view != view:
+            continue
+        if prompt == "pivot" or not valid_answer(answer, set(ids), prompt):
+            return None
+        by_id = {s.id: s.as_vector() for s in answer.scores}
+        return np.stack([by_id[i] for i in ids])
+    return None
+
+
+def vote(signals: list[Signals | None]) -> Signals:
+    """Majority of the evaluators' global signals; a tie keeps the gripper still and the stage as it is."""
+    present = [s for s in signals if s is not None]
+    if not present:
+        return Signals()
+    gripper = Counter(s.gripper for s in present).most_common()
+    top = gripper[0][0] if len(gripper) == 1 or gripper[0][1] > gripper[1][1] else "none"
+    half = len(present) / 2
+    return Signals(
+        gripper=top,
+        stage_transition=sum(s.stage_transition for s in present) > half,
+        task_complete=sum(s.task_complete for s in present) > half,
+    )
+
+
+@dataclass
+class Fusion:
+    """What fusion decided: the choice (None: nothing moves), S_j per candidate, the signals, and the per-view terms."""
+
+    chosen: int | None
+    scores: dict[int, float]
+    signals: Signals
+    reason: str = ""  # why nothing was chosen
+    invalid: dict[str, str] = field(default_factory=dict)  # evaluators fusion left out, and why
+    clarity: dict[int, float] = field(default_factory=dict)  # q_v, averaged over the valid evaluators
+    sigma: dict[int, float] = field(default_factory=dict)  # σ_v (Eq. 7)
+    alpha: dict[int, float] = field(default_factory=dict)  # α_v (Eq. 2)
+
+
+def fuse(
+    ids: list[int],
+    active: list[int],
+    answers: dict[str, AssessReply],
+    *,
+    asked: list[str],
+    weights: np.ndarray,
+    lambda_c: float,
+    prompt: PromptKind,
+    quorum: int,
+    failed: dict[str, str] | None = None,
+) -> Fusion:
+    """Fuse the assessment ``answers`` (evaluator name -> reply) of the evaluators ``asked``.
+
+    ``failed`` names evaluators that already failed a call of this step (a ranking question that timed out): they
+    do not enter fusion, whatever they answered here.
+    """
+    failed = dict(failed or {})
+    id_set = set(ids)
+    invalid = {
+        name: NO_VALID_VIEW
+        for name, reply in answers.items()
+        if name not in failed
+        and not any(valid_answer(a, id_set, prompt) for a in reply.views if a.view in active)
+    }
+    valid = [name for name in answers if name not in failed and name not in invalid]
+    if len(valid) < quorum:
+        left_out = {name: "no answer" for name in asked if name not in answers} | failed | invalid
+        reasons = "; ".join(f"{name}: {why}" for name, why in left_out.items())
+        return Fusion(
+            chosen=None,
+            scores={},
+            signals=Signals(),
+            reason=f"{len(valid)} of {len(asked)} evaluators gave valid answers, quorum is {quorum} ({reasons})",
+            invalid=invalid,
+        )
+    signals = vote([answers[name].signals for name in valid])
+    if prompt == "pivot":
+        points: Counter[int] = Counter()
+        for name in valid:
+            for answer in answers[name].views:
+                for rank, cid in enumerate(answer.picks):
+                    points[cid] += len(answer.picks) - rank
+        chosen = max(ids, key=lambda c: (points[c], -c))
+        return Fusion(chosen, {i: float(points[i]) for i in ids}, signals, invalid=invalid)
+
+    per_view: dict[int, np.ndarray] = {}
+    clarity: dict[int, float] = {}
+    sigma: dict[int, float] = {}
+    for view in active:
+        stack, qs = [], []
+        for name in valid:
+            matrix = score_matrix(answers[name], view, ids, prompt)
+            if matrix is None:
+                continue
+            stack.append(matrix)
+            qs.append(next(a.clarity for a in answers[name].views if a.view == view))
+        if stack:
+            per_view[view] = np.stack(stack)
+            clarity[view] = float(np.mean(qs))
+            sigma[view] = eq.disagreement(per_view[view], weights)
+    alpha = eq.fusion_weights(clarity, sigma, lambda_c)
+    scores = eq.final_scores(per_view, alpha, weights)
+    return Fusion(
+        chosen=ids[int(np.argmax(scores))],
+        scores={i: float(s) for i, s in zip(ids, scores, strict=True)},
+        signals=signals,
+        invalid=invalid,
+        clarity=clarity,
+        sigma=sigma,
+        alpha=alpha,
+    )
