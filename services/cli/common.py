@@ -21,6 +21,8 @@ from pathlib import Path
 from typing import Any
 
 from services.config import ProjectConfig, load_project_config
+from services.control.store import EpisodeStore
+from shared.config import resolve_path
 from shared.errors import AGError
 
 EXIT_OK = 0
@@ -54,6 +56,15 @@ def add_config_args(parser: argparse.ArgumentParser) -> None:
 def load_config(args: argparse.Namespace, extra: Sequence[str] = ()) -> tuple[ProjectConfig, Path]:
     """The config of ``--config``/``$AG_CONFIG``, with the tool's own ``extra`` overrides, then the user's ``--set``."""
     return load_project_config(args.config, [*extra, *args.set])
+
+
+def add_store_arg(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--store", help="episode store (default: [control] store of the config)")
+
+
+def read_store(args: argparse.Namespace, config: ProjectConfig) -> EpisodeStore:
+    """The episode store of ``--store`` (or the config's), opened for reading: it must exist, nothing is changed."""
+    return EpisodeStore.existing(resolve_path(args.store or config.control.store))
 
 
 def run(prog: str, body: Callable[[], int]) -> int:

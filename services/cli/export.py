@@ -15,9 +15,16 @@ import json
 import shutil
 from pathlib import Path
 
-from services.cli.common import EXIT_OK, add_config_args, load_config, run, tool_parser
+from services.cli.common import (
+    EXIT_OK,
+    add_config_args,
+    add_store_arg,
+    load_config,
+    read_store,
+    run,
+    tool_parser,
+)
 from services.control.store import EpisodeStore
-from shared.config import resolve_path
 
 
 def export_episode(store: EpisodeStore, episode_id: str, out: Path) -> Path:
@@ -43,13 +50,13 @@ def main(argv: list[str], prog: str = "ag export") -> int:
     parser.add_argument(
         "--out", default="exports", help="folder to write <episode>/ into (default ./exports)"
     )
-    parser.add_argument("--store", help="episode store (default: [control] store)")
+    add_store_arg(parser)
     add_config_args(parser)
     args = parser.parse_args(argv)
 
     def body() -> int:
         config, _ = load_config(args)
-        with EpisodeStore.existing(resolve_path(args.store or config.control.store)) as store:
+        with read_store(args, config) as store:
             print(export_episode(store, args.episode, Path(args.out)))
         return EXIT_OK
 

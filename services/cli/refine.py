@@ -26,9 +26,16 @@ from typing import Any
 
 import numpy as np
 
-from services.cli.common import EXIT_OK, add_config_args, load_config, run, tool_parser
+from services.cli.common import (
+    EXIT_OK,
+    add_config_args,
+    add_store_arg,
+    load_config,
+    read_store,
+    run,
+    tool_parser,
+)
 from services.control.records import EpisodeRecord
-from services.control.store import EpisodeStore
 from services.evaluator.chat import ChatClient, Message
 from services.evaluator.config import OpenAIEvaluatorConfig
 from services.evaluator.prompts import load_template
@@ -240,7 +247,7 @@ def write_outputs(
 
 def main(argv: list[str], prog: str = "ag refine") -> int:
     parser = tool_parser(prog, __doc__)
-    parser.add_argument("--store", help="episode store (default: [control] store)")
+    add_store_arg(parser)
     parser.add_argument(
         "--episodes", help="comma-separated episode ids (default: every episode in the store)"
     )
@@ -257,7 +264,7 @@ def main(argv: list[str], prog: str = "ag refine") -> int:
 
     def body() -> int:
         config, _ = load_config(args)
-        with EpisodeStore.existing(resolve_path(args.store or config.control.store)) as store:
+        with read_store(args, config) as store:
             wanted = [e.strip() for e in args.episodes.split(",")] if args.episodes else None
             ids = wanted or [r.id for r in store.list(limit=10**6)]
             records = [store.require(i) for i in ids]

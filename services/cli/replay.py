@@ -18,7 +18,15 @@ import asyncio
 import json
 from typing import Any
 
-from services.cli.common import EXIT_OK, add_config_args, load_config, run, tool_parser
+from services.cli.common import (
+    EXIT_OK,
+    add_config_args,
+    add_store_arg,
+    load_config,
+    read_store,
+    run,
+    tool_parser,
+)
 from services.config import ProjectConfig
 from services.control.records import EpisodeRecord, StepRecord
 from services.control.store import EpisodeStore
@@ -173,14 +181,14 @@ def main(argv: list[str], prog: str = "ag replay") -> int:
         metavar="NAME",
         help="a configured evaluator to replay with (repeatable; default: the evaluators that ran the episode)",
     )
-    parser.add_argument("--store", help="episode store (default: [control] store)")
+    add_store_arg(parser)
     parser.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
     add_config_args(parser)
     args = parser.parse_args(argv)
 
     def body() -> int:
         config, _ = load_config(args)
-        with EpisodeStore.existing(resolve_path(args.store or config.control.store)) as store:
+        with read_store(args, config) as store:
             record = store.require(args.episode)
             replayer = Replayer(config, args.evaluator or record.evaluators, store)
             result = asyncio.run(_replay(replayer, record))
