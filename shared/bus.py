@@ -69,7 +69,7 @@ TLS_FILES = (
 def _check_tls_files(config: zenoh.Config, source: str) -> None:
     try:
         tls = json.loads(config.get_json("transport/link/tls"))
-    except Exception:  # no such section in this Zenoh build
+    except zenoh.ZError:  # this Zenoh build has no TLS section: there are no TLS files to check
         return
     for key in TLS_FILES:
         path = tls.get(key) if isinstance(tls, dict) else None

@@ -18,6 +18,7 @@ side as ``RemoteError`` with the same code, so a caller can branch on ``code`` w
     ├── StaleStateError        a request names a state version the receiver does not hold
     ├── TokenError             a validation token that does not verify (forged, altered, replayed, stale)
     ├── SafetyError            the executor refuses a motion (workspace box, limits, abort)
+    │   └── StopFailed         a stop could not be delivered to the robot (the executor is faulted)
     └── ProviderError          a VLM provider call failed (HTTP status, connection, deadline, malformed body)
         └── CacheMiss          replay mode: the response cache holds no answer for this request
 """
@@ -106,6 +107,12 @@ class TokenError(AGError):
 
 class SafetyError(AGError):
     code = "unsafe"
+
+
+class StopFailed(SafetyError):
+    """A stop could not be delivered (a broken link to the robot's driver, a driver that did not act on it)."""
+
+    code = "stop_failed"
 
 
 class ProviderError(AGError):

@@ -631,6 +631,18 @@ class AbortRequest(Message):
 class AbortReply(Message):
     stopped: bool
     detail: str = ""
+    faulted: str | None = None  # the stop could not be delivered: the executor is faulted (and why)
+
+
+class ExecutorResetRequest(Message):
+    """A person checked the robot after a fault and clears it: the executor takes episodes again."""
+
+    operator: str = Field(min_length=1, max_length=200)
+    note: str = Field("", max_length=2000)
+
+
+class ExecutorResetReply(Message):
+    cleared: str | None  # the fault that was cleared (None: there was none)
 
 
 # ------------------------------------------------------------------------------------------------- control

@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import asyncio
 import math
+import os
+import signal
 import subprocess
 import sys
 import time
@@ -34,6 +36,7 @@ from shared.messages import (
     AbortRequest,
     BeginRequest,
     ExecuteRequest,
+    ExecutorResetRequest,
     FilterRequest,
     HealthRequest,
     Proposal,
@@ -535,3 +538,54 @@ async def test_without_a_reachable_controller_begin_fails_naming_the_host(
     # The sim backend is still there for the next episode.
     started = await begin(client_bus, await reset(client_bus, "ep2"), backend="sim")
     assert started.backend == "sim"
+
+
+async def test_a_stop_the_driver_does_not_act_on_faults_the_executor_until_a_person_resets_it(
+    fake, rtde, start_service, client_bus
+):
+    """A frozen driver (SIGSTOP: it reads nothing, commands nothing) cannot carry out a stop. The executor notices
+    the segment still running after ``stop_timeout_s``, kills the driver, answers the abort with the fault and refuses
+    every episode until it is reset; the controller's RTDE watchdog is what stopped the arm."""
+    await start_service(TwinService, "main")
+    executor = await start_service(
+        ExecutorService, "main", rtde("executor.max_tool_speed=0.04", "executor.stop_timeout_s=1.0")
+    )
+    first = await reset(client_bus)
+    await begin(client_bus, first)
+    running = asyncio.create_task(
+        execute(client_bus, await validated(client_bus, first.state, (0.08, 0.0, 0.0)))
+    )
+    await wait_for_servo(fake, 15)
+    driver = executor.backend.driver.process
+    os.kill(driver.pid, signal.SIGSTOP)
+    try:
+        stopped = await client_bus.request(
+            keys.EXEC_ABORT.key("c0", "main"),
+            keys.EXEC_ABORT,
+            AbortRequest(episode_id="ep1", reason="operator"),
+            TIMEOUT,
+        )
+    finally:
+        if driver.poll() is None:
+            os.kill(driver.pid, signal.SIGCONT)
+    assert not stopped.stopped and "still running 1.0 s after the stop" in stopped.faulted
+    assert driver.wait(timeout=10) == -signal.SIGKILL  # the link to the robot was cut
+    with pytest.raises(RemoteError):
+        await running  # the segment ended with the driver
+    assert fake.records("watchdog"), "the controller's watchdog stopped the program"
+    health = await client_bus.request(
+        keys.health("executor").key("c0", "main"), keys.health("executor"), HealthRequest(), TIMEOUT
+    )
+    assert health.detail["faulted"] == stopped.faulted
+    second = await reset(client_bus, "ep2")
+    with pytest.raises(RemoteError) as refused:
+        await begin(client_bus, second)
+    assert "faulted" in refused.value.remote_message and "reset" in refused.value.remote_message
+    cleared = await client_bus.request(
+        keys.EXEC_RESET.key("c0", "main"),
+        keys.EXEC_RESET,
+        ExecutorResetRequest(operator="test", note="arm inspected"),
+        TIMEOUT,
+    )
+    assert cleared.cleared == stopped.faulted
+    await begin(client_bus, await reset(client_bus, "ep3"))  # a fresh connection, episodes again

@@ -22,7 +22,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from services.control.events import sse
 from services.control.records import EpisodeRecord, EpisodeRequest, EpisodeSummary, StepRecord
 from shared import tasks
-from shared.messages import EpisodeStatus
+from shared.messages import EpisodeStatus, ExecutorResetReply, ExecutorResetRequest
 
 if TYPE_CHECKING:
     from services.control.service import ControlService
@@ -157,6 +157,11 @@ def create_app(control: ControlService) -> FastAPI:
     async def abort_episode(episode_id: Annotated[str, EPISODE_ID]) -> EpisodeSummary:
         record = await control.abort_episode(episode_id)
         return EpisodeSummary(id=record.id, status=record.status)
+
+    @app.post("/executor/reset", response_model=ExecutorResetReply, dependencies=[Depends(motion_allowed)])
+    async def reset_executor(body: ExecutorResetRequest) -> ExecutorResetReply:
+        """Clear an executor fault (a stop that could not be delivered) after a person checked the robot."""
+        return await control.reset_executor(body)
 
     @app.get("/tasks")
     async def list_tasks() -> list[dict[str, Any]]:

@@ -113,14 +113,14 @@ class EpisodeRunner:
             status, reason = await self._loop()
         except asyncio.CancelledError:
             status, reason = "aborted", self._aborted or "cancelled"
-            await self._stop_robot(reason)
+            status, reason = await self._stop_robot(status, reason)
         except AGError as exc:
             status, reason = "failed", f"{type(exc).__name__}: {exc.message}"
-            await self._stop_robot(reason)
+            status, reason = await self._stop_robot(status, reason)
         except Exception as exc:  # a bug must still end the episode cleanly and stop the robot
             log.exception("episode %s crashed", record.id)
             status, reason = "failed", f"internal error: {type(exc).__name__}: {exc}"
-            await self._stop_robot(reason)
+            status, reason = await self._stop_robot(status, reason)
         record.status = status  # type: ignore[assignment]
         record.reason = reason
         record.finished_at = time.time()
@@ -129,16 +129,29 @@ class EpisodeRunner:
         log.info("episode %s %s: %s", record.id, status, reason)
         return record
 
-    async def _stop_robot(self, reason: str) -> None:
+    async def _stop_robot(self, status: str, reason: str) -> tuple[str, str]:
+        """Stop the robot for an episode that ends early; a stop that did not take fails the episode, saying so."""
+        timeout = self.config.executor.stop_timeout_s + 5.0
         try:
-            await self.bus.request(
+            reply = await self.bus.request(
                 self.exec_key(keys.EXEC_ABORT),
                 keys.EXEC_ABORT,
                 AbortRequest(episode_id=self.record.id, reason=reason),
-                timeout=5.0,
+                timeout=timeout,
             )
         except AGError as exc:
-            log.warning("could not reach the executor to stop episode %s: %s", self.record.id, exc)
+            # The executor halts by itself when this control service's liveliness token goes; here it is alive
+            # but did not answer: say so loudly, the episode cannot be called stopped.
+            log.error("could not reach the executor to stop episode %s: %s", self.record.id, exc)
+            return "failed", f"{reason}; the stop did not reach the executor: {exc}"
+        if reply.faulted:
+            log.error(
+                "episode %s: the stop did not take, the executor is faulted: %s",
+                self.record.id,
+                reply.faulted,
+            )
+            return "failed", f"{reason}; the executor is faulted: {reply.faulted}"
+        return status, reason
 
     async def _loop(self) -> tuple[str, str]:
         record, planner = self.record, self.config.planner

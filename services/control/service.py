@@ -27,7 +27,7 @@ from shared.bus import Bus
 from shared.config import resolve_path
 from shared.errors import AGError, ConfigError, TaskError
 from shared.logging import register_secret
-from shared.messages import HealthRequest
+from shared.messages import ExecutorResetReply, ExecutorResetRequest, HealthRequest
 from shared.service import Service
 
 log = logging.getLogger("ag.control")
@@ -87,13 +87,21 @@ class ControlService(Service):
         for runner, task in list(self.runners.values()):
             runner.abort("control service stopping")
             task.cancel()
-        for _, task in list(self.runners.values()):
-            with contextlib.suppress(asyncio.CancelledError, Exception):
+        for episode_id, (_, task) in list(self.runners.items()):
+            try:
                 await task
+            except asyncio.CancelledError:
+                pass  # the runner stopped the robot and recorded the episode before it ended
+            except Exception:  # the runner catches everything on purpose: this is a bug, and it is said
+                log.exception("episode %s did not end cleanly while control stopped", episode_id)
         if self._server is not None and self._server_task is not None:
             self._server.should_exit = True
-            with contextlib.suppress(Exception):
+            try:
                 await self._server_task
+            except asyncio.CancelledError:
+                pass
+            except Exception:
+                log.exception("the REST server did not stop cleanly")
         self.store.close()
 
     def _on_alive(self, service: str, instance: str, alive: bool) -> None:
@@ -172,6 +180,17 @@ class ControlService(Service):
         if episode_id in self.runners:
             return self.runners[episode_id][0].record
         return self.store.get(episode_id)
+
+    async def reset_executor(self, body: ExecutorResetRequest) -> ExecutorResetReply:
+        try:
+            return await self.bus.request(
+                keys.EXEC_RESET.key(self.cell, self.config.executor.instance),
+                keys.EXEC_RESET,
+                body,
+                timeout=self.config.control.executor_timeout_s,
+            )
+        except AGError as exc:
+            raise HTTPException(503, f"the executor did not reset: {exc}") from None
 
     async def abort_episode(self, episode_id: str) -> EpisodeRecord:
         if episode_id not in self.runners:

@@ -67,7 +67,17 @@ class RobotBackend(abc.ABC):
         return None
 
     def stop(self) -> None:
-        """Stop any motion now (abort); callable from any thread."""
+        """Stop any motion now (abort); callable from any thread.
+
+        Raises ``StopFailed`` when the stop cannot be delivered: the caller then cuts the link (``kill``).
+        """
+
+    def kill(self) -> None:
+        """Cut the link to the robot at once, from any thread: for a stop that was not delivered or not acted on.
+
+        A real robot's controller stops the arm by its own watchdog when its commander goes silent.
+        """
+        self.stop()
 
     def close(self) -> None:
         """Release the robot / world."""

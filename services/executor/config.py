@@ -127,6 +127,13 @@ class ExecutorConfig(ConfigModel):
         0.02, gt=0, description="largest distance from the robot's TCP to a segment's first waypoint, m"
     )
     stop_deceleration: float = Field(4.0, gt=0, le=150.0, description="m/s^2 of the controlled stop on abort")
+    stop_timeout_s: float = Field(
+        2.0,
+        gt=0,
+        le=30.0,
+        description="a segment still running this long after a stop faults the executor and cuts the link to the "
+        "robot (its controller's watchdog stops the arm)",
+    )
     control_hz: float = Field(
         125.0,
         gt=0,

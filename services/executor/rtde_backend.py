@@ -37,7 +37,7 @@ from services.executor.config import ExecutorConfig
 from services.executor.frames import BaseFrame
 from services.executor.motion import Trajectory
 from services.executor.rtde_driver import RELEASED
-from shared.errors import ConfigError, SafetyError
+from shared.errors import ConfigError, SafetyError, StopFailed
 from shared.messages import Gripper, Pose, SceneSpec, Segment
 from shared.sim import ur5e
 
@@ -126,18 +126,32 @@ class DriverProcess:
             raise SafetyError(f"rtde {op}: {self.lost}") from None
 
     def stop(self) -> None:
-        """From any thread: the driver stops the motion within one period."""
+        """From any thread: the driver stops the motion within one period.
+
+        A stop that cannot be sent (the socket to the driver is broken) kills the driver: the controller's watchdog
+        (``setWatchdog``) then stops the arm within 1/watchdog_hz. Either way the caller learns it (``StopFailed``).
+        """
         try:
             self._send({"op": "stop"})
-        except OSError:
-            pass
+        except OSError as exc:
+            self.kill_now()
+            raise StopFailed(
+                f"the stop could not be sent to the RTDE driver ({exc}): the driver was killed, the controller's "
+                "watchdog stops the arm"
+            ) from None
+
+    def kill_now(self) -> None:
+        """From any thread: end the driver process at once (its reader sees the socket close)."""
+        if self.process.poll() is None:
+            self.process.kill()
+        self.lost = self.lost or "the RTDE driver was killed"
 
     def close(self, timeout: float = 5.0) -> None:
         if self.process.poll() is None:
             try:
                 self.request("close", timeout)
-            except SafetyError:
-                pass
+            except SafetyError as exc:  # kill() below ends it anyway; the controller's watchdog stops the arm
+                log.warning("the RTDE driver did not close cleanly: %s", exc.message)
         self.kill()
 
     def kill(self) -> None:
@@ -354,8 +368,13 @@ class RtdeBackend(RobotBackend):
 
     def stop(self) -> None:
         driver = self.driver
-        if driver is not None:
+        if driver is not None and driver.process.poll() is None:
             driver.stop()
+
+    def kill(self) -> None:
+        driver = self.driver
+        if driver is not None:
+            driver.kill_now()
 
     def close(self) -> None:
         if self.driver is not None:

@@ -29,7 +29,7 @@ from services.executor import motion
 from services.executor.backends import Observation, RobotBackend, make_backend
 from shared import keys, tokens
 from shared.bus import Bus
-from shared.errors import SafetyError, TokenError
+from shared.errors import SafetyError, StopFailed, TokenError
 from shared.geometry import quat_angle
 from shared.messages import (
     AbortReply,
@@ -39,6 +39,8 @@ from shared.messages import (
     Divergence,
     ExecuteReply,
     ExecuteRequest,
+    ExecutorResetReply,
+    ExecutorResetRequest,
     Segment,
     TwinState,
     ValidatedSegment,
@@ -68,6 +70,12 @@ class ExecutorService(Service):
         self.episode_id: str | None = None
         self.version: int | None = None
         self.halted: str | None = None
+        # A stop that could not be delivered: the link to the robot was cut, and no episode begins until a person
+        # has checked the robot and reset the executor (``reset``).
+        self.faulted: str | None = None
+        self._stop_watch: asyncio.Task[None] | None = None
+        self._motion_ended = asyncio.Event()  # set whenever no segment is running
+        self._motion_ended.set()
         self.executed = 0
         self.moving = False  # a segment is being executed by the backend right now
         self.last: Observation | None = None
@@ -82,11 +90,11 @@ class ExecutorService(Service):
         self.bus.serve(self.key(keys.EXEC_BEGIN), keys.EXEC_BEGIN, self.begin)
         self.bus.serve(self.key(keys.EXEC_EXECUTE), keys.EXEC_EXECUTE, self.execute)
         self.bus.serve(self.key(keys.EXEC_ABORT), keys.EXEC_ABORT, self.abort)
+        self.bus.serve(self.key(keys.EXEC_RESET), keys.EXEC_RESET, self.reset)
         self.bus.watch_alive("control", self._on_control)
 
     async def stop(self) -> None:
-        for backend in self._backends.values():
-            backend.stop()
+        self._stop_all("the executor is shutting down")
         for backend in self._backends.values():
             await self._worker.run(backend.close)
         self._worker.shutdown()
@@ -105,10 +113,43 @@ class ExecutorService(Service):
     def _halt(self, reason: str) -> None:
         """Stop the robot now and refuse every later segment of this episode."""
         self.halted = reason
-        for backend in self._backends.values():
-            # Not behind the motion lock: a stop must reach the robot while a segment is running.
-            backend.stop()
         log.warning("episode %s halted: %s", self.episode_id, reason)
+        self._stop_all(reason)
+        if self.moving and self._stop_watch is None:
+            self._stop_watch = asyncio.get_running_loop().create_task(self._watch_stop(reason))
+
+    def _stop_all(self, reason: str) -> None:
+        """A stop to every backend (not behind the motion lock: it must reach a robot that is moving)."""
+        for backend in self._backends.values():
+            try:
+                backend.stop()
+            except StopFailed as exc:
+                self._fault(backend, f"{reason}: {exc.message}")
+
+    async def _watch_stop(self, reason: str) -> None:
+        """A stopped segment ends within a period and the deceleration; one still running was not stopped."""
+        try:
+            await asyncio.wait_for(self._motion_ended.wait(), self.config.stop_timeout_s)
+        except TimeoutError:
+            if self.moving and self.backend is not None:
+                self._fault(
+                    self.backend,
+                    f"{reason}: the segment was still running {self.config.stop_timeout_s:.1f} s after the stop",
+                )
+        finally:
+            self._stop_watch = None
+
+    def _fault(self, backend: RobotBackend, reason: str) -> None:
+        """The stop did not take: cut the link to the robot (its controller's watchdog stops the arm), refuse motion."""
+        backend.kill()
+        self.faulted = self.faulted or reason
+        self.halted = self.halted or reason
+        log.error(
+            "FAULT on backend %s: %s. The link to the robot was cut; check the robot, then reset the executor "
+            "(POST /executor/reset)",
+            backend.name,
+            reason,
+        )
 
     # ------------------------------------------------------------------------------------------ checking
     def _verify(self, grant: ValidatedSegment, kind: str) -> None:
@@ -181,10 +222,15 @@ class ExecutorService(Service):
             raise SafetyError(
                 f"backend {backend_name!r} is not enabled here (enabled: {self.config.backends})"
             )
+        self._refuse_if_faulted()
         async with self._motion:
             self._nonces.append(grant.nonce)
             if self.backend is not None:
-                await self._worker.run(self.backend.stop)
+                try:
+                    await self._worker.run(self.backend.stop)
+                except StopFailed as exc:
+                    self._fault(self.backend, exc.message)
+                    self._refuse_if_faulted()
                 if self.backend.name != backend_name:
                     await self._worker.run(self.backend.close)
                     self._backends.pop(self.backend.name, None)
@@ -217,6 +263,7 @@ class ExecutorService(Service):
         self._verify(grant, "segment")
         if tokens.state_digest(request.predicted) != grant.state_digest:
             raise TokenError("the predicted state sent is not the state the twin committed with this grant")
+        self._refuse_if_faulted()
         async with self._motion:
             if self.backend is None or self.episode_id is None:
                 raise SafetyError("no episode has begun on this executor")
@@ -237,6 +284,7 @@ class ExecutorService(Service):
             if self.halted:  # an abort arrived while the segment was being checked
                 raise SafetyError(f"episode {self.episode_id} is halted: {self.halted}")
             self.moving = True
+            self._motion_ended.clear()
             try:
                 observation: Observation = await self._worker.run(
                     backend.execute, segment, grant.gripper, trajectory
@@ -246,6 +294,7 @@ class ExecutorService(Service):
                 raise
             finally:
                 self.moving = False
+                self._motion_ended.set()
             self.last = observation
             divergence = self._divergence(observation, request.predicted)
             self.last_divergence = divergence
@@ -329,11 +378,34 @@ class ExecutorService(Service):
                         worst, worst_name = error, body.name
         return Divergence(tcp_m=tcp, tcp_rad=turn, objects_m=worst, worst_object=worst_name)
 
+    def _refuse_if_faulted(self) -> None:
+        if self.faulted:
+            raise SafetyError(
+                f"the executor is faulted ({self.faulted}): a person checks the robot, then resets the executor "
+                "(POST /executor/reset)"
+            )
+
     async def abort(self, request: AbortRequest) -> AbortReply:
         if self.episode_id is not None and request.episode_id not in (self.episode_id, "*"):
             return AbortReply(stopped=False, detail=f"the executor runs episode {self.episode_id}")
         self._halt(f"aborted: {request.reason}")
-        return AbortReply(stopped=True, detail=self.halted or "")
+        if self._stop_watch is not None:  # a segment is stopping: report whether it did
+            await asyncio.shield(self._stop_watch)
+        return AbortReply(stopped=self.faulted is None, detail=self.halted or "", faulted=self.faulted)
+
+    async def reset(self, request: ExecutorResetRequest) -> ExecutorResetReply:
+        """A person cleared a fault after checking the robot; the next episode connects afresh."""
+        cleared = self.faulted
+        if cleared is not None:
+            async with self._motion:
+                for backend in self._backends.values():
+                    await self._worker.run(backend.close)
+                self._backends.clear()
+                self.backend = None
+                self.episode_id = None
+                self.faulted = None
+            log.warning("fault cleared by %s (%s): %s", request.operator, request.note or "no note", cleared)
+        return ExecutorResetReply(cleared=cleared)
 
     def health_detail(self) -> dict[str, str | int | float | bool | None]:
         detail: dict[str, str | int | float | bool | None] = {
@@ -341,6 +413,7 @@ class ExecutorService(Service):
             "episode": self.episode_id,
             "version": self.version,
             "halted": self.halted,
+            "faulted": self.faulted,
             "executed": self.executed,
             "moving": self.moving,
             "divergence_tcp_m": None
