@@ -1,12 +1,19 @@
 """Shared fixtures: a real Zenoh hub per test (a unix socket in the test's tmp dir), the project config pointed at
-it, and a helper that starts real services in the test process and shuts every one down (sessions closed)."""
+it, and a helper that starts real services in the test process and shuts every one down (sessions closed).
+
+Tests wait on readiness, never on a fixed sleep: ``eventually`` polls a probe until it holds (with a deadline),
+``answered`` retries a request until its queryable is routed, ``service_ready`` waits for a service's liveliness
+token and a health answer. A sleep left in a test waits out something deliberate (a lease, an injected delay) or
+bounds a negative check ("nothing arrives"); it says so in a comment.
+"""
 
 from __future__ import annotations
 
 import asyncio
+import inspect
 import os
 import time
-from collections.abc import AsyncIterator, Awaitable, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
 from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Any
@@ -16,8 +23,13 @@ import pytest
 
 from services.cli.supervisor import Supervisor
 from services.config import ProjectConfig, load_project_config
+from shared import keys
 from shared.bus import Bus, free_tcp_port
+from shared.codec import Message
 from shared.config import PROJECT_ROOT, ZenohSettings
+from shared.errors import NoResponder, RequestTimeout
+from shared.keys import Endpoint
+from shared.messages import HealthReply, HealthRequest
 from shared.service import Service
 
 SECRET = "test-secret-0123456789abcdef"
@@ -25,6 +37,91 @@ SECRET = "test-secret-0123456789abcdef"
 
 def free_port() -> int:
     return free_tcp_port()
+
+
+# ------------------------------------------------------------------------------------------ readiness
+# What a request gets while its queryable is not routed to the caller's session yet.
+NOT_ROUTED: tuple[type[BaseException], ...] = (NoResponder, RequestTimeout)
+
+
+async def eventually(
+    probe: Callable[[], Any],
+    what: str,
+    *,
+    timeout: float = 10.0,
+    interval: float = 0.05,
+    retry: Sequence[type[BaseException]] = (),
+    until: Callable[[Any], bool] = bool,
+) -> Any:
+    """Call ``probe()`` (awaited if it returns an awaitable) until ``until(result)`` holds (by default: the result
+    is truthy), and return that result; ``retry``: exceptions that mean "not yet" (any other propagates). Past
+    ``timeout`` s: ``AssertionError`` naming ``what`` and the last outcome."""
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout
+    retried = tuple(retry)
+    while True:
+        try:
+            last: Any = probe()
+            if inspect.isawaitable(last):
+                last = await last
+        except retried as exc:
+            last = exc
+        else:
+            if until(last):
+                return last
+        if loop.time() >= deadline:
+            raise AssertionError(f"{what}: not within {timeout:.1f} s (last: {last!r})")
+        await asyncio.sleep(interval)
+
+
+async def answered(
+    bus: Bus,
+    key: str,
+    endpoint: Endpoint[Any, Any],
+    message: Message,
+    *,
+    timeout: float = 10.0,
+    request_timeout: float = 2.0,
+) -> Any:
+    """``bus.request``, sent again while the key is not routed to ``bus``'s session yet (``NOT_ROUTED``); the
+    first answer is returned, an error answer (``RemoteError``) is raised. Only for requests safe to repeat."""
+    return await eventually(
+        lambda: bus.request(key, endpoint, message, timeout=request_timeout),
+        f"an answer on {key}",
+        timeout=timeout,
+        retry=NOT_ROUTED,
+    )
+
+
+async def service_ready(
+    bus: Bus, service: str, instance: str, *, token: bool = True, timeout: float = 20.0
+) -> HealthReply:
+    """Wait until ``bus``'s session sees ``service/instance``'s liveliness token (unless ``token=False``) and gets a
+    ``running`` health answer from it. The health queryable is declared after the service's own (``launch``), so
+    its answer proves those are routed too; and since a session's messages reach a peer in order, it also proves
+    that the peer holds every subscriber ``bus`` declared before asking."""
+    if token:
+        await eventually(
+            lambda: _has_token(bus, service, instance),
+            f"the liveliness token of {service}/{instance}",
+            timeout=timeout,
+        )
+    endpoint = keys.health(service)
+    reply: HealthReply = await answered(
+        bus, endpoint.key(bus.cell, instance), endpoint, HealthRequest(), timeout=timeout
+    )
+    assert reply.state == "running", reply
+    return reply
+
+
+async def health(bus: Bus, service: str, instance: str = "main", timeout: float = 10.0) -> HealthReply:
+    """One health request (``eventually(lambda: health(bus, "fusion"), ..., until=...)`` polls a detail)."""
+    endpoint = keys.health(service)
+    return await bus.request(endpoint.key(bus.cell, instance), endpoint, HealthRequest(), timeout)
+
+
+async def _has_token(bus: Bus, service: str, instance: str) -> bool:
+    return (service, instance) in await bus.alive(service, timeout=0.5)
 
 
 @pytest.fixture
@@ -88,9 +185,13 @@ StartFn = Callable[..., Awaitable[Any]]
 
 @pytest.fixture
 async def start_service(
-    hub: Bus, config: ProjectConfig, peer: Callable[[], ZenohSettings]
+    hub: Bus, config: ProjectConfig, peer: Callable[[], ZenohSettings], client_bus: Bus
 ) -> AsyncIterator[StartFn]:
-    """``await start_service(TwinService, "main")``: a real service on its own Zenoh session, stopped after the test."""
+    """``await start_service(TwinService, "main")``: a real service on its own Zenoh session, stopped after the test.
+
+    It returns once the service is ready: ``client_bus`` sees its token and gets its health answer, and it and every
+    service started before it answer each other's health (peers reach each other over direct links, made one by
+    one: a render worker must reach the twin it mirrors, fusion the workers it asks)."""
     started: list[tuple[Service, Bus]] = []
 
     async def start(service_type: type[Service], instance: str, project: ProjectConfig | None = None) -> Any:
@@ -99,6 +200,10 @@ async def start_service(
         service = service_type(bus, instance, cfg)
         await service.launch()
         started.append((service, bus))
+        await service_ready(client_bus, service.name, instance)
+        for other, other_bus in started[:-1]:
+            await service_ready(bus, other.name, other.instance, token=False)
+            await service_ready(other_bus, service.name, instance, token=False)
         return service
 
     try:

@@ -1051,6 +1051,8 @@ class FakeController:
                     "program": robot.program is not None,
                     "boot": robot.boot,  # time.monotonic() of the fake at t = 0 of its records
                     "gripper_position": self.gripper.position,
+                    # RTDE input registers some client holds (another client's setup gets IN_USE for them)
+                    "rtde_inputs_owned": len(robot.input_owner),
                 }
             if op == "records":
                 return {"records": robot.records[int(args.get("since", 0)) :]}

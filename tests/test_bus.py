@@ -12,6 +12,8 @@ from shared.codec import encode
 from shared.errors import MessageError, NoResponder, RemoteError, RequestTimeout, StaleStateError
 from shared.messages import HealthReply, HealthRequest
 
+from .conftest import answered, eventually
+
 ENDPOINT = keys.health("twin")
 
 
@@ -37,8 +39,7 @@ async def test_request_reply_between_two_peers(peers):
         return _reply("main")
 
     server.serve(ENDPOINT.key("c0", "main"), ENDPOINT, handle)
-    await asyncio.sleep(0.2)
-    reply = await client.request(ENDPOINT.key("c0", "main"), ENDPOINT, HealthRequest(), timeout=2.0)
+    reply = await answered(client, ENDPOINT.key("c0", "main"), ENDPOINT, HealthRequest())
     assert reply == _reply("main")
 
 
@@ -49,9 +50,8 @@ async def test_handler_errors_arrive_as_remote_errors_with_their_code(peers):
         raise StaleStateError("v3 is gone")
 
     server.serve(ENDPOINT.key("c0", "main"), ENDPOINT, handle)
-    await asyncio.sleep(0.2)
-    with pytest.raises(RemoteError) as caught:
-        await client.request(ENDPOINT.key("c0", "main"), ENDPOINT, HealthRequest(), timeout=2.0)
+    with pytest.raises(RemoteError) as caught:  # an error reply is an answer: sent once routed
+        await answered(client, ENDPOINT.key("c0", "main"), ENDPOINT, HealthRequest())
     assert caught.value.code == "stale_version"
     assert "v3 is gone" in caught.value.remote_message
 
@@ -64,7 +64,7 @@ async def test_a_bad_payload_is_answered_with_bad_request_and_the_server_keeps_s
 
     key = ENDPOINT.key("c0", "main")
     server.serve(key, ENDPOINT, handle)
-    await asyncio.sleep(0.2)
+    assert (await answered(client, key, ENDPOINT, HealthRequest())).instance == "main"  # routed
     replies = await asyncio.to_thread(
         lambda: list(client.session.get(key, payload=b"\x00garbage", timeout=2.0))
     )
@@ -79,13 +79,16 @@ async def test_no_responder_and_timeout_are_distinct(peers):
         await client.request(ENDPOINT.key("c0", "nobody"), ENDPOINT, HealthRequest(), timeout=0.5)
 
     async def slow(_: HealthRequest) -> HealthReply:
-        await asyncio.sleep(2.0)
+        await asyncio.sleep(2.0)  # slow on purpose: past the caller's deadline
         return _reply("slow")
 
     server.serve(ENDPOINT.key("c0", "slow"), ENDPOINT, slow)
-    await asyncio.sleep(0.2)
-    with pytest.raises(RequestTimeout):
-        await client.request(ENDPOINT.key("c0", "slow"), ENDPOINT, HealthRequest(), timeout=0.5)
+    with pytest.raises(RequestTimeout):  # sent again only while nothing serves the key (NoResponder)
+        await eventually(
+            lambda: client.request(ENDPOINT.key("c0", "slow"), ENDPOINT, HealthRequest(), timeout=0.5),
+            "the slow queryable routed",
+            retry=(NoResponder,),
+        )
 
 
 async def test_fan_out_gets_one_reply_per_queryable(peers):
@@ -96,7 +99,8 @@ async def test_fan_out_gets_one_reply_per_queryable(peers):
             return _reply(name)
 
         server.serve(ENDPOINT.key("c0", name), ENDPOINT, handle)
-    await asyncio.sleep(0.2)
+    # The last one declared answers: the two before it are routed too (one session's declarations arrive in order).
+    await answered(client, ENDPOINT.key("c0", "c"), ENDPOINT, HealthRequest())
     outcomes = await client.request_all("ag/c0/twin/*/health", ENDPOINT, HealthRequest(), timeout=2.0)
     assert sorted(o.value.instance for o in outcomes) == ["a", "b", "c"]
     assert sorted(keys.instance_of(o.key) for o in outcomes) == ["a", "b", "c"]
@@ -111,9 +115,8 @@ async def test_a_reply_of_the_wrong_type_is_an_error_not_a_crash(peers):
             query.reply(key, encode(HealthRequest()))
 
     server._entities.append(server.session.declare_queryable(key, on_query))
-    await asyncio.sleep(0.2)
     with pytest.raises(MessageError, match="expected a HealthReply"):
-        await client.request(key, ENDPOINT, HealthRequest(), timeout=2.0)
+        await answered(client, key, ENDPOINT, HealthRequest())
 
 
 async def test_liveliness_tokens_come_and_go(peers):
@@ -121,13 +124,10 @@ async def test_liveliness_tokens_come_and_go(peers):
     seen: list[tuple[str, str, bool]] = []
     client.watch_alive("render", lambda s, i, alive: seen.append((s, i, alive)))
     server.declare_alive("render", "w1")
-    await asyncio.sleep(0.3)
+    await eventually(lambda: ("render", "w1", True) in seen, "the token seen by the watch")
     assert ("render", "w1") in await client.alive("render")
     assert ("render", "w1", True) in seen
     await server.close()  # the token goes with the session
-    for _ in range(50):
-        if ("render", "w1", False) in seen:
-            break
-        await asyncio.sleep(0.05)
+    await eventually(lambda: ("render", "w1", False) in seen, "the token's end seen by the watch")
     assert ("render", "w1", False) in seen
     assert ("render", "w1") not in await client.alive("render")

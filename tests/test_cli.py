@@ -130,10 +130,12 @@ def test_ag_up_serves_rest_refuses_bad_input_and_stops_every_child(tmp_path):
         assert started.status_code == 201
         episode = started.json()["id"]
         assert client.post("/episodes", json={"task": "sponge_stacking"}).status_code == 409  # one at a time
-        while True:
+        deadline = time.monotonic() + 150
+        while True:  # polls the episode (its steps take seconds), with a deadline
             record = client.get(f"/episodes/{episode}").json()
             if record["status"] not in ("pending", "running"):
                 break
+            assert time.monotonic() < deadline, f"episode {episode} still {record['status']}"
             time.sleep(0.25)
         assert record["status"] == "succeeded", record["reason"]
         assert record["steps"] and record["steps"][0]["candidates"]
@@ -147,7 +149,7 @@ def test_ag_up_serves_rest_refuses_bad_input_and_stops_every_child(tmp_path):
             process.kill()
             code = process.wait()
     assert code == 0
-    time.sleep(0.5)
+    # No grace period: ag up exits only after it waited for every child (Supervisor.stop), so none may be left.
     orphans = [pid for pid in children if Path(f"/proc/{pid}").exists() and "zombie" not in _state(pid)]
     assert not orphans, f"children still running after ag up stopped: {orphans}"
 

@@ -16,7 +16,15 @@ from services.cli.supervisor import Supervisor
 from shared import keys
 from shared.messages import HealthRequest
 
-from .conftest import SECRET, ended, episode_until, running_system, subprocess_env, system_overrides
+from .conftest import (
+    SECRET,
+    ended,
+    episode_until,
+    eventually,
+    running_system,
+    subprocess_env,
+    system_overrides,
+)
 
 pytestmark = pytest.mark.slow
 TOKEN = "test-api-token-0123456789"
@@ -143,12 +151,13 @@ async def test_a_control_restart_mid_episode_loses_nothing_it_recorded(tmp_path)
         try:
             port = next(int(o.split("=")[1]) for o in overrides if o.startswith("control.port="))
             async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{port}", timeout=30) as fresh:
-                for _ in range(100):
-                    try:
-                        record = (await fresh.get(f"/episodes/{episode}")).json()
-                        break
-                    except httpx.TransportError:
-                        await asyncio.sleep(0.1)
+                response = await eventually(  # the new process serves once it is up
+                    lambda: fresh.get(f"/episodes/{episode}"),
+                    "the restarted control's REST API",
+                    timeout=30.0,
+                    retry=(httpx.TransportError,),
+                )
+                record = response.json()
                 assert record["status"] == "interrupted" and "stopped" in record["reason"]
                 moved = [s for s in record["steps"] if s["validation"].get("ok")]
                 assert len(moved) >= executed >= 4  # nothing the robot did is missing from the record
@@ -168,7 +177,7 @@ async def test_killing_the_twin_mid_episode_fails_it_and_the_robot_stops(tmp_pat
         assert record["status"] == "failed" and "twin" in record["reason"], record["reason"]
         executor = (await _health(supervisor, "executor", "main")).detail
         assert str(executor["halted"]).startswith("aborted")
-        await asyncio.sleep(1.0)
+        await asyncio.sleep(1.0)  # a negative check: a second in which the halted executor must not move
         assert (await _health(supervisor, "executor", "main")).detail["executed"] == executor["executed"]
 
 

@@ -11,12 +11,10 @@ from pathlib import Path
 
 import pytest
 
-from shared import keys
 from shared.bus import Bus
 from shared.config import PROJECT_ROOT
-from shared.messages import HealthRequest
 
-from .conftest import SECRET, subprocess_env
+from .conftest import SECRET, eventually, service_ready, subprocess_env
 
 SERVICES = [
     ("twin", "main"),
@@ -60,18 +58,14 @@ async def test_service_announces_itself_and_stops_cleanly(
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
     )
+
+    async def announced() -> bool:
+        assert process.returncode is None, (await process.stdout.read()).decode()
+        return (service, instance) in await hub.alive(service, timeout=0.3)
+
     try:
-        for _ in range(300):
-            if (service, instance) in await hub.alive(service, timeout=0.3):
-                break
-            assert process.returncode is None, (await process.stdout.read()).decode()
-            await asyncio.sleep(0.1)
-        else:
-            pytest.fail(f"{service}/{instance} never announced itself")
-        endpoint_health = keys.health(service)
-        health = await hub.request(
-            endpoint_health.key("c0", instance), endpoint_health, HealthRequest(), timeout=5.0
-        )
+        await eventually(announced, f"{service}/{instance} announcing itself", timeout=60.0)
+        health = await service_ready(hub, service, instance)  # its token, and a health answer
         assert health.service == service and health.instance == instance and health.state == "running"
         process.send_signal(stop_signal)
         code = await asyncio.wait_for(process.wait(), 20)

@@ -39,6 +39,8 @@ from shared.messages import (
     TaskContext,
 )
 
+from .conftest import eventually, health
+
 KEY_ENV = "AG_TEST_VLM_KEY"
 API_KEY = "sk-test-0123456789-SECRET-abcdef"
 USAGE = {"prompt_tokens": 1200, "completion_tokens": 150, "total_tokens": 1350}
@@ -309,8 +311,7 @@ async def ask(bus, request: AssessRequest, name: str = "vlm", timeout: float = 3
 
 async def start_vlm(start_service, config, *tables) -> EvaluatorService:
     project = with_evaluators(config, *tables)
-    services = [await start_service(EvaluatorService, t["name"], project) for t in tables]
-    await asyncio.sleep(0.3)  # let the queryables propagate to the client session
+    services = [await start_service(EvaluatorService, t["name"], project) for t in tables]  # each one ready
     return services[0]
 
 
@@ -653,12 +654,12 @@ async def test_cancelling_a_call_cancels_the_request_and_its_retries(server, api
             deadline=loop.time() + 60,
         )
     )
-    await asyncio.sleep(0.3)
+    await eventually(lambda: server.seen, "the call reached the server", timeout=5.0)
     call.cancel()
     with pytest.raises(asyncio.CancelledError):
         await call
     await asyncio.wait_for(server.seen[0].closed.wait(), 5.0)  # the connection was dropped
-    await asyncio.sleep(1.0)
+    await asyncio.sleep(1.0)  # a negative check: give a retry (none must come) a second to show up
     assert len(server.seen) == 1  # and nothing was retried
     await client.close()
 
@@ -682,7 +683,11 @@ async def test_fusion_decides_a_real_step_with_the_vlm_worker(
         (FusionService, "main"),
     ):
         await start_service(service, instance, project)
-    await asyncio.sleep(0.5)
+    await eventually(  # fusion follows the workers' tokens: all of them, so every run shares the views alike
+        lambda: health(client_bus, "fusion"),
+        "fusion sees the render worker",
+        until=lambda h: h.detail["render_workers"] == 1,
+    )
     reset = await client_bus.request(
         keys.TWIN_RESET.key("c0", "main"),
         keys.TWIN_RESET,

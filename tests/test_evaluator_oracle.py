@@ -4,8 +4,6 @@ prompt, and the injected latency."""
 
 from __future__ import annotations
 
-import asyncio
-
 import numpy as np
 import pytest
 
@@ -194,7 +192,6 @@ async def test_the_injected_latency_delays_every_answer(
     )
     await start_service(TwinService, "main", project)
     await start_service(EvaluatorService, "slow", project)
-    await asyncio.sleep(0.3)
     reset = await client_bus.request(
         keys.TWIN_RESET.key("c0", "main"),
         keys.TWIN_RESET,

@@ -35,14 +35,13 @@ from shared.messages import (
     BeginRequest,
     ExecuteRequest,
     FilterRequest,
-    HealthRequest,
     Proposal,
     ResetRequest,
     ValidateRequest,
 )
 from shared.sim import cell, ur5e
 from tests import fake_ur
-from tests.conftest import make_config
+from tests.conftest import eventually, health, make_config
 from tests.fake_ur import FakeUR
 
 SEED = 1
@@ -165,7 +164,6 @@ async def test_the_validated_waypoints_are_servoed_exactly_at_125_hz_and_nothing
 ):
     await start_service(TwinService, "main")
     executor = await start_service(ExecutorService, "main", rtde())
-    await asyncio.sleep(0.3)
     first = await reset(client_bus)
     started = await begin(client_bus, first)
     assert started.backend == "rtde"
@@ -240,7 +238,6 @@ async def test_a_protective_stop_mid_path_aborts_the_segment_and_recovery_needs_
 ):
     await start_service(TwinService, "main")
     await start_service(ExecutorService, "main", rtde())
-    await asyncio.sleep(0.3)
     first = await reset(client_bus)
     await begin(client_bus, first)
     step = await validated(client_bus, first.state, (0.08, 0.0, -0.04))
@@ -262,7 +259,8 @@ async def test_a_protective_stop_mid_path_aborts_the_segment_and_recovery_needs_
     assert fake.state()["safety_mode"] == fake_ur.PROTECTIVE_STOP
     assert not [r for r in fake.records("dashboard") if "unlock" in r["command"]]
 
-    # A person inspects the cell, unlocks the stop, and jogs the arm back to the start pose.
+    # A person inspects the cell, unlocks the stop, and jogs the arm back to the start pose. Not a readiness wait:
+    # the fake (like a UR) refuses an unlock within unlock_delay_s (0.3 s here) of the stop.
     await asyncio.sleep(0.3)
     assert fake.dashboard("unlock protective stop") == "Protective stop releasing"
     fake.call("set", joints=scene.robot_joints)
@@ -284,7 +282,11 @@ async def test_an_abort_stops_the_robot_mid_segment_with_stopl(
     controller = await Bus.connect(peer(), "c0")
     try:
         controller.declare_alive("control", "main")  # plays the control service the episode depends on
-        await asyncio.sleep(0.5)
+        await eventually(  # the executor's session holds the token: its watch has seen it (begin records it)
+            lambda: executor.bus.alive("control", timeout=0.5),
+            "the executor sees control/main",
+            until=lambda alive: ("control", "main") in alive,
+        )
         first = await reset(client_bus)
         await begin(client_bus, first)
         step = await validated(client_bus, first.state, (0.08, 0.0, 0.0))
@@ -322,7 +324,6 @@ async def test_a_dropped_connection_is_reconnected_between_segments_and_aborts_a
 ):
     await start_service(TwinService, "main")
     executor = await start_service(ExecutorService, "main", rtde("executor.max_tool_speed=0.05"))
-    await asyncio.sleep(0.3)
     first = await reset(client_bus)
     await begin(client_bus, first)
     assert executor.backend.connections == 1
@@ -333,7 +334,11 @@ async def test_a_dropped_connection_is_reconnected_between_segments_and_aborts_a
     assert holding.close(lambda: None).holding
     holding.disconnect()
     fake.call("drop_connections")  # between segments
-    await asyncio.sleep(0.3)
+    await eventually(  # the driver noticed the loss (idle, it watches the connection): the next request reconnects
+        lambda: health(client_bus, "executor"),
+        "the executor noticing the dropped connection",
+        until=lambda h: h.detail["rtde_connected"] is False,
+    )
     step = await validated(client_bus, first.state, (0.03, 0.0, -0.02))
     reply = await execute(client_bus, step)
     assert reply.ok, reply.reason
@@ -354,10 +359,8 @@ async def test_a_dropped_connection_is_reconnected_between_segments_and_aborts_a
     second = await reset(client_bus, "ep2")
     await begin(client_bus, second)
     assert executor.backend.connections == 3
-    health = await client_bus.request(
-        keys.health("executor").key("c0", "main"), keys.health("executor"), HealthRequest(), TIMEOUT
-    )
-    assert health.detail["rtde_connected"] and health.detail["rtde_connections"] == 3
+    detail = (await health(client_bus, "executor")).detail
+    assert detail["rtde_connected"] and detail["rtde_connections"] == 3
 
 
 async def test_an_emergency_stop_blocks_episodes_until_released_powered_and_brakes_released(
@@ -365,7 +368,6 @@ async def test_an_emergency_stop_blocks_episodes_until_released_powered_and_brak
 ):
     await start_service(TwinService, "main")
     await start_service(ExecutorService, "main", rtde())
-    await asyncio.sleep(0.3)
     fake.call("emergency_stop")
     with pytest.raises(RemoteError) as caught:
         await begin(client_bus, await reset(client_bus))
@@ -390,7 +392,6 @@ async def test_the_divergence_monitor_reads_the_robot_and_halts_the_episode(
 ):
     await start_service(TwinService, "main")
     await start_service(ExecutorService, "main", rtde("executor.divergence_tcp=0.002"))
-    await asyncio.sleep(0.3)
     first = await reset(client_bus)
     await begin(client_bus, first)
     if gap == "tcp":
@@ -447,12 +448,16 @@ async def test_a_closed_gripper_blocks_the_episode_and_the_home_tool_opens_it(
     closing.disconnect()
     await start_service(TwinService, "main")
     await start_service(ExecutorService, "main", rtde("executor.rtde.release_after_s=1"))
-    await asyncio.sleep(0.3)
     with pytest.raises(RemoteError) as caught:
         await begin(client_bus, await reset(client_bus))
     assert "gripper is closed" in caught.value.remote_message
     assert fake.state()["gripper_position"] == 255  # the executor opened nothing
-    await asyncio.sleep(2.5)  # the executor lets go of the idle robot: the tool can connect
+    # The executor lets go of the idle robot after release_after_s: then the tool can take the RTDE inputs.
+    await eventually(
+        lambda: asyncio.to_thread(fake.state),
+        "the executor releasing the robot's RTDE inputs",
+        until=lambda state: state["rtde_inputs_owned"] == 0,
+    )
     home = await asyncio.to_thread(
         subprocess.run,
         [sys.executable, "-m", "services.cli", "home", "--set", f'executor.rtde.host="{fake.host}"']
@@ -496,15 +501,13 @@ async def test_the_robot_is_released_when_idle_and_taken_again_for_the_next_segm
 ):
     await start_service(TwinService, "main")
     executor = await start_service(ExecutorService, "main", rtde("executor.rtde.release_after_s=0.5"))
-    await asyncio.sleep(0.3)
     first = await reset(client_bus)
     await begin(client_bus, first)
     step = await validated(client_bus, first.state, (0.03, 0.0, -0.02))
     # Idle: the driver gives the robot back (stopL, stopScript, disconnect; ur_rtde's disconnects take ~1 s).
-    for _ in range(250):
-        if not executor.backend.driver.alive():
-            break
-        await asyncio.sleep(0.02)
+    await eventually(
+        lambda: not executor.backend.driver.alive(), "the idle robot released", timeout=5.0, interval=0.02
+    )
     assert not executor.backend.driver.alive()
     assert fake.state()["runtime_state"] != fake_ur.PLAYING
     reply = await execute(client_bus, step)  # connects and prepares again, then runs the segment
@@ -527,7 +530,6 @@ async def test_without_a_reachable_controller_begin_fails_naming_the_host(
     )
     await start_service(TwinService, "main")
     await start_service(ExecutorService, "main", project)
-    await asyncio.sleep(0.3)
     with pytest.raises(RemoteError) as caught:
         await begin(client_bus, await reset(client_bus))
     assert caught.value.code == "unsafe"

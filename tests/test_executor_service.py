@@ -9,7 +9,6 @@ section are here too (the service-level aborts run against the fake robot in ``t
 
 from __future__ import annotations
 
-import asyncio
 import threading
 import time
 from pathlib import Path
@@ -85,7 +84,6 @@ async def test_the_executors_own_limits_refuse_before_any_backend_moves(
     await start_service(TwinService, "main")
     project = make_config(tmp_path, endpoint, "executor.max_segment_length=1.0")
     executor = await start_service(ExecutorService, "main", project)
-    await asyncio.sleep(0.3)
     reset = await start_episode(client_bus, backend)
     tcp = np.array(reset.state.tcp.position)
     down = np.array(reset.state.tcp.orientation)

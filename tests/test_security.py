@@ -10,7 +10,6 @@ certificate of the CA whose common name the policy does not know, a certificate 
 
 from __future__ import annotations
 
-import asyncio
 import json
 import os
 import re
@@ -50,7 +49,7 @@ from shared.messages import (
 from shared.service import Service
 
 from . import test_compose as compose_run
-from .conftest import free_port
+from .conftest import answered, eventually, free_port, health, service_ready
 
 REPO = Path(__file__).resolve().parents[1]
 MAKE_CERTS = REPO / "deploy" / "make-certs.sh"
@@ -418,7 +417,10 @@ async def test_only_control_reaches_the_executor_and_the_twin_validation(
     render = await connect("render")
     # A certificate of the deployment's CA, with a common name the policy does not know.
     intruder = await connect("intruder")
-    await asyncio.sleep(0.3)
+    # Ready: control reaches both services through the router (so a denied query below is denied, not unrouted).
+    # Their health answers only: the policy lets control watch liveliness tokens, not query them.
+    await service_ready(control, "twin", "main", token=False)
+    await service_ready(control, "executor", "main", token=False)
 
     # What render and evaluators are allowed: the twin's state and scene.
     received: dict[str, list[int]] = {"render": [], "intruder": []}
@@ -431,7 +433,10 @@ async def test_only_control_reaches_the_executor_and_the_twin_validation(
 
     render.subscribe("ag/c0/twin/*/state", TwinState, collector("render"))
     intruder.subscribe("ag/c0/twin/*/state", TwinState, collector("intruder"))
-    await asyncio.sleep(0.3)
+    # The router has dealt with both subscriptions: it handles a client's messages in order and answers (or ends,
+    # when denied) a later query only after them.
+    await answered(render, keys.TWIN_SCENE.any_instance("c0"), keys.TWIN_SCENE, SceneRequest())
+    await _through_the_router(intruder)
 
     reset = await _reset(control)
     begin = await control.request(
@@ -476,9 +481,13 @@ async def test_only_control_reaches_the_executor_and_the_twin_validation(
     intruder.serve(keys.EXEC_EXECUTE.key("c0", "impostor"), keys.EXEC_EXECUTE, _refuse)
     intruder.declare_alive("executor", "impostor")
     render.serve(keys.TWIN_VALIDATE.key("c0", "impostor"), keys.TWIN_VALIDATE, _refuse)
+    # The router has dealt with those declarations (refused them): render's next answer, the intruder's next end.
+    await render.request(keys.TWIN_SCENE.any_instance("c0"), keys.TWIN_SCENE, SceneRequest(), TIMEOUT)
+    await _through_the_router(intruder)
     executors: set[str] = set()
     control.watch_alive("executor", lambda _s, instance, alive: alive and executors.add(instance))
-    await asyncio.sleep(0.5)
+    await eventually(lambda: executors, "control sees the executor's token")
+    await health(control, "executor")  # the router sent control every token it holds before this answer
     assert executors == {"main"}, executors
 
     validated = await control.request(
@@ -513,7 +522,14 @@ async def test_only_control_reaches_the_executor_and_the_twin_validation(
     intruder.publish(
         keys.TWIN_STATE.key("c0", "main"), keys.TWIN_STATE, reset.state.model_copy(update={"version": 999})
     )
-    await asyncio.sleep(0.5)
+    # The router has dealt with the publication (dropped it, or sent it on), and what it sent render before
+    # render's next answer has reached render.
+    await _through_the_router(intruder)
+    await render.request(keys.TWIN_SCENE.any_instance("c0"), keys.TWIN_SCENE, SceneRequest(), TIMEOUT)
+    await eventually(
+        lambda: set(received["render"]) >= {reset.state.version, validated.state.version}, "the twin's states"
+    )
+    await eventually(lambda: received["intruder"], "the intruder's own publication")
     assert received["render"] and 999 not in received["render"], received
     assert set(received["render"]) >= {reset.state.version, validated.state.version}
     # Its own publication, delivered inside its own session only.
@@ -523,6 +539,16 @@ async def test_only_control_reaches_the_executor_and_the_twin_validation(
 
 async def _refuse(_request: Any) -> Any:
     raise AssertionError("an impostor queryable was reached")
+
+
+async def _through_the_router(client: Bus) -> None:
+    """A round trip through the router for a client that may ask nothing: its denied query ends (NoResponder) only
+    once the router has handled everything the client sent before, and after all the router sent the client before.
+    (A client sends every query to its router; measured: with the router stopped, such a query times out.)"""
+    with pytest.raises(NoResponder):
+        await client.request(
+            keys.TWIN_SCENE.any_instance("c0"), keys.TWIN_SCENE, SceneRequest(), DENIED_TIMEOUT
+        )
 
 
 # ---------------------------------------------------------------------------------- the whole profile

@@ -29,6 +29,8 @@ from shared.messages import (
     ValidateRequest,
 )
 
+from .conftest import eventually, health
+
 TIMEOUT = 20.0
 
 
@@ -64,14 +66,13 @@ async def _validate(bus: Bus, state: TwinState, segment, gripper="none", episode
 async def test_twin_serves_reset_filter_validate_and_publishes_each_committed_state(
     start_service, client_bus
 ):
-    await start_service(TwinService, "main")
     published: list[TwinState] = []
 
     async def on_state(_key: str, state: TwinState) -> None:
         published.append(state)
 
     client_bus.subscribe("ag/c0/twin/*/state", TwinState, on_state)
-    await asyncio.sleep(0.3)
+    await start_service(TwinService, "main")  # ready: its health answered client_bus after the subscription
     reset = await _reset(client_bus)
     assert reset.state.version == reset.grant.to_version
     filtered = await _filter(client_bus, reset.state, (0.05, 0.0, -0.05), (0.0, 0.0, -0.6))
@@ -79,16 +80,12 @@ async def test_twin_serves_reset_filter_validate_and_publishes_each_committed_st
     assert filtered.outcomes[0].status == "ok" and filtered.outcomes[1].status == "prefix"
     validated = await _validate(client_bus, reset.state, filtered.outcomes[0].segment)
     assert validated.ok and validated.state.version == reset.state.version + 1
-    for _ in range(40):
-        if len(published) >= 2:
-            break
-        await asyncio.sleep(0.05)
+    await eventually(lambda: len(published) >= 2, "both states published", timeout=2.0)
     assert [s.version for s in published] == [reset.state.version, validated.state.version]
 
 
 async def test_twin_refuses_stale_versions_and_bad_payloads_and_keeps_serving(start_service, client_bus):
     await start_service(TwinService, "main")
-    await asyncio.sleep(0.2)
     reset = await _reset(client_bus)
     stale = reset.state.model_copy(update={"version": reset.state.version - 1})
     with pytest.raises(RemoteError) as caught:
@@ -116,7 +113,6 @@ async def test_render_worker_draws_the_twin_state_and_refuses_other_versions(
 ):
     await start_service(TwinService, "main")
     await start_service(RenderService, "w0")
-    await asyncio.sleep(0.3)
     reset = await _reset(client_bus)
     filtered = await _filter(client_bus, reset.state, (0.1, 0.1, -0.05), (-0.1, 0.05, 0.0))
     segments = [o.segment for o in filtered.outcomes]
@@ -146,7 +142,6 @@ async def test_render_worker_draws_the_twin_state_and_refuses_other_versions(
 async def test_oracle_evaluator_answers_every_drawn_candidate_in_the_vlm_schema(start_service, client_bus):
     await start_service(TwinService, "main")
     await start_service(EvaluatorService, "oracle")
-    await asyncio.sleep(0.3)
     reset = await _reset(client_bus)
     filtered = await _filter(client_bus, reset.state, (0.1, 0.0, -0.1), (-0.1, 0.0, 0.1), (0.0, 0.1, 0.0))
     task = tasks.load_task("sponge_stacking")
@@ -183,7 +178,11 @@ async def test_fusion_renders_ranks_assesses_and_chooses(start_service, client_b
         (FusionService, "main"),
     ):
         await start_service(service, instance)
-    await asyncio.sleep(0.5)
+    await eventually(  # fusion follows the workers' tokens: all of them, so every run shares the views alike
+        lambda: health(client_bus, "fusion"),
+        "fusion sees both render workers",
+        until=lambda h: h.detail["render_workers"] == 2,
+    )
     reset = await _reset(client_bus)
     filtered = await _filter(client_bus, reset.state, (0.1, 0.0, -0.1), (-0.1, 0.0, 0.1), (0.0, 0.1, 0.0))
     task = tasks.load_task("sponge_stacking")
@@ -220,7 +219,6 @@ async def test_fusion_renders_ranks_assesses_and_chooses(start_service, client_b
 async def test_executor_runs_only_validated_segments_once_and_inside_the_box(start_service, client_bus):
     await start_service(TwinService, "main")
     await start_service(ExecutorService, "main")
-    await asyncio.sleep(0.3)
     reset = await _reset(client_bus)
     exec_key = keys.EXEC_EXECUTE.key("c0", "main")
     begin = await client_bus.request(
