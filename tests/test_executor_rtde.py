@@ -12,6 +12,7 @@ monitor reads the robot's actual TCP pose (and the gripper's object detection).
 from __future__ import annotations
 
 import asyncio
+import json
 import math
 import os
 import signal
@@ -75,6 +76,9 @@ def rtde(tmp_path: Path, endpoint: str, secret: str, fake: FakeUR) -> Callable[.
             f'executor.rtde.host="{fake.host}"',
             # 2 shared cores: leave the freshness check room for scheduling hiccups of the test machine
             "executor.rtde.stale_after_s=0.5",
+            # The fake controller shares this machine's two cores: a SCHED_FIFO driver would starve it (a real
+            # controller is a computer of its own). `ag bench rtde` measures the real-time loop, the fake raised too.
+            "executor.rtde.realtime_priority=0",
             *extra,
         )
 
@@ -575,10 +579,7 @@ async def test_a_stop_the_driver_does_not_act_on_faults_the_executor_until_a_per
     with pytest.raises(RemoteError):
         await running  # the segment ended with the driver
     assert fake.records("watchdog"), "the controller's watchdog stopped the program"
-    health = await client_bus.request(
-        keys.health("executor").key("c0", "main"), keys.health("executor"), HealthRequest(), TIMEOUT
-    )
-    assert health.detail["faulted"] == stopped.faulted
+    assert (await health(client_bus, "executor")).detail["faulted"] == stopped.faulted
     second = await reset(client_bus, "ep2")
     with pytest.raises(RemoteError) as refused:
         await begin(client_bus, second)
@@ -591,3 +592,25 @@ async def test_a_stop_the_driver_does_not_act_on_faults_the_executor_until_a_per
     )
     assert cleared.cleared == stopped.faulted
     await begin(client_bus, await reset(client_bus, "ep3"))  # a fresh connection, episodes again
+
+
+def test_the_rtde_loop_benchmark_streams_a_path_and_reports_its_periods():
+    """``ag bench rtde`` end to end (briefly, unloaded: the figures themselves are the benchmark's, not a test's)."""
+    result = subprocess.run(
+        [sys.executable, "-m", "services.cli", "bench", "rtde", "--seconds", "2", "--load", "0", "--json"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    report = json.loads(result.stdout)
+    assert report["completed"] == report["targets"] == 250 and report["aborted"] is None, result.stderr
+    for key in (
+        "period_p50_ms",
+        "period_p99_ms",
+        "period_max_ms",
+        "late_cycles",
+        "watchdog_trips",
+        "scheduling",
+    ):
+        assert key in report
+    assert 7.0 < report["period_p50_ms"] < 9.0  # servo targets go out at 125 Hz

@@ -100,6 +100,16 @@ class RtdeConfig(ConfigModel):
         gt=0,
         description="idle time after which the robot is given back (reconnected on the next request)",
     )
+    realtime_priority: int = Field(
+        80,
+        ge=0,
+        le=99,
+        description="SCHED_FIFO priority of the driver process's 125 Hz loop (0: normal scheduling); without the "
+        "right (CAP_SYS_NICE) it falls back to nice -10, then to normal, and health says which it got",
+    )
+    cpu: int | None = Field(
+        None, ge=0, description="pin the driver process to this CPU core (a core kept free of other work)"
+    )
     safety_limit_check: bool = Field(
         True,
         description="ask the controller (isPoseWithinSafetyLimits) about a segment's ends and corners first",

@@ -69,6 +69,8 @@ class DriverProcess:
             f"--connect-timeout={rtde.connect_timeout_s}",
             f"--deceleration={config.stop_deceleration}",
             f"--release-after={rtde.release_after_s}",
+            f"--realtime-priority={rtde.realtime_priority}",
+            *([f"--cpu={rtde.cpu}"] if rtde.cpu is not None else []),
             f"--log-level={logging.getLevelName(log.getEffectiveLevel()).lower()}",
         ]
         env = {
@@ -337,7 +339,7 @@ class RtdeBackend(RobotBackend):
         completed, total = int(reply["completed"]), int(reply["total"])
         detail = f"{completed}/{total} servo targets at {1 / trajectory.dt:.0f} Hz"
         if reply.get("late_cycles"):
-            detail += f", {reply['late_cycles']} late cycles (slowest {reply['slowest_cycle_ms']:.1f} ms)"
+            detail += f", {reply['late_cycles']} late cycles (longest period {reply['period_max_ms']:.1f} ms)"
         grip = reply.get("gripper")
         holding = None if grip is None else bool(grip["holding"])
         aborted = reply.get("aborted")
@@ -389,4 +391,5 @@ class RtdeBackend(RobotBackend):
             "rtde_connections": self.connections,
             "rtde_safety_mode": status.get("safety_mode"),
             "rtde_program_running": status.get("program_running"),
+            "rtde_scheduling": status.get("scheduling"),
         }

@@ -11,6 +11,12 @@ to it over a socket pair, one JSON object per line (never pickle). Why a process
 - the controller's RTDE watchdog (``setWatchdog``) needs ``input_int_register_0`` refreshed at least every 100 ms,
   between segments too: this process kicks it whenever it is idle, and the robot stops when it goes silent.
 
+The servo loop is what a robot control loop should be where the OS allows it: the process runs under
+``SCHED_FIFO`` (``--realtime-priority``; without the right it falls back to ``nice -10``, then to normal scheduling,
+and says which in every status), optionally pinned to a core (``--cpu``); inside the cycle nothing is allocated or
+logged and the garbage collector is paused. Every execute reply carries the cycle statistics: the period between
+servo targets (p50, p99, max) and the cycles later than 1.25 periods.
+
 Requests (``{"id", "op", ...}``): ``connect``, ``prepare`` (safety state, script re-upload after a person cleared a
 stop, TCP, watchdog, gripper activation), ``status``, ``execute`` (servoL through the given base-frame poses, one per
 period, then hold, servoStop, gripper), ``close``. ``{"op": "stop"}`` needs no id and gets no answer: it is read on
@@ -22,6 +28,7 @@ doing, says ``{"event": "lost"}`` and exits.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import logging
 import os
@@ -31,6 +38,8 @@ import sys
 import threading
 import time
 from typing import Any
+
+import numpy as np
 
 from shared.errors import SafetyError
 
@@ -78,6 +87,50 @@ PLAYING = 2  # runtime_state
 SAFE_MODES = (1, 2)  # NORMAL, REDUCED
 OPEN_TOLERANCE = 10  # Robotiq position units (0 open .. 255 closed) that still count as open
 RELEASED = 4  # exit status: the driver gave the robot back after being idle (no request was taken)
+LATE = 1.25  # a cycle whose period exceeds this many control periods is late
+
+
+def cycle_statistics(stamps: np.ndarray, dt: float) -> dict[str, float | int]:
+    """The periods between consecutive servo targets: p50, p99, max (ms) and how many were late."""
+    periods = np.diff(stamps) * 1000
+    if len(periods) == 0:
+        return {
+            "period_p50_ms": 0.0,
+            "period_p99_ms": 0.0,
+            "period_max_ms": 0.0,
+            "late_cycles": 0,
+            "cycles": 0,
+        }
+    return {
+        "period_p50_ms": round(float(np.percentile(periods, 50)), 3),
+        "period_p99_ms": round(float(np.percentile(periods, 99)), 3),
+        "period_max_ms": round(float(periods.max()), 3),
+        "late_cycles": int(np.sum(periods > LATE * dt * 1000)),
+        "cycles": len(periods),
+    }
+
+
+def realtime(priority: int, cpu: int | None) -> str:
+    """Schedule this process for a control loop as far as the OS allows; say what it got.
+
+    Call before any thread starts: threads inherit the policy of the thread that creates them (ur_rtde's receive
+    thread among them).
+    """
+    if cpu is not None:
+        os.sched_setaffinity(0, {cpu})
+    pinned = f", CPU {cpu}" if cpu is not None else ""
+    if priority > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            return f"SCHED_FIFO {priority}{pinned}"
+        except PermissionError:
+            log.warning("no right to real-time scheduling (CAP_SYS_NICE): trying nice -10")
+        try:
+            os.nice(-10)
+            return f"nice -10{pinned}"
+        except PermissionError:
+            log.warning("no right to raise the priority either: normal scheduling (late cycles are likelier)")
+    return f"normal{pinned}"
 
 
 class Refused(Exception):
@@ -105,6 +158,7 @@ class Driver:
         self.stop_requested = threading.Event()
         self.watchdog_armed = False
         self._stamp = (-1.0, time.monotonic())  # (controller timestamp, when it last changed)
+        self.scheduling = "normal"
 
     # ------------------------------------------------------------------------------------------- state
     def _fresh(self) -> bool:
@@ -135,6 +189,7 @@ class Driver:
             "tcp": [float(v) for v in r.getActualTCPPose()],
             "q": [float(v) for v in r.getActualQ()],
             "timestamp": float(r.getTimestamp()),
+            "scheduling": self.scheduling,
         }
 
     def fault(self) -> Abort | None:
@@ -154,6 +209,16 @@ class Driver:
                 "the control script stopped on the controller (watchdog, a program stop or an error)"
             )
         return None
+
+    def refusal_reason(self) -> Abort:
+        """Why the controller refused a servo target: its state reaches us a few packets after the refusal (a
+        protective stop), so look for a fault for a few periods before giving the generic reason."""
+        deadline = time.monotonic() + min(self.args.stale_after, 10.0 / self.args.frequency)
+        while True:
+            fault = self.fault()
+            if fault is not None or time.monotonic() > deadline:
+                return fault or Abort("the controller did not accept a servo target")
+            time.sleep(1.0 / self.args.frequency)
 
     # ----------------------------------------------------------------------------------------- requests
     def connect(self) -> dict[str, Any]:
@@ -280,7 +345,7 @@ class Driver:
                 f"the TCP is {offset * 1000:.1f} mm from the segment's first waypoint "
                 f"(limit {float(request['start_tolerance']) * 1000:.1f} mm)"
             )
-        completed, late, slowest = 0, 0, 0.0
+        completed = 0
         aborted: Abort | None = None
         servo = (
             0.5,
@@ -289,28 +354,31 @@ class Driver:
             float(request["lookahead"]),
             float(request["gain"]),
         )  # speed/acc: unused by servoL
+        targets = [
+            [float(v) for v in pose] for pose in poses
+        ]  # built before the loop: nothing allocated in it
+        stamps = np.zeros(len(targets))  # when each target was sent
+        stale_after = self.args.stale_after
+        gc.disable()  # a collection inside the loop is a late cycle
         try:
-            for pose in poses:
+            for index, target in enumerate(targets):
                 start = self.control.initPeriod()
-                began = time.perf_counter()
                 if self.stop_requested.is_set():
                     raise Abort("abort requested")
                 fault = self.fault()
                 if fault is not None:
                     raise fault
                 sent = time.perf_counter()
-                if not self.control.servoL(list(pose), *servo):
-                    raise self.fault() or Abort("the controller did not accept a servo target")
-                if time.perf_counter() - sent > self.args.stale_after:
+                stamps[index] = sent
+                if not self.control.servoL(target, *servo):
+                    raise self.refusal_reason()
+                if time.perf_counter() - sent > stale_after:
                     # ur_rtde reconnects inside a command when its socket broke (and re-uploads its script):
                     # the motion is no longer the one that was started.
                     raise Abort(
                         "the connection to the robot controller was interrupted during the segment", lost=True
                     )
                 completed += 1
-                spent = time.perf_counter() - began
-                slowest = max(slowest, spent)
-                late += spent > dt
                 self.control.waitPeriod(start)
             # Hold the last target until the arm is there (servoj's lookahead lags), then stop servoing.
             deadline = time.monotonic() + float(request["settle_timeout_s"])
@@ -321,8 +389,8 @@ class Driver:
                 if gap <= float(request["settle_tolerance"]):
                     break
                 self.poll()
-                if not self.control.servoL(list(poses[-1]), *servo):
-                    raise self.fault() or Abort("the controller did not accept a servo target")
+                if not self.control.servoL(targets[-1], *servo):
+                    raise self.refusal_reason()
                 self.control.waitPeriod(start)
             self.control.servoStop(deceleration)
         except Abort as exc:
@@ -331,6 +399,8 @@ class Driver:
                 # A controlled stop now: end the servo thread, then stopL (the robot-side script does both).
                 self.control.servoStop(deceleration)
                 self.control.stopL(deceleration)
+        finally:
+            gc.enable()
         gripper: dict[str, Any] | None = None
         command = request.get("gripper", "none")
         if aborted is None and command != "none":
@@ -353,8 +423,7 @@ class Driver:
             "aborted": None if aborted is None else aborted.reason,
             "lost": bool(aborted is not None and aborted.lost),
             "gripper": gripper,
-            "late_cycles": late,
-            "slowest_cycle_ms": slowest * 1000,
+            **cycle_statistics(stamps[:completed], dt),
         }
         if aborted is None or not aborted.lost:
             reply["status"] = self.status()
@@ -404,11 +473,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--release-after", type=float, default=30.0, help="idle seconds before releasing the robot"
     )
+    parser.add_argument("--realtime-priority", type=int, default=80, help="SCHED_FIFO priority (0: normal)")
+    parser.add_argument("--cpu", type=int, help="pin the process to this core")
     parser.add_argument("--log-level", default="info")
     args = parser.parse_args(argv)
     logging.basicConfig(
         level=args.log_level.upper(), format="%(asctime)s %(levelname)s executor/rtde-driver %(message)s"
     )
+    scheduling = realtime(args.realtime_priority, args.cpu)  # before any thread starts
     sock = socket.socket(fileno=args.fd)
     send_lock = threading.Lock()
 
@@ -417,6 +489,7 @@ def main(argv: list[str] | None = None) -> int:
             sock.sendall((json.dumps(message) + "\n").encode())
 
     driver = Driver(args, send)
+    driver.scheduling = scheduling
     requests: queue.Queue[dict[str, Any]] = queue.Queue()
 
     def read() -> None:
@@ -490,6 +563,8 @@ def main(argv: list[str] | None = None) -> int:
         except Exception as exc:  # a driver bug must still answer and end cleanly
             log.exception("request %s failed", op)
             send({"id": ident, "error": f"{type(exc).__name__}: {exc}", "kind": "internal"})
+        # Idle time counts from the end of a request: a long segment is not idleness.
+        last_request = time.monotonic()
 
 
 def _leave(send: Any, reason: str) -> None:
