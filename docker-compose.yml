@@ -85,6 +85,10 @@ services:
   executor:
     <<: *service
     command: ["python", "-m", "services.executor", "--config", "/app/configs/compose.toml"]
+    # The RTDE driver's 125 Hz loop runs SCHED_FIFO (services/executor/README.md): the unprivileged user may, up to
+    # this priority. Without it the driver falls back to normal scheduling and says so in its health.
+    ulimits:
+      rtprio: 90
     environment:
       <<: *env
       AG_TOKEN_SECRET: ${AG_TOKEN_SECRET:?set AG_TOKEN_SECRET (16+ characters) for the twin and the executor}
@@ -169,6 +173,8 @@ services:
   executor-secure:
     <<: *secure-service
     command: ["python", "-m", "services.executor", "--config", "/app/configs/compose-secure.toml"]
+    ulimits:
+      rtprio: 90
     environment:
       <<: *secure-env
       AG_TOKEN_SECRET: ${AG_TOKEN_SECRET:?set AG_TOKEN_SECRET (16+ characters) for the twin and the executor}
