@@ -28,7 +28,11 @@ PROMPT_KINDS: tuple[str, ...] = get_args(PromptKind)
 # The four criteria in the paper's order (``CandidateScores`` fields), and the paper's weights in that order (§III-B).
 CRITERIA = ("safety", "alignment", "efficiency", "plausibility")
 PAPER_WEIGHTS = (0.25, 0.35, 0.20, 0.20)
-EpisodeStatus = Literal["pending", "running", "succeeded", "failed", "aborted", "interrupted"]
+# "completed": the evaluators declared the task done and only the twin's simulation says it is (dry run, the real
+# robot): it awaits a person's verdict, which makes it succeeded or failed.
+EpisodeStatus = Literal["pending", "running", "completed", "succeeded", "failed", "aborted", "interrupted"]
+# Who judged an episode's outcome: the simulated world, only the twin's simulation, or a person.
+JudgedBy = Literal["world", "twin", "operator"]
 
 
 def prompt_for(variant: str) -> PromptKind:

@@ -212,3 +212,26 @@ async def test_secrets_never_reach_the_store(tmp_path, monkeypatch):
     for path in files:
         content = path.read_bytes()
         assert not any(secret in content for secret in secrets), path
+
+
+async def test_outcomes_say_who_judged_them_and_a_person_decides_what_only_the_twin_saw(tmp_path):
+    """The simulated world judges its own episodes; on a dry run only the twin's simulation says the task is done,
+    so the episode is ``completed`` until a person's verdict makes it succeeded or failed."""
+    async with running_system(tmp_path, "fusion.render=false") as (_, client, _):
+        started = await client.post("/episodes", json={"task": "sponge_stacking", "seed": 2, "backend": "dry-run"})
+        episode = started.json()["id"]
+        record = await episode_until(client, episode, ended, timeout=240)
+        assert record["status"] == "completed" and record["judged_by"] == "twin", record["reason"]
+        assert "awaiting a person's verdict" in record["reason"]
+        verdict = await client.post(f"/episodes/{episode}/verdict", json={"success": True, "note": "stacked"})
+        assert verdict.status_code == 200 and verdict.json()["status"] == "succeeded"
+        record = (await client.get(f"/episodes/{episode}")).json()
+        assert record["judged_by"] == "operator" and record["verdict"]["note"] == "stacked"
+        again = await client.post(f"/episodes/{episode}/verdict", json={"success": False})
+        assert again.status_code == 409 and "completed" in again.json()["detail"]
+        bad = await client.post(f"/episodes/{episode}/verdict", json={"success": "maybe"})
+        assert bad.status_code == 422 and "success" in bad.text
+
+        world = await client.post("/episodes", json={"task": "sponge_stacking", "seed": 2})
+        record = await episode_until(client, world.json()["id"], ended, timeout=240)
+        assert record["judged_by"] == "world" and record["status"] in ("succeeded", "failed")

@@ -61,6 +61,9 @@ async def test_the_dashboard_starts_an_episode_and_shows_its_views_and_heatmap(t
             )
             status = await page.locator("#episode-status").inner_text()
             assert status in ("succeeded", "failed")
+            assert await page.locator("#judged-by").inner_text() == "world"  # the simulated world judged it
+            variants = await page.locator("#variant option").all_inner_texts()
+            assert variants == ["full", "svt", "mvecw", "vgtg", "rcrm", "pivot"]  # from shared.messages.VARIANTS
             assert await page.locator("#timeline-svg rect").count() >= 1
             assert not errors, errors
         finally:

@@ -104,6 +104,13 @@ def _step_summaries(records: list[EpisodeRecord]) -> dict[str, float]:
     }
 
 
+def judgements(records: list[EpisodeRecord]) -> dict[str, int]:
+    """How many outcomes each judge gave (world, twin, operator), and how many completed ones await a verdict."""
+    counts = Counter(r.judged_by or "nobody" for r in records if r.status != "completed")
+    waiting = sum(r.status == "completed" for r in records)
+    return dict(sorted(counts.items())) | ({"awaiting verdict": waiting} if waiting else {})
+
+
 def _median(values: list[float]) -> float | None:
     return round(float(statistics.median(values)), 2) if values else None
 
@@ -156,6 +163,15 @@ def markdown(records: list[EpisodeRecord], link: str = "", run: dict[str, Any] |
         lines += ["## Run", "", "| | |", "|---|---|"]
         lines += [f"| {key} | `{value}` |" for key, value in run.items()]
         lines.append("")
+    judged = judgements(records)
+    lines += [
+        "Successes count only outcomes judged in the world or by a person: "
+        + ", ".join(f"{n} judged by {who}" for who, n in judged.items() if who != "awaiting verdict")
+        + (f"; {judged['awaiting verdict']} completed on the twin's word alone await a verdict (not counted)"
+           if judged.get("awaiting verdict") else "")
+        + ".",
+        "",
+    ]  # fmt: skip
     for config in configs:
         main = "full" if "full" in variants else variants[0]
         row = [counts.get(Cell(config, main, t), (0, 0)) for t in tasks]
@@ -219,7 +235,7 @@ def markdown(records: list[EpisodeRecord], link: str = "", run: dict[str, Any] |
         lines += ["## Per-step cost", "", "| measure | value |", "|---|---|"]
         lines += [f"| {k} | {v} |" for k, v in summary.items()]
         lines.append("")
-    failed = [r for r in records if r.status != "succeeded"]
+    failed = [r for r in records if r.status not in ("succeeded", "completed")]
     if failed:
         categories = Counter()
         examples: dict[str, list[str]] = defaultdict(list)
@@ -328,7 +344,7 @@ def plots(records: list[EpisodeRecord], out: Path) -> list[Path]:
         plt.close(figure)
         written.append(path)
 
-    failed = [r for r in records if r.status != "succeeded"]
+    failed = [r for r in records if r.status not in ("succeeded", "completed")]
     if failed:
         categories = Counter(categorize(r)[0] for r in failed)
         figure, axis = plt.subplots(figsize=(6, 4))
@@ -350,6 +366,7 @@ def write(
     out.mkdir(parents=True, exist_ok=True)
     document = {
         "run": run or {},
+        "judged": judgements(records),
         "results": results(records),
         "summary": _step_summaries(records),
         "simulation": True,

@@ -8,6 +8,7 @@ configured (``[control] auth``, ``api_token_env``).
 from __future__ import annotations
 
 import hmac
+import json
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
@@ -20,9 +21,9 @@ from prometheus_client import CONTENT_TYPE_LATEST
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from services.control.events import sse
-from services.control.records import EpisodeRecord, EpisodeRequest, EpisodeSummary, StepRecord
-from shared import tasks
-from shared.messages import EpisodeStatus, ExecutorResetReply, ExecutorResetRequest
+from services.control.records import EpisodeRecord, EpisodeRequest, EpisodeSummary, StepRecord, VerdictRequest
+from shared import palette, tasks
+from shared.messages import CRITERIA, VARIANTS, EpisodeStatus, ExecutorResetReply, ExecutorResetRequest
 
 if TYPE_CHECKING:
     from services.control.service import ControlService
@@ -81,9 +82,20 @@ def create_app(control: ControlService) -> FastAPI:
                 return step
         raise HTTPException(404, f"step: episode {record.id} has no step {index} ({len(record.steps)} steps)")
 
+    dashboard_page = DASHBOARD.read_text().replace(
+        '/*VOCABULARY*/{"criteria": [], "variants": [], "palette": ["#888"]}',
+        json.dumps(
+            {
+                "criteria": list(CRITERIA),
+                "variants": list(VARIANTS),
+                "palette": [f"#{r:02x}{g:02x}{b:02x}" for _, (r, g, b) in palette.PALETTE],
+            }
+        ),
+    )
+
     @app.get("/", response_class=HTMLResponse, include_in_schema=False)
     async def dashboard() -> HTMLResponse:
-        return HTMLResponse(DASHBOARD.read_text())
+        return HTMLResponse(dashboard_page)
 
     @app.post(
         "/episodes", status_code=201, response_model=EpisodeSummary, dependencies=[Depends(motion_allowed)]
@@ -156,6 +168,16 @@ def create_app(control: ControlService) -> FastAPI:
     )
     async def abort_episode(episode_id: Annotated[str, EPISODE_ID]) -> EpisodeSummary:
         record = await control.abort_episode(episode_id)
+        return EpisodeSummary(id=record.id, status=record.status)
+
+    @app.post(
+        "/episodes/{episode_id}/verdict",
+        response_model=EpisodeSummary,
+        dependencies=[Depends(motion_allowed)],
+    )
+    async def record_verdict(episode_id: Annotated[str, EPISODE_ID], body: VerdictRequest) -> EpisodeSummary:
+        """A person's verdict on a ``completed`` episode (the twin said done; the real cell decides)."""
+        record = control.record_verdict(episode_or_404(episode_id), body)
         return EpisodeSummary(id=record.id, status=record.status)
 
     @app.post("/executor/reset", response_model=ExecutorResetReply, dependencies=[Depends(motion_allowed)])

@@ -36,6 +36,7 @@ from shared.messages import (
     ExecuteRequest,
     FilterReply,
     FilterRequest,
+    JudgedBy,
     Proposal,
     ResetRequest,
     Segment,
@@ -123,11 +124,43 @@ class EpisodeRunner:
             status, reason = await self._stop_robot(status, reason)
         record.status = status  # type: ignore[assignment]
         record.reason = reason
+        if record.judged_by is None:
+            record.judged_by = self._judge_of_world()
         record.finished_at = time.time()
         self.store.save_episode(record)
         self.event("finished", status=status, reason=reason, steps=len(record.steps))
         log.info("episode %s %s: %s", record.id, status, reason)
         return record
+
+    def _judge_of_world(self) -> JudgedBy:
+        """Who sees the task here: the backend's world where its replies judge the task (the simulated world), else
+        only the twin's simulation (a dry run, the real robot, whose objects the executor cannot see)."""
+        judged = [s.execution.get("task_success") for s in self.record.steps if s.execution]
+        if judged:
+            return "world" if any(j is not None for j in judged) else "twin"
+        return "world" if self.record.backend == "sim" else "twin"
+
+    def _judge(self, index: int, step: StepRecord) -> tuple[str, str]:
+        """The outcome of an episode the evaluators declared complete, judged where the task can be seen.
+
+        The simulated world judges its own state. Where only the twin can (a dry run, the real robot), the twin's
+        word is not a success: the episode is ``completed`` and a person's verdict makes it succeeded or failed.
+        """
+        record = self.record
+        world = step.execution.get("task_success")
+        if world is not None:
+            record.judged_by = "world"
+            if world:
+                return "succeeded", f"task complete after {index + 1} steps"
+            detail = step.execution.get("task_detail") or step.outcome
+            return "failed", f"the evaluators signalled completion but the task is not achieved: {detail}"
+        record.judged_by = "twin"
+        if step.validation.get("task_success"):
+            return "completed", (
+                f"the twin judges the task complete after {index + 1} steps; awaiting a person's verdict "
+                f"(POST /episodes/{record.id}/verdict)"
+            )
+        return "failed", "the evaluators signalled completion but the twin judges the task not achieved"
 
     async def _stop_robot(self, status: str, reason: str) -> tuple[str, str]:
         """Stop the robot for an episode that ends early; a stop that did not take fails the episode, saying so."""
@@ -226,13 +259,7 @@ class EpisodeRunner:
             if outcome.state is not None:
                 state = outcome.state
             if outcome.complete:
-                success = step.execution.get("task_success")
-                if success is None:
-                    success = step.validation.get("task_success", False)
-                if success:
-                    return "succeeded", f"task complete after {index + 1} steps"
-                detail = step.execution.get("task_detail") or step.outcome
-                return "failed", f"the evaluators signalled completion but the task is not achieved: {detail}"
+                return self._judge(index, step)
             if outcome.transition:
                 stage = min(stage + 1, len(self.task.stages) - 1)
                 record.stage = stage

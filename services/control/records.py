@@ -6,7 +6,7 @@ from typing import Any
 
 from pydantic import BaseModel, Field
 
-from shared.messages import EpisodeStatus, Variant
+from shared.messages import EpisodeStatus, JudgedBy, Variant
 
 
 class CandidateRecord(BaseModel):
@@ -72,6 +72,15 @@ class EpisodeRequest(BaseModel):
     backend: str | None = Field(None, description="an enabled executor backend (default: the configured one)")
 
 
+class VerdictRequest(BaseModel):
+    """Body of ``POST /episodes/{id}/verdict``: a person's judgement of a ``completed`` episode's real outcome."""
+
+    model_config = {"extra": "forbid"}
+
+    success: bool = Field(description="whether the task is achieved in the real cell")
+    note: str = Field("", max_length=2000, description="what the person saw")
+
+
 class EpisodeSummary(BaseModel):
     id: str
     status: EpisodeStatus
@@ -88,6 +97,10 @@ class EpisodeRecord(BaseModel):
     status: EpisodeStatus
     reason: str = ""
     run: str | None = None  # the benchmark run that started it (``ag bench tasks``); None from the REST API
+    # Who judged the outcome (README, "Outcomes"): "world" where the backend observes the task (the simulated
+    # world), "twin" where only the twin's simulation does (dry run, the real robot), "operator" after a verdict.
+    judged_by: JudgedBy | None = None
+    verdict: dict[str, Any] | None = None  # the operator's verdict: success, note, time
     created_at: float
     finished_at: float | None = None
     stage: int = 0

@@ -20,7 +20,7 @@ from services.control.api import create_app
 from services.control.episode import EpisodeRunner
 from services.control.events import EventHub
 from services.control.metrics import Metrics
-from services.control.records import EpisodeRecord, EpisodeRequest
+from services.control.records import EpisodeRecord, EpisodeRequest, VerdictRequest
 from services.control.store import EpisodeStore
 from shared import keys, tasks
 from shared.bus import Bus
@@ -180,6 +180,25 @@ class ControlService(Service):
         if episode_id in self.runners:
             return self.runners[episode_id][0].record
         return self.store.get(episode_id)
+
+    def record_verdict(self, record: EpisodeRecord, body: VerdictRequest) -> EpisodeRecord:
+        """Turn a ``completed`` episode into succeeded or failed on a person's word (``judged_by: operator``)."""
+        if record.status != "completed":
+            raise HTTPException(
+                409,
+                f"episode {record.id} is {record.status}: a verdict is for a completed episode (the twin judged it "
+                "done on a backend that cannot see the task)",
+            )
+        record.status = "succeeded" if body.success else "failed"
+        record.judged_by = "operator"
+        record.verdict = {"success": body.success, "note": body.note, "at": time.time()}
+        record.reason = f"operator verdict: {'achieved' if body.success else 'not achieved'}" + (
+            f" ({body.note})" if body.note else ""
+        )
+        self.store.save_episode(record)
+        self.metrics.episodes.labels(status=record.status).inc()
+        log.info("episode %s: %s", record.id, record.reason)
+        return record
 
     async def reset_executor(self, body: ExecutorResetRequest) -> ExecutorResetReply:
         try:
