@@ -282,7 +282,20 @@ def ended(record: dict) -> bool:
     return record["status"] not in ("pending", "running")
 
 
+async def whole_episode(client: httpx.AsyncClient, episode: str) -> dict:
+    """The episode's overview with ``steps`` replaced by every step's whole record (one request per step, as the
+    API serves them: ``GET /episodes/{id}`` is a summary)."""
+    record = (await client.get(f"/episodes/{episode}")).json()
+    summaries = (await client.get(f"/episodes/{episode}/steps", params={"limit": 1000})).json()
+    assert len(summaries) == record["steps"], (len(summaries), record["steps"])
+    steps = [(await client.get(f"/episodes/{episode}/steps/{s['index']}")).json() for s in summaries]
+    return {**record, "steps": steps}
+
+
 async def run_episode(client: httpx.AsyncClient, body: dict, timeout: float = 150) -> dict:
+    """Start an episode, wait for its end, and return it whole (``whole_episode``)."""
     response = await client.post("/episodes", json=body)
     assert response.status_code == 201, response.text
-    return await episode_until(client, response.json()["id"], ended, timeout)
+    episode = response.json()["id"]
+    await episode_until(client, episode, ended, timeout)
+    return await whole_episode(client, episode)

@@ -138,7 +138,9 @@ def test_ag_up_serves_rest_refuses_bad_input_and_stops_every_child(tmp_path):
             assert time.monotonic() < deadline, f"episode {episode} still {record['status']}"
             time.sleep(0.25)
         assert record["status"] == "succeeded", record["reason"]
-        assert record["steps"] and record["steps"][0]["candidates"]
+        assert record["steps"] >= 1 and record["last_step"]["proposed"] >= 1
+        first = client.get(f"/episodes/{episode}/steps/0").json()
+        assert first["candidates"] and first["index"] == 0
         listed = client.get("/episodes", params={"status": "succeeded"}).json()
         assert [e["id"] for e in listed] == [episode]
     finally:

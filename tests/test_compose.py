@@ -358,7 +358,7 @@ def test_compose_services_run_an_episode(tmp_path: Path) -> None:
             assert renders == sorted(i for s, i in expected_instances(runs) if s == "render"), renders
             record = run_episode(client, procs, token)
         assert record["status"] == "succeeded", f"{record['status']}: {record.get('reason')}\n{logs(procs)}"
-        assert record["steps"], record
+        assert record["steps"] >= 1, record
 
         codes = stop_all(procs)
         bad = {name: code for name, code in codes.items() if code != 0}

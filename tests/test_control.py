@@ -24,6 +24,7 @@ from .conftest import (
     running_system,
     subprocess_env,
     system_overrides,
+    whole_episode,
 )
 
 pytestmark = pytest.mark.slow
@@ -63,6 +64,17 @@ async def test_steps_images_events_and_metrics_are_served(tmp_path):
         for kind in ("step_started", "candidates", "scores", "chosen", "executed"):
             assert kind in kinds
         record = await episode_until(client, episode, ended)
+        # The episode resource is a summary however long the episode: counts, the last step's summary, links.
+        assert (
+            record["steps"] == 4
+            and record["last_step"]["index"] == 3
+            and "candidates" not in record["last_step"]
+        )
+        assert record["links"]["steps"] == f"/episodes/{episode}/steps"
+        page = (await client.get(f"/episodes/{episode}/steps", params={"after": 0, "limit": 2})).json()
+        assert [s["index"] for s in page] == [1, 2] and {"proposed", "feasible", "outcome"} <= page[0].keys()
+        listed = (await client.get("/episodes")).json()
+        assert listed[0]["id"] == episode and listed[0]["steps"] == 4 and listed[0]["last_step"] is None
         step = (await client.get(f"/episodes/{episode}/steps/0")).json()
         assert step["index"] == 0 and step["candidates"] and step["timings_ms"]["filter_ms"] > 0
         for view in step["active_views"]:
@@ -96,7 +108,7 @@ async def test_steps_images_events_and_metrics_are_served(tmp_path):
         assert exported.returncode == 0, exported.stderr
         folder = tmp_path / "out" / episode
         saved = json.loads((folder / "episode.json").read_text())
-        assert saved["id"] == episode and len(saved["steps"]) == len(record["steps"])
+        assert saved["id"] == episode and len(saved["steps"]) == record["steps"]
         names = {name for s in saved["steps"] for name in s["images"].values()}
         assert names and names == {p.name for p in (folder / "images").iterdir()}
         assert len((folder / "events.jsonl").read_text().splitlines()) == len(ids) + 3
@@ -138,7 +150,7 @@ def test_control_refuses_to_start_without_a_token_when_auth_is_required(tmp_path
 async def test_a_control_restart_mid_episode_loses_nothing_it_recorded(tmp_path):
     async with running_system(tmp_path) as (supervisor, client, overrides):
         episode = await _start(client)
-        await episode_until(client, episode, lambda r: len(r["steps"]) >= 4)
+        await episode_until(client, episode, lambda r: r["steps"] >= 4)
         control = _child(supervisor, "control", "main")
         control.process.send_signal(signal.SIGKILL)
         await control.process.wait()
@@ -151,13 +163,13 @@ async def test_a_control_restart_mid_episode_loses_nothing_it_recorded(tmp_path)
         try:
             port = next(int(o.split("=")[1]) for o in overrides if o.startswith("control.port="))
             async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{port}", timeout=30) as fresh:
-                response = await eventually(  # the new process serves once it is up
+                await eventually(  # the new process serves once it is up
                     lambda: fresh.get(f"/episodes/{episode}"),
                     "the restarted control's REST API",
                     timeout=30.0,
                     retry=(httpx.TransportError,),
                 )
-                record = response.json()
+                record = await whole_episode(fresh, episode)
                 assert record["status"] == "interrupted" and "stopped" in record["reason"]
                 moved = [s for s in record["steps"] if s["validation"].get("ok")]
                 assert len(moved) >= executed >= 4  # nothing the robot did is missing from the record
@@ -169,7 +181,7 @@ async def test_a_control_restart_mid_episode_loses_nothing_it_recorded(tmp_path)
 async def test_killing_the_twin_mid_episode_fails_it_and_the_robot_stops(tmp_path):
     async with running_system(tmp_path) as (supervisor, client, _):
         episode = await _start(client)
-        await episode_until(client, episode, lambda r: len(r["steps"]) >= 3)
+        await episode_until(client, episode, lambda r: r["steps"] >= 3)
         twin = _child(supervisor, "twin", "main")
         twin.process.send_signal(signal.SIGKILL)
         await twin.process.wait()
@@ -184,14 +196,15 @@ async def test_killing_the_twin_mid_episode_fails_it_and_the_robot_stops(tmp_pat
 async def test_killed_render_and_evaluator_workers_do_not_end_the_episode(tmp_path):
     async with running_system(tmp_path) as (supervisor, client, _):
         episode = await _start(client)
-        await episode_until(client, episode, lambda r: len(r["steps"]) >= 3)
+        await episode_until(client, episode, lambda r: r["steps"] >= 3)
         worker = _child(supervisor, "render", "w0")
         worker.process.send_signal(signal.SIGKILL)
-        await episode_until(client, episode, lambda r: len(r["steps"]) >= 8)
+        await episode_until(client, episode, lambda r: r["steps"] >= 8)
         oracle = _child(supervisor, "evaluator", "oracle")
         oracle.process.send_signal(signal.SIGKILL)
-        killed_at = len((await client.get(f"/episodes/{episode}")).json()["steps"])
-        record = await episode_until(client, episode, ended, timeout=200)
+        killed_at = (await client.get(f"/episodes/{episode}")).json()["steps"]
+        await episode_until(client, episode, ended, timeout=200)
+        record = await whole_episode(client, episode)
         assert oracle.restarts == 1 and worker.restarts == 1  # ag up brought both back
         # The episode ran to its own end: the task done, or its step limit; not a failure caused by the kills.
         assert record["status"] == "succeeded" or "step limit" in record["reason"], record["reason"]
@@ -218,7 +231,9 @@ async def test_outcomes_say_who_judged_them_and_a_person_decides_what_only_the_t
     """The simulated world judges its own episodes; on a dry run only the twin's simulation says the task is done,
     so the episode is ``completed`` until a person's verdict makes it succeeded or failed."""
     async with running_system(tmp_path, "fusion.render=false") as (_, client, _):
-        started = await client.post("/episodes", json={"task": "sponge_stacking", "seed": 2, "backend": "dry-run"})
+        started = await client.post(
+            "/episodes", json={"task": "sponge_stacking", "seed": 2, "backend": "dry-run"}
+        )
         episode = started.json()["id"]
         record = await episode_until(client, episode, ended, timeout=240)
         assert record["status"] == "completed" and record["judged_by"] == "twin", record["reason"]

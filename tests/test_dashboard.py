@@ -63,8 +63,52 @@ async def test_the_dashboard_starts_an_episode_and_shows_its_views_and_heatmap(t
             assert status in ("succeeded", "failed")
             assert await page.locator("#judged-by").inner_text() == "world"  # the simulated world judged it
             variants = await page.locator("#variant option").all_inner_texts()
-            assert variants == ["full", "svt", "mvecw", "vgtg", "rcrm", "pivot"]  # from shared.messages.VARIANTS
+            assert variants == [
+                "full",
+                "svt",
+                "mvecw",
+                "vgtg",
+                "rcrm",
+                "pivot",
+            ]  # from shared.messages.VARIANTS
             assert await page.locator("#timeline-svg rect").count() >= 1
+            assert not errors, errors
+        finally:
+            await browser.close()
+
+
+async def test_the_dashboard_follows_an_episode_started_elsewhere_and_links_open_one(tmp_path):
+    """Opened while an episode runs (started through the API, as with curl), the page shows that episode without a
+    click; ``/#/episodes/<id>`` opens a given one."""
+    async with (
+        running_system(tmp_path, "planner.max_steps=6") as (_, client, _),
+        async_playwright() as playwright,
+    ):
+        first = (await client.post("/episodes", json={"task": "sponge_stacking", "seed": 2})).json()["id"]
+        browser = await playwright.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
+        try:
+            page = await browser.new_page(viewport={"width": 1400, "height": 1000})
+            errors: list[str] = []
+            page.on("pageerror", lambda error: errors.append(str(error)))
+            await page.goto(str(client.base_url) + "/")
+            await page.wait_for_selector("#views img", timeout=60_000)  # no click: it opened the running one
+            assert first in await page.locator("#title").inner_text()
+            await page.wait_for_function(
+                "document.querySelector('#episode-status')?.textContent !== 'running'", timeout=90_000
+            )
+            # A second episode started elsewhere: the page moves on to it by itself.
+            second = (await client.post("/episodes", json={"task": "sponge_stacking", "seed": 3})).json()[
+                "id"
+            ]
+            await page.wait_for_function(
+                f"document.querySelector('#title').textContent.includes('{second}')", timeout=30_000
+            )
+            # A link opens the first one again, and it stays there.
+            await page.goto(str(client.base_url) + f"/#/episodes/{first}")
+            await page.wait_for_function(
+                f"document.querySelector('#title').textContent.includes('{first}')", timeout=30_000
+            )
+            assert int(await page.locator("#step-count").inner_text()) >= 1
             assert not errors, errors
         finally:
             await browser.close()

@@ -31,11 +31,12 @@ BACKENDS = {"sim": "simulated world", "dry-run": "dry run, nothing moves", "rtde
 
 
 def step_line(step: dict[str, Any]) -> str:
+    """One line of a step summary (``GET /episodes/{id}/steps``)."""
     chosen = f"T{step['chosen']} S={step['chosen_score']:.2f}" if step.get("chosen") is not None else "none"
-    seconds = step.get("timings_ms", {}).get("total_ms", 0.0) / 1000
     return (
         f"step {step['index']:>2} | stage {step['stage_name']} t'={step['stage_step']} | "
-        f"feasible {step['feasible']}/{len(step['candidates'])} | chosen {chosen} | {seconds:5.2f} s | {step['outcome']}"
+        f"feasible {step['feasible']}/{step['proposed']} | chosen {chosen} | {step['total_ms'] / 1000:5.2f} s | "
+        f"{step['outcome']}"
     )
 
 
@@ -77,13 +78,14 @@ async def _demo(
             if response.status_code != 201:
                 raise AGError(f"POST /episodes answered {response.status_code}: {response.text}")
             episode_id = response.json()["id"]
-            printed = 0
+            last = -1
             while True:
                 record = (await client.get(f"/episodes/{episode_id}")).json()
-                for step in record["steps"][printed:]:
+                steps = (await client.get(f"/episodes/{episode_id}/steps", params={"after": last})).json()
+                for step in steps:
                     print(step_line(step), flush=True)
-                printed = len(record["steps"])
-                if record["status"] not in ("pending", "running"):
+                    last = step["index"]
+                if record["status"] not in ("pending", "running") and last + 1 >= record["steps"]:
                     break
                 if stop.is_set():
                     await client.post(f"/episodes/{episode_id}/abort")

@@ -21,7 +21,15 @@ from prometheus_client import CONTENT_TYPE_LATEST
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from services.control.events import sse
-from services.control.records import EpisodeRecord, EpisodeRequest, EpisodeSummary, StepRecord, VerdictRequest
+from services.control.records import (
+    EpisodeOverview,
+    EpisodeRecord,
+    EpisodeRequest,
+    EpisodeSummary,
+    StepRecord,
+    StepSummary,
+    VerdictRequest,
+)
 from shared import palette, tasks
 from shared.messages import CRITERIA, VARIANTS, EpisodeStatus, ExecutorResetReply, ExecutorResetRequest
 
@@ -71,16 +79,22 @@ def create_app(control: ControlService) -> FastAPI:
             )  # fmt: skip
 
     def episode_or_404(episode_id: str) -> EpisodeRecord:
-        record = control.episode(episode_id)
+        """The episode's record (its steps only when it is running: it is in memory)."""
+        record = control.head(episode_id)
         if record is None:
             raise HTTPException(404, f"episode_id: no episode {episode_id!r}")
         return record
 
-    def step_or_404(record: EpisodeRecord, index: int) -> StepRecord:
-        for step in record.steps:
-            if step.index == index:
-                return step
-        raise HTTPException(404, f"step: episode {record.id} has no step {index} ({len(record.steps)} steps)")
+    def step_or_404(episode_id: str, index: int) -> StepRecord:
+        step = control.step(episode_id, index)
+        if step is None:
+            overview = control.overview(episode_id)
+            if overview is None:
+                raise HTTPException(404, f"episode_id: no episode {episode_id!r}")
+            raise HTTPException(
+                404, f"step: episode {episode_id} has no step {index} ({overview.steps} steps)"
+            )
+        return step
 
     dashboard_page = DASHBOARD.read_text().replace(
         '/*VOCABULARY*/{"criteria": [], "variants": [], "palette": ["#888"]}',
@@ -104,24 +118,43 @@ def create_app(control: ControlService) -> FastAPI:
         record = await control.start_episode(body)
         return EpisodeSummary(id=record.id, status=record.status)
 
-    @app.get("/episodes", response_model=list[EpisodeRecord])
+    @app.get("/episodes", response_model=list[EpisodeOverview])
     async def list_episodes(
         status: EpisodeStatus | None = None,
         task: str | None = Query(None, max_length=64),
         limit: int = Query(50, ge=1, le=500),
         offset: int = Query(0, ge=0, le=10**9),
-    ) -> list[EpisodeRecord]:
-        return control.store.list(status=status, task=task, limit=limit, offset=offset)
+    ) -> list[EpisodeOverview]:
+        """The newest episodes first, each with its step count (``last_step`` is left out of the list)."""
+        return control.overviews(control.store.list(status=status, task=task, limit=limit, offset=offset))
 
-    @app.get("/episodes/{episode_id}", response_model=EpisodeRecord)
-    async def get_episode(episode_id: Annotated[str, EPISODE_ID]) -> EpisodeRecord:
-        return episode_or_404(episode_id)
+    @app.get("/episodes/{episode_id}", response_model=EpisodeOverview)
+    async def get_episode(episode_id: Annotated[str, EPISODE_ID]) -> EpisodeOverview:
+        """The episode: status, who judged it, stage, counts, its last step's summary and links; its steps are
+        paged at ``/episodes/{id}/steps`` and whole one at a time at ``/episodes/{id}/steps/{n}``."""
+        overview = control.overview(episode_id)
+        if overview is None:
+            raise HTTPException(404, f"episode_id: no episode {episode_id!r}")
+        return overview
+
+    @app.get("/episodes/{episode_id}/steps", response_model=list[StepSummary])
+    async def list_steps(
+        episode_id: Annotated[str, EPISODE_ID],
+        after: int = Query(-1, ge=-1, le=10**6, description="only steps with a higher index"),
+        limit: int = Query(100, ge=1, le=1000),
+    ) -> list[StepSummary]:
+        """The steps' summaries in order, paged: ``?after=<last index seen>&limit=M``."""
+        steps = control.steps(episode_id, after, limit)
+        if steps is None:
+            raise HTTPException(404, f"episode_id: no episode {episode_id!r}")
+        return [StepSummary.of(s) for s in steps]
 
     @app.get("/episodes/{episode_id}/steps/{step}", response_model=StepRecord)
     async def get_step(
         episode_id: Annotated[str, EPISODE_ID], step: Annotated[int, PathParam(ge=0, le=10**6)]
     ) -> StepRecord:
-        return step_or_404(episode_or_404(episode_id), step)
+        """Everything the loop recorded for one step."""
+        return step_or_404(episode_id, step)
 
     @app.get("/episodes/{episode_id}/steps/{step}/views/{view}.png", response_class=FileResponse)
     async def get_view_image(
@@ -129,13 +162,13 @@ def create_app(control: ControlService) -> FastAPI:
         step: Annotated[int, PathParam(ge=0, le=10**6)],
         view: Annotated[int, PathParam(ge=0, le=64)],
     ) -> FileResponse:
-        return _image(step_or_404(episode_or_404(episode_id), step), str(view))
+        return _image(step_or_404(episode_id, step), str(view))
 
     @app.get("/episodes/{episode_id}/steps/{step}/layout.png", response_class=FileResponse)
     async def get_layout_image(
         episode_id: Annotated[str, EPISODE_ID], step: Annotated[int, PathParam(ge=0, le=10**6)]
     ) -> FileResponse:
-        return _image(step_or_404(episode_or_404(episode_id), step), "layout")
+        return _image(step_or_404(episode_id, step), "layout")
 
     def _image(step: StepRecord, key: str) -> FileResponse:
         name = step.images.get(key)

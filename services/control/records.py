@@ -86,6 +86,42 @@ class EpisodeSummary(BaseModel):
     status: EpisodeStatus
 
 
+class StepSummary(BaseModel):
+    """One step in a few fields (``GET /episodes/{id}/steps``); the whole step is ``GET .../steps/{n}``."""
+
+    index: int
+    stage: int
+    stage_name: str
+    stage_step: int
+    proposed: int  # candidates sampled
+    feasible: int  # candidates the twin kept
+    chosen: int | None
+    chosen_score: float | None
+    active_views: list[int]
+    signals: dict[str, Any]
+    outcome: str
+    total_ms: float
+    vlm_calls: int
+
+    @classmethod
+    def of(cls, step: StepRecord) -> StepSummary:
+        return cls(
+            index=step.index,
+            stage=step.stage,
+            stage_name=step.stage_name,
+            stage_step=step.stage_step,
+            proposed=len(step.candidates),
+            feasible=step.feasible,
+            chosen=step.chosen,
+            chosen_score=step.chosen_score,
+            active_views=step.active_views,
+            signals=step.signals,
+            outcome=step.outcome,
+            total_ms=step.timings_ms.get("total_ms", 0.0),
+            vlm_calls=step.vlm_calls,
+        )
+
+
 class EpisodeRecord(BaseModel):
     id: str
     task: str
@@ -112,3 +148,50 @@ class EpisodeRecord(BaseModel):
     tokens: int = 0
     cost_usd: float = 0.0
     steps: list[StepRecord] = Field(default_factory=list)
+
+
+class EpisodeOverview(BaseModel):
+    """``GET /episodes/{id}``: the episode without its steps' records, however long it grows.
+
+    ``steps`` counts them; ``last_step`` is the newest one's summary; ``links`` lead to the paged step summaries,
+    one whole step, the event stream and the abort and verdict endpoints.
+    """
+
+    id: str
+    task: str
+    instruction: str
+    seed: int
+    variant: Variant
+    evaluators: list[str]
+    backend: str
+    status: EpisodeStatus
+    judged_by: JudgedBy | None = None
+    verdict: dict[str, Any] | None = None
+    reason: str = ""
+    created_at: float
+    finished_at: float | None = None
+    stage: int = 0
+    run: str | None = None
+    vlm_calls: int = 0
+    tokens: int = 0
+    cost_usd: float = 0.0
+    steps: int = 0
+    last_step: StepSummary | None = None
+    links: dict[str, str] = Field(default_factory=dict)
+
+    @classmethod
+    def of(cls, record: EpisodeRecord, steps: int, last: StepRecord | None) -> EpisodeOverview:
+        base = f"/episodes/{record.id}"
+        links = {
+            "self": base,
+            "steps": f"{base}/steps",
+            "events": f"{base}/events",
+            "abort": f"{base}/abort",
+            "verdict": f"{base}/verdict",
+        }
+        if last is not None:
+            links["last_step"] = f"{base}/steps/{last.index}"
+        fields = record.model_dump(exclude={"steps", "scene"})
+        return cls(
+            **fields, steps=steps, last_step=None if last is None else StepSummary.of(last), links=links
+        )

@@ -20,7 +20,13 @@ from services.control.api import create_app
 from services.control.episode import EpisodeRunner
 from services.control.events import EventHub
 from services.control.metrics import Metrics
-from services.control.records import EpisodeRecord, EpisodeRequest, VerdictRequest
+from services.control.records import (
+    EpisodeOverview,
+    EpisodeRecord,
+    EpisodeRequest,
+    StepRecord,
+    VerdictRequest,
+)
 from services.control.store import EpisodeStore
 from shared import keys, tasks
 from shared.bus import Bus
@@ -177,9 +183,45 @@ class ControlService(Service):
         return token
 
     def episode(self, episode_id: str) -> EpisodeRecord | None:
+        """The whole episode, steps included (the running one from memory)."""
         if episode_id in self.runners:
             return self.runners[episode_id][0].record
         return self.store.get(episode_id)
+
+    def head(self, episode_id: str) -> EpisodeRecord | None:
+        """The episode without reading its steps (the running one's record carries them: it is in memory)."""
+        if episode_id in self.runners:
+            return self.runners[episode_id][0].record
+        return self.store.head(episode_id)
+
+    def overview(self, episode_id: str) -> EpisodeOverview | None:
+        """``GET /episodes/{id}``: the episode, its step count and its last step's summary; no step is parsed
+        beyond the last one, whatever the episode's length."""
+        if episode_id in self.runners:
+            record = self.runners[episode_id][0].record
+            return EpisodeOverview.of(record, len(record.steps), record.steps[-1] if record.steps else None)
+        head = self.store.head(episode_id)
+        if head is None:
+            return None
+        return EpisodeOverview.of(head, self.store.step_count(episode_id), self.store.last_step(episode_id))
+
+    def overviews(self, records: list[EpisodeRecord]) -> list[EpisodeOverview]:
+        """List entries: the episodes with their step counts (no step read)."""
+        counts = self.store.step_counts([r.id for r in records])
+        return [EpisodeOverview.of(r, counts.get(r.id, 0), None) for r in records]
+
+    def steps(self, episode_id: str, after: int, limit: int) -> list[StepRecord] | None:
+        if episode_id in self.runners:
+            record = self.runners[episode_id][0].record
+            return [s for s in record.steps if s.index > after][:limit]
+        if self.store.head(episode_id) is None:
+            return None
+        return self.store.steps(episode_id, after, limit)
+
+    def step(self, episode_id: str, index: int) -> StepRecord | None:
+        if episode_id in self.runners:
+            return next((s for s in self.runners[episode_id][0].record.steps if s.index == index), None)
+        return self.store.step(episode_id, index)
 
     def record_verdict(self, record: EpisodeRecord, body: VerdictRequest) -> EpisodeRecord:
         """Turn a ``completed`` episode into succeeded or failed on a person's word (``judged_by: operator``)."""

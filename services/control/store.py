@@ -153,6 +153,53 @@ class EpisodeStore:
         record.steps = [StepRecord.model_validate_json(s[0]) for s in steps]
         return record
 
+    def head(self, episode_id: str) -> EpisodeRecord | None:
+        """The episode's record without its steps (cheap: no step is read)."""
+        with self._lock:
+            row = self._db.execute("SELECT record FROM episodes WHERE id = ?", (episode_id,)).fetchone()
+        return None if row is None else EpisodeRecord.model_validate_json(row[0])
+
+    def step_count(self, episode_id: str) -> int:
+        with self._lock:
+            (count,) = self._db.execute(
+                "SELECT count(*) FROM steps WHERE episode_id = ?", (episode_id,)
+            ).fetchone()
+        return int(count)
+
+    def step_counts(self, episode_ids: list[str]) -> dict[str, int]:
+        if not episode_ids:
+            return {}
+        marks = ",".join("?" * len(episode_ids))
+        with self._lock:
+            rows = self._db.execute(
+                f"SELECT episode_id, count(*) FROM steps WHERE episode_id IN ({marks}) GROUP BY episode_id",
+                episode_ids,
+            ).fetchall()
+        return {episode_id: int(count) for episode_id, count in rows}
+
+    def step(self, episode_id: str, index: int) -> StepRecord | None:
+        with self._lock:
+            row = self._db.execute(
+                "SELECT record FROM steps WHERE episode_id = ? AND idx = ?", (episode_id, index)
+            ).fetchone()
+        return None if row is None else StepRecord.model_validate_json(row[0])
+
+    def last_step(self, episode_id: str) -> StepRecord | None:
+        with self._lock:
+            row = self._db.execute(
+                "SELECT record FROM steps WHERE episode_id = ? ORDER BY idx DESC LIMIT 1", (episode_id,)
+            ).fetchone()
+        return None if row is None else StepRecord.model_validate_json(row[0])
+
+    def steps(self, episode_id: str, after: int = -1, limit: int = 100) -> list[StepRecord]:
+        """The steps with an index above ``after``, in order, at most ``limit``."""
+        with self._lock:
+            rows = self._db.execute(
+                "SELECT record FROM steps WHERE episode_id = ? AND idx > ? ORDER BY idx LIMIT ?",
+                (episode_id, after, limit),
+            ).fetchall()
+        return [StepRecord.model_validate_json(r[0]) for r in rows]
+
     def require(self, episode_id: str) -> EpisodeRecord:
         """The episode, or ``NotFoundError`` naming it and the store."""
         record = self.get(episode_id)
