@@ -590,6 +590,12 @@ class DecideReply(Message):
     )  # the active views as rendered, and the layout (view 0)
     timings_ms: dict[str, float] = Field(default_factory=dict)
     reason: str = ""
+    # Speculative assessment ([fusion] speculate): "hit" (the incumbent views stayed: their answer, asked in the
+    # ranking round, is the decision's), "miss" (asked again for the new set), "off". ``rounds``: the evaluator rounds
+    # on the step's critical path; ``speculative_calls``: calls spent on a speculation that missed.
+    speculation: Literal["hit", "miss", "off"] = "off"
+    rounds: int = 0
+    speculative_calls: int = 0
 
 
 # ------------------------------------------------------------------------------------------------ executor

@@ -149,13 +149,13 @@ async def test_eager_asks_every_view_lazy_stops_at_the_first_non_improvement():
     ranks = {1: 5, 2: 9, 3: 1, 4: 5, 5: 1, 6: 1, 7: 5, 8: 1}
     answers = {v: ({1: r, 2: r, 3: r}, 5.0) for v, r in ranks.items()}
     eager = Scripted({"a": answers})
-    await Decider(FusionConfig(), VIEWS, render, eager).decide(
+    await Decider(FusionConfig(speculate=False), VIEWS, render, eager).decide(
         REQUEST.model_copy(update={"evaluators": ["a"]})
     )
     assert len(eager.calls) == 9
     lazy = Scripted({"a": answers})
     prior = [(2, 9.0), (3, 1.0), (5, 1.0)]
-    reply = await Decider(FusionConfig(unused_views="lazy"), VIEWS, render, lazy).decide(
+    reply = await Decider(FusionConfig(unused_views="lazy", speculate=False), VIEWS, render, lazy).decide(
         REQUEST.model_copy(update={"evaluators": ["a"], "view_prior": prior})
     )
     # 3 active ranked, view 2 (best prior) replaces one, view 3 does not beat the worst: stop, then the assessment
@@ -170,3 +170,41 @@ async def test_the_sequential_reference_decides_the_same():
     sequential = await Decider(FusionConfig(), VIEWS, *serialized(render, ask)).decide(REQUEST)
     assert parallel.chosen == sequential.chosen
     assert [s.score for s in parallel.scores] == pytest.approx([s.score for s in sequential.scores])
+
+
+def _same_decision(one, other) -> None:
+    assert one.chosen == other.chosen and one.active_views == other.active_views
+    assert [s.score for s in one.scores] == pytest.approx([s.score for s in other.scores])
+    assert one.signals == other.signals
+    assert [v.model_dump() for v in one.views] == [v.model_dump() for v in other.views]
+
+
+@pytest.mark.parametrize(
+    ("ranks", "expected"),
+    [
+        pytest.param({1: 6, 4: 6, 7: 6, 2: 3, 3: 3, 5: 3, 6: 3, 8: 3}, "hit", id="incumbents-stay"),
+        pytest.param({1: 6, 4: 2, 7: 6, 2: 9, 3: 3, 5: 3, 6: 3, 8: 3}, "miss", id="view-2-replaces-view-4"),
+    ],
+)
+async def test_a_speculative_hit_and_a_miss_decide_as_the_two_round_protocol(ranks, expected):
+    """With speculation the incumbent views' assessment goes out in the ranking round: a hit uses it (one round),
+    a miss asks the new set again (two rounds, the speculative calls spent); the decision is the protocol's."""
+
+    def answers(shift):
+        return {v: ({1: r, 2: max(1, r - 1), 3: min(10, r + shift)}, 5.0) for v, r in ranks.items()}
+
+    script = {"a": answers(1), "b": answers(-1)}
+    protocol = Scripted(script)
+    two_rounds = await Decider(FusionConfig(speculate=False), VIEWS, render, protocol).decide(REQUEST)
+    speculating = Scripted(script)
+    reply = await Decider(FusionConfig(speculate=True), VIEWS, render, speculating).decide(REQUEST)
+    _same_decision(reply, two_rounds)
+    assert reply.speculation == expected and two_rounds.speculation == "off" and two_rounds.rounds == 2
+    asked = [c for c in speculating.calls if c[1] == "assess"]
+    if expected == "hit":
+        assert reply.rounds == 1 and reply.speculative_calls == 0 and len(asked) == 2
+        assert len(speculating.calls) == len(protocol.calls)  # not a call more than the protocol
+    else:
+        assert reply.rounds == 2 and reply.speculative_calls == 2  # one speculative question per evaluator
+        assert {c[2] for c in asked} == {(1, 4, 7), tuple(reply.active_views)}
+        assert len(speculating.calls) == len(protocol.calls) + 2

@@ -508,6 +508,8 @@ class EpisodeRunner:
         step.assessments = [a.model_dump(mode="json") for a in decision.assessments]
         step.signals = decision.signals.model_dump()
         step.vlm_calls = sum(e.calls for e in decision.evaluators)
+        step.speculation, step.rounds = decision.speculation, decision.rounds
+        step.speculative_calls = decision.speculative_calls
         step.tokens = sum(e.prompt_tokens + e.completion_tokens for e in decision.evaluators)
         for name, value in decision.timings_ms.items():
             step.timings_ms[f"decide.{name}"] = value

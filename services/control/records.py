@@ -49,6 +49,9 @@ class StepRecord(BaseModel):
     timings_ms: dict[str, float] = Field(default_factory=dict)
     vlm_calls: int = 0
     tokens: int = 0
+    speculation: str = "off"  # [fusion] speculate: hit (one evaluator round), miss (asked again), off
+    rounds: int = 0  # evaluator rounds on the step's critical path
+    speculative_calls: int = 0  # calls spent on a speculation that missed (in vlm_calls too)
     pivot: list[dict[str, Any]] = Field(default_factory=list)  # PIVOT-style baseline: each iteration's picks
     outcome: str = ""  # what this step led to, in words
     # Stored images of the step: view id (as text) or "layout" -> content-addressed file name in the store.

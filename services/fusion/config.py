@@ -32,6 +32,11 @@ class FusionConfig(ConfigModel):
         True,
         description="render the views; false only for oracle studies (a VLM evaluator refuses requests without images)",
     )
+    speculate: bool = Field(
+        True,
+        description="ask the incumbent active views' assessment in the ranking round; when Eq. 1's replacement keeps "
+        "them it is the protocol's own answer (one VLM round), else it is asked again (a round and calls more)",
+    )
     quorum: int = Field(1, ge=1, description="evaluators with valid answers needed for a decision")
     render_retries: int = Field(2, ge=0, description="re-tries of a failed render on another worker")
     # Two VLM rounds per step (ranking, then assessment; more with the lazy policy) at ~10-30 s per real VLM call.

@@ -45,6 +45,24 @@ class _Ledger:
         self.outcomes = {name: EvaluatorOutcome(evaluator=name, ok=True) for name in evaluators}
         self.replies: list[AssessReply] = []
 
+    def merge(self, other: _Ledger, spent_only: bool = False) -> int:
+        """Take ``other``'s records in (all of them; ``spent_only``: only what it cost); returns its calls."""
+        calls = 0
+        for name, theirs in other.outcomes.items():
+            mine = self.outcomes[name]
+            calls += theirs.calls
+            mine.calls += theirs.calls
+            mine.prompt_tokens += theirs.prompt_tokens
+            mine.completion_tokens += theirs.completion_tokens
+            mine.cost_usd += theirs.cost_usd
+            mine.latency_ms = max(mine.latency_ms, theirs.latency_ms)
+            if not spent_only and not theirs.ok:
+                mine.ok = False
+                mine.reason = mine.reason or theirs.reason
+        if not spent_only:
+            self.replies += other.replies
+        return calls
+
     def record(self, name: str, reply: AssessReply | None, error: str | None, latency_ms: float) -> None:
         outcome = self.outcomes[name]
         outcome.latency_ms = max(outcome.latency_ms, latency_ms)
@@ -119,27 +137,44 @@ class Decider:
 
         rank: dict[int, float] = {}
         swaps: list[tuple[int, int]] = []
+        rounds = 0
+        # Speculation: the incumbent views' assessment goes out with the ranking questions. The question is the one
+        # the protocol asks when replacement keeps those views (the same images, ids, views, seed), so its answer
+        # is the protocol's answer; otherwise the new set is asked as before.
+        incumbent = list(active)
+        speculation: asyncio.Task[tuple[dict[str, AssessReply], _Ledger, bytes]] | None = None
+        if not single_view and self.config.speculate:
+            speculation = asyncio.create_task(self._assess(request, incumbent, images, ids, prompt))
         if not single_view:
             t = time.perf_counter()
             rank.update(await self._rank(request, first, images, prompt, ledger, id_set))
+            rounds += 1
             if lazy:
                 prior = dict(request.view_prior)
-                active, swaps = await self._lazy_replace(
+                active, swaps, tries = await self._lazy_replace(
                     request, active, rank, prior, images, prompt, ledger, id_set, timings
                 )
+                rounds += tries
             else:
                 active, swaps = eq.replace_views(active, rank, [v for v in self.views if v not in active])
             active = [v for v in active if v in rank] or active
             timings["rank_ms"] = (time.perf_counter() - t) * 1000
 
         t = time.perf_counter()
-        layout_png = (
-            encode_png(compose_layout([decode_png(images[v].png) for v in active], active, ids))
-            if self.config.render
-            else b""
-        )
-        assess = _question(request, "assess", prompt, active, layout_png)
-        answers = await self._ask_all(request.evaluators, assess, ledger)
+        outcome = "off"
+        spent = 0
+        if speculation is not None and active == incumbent:
+            answers, spec_ledger, layout_png = await speculation
+            ledger.merge(spec_ledger)
+            outcome = "hit"
+        else:
+            if speculation is not None:
+                outcome = "miss"
+            answers, round_ledger, layout_png = await self._assess(request, active, images, ids, prompt)
+            rounds += 1
+            ledger.merge(round_ledger)
+            if speculation is not None:
+                spent = ledger.merge((await speculation)[1], spent_only=True)
         timings["assess_ms"] = (time.perf_counter() - t) * 1000
 
         t = time.perf_counter()
@@ -147,11 +182,30 @@ class Decider:
         timings["fuse_ms"] = (time.perf_counter() - t) * 1000
         timings["total_ms"] = (time.perf_counter() - started) * 1000
         reply.timings_ms = timings
+        reply.speculation, reply.rounds, reply.speculative_calls = outcome, rounds, spent  # type: ignore[assignment]
         if self.config.render:
             reply.images = [images[v] for v in active] + [
                 ViewImage(view=LAYOUT_VIEW, png=layout_png, width=0, height=0)
             ]
         return reply
+
+    async def _assess(
+        self,
+        request: DecideRequest,
+        views: list[int],
+        images: dict[int, ViewImage],
+        ids: list[int],
+        prompt: PromptKind,
+    ) -> tuple[dict[str, AssessReply], _Ledger, bytes]:
+        """The assessment question about ``views`` side by side, to every evaluator: answers, bookkeeping, layout."""
+        layout_png = (
+            encode_png(compose_layout([decode_png(images[v].png) for v in views], views, ids))
+            if self.config.render
+            else b""
+        )
+        ledger = _Ledger(request.evaluators)
+        question = _question(request, "assess", prompt, views, layout_png)
+        return await self._ask_all(request.evaluators, question, ledger), ledger, layout_png
 
     # -------------------------------------------------------------------------------------------- asking
     async def _ask_all(
@@ -211,17 +265,19 @@ class Decider:
         ledger: _Ledger,
         id_set: set[int],
         timings: dict[str, float],
-    ) -> tuple[list[int], list[tuple[int, int]]]:
+    ) -> tuple[list[int], list[tuple[int, int]], int]:
         """Score unused views only as the replacement loop needs them (the paper's protocol, fewer calls).
 
         Unused views are tried best-first by last step's rank (unranked ones after, by id); each one that beats the
         worst active view replaces it and the next is tried; the first that does not ends the loop, since the rest
-        are expected to rank lower still.
+        are expected to rank lower still. Also returns the rounds of questions this took.
         """
         active = list(active)
         swaps: list[tuple[int, int]] = []
+        tries = 0
         unused = sorted((v for v in self.views if v not in active), key=lambda v: (-prior.get(v, -np.inf), v))
         for view in unused:
+            tries += 1
             t = time.perf_counter()
             if self.config.render:
                 images.update(await self._render(request, [view]))
@@ -234,7 +290,7 @@ class Decider:
                 break
             active[active.index(worst)] = view
             swaps.append((worst, view))
-        return active, swaps
+        return active, swaps, tries
 
     # -------------------------------------------------------------------------------------------- fusion
     def _fuse(

@@ -5,10 +5,13 @@
 Starts the services as processes (``ag up``'s supervisor) with M oracle evaluators whose answers are delayed by the
 given latency, so they stand in for slow VLMs, then runs the same decision steps twice: through the fusion service
 (every render and evaluator call concurrent) and through the same ``Decider`` with its render and evaluator calls
-serialized by one lock here (the sequential reference: one request at a time).
-The critical path is the sum of the serial stages the protocol cannot avoid: the filter, one render round (the
-slowest worker's share of the views), the two VLM rounds (view ranking, then the assessment of the active views)
-and the fusion arithmetic. Medians over the steps are printed.
+serialized by one lock here (the sequential reference: the paper's two-round protocol one request at a time, no
+speculation). The critical path is the sum of the serial stages the two-round protocol cannot avoid: the filter, one
+render round (the slowest worker's share of the views), the two VLM rounds (view ranking, then the assessment of the
+active views) and the fusion arithmetic. With ``[fusion] speculate`` the pipeline asks the incumbent views'
+assessment in the ranking round: ``rounds`` is the median number of evaluator rounds on a step's critical path and
+``speculation_hit_rate`` the share of steps whose incumbent views stayed (one round). The oracles perceive with
+``--noise`` so that views rank differently, as a VLM's do. Medians over the steps are printed.
 """
 
 from __future__ import annotations
@@ -76,10 +79,11 @@ def _views_file(count: int, tmp: Path) -> Path:
 
 
 def _overrides(
-    evaluators: int, latency: float, workers: int, store: Path, views: Path, count: int
+    evaluators: int, latency: float, workers: int, store: Path, views: Path, count: int, noise: float
 ) -> list[str]:
     tables = ", ".join(
-        f'{{name = "o{k}", provider = "oracle", seed = {k}, latency_s = {latency}, timeout_s = {latency * 4 + 10}}}'
+        f'{{name = "o{k}", provider = "oracle", seed = {k}, noise = {noise}, latency_s = {latency}, '
+        f"timeout_s = {latency * 4 + 10}}}"
         for k in range(1, evaluators + 1)
     )
     return [
@@ -108,6 +112,7 @@ async def _run(args: argparse.Namespace) -> dict[str, Any]:
             Path(tmp) / "episodes.sqlite",
             views_file,
             args.views,
+            args.noise,
         )
         config, path = load_config(args, overrides)
         views = list(range(1, args.views + 1))
@@ -159,7 +164,8 @@ async def _measure(
     async def ask(name: str, request: AssessRequest) -> AssessReply:
         return await bus.request(keys.EVAL_ASSESS.key(cell, name), keys.EVAL_ASSESS, request, TIMEOUT)
 
-    sequential = Decider(fusion_config, views, *serialized(render_one_at_a_time, ask))
+    two_rounds = fusion_config.model_copy(update={"speculate": False})
+    sequential = Decider(two_rounds, views, *serialized(render_one_at_a_time, ask))
     rows = []
     for step in range(args.steps):
         proposals = sampler.propose(np.array(state.tcp.position), schedule(PlannerConfig(), 0), None, rng)
@@ -215,6 +221,8 @@ async def _measure(
                 "sequential_s": sequential_s,
                 "critical_path_s": critical_s,
                 "calls": calls,
+                "rounds": parallel.rounds,
+                "speculation": parallel.speculation,
             }
         )
         print(
@@ -228,7 +236,12 @@ async def _measure(
         for key in ("parallel_s", "sequential_s", "critical_path_s")
     }
     result["calls"] = int(statistics.median(r["calls"] for r in rows))
+    speculated = [r for r in rows if r["speculation"] != "off"]
     result.update(
+        rounds=statistics.median(r["rounds"] for r in rows),
+        speculation_hit_rate=round(sum(r["speculation"] == "hit" for r in speculated) / len(speculated), 3)
+        if speculated
+        else None,
         steps=len(rows),
         evaluators=len(names),
         views=len(views),
@@ -249,6 +262,12 @@ def main(argv: list[str], prog: str = "ag bench latency") -> int:
         "--views", type=int, default=8, help="views ranked per step (the first N of the views file)"
     )
     parser.add_argument("--vlm-latency", type=float, default=1.0, help="seconds each evaluator call takes")
+    parser.add_argument(
+        "--noise",
+        type=float,
+        default=1.0,
+        help="the oracles' perception noise: views then rank differently, as a VLM's do (0: every view alike)",
+    )
     parser.add_argument("--workers", type=int, default=2, help="render workers")
     parser.add_argument("--steps", type=int, default=3, help="decision steps measured")
     parser.add_argument("--task", default="sponge_stacking", help="the task whose scene the steps plan in")
