@@ -10,6 +10,7 @@ from __future__ import annotations
 import functools
 import math
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from pydantic import Field, model_validator
@@ -27,6 +28,10 @@ class ViewSpec(ConfigModel):
     target: tuple[float, float, float]
     up: tuple[float, float, float] = (0.0, 0.0, 1.0)
     fov_deg: float = Field(50.0, gt=5, lt=150)
+    # How the render farm frames this view (``shared.framing``): exactly as written, re-aimed and zoomed on the
+    # episode's workspace from the same eye, or following the TCP from the same eye. The oracle evaluator reads the
+    # view as written: the eye (what hides what) is the same in every framing.
+    framing: Literal["fixed", "workspace", "tcp"] = "fixed"
 
     @model_validator(mode="after")
     def _distinct(self) -> ViewSpec:

@@ -1,30 +1,43 @@
-"""A render worker's simulator mirror and the overlays that turn candidates into visual prompts.
+"""A render worker's simulator mirror: the scene once, published twin states applied by version, views drawn.
 
 The mirror holds the scene once and applies published twin states (poses, joints, jaw) by version; it never
-reloads the scene per request. Each candidate is drawn as its projected polyline in its palette colour with its id
-at the endpoint; parts hidden behind scene geometry (depth test against the rendered depth buffer) are drawn thin
-and dashed; the current TCP and every endpoint are marked.
+reloads the scene per request. At load it takes the episode's workspace (the task's bodies and the start TCP as
+reset, ``shared.framing``) which views framed on the workspace are aimed at. The candidates, marks and labels are
+drawn by ``overlay.py``.
 """
 
 from __future__ import annotations
 
 import importlib.util
 import logging
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from shared import palette
+from services.render import overlay
+from shared import framing
 from shared.cameras import Camera, ViewSpec
 from shared.errors import StateError
-from shared.geometry import densify, quat_to_matrix
-from shared.imaging import encode_png, put_label, set_of_marks
+from shared.geometry import quat_to_matrix
+from shared.imaging import encode_png, set_of_marks
 from shared.messages import AxisGoal, SceneSpec, Segment, TwinState
+from shared.sim import cell
 from shared.sim.bullet import pb
 from shared.sim.world import World
 
 log = logging.getLogger("ag.render")
-OCCLUSION_MARGIN = 0.015  # metres: a path point this far behind the visible surface counts as hidden
+OCCLUSION_MARGIN = overlay.OCCLUSION_MARGIN
+
+
+@dataclass
+class View:
+    """A drawn view: the RGB image, metric camera depth, the body-id mask when asked for, and the overlay report."""
+
+    image: np.ndarray
+    depth: np.ndarray
+    segmentation: np.ndarray | None  # PyBullet's object id + ((link index + 1) << 24), -1 for background
+    drawn: overlay.Drawn
 
 
 def _egl_plugin_path() -> str | None:
@@ -40,6 +53,7 @@ class SceneMirror:
         self.renderer_name = "none"
         self.world: World | None = None
         self.state: TwinState | None = None
+        self.workspace: tuple[np.ndarray, np.ndarray] | None = None
         self._pb_renderer = pb.ER_TINY_RENDERER
 
     @property
@@ -61,6 +75,18 @@ class SceneMirror:
         self._pb_renderer, self.renderer_name = pb.ER_TINY_RENDERER, "tiny"
         self.world = World(scene, gravity=False, on_connect=self._choose_renderer)
         self.state = None
+        self.workspace = self._workspace(self.world)
+
+    @staticmethod
+    def _workspace(world: World) -> tuple[np.ndarray, np.ndarray]:
+        """The task's bodies and the TCP as the scene was reset: one box, so framing is fixed for the episode."""
+        boxes = []
+        for name, body in world.ids.items():
+            if name in framing.FIXTURES:
+                continue
+            lo, hi = pb.getAABB(body, world.links[name], physicsClientId=world.client)
+            boxes.append((np.array(lo), np.array(hi)))
+        return framing.workspace_box(boxes, world.tcp()[0], cell.TABLE_HEIGHT)
 
     def _choose_renderer(self, client: int) -> None:
         if self.requested_renderer not in ("auto", "egl"):
@@ -82,6 +108,11 @@ class SceneMirror:
             self.world = None
 
     # ------------------------------------------------------------------------------------------ drawing
+    def camera(self, spec: ViewSpec, width: int, height: int) -> Camera:
+        """The camera ``spec`` renders through now: its framing applied to this episode's workspace and TCP."""
+        tcp = np.array(self.state.tcp.position) if self.state is not None else None
+        return Camera(framing.frame(spec, self.workspace, tcp, width, height), width, height)
+
     def render(
         self,
         spec: ViewSpec,
@@ -92,23 +123,37 @@ class SceneMirror:
         axes: list[str],
         axis_goals: list[AxisGoal] | None = None,
     ) -> bytes:
+        return encode_png(self.draw(spec, width, height, segments, marks, axes, axis_goals).image)
+
+    def draw(
+        self,
+        spec: ViewSpec,
+        width: int,
+        height: int,
+        segments: list[Segment],
+        marks: bool,
+        axes: list[str],
+        axis_goals: list[AxisGoal] | None = None,
+        segmentation: bool = False,
+    ) -> View:
+        """One view with its overlays, and what was drawn where (``segmentation``: also the body-id mask)."""
         world = self._world()
         if self.state is None:
             raise StateError("the render mirror has no state of its scene yet")
-        camera = Camera(spec, width, height)
-        _, _, rgba, depth_buffer, _ = pb.getCameraImage(
+        camera = self.camera(spec, width, height)
+        # The mask costs render time: only the legibility benchmark asks for it. The colours do not depend on it.
+        flags = pb.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX if segmentation else pb.ER_NO_SEGMENTATION_MASK
+        _, _, rgba, depth_buffer, mask = pb.getCameraImage(
             width,
             height,
             camera.view_list,
             camera.projection_list,
             renderer=self._pb_renderer,
-            flags=pb.ER_NO_SEGMENTATION_MASK,
+            flags=flags,
             physicsClientId=world.client,
         )
         image = np.ascontiguousarray(np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3])
         depth = camera.depth_from_buffer(np.asarray(depth_buffer, dtype=np.float64).reshape(height, width))
-        if marks:
-            self._draw_marks(image, camera)
         for name in axes:
             position, orientation = world.pose(name) if name in world.ids else (None, None)
             if position is not None:
@@ -118,65 +163,16 @@ class SceneMirror:
                 # The target orientation, drawn at the body, thinner and dashed: the evaluator compares the two.
                 position, _ = world.pose(goal.body)
                 self._draw_triad(image, camera, position, np.array(goal.orientation), 0.09, 1, solid=False)
-        for segment in segments:
-            self._draw_path(image, camera, depth, segment)
-        tcp = np.array(self.state.tcp.position)
-        pixels, _ = camera.project(tcp[None, :])
-        u, v = pixels[0]
-        if 0 <= u < width and 0 <= v < height:
-            cv2.circle(image, (round(u), round(v)), 7, (255, 255, 255), 2, cv2.LINE_AA)
-            cv2.circle(image, (round(u), round(v)), 9, (0, 0, 0), 1, cv2.LINE_AA)
-        for segment in segments:
-            self._draw_endpoint(image, camera, segment)
-        return encode_png(image)
-
-    def _visible(
-        self, camera: Camera, depth: np.ndarray, pixels: np.ndarray, distances: np.ndarray
-    ) -> np.ndarray:
-        u = np.clip(np.round(pixels[:, 0]).astype(int), 0, camera.width - 1)
-        v = np.clip(np.round(pixels[:, 1]).astype(int), 0, camera.height - 1)
-        surface = depth[v, u]
-        return distances <= surface + OCCLUSION_MARGIN
-
-    def _draw_path(self, image: np.ndarray, camera: Camera, depth: np.ndarray, segment: Segment) -> None:
-        points = densify(segment.waypoints, 0.005)
-        pixels, distances = camera.project(points)
-        in_front = distances > 0.05
-        visible = self._visible(camera, depth, pixels, distances) & in_front
-        rgb = palette.colour_rgb(segment.id)
-        for k in range(len(points) - 1):
-            if not (in_front[k] and in_front[k + 1]):
-                continue
-            a = (round(pixels[k, 0]), round(pixels[k, 1]))
-            b = (round(pixels[k + 1, 0]), round(pixels[k + 1, 1]))
-            if visible[k] and visible[k + 1]:
-                cv2.line(image, a, b, rgb, 3, cv2.LINE_AA)
-            elif k % 2 == 0:  # hidden: thin and dashed
-                cv2.line(image, a, b, rgb, 1, cv2.LINE_AA)
-
-    def _draw_endpoint(self, image: np.ndarray, camera: Camera, segment: Segment) -> None:
-        pixels, distances = camera.project(segment.waypoints[-1][None, :])
-        if distances[0] <= 0.05:
-            return
-        u, v = round(pixels[0, 0]), round(pixels[0, 1])
-        rgb = palette.colour_rgb(segment.id)
-        cv2.circle(image, (u, v), 6, rgb, -1, cv2.LINE_AA)
-        cv2.circle(image, (u, v), 6, (255, 255, 255), 1, cv2.LINE_AA)
-        put_label(image, palette.label(segment.id), (u + 8, v - 6), rgb)
-
-    def _draw_marks(self, image: np.ndarray, camera: Camera) -> None:
-        world = self._world()
-        for number, name, _ in set_of_marks(world.scene):
-            position, _ = world.pose(name)
-            pixels, distances = camera.project(position[None, :])
-            if distances[0] <= 0.05:
-                continue
-            u, v = round(pixels[0, 0]), round(pixels[0, 1])
-            text = str(number)
-            (tw, th), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)
-            cv2.rectangle(image, (u - 2, v - th - 4), (u + tw + 2, v + 2), (255, 255, 255), -1)
-            cv2.rectangle(image, (u - 2, v - th - 4), (u + tw + 2, v + 2), (0, 0, 0), 1)
-            cv2.putText(image, text, (u, v - 1), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+        drawn = overlay.Drawn(camera)
+        paths, ink = overlay.draw_paths(image, camera, depth, segments)
+        tcp = overlay.draw_tcp(image, camera, np.array(self.state.tcp.position))
+        if tcp is not None:
+            drawn.markers.append(tcp)
+        anchors = overlay.draw_endpoints(image, paths, camera)
+        numbered = [(n, world.pose(name)[0]) for n, name, _ in set_of_marks(world.scene)] if marks else []
+        overlay.label_all(image, drawn, paths, anchors, numbered, ink)
+        segments_mask = np.asarray(mask, dtype=np.int64).reshape(height, width) if segmentation else None
+        return View(image, depth, segments_mask, drawn)
 
     @staticmethod
     def _draw_triad(

@@ -1,0 +1,127 @@
+"""Framing the virtual views on the work: a task's workspace box, views aimed and zoomed onto it, and how much of
+an image a box covers.
+
+A view in ``configs/views.toml`` names its framing (``ViewSpec.framing``):
+
+- ``fixed``: the camera exactly as written (eye, target, fov): the paper's fixed viewpoints (``views-paper.toml``);
+- ``workspace``: the eye as written, re-aimed and zoomed (target and vertical fov) so that the episode's workspace
+  fills the frame. The workspace is taken from the scene as reset (the task's bodies and the start TCP), so the
+  framing is fixed for a whole episode: every step of an episode is seen through the same eight cameras;
+- ``tcp``: the eye as written, looking at the current TCP, zoomed to a sphere of the sampling radius R0 around it
+  (every candidate of the step is inside it): the camera follows the gripper from state to state.
+
+Keeping the eye keeps what hides what: occlusion by the arm or a body depends only on where the camera stands, so
+every framing of a view has the occlusions the oracle evaluator computes for its written eye (``oracle.py``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from shared.cameras import Camera, ViewSpec
+
+FIXTURES = ("table", "pedestal")  # what every scene has: the cell, not the task
+WORKSPACE_MARGIN = 0.03  # metres around the task's bodies and the TCP
+FRAME_MARGIN = 0.04  # share of the frame left free around the workspace on its limiting side
+FOLLOW_RADIUS = 0.25  # metres around the TCP a following view shows: the sampling radius R0 (paper App. A)
+FOV_LIMITS = (12.0, 75.0)
+
+
+def workspace_box(
+    boxes: list[tuple[np.ndarray, np.ndarray]], tcp: np.ndarray, table_top: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The axis-aligned box around the task's bodies (their AABBs) and the TCP, from the table top up."""
+    lo = np.array(tcp, dtype=np.float64)
+    hi = lo.copy()
+    for a, b in boxes:
+        lo = np.minimum(lo, a)
+        hi = np.maximum(hi, b)
+    lo = lo - WORKSPACE_MARGIN
+    hi = hi + WORKSPACE_MARGIN
+    lo[2] = max(lo[2], table_top)  # the table itself is not work
+    return lo, hi
+
+
+def corners(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+
+
+def _basis(forward: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    side = np.cross(forward, up)
+    if float(np.linalg.norm(side)) < 1e-6:
+        raise ValueError("a view's up vector is parallel to its line of sight")
+    side /= np.linalg.norm(side)
+    return side, np.cross(side, forward)
+
+
+def aim(
+    spec: ViewSpec, points: np.ndarray, width: int, height: int, margin: float = FRAME_MARGIN
+) -> ViewSpec:
+    """``spec`` from the same eye, turned and zoomed so that ``points`` fill the frame (centred, ``margin`` free).
+
+    Turning changes the tangent-plane coordinates of the points, so the centring is iterated; it converges in a
+    few rounds for any box well in front of the eye.
+    """
+    eye = np.asarray(spec.eye, dtype=np.float64)
+    up = np.asarray(spec.up, dtype=np.float64)
+    rel = np.asarray(points, dtype=np.float64) - eye
+    forward = rel.mean(axis=0)
+    forward /= np.linalg.norm(forward)
+    aspect = width / height
+    for _ in range(6):
+        side, true_up = _basis(forward, up)
+        depth = rel @ forward
+        if np.any(depth <= 0.05):
+            raise ValueError(f"view {spec.id}: the workspace is not in front of its eye")
+        x, y = (rel @ side) / depth, (rel @ true_up) / depth
+        cx, cy = (x.max() + x.min()) / 2, (y.max() + y.min()) / 2
+        forward = forward + cx * side + cy * true_up
+        forward /= np.linalg.norm(forward)
+    side, true_up = _basis(forward, up)
+    depth = rel @ forward
+    x, y = (rel @ side) / depth, (rel @ true_up) / depth
+    half = max((y.max() - y.min()) / 2, (x.max() - x.min()) / 2 / aspect) / (1 - 2 * margin)
+    fov = float(np.clip(math.degrees(2 * math.atan(half)), *FOV_LIMITS))
+    target = eye + forward * float(np.linalg.norm(rel.mean(axis=0)))
+    return spec.model_copy(update={"target": tuple(float(v) for v in target), "fov_deg": fov})
+
+
+def sphere_points(centre: np.ndarray, radius: float) -> np.ndarray:
+    """26 points on a sphere (the directions to a cube's corners, edges and faces): its silhouette, closely."""
+    dirs = np.array(
+        [(x, y, z) for x in (-1, 0, 1) for y in (-1, 0, 1) for z in (-1, 0, 1) if (x, y, z) != (0, 0, 0)],
+        dtype=np.float64,
+    )
+    return np.asarray(centre, dtype=np.float64) + radius * dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+
+
+def frame(
+    spec: ViewSpec,
+    workspace: tuple[np.ndarray, np.ndarray] | None,
+    tcp: np.ndarray | None,
+    width: int,
+    height: int,
+) -> ViewSpec:
+    """The camera a view renders through this step, by its ``framing`` (see the module doc)."""
+    if spec.framing == "workspace" and workspace is not None:
+        return aim(spec, corners(*workspace), width, height)
+    if spec.framing == "tcp" and tcp is not None:
+        return aim(spec, sphere_points(tcp, FOLLOW_RADIUS), width, height, margin=0.0)
+    return spec
+
+
+def box_fill(camera: Camera, lo: np.ndarray, hi: np.ndarray) -> float:
+    """Share of the image covered by the box's silhouette (the hull of its projected corners, clipped to the frame).
+
+    Rasterised at the camera's resolution, so a box larger than the frame counts 1.0 and one behind the camera 0.0.
+    """
+    pixels, depth = camera.project(corners(lo, hi))
+    if np.any(depth <= 0.05):
+        return 0.0
+    hull = cv2.convexHull(np.round(np.clip(pixels, -1e6, 1e6) * 16).astype(np.int32))
+    mask = np.zeros((camera.height, camera.width), dtype=np.uint8)
+    cv2.fillConvexPoly(mask, hull, 1, lineType=cv2.LINE_8, shift=4)
+    return float(mask.mean())
