@@ -32,6 +32,8 @@ class ViewSpec(ConfigModel):
     # episode's workspace from the same eye, or following the TCP from the same eye. The oracle evaluator reads the
     # view as written: the eye (what hides what) is the same in every framing.
     framing: Literal["fixed", "workspace", "tcp"] = "fixed"
+    # ``tcp`` framing: the radius around the TCP the view shows (a close-up of the gripper's neighbourhood).
+    follow_radius: float = Field(0.12, gt=0.01, le=1.0)
 
     @model_validator(mode="after")
     def _distinct(self) -> ViewSpec:

@@ -7,8 +7,9 @@ A view in ``configs/views.toml`` names its framing (``ViewSpec.framing``):
 - ``workspace``: the eye as written, re-aimed and zoomed (target and vertical fov) so that the episode's workspace
   fills the frame. The workspace is taken from the scene as reset (the task's bodies and the start TCP), so the
   framing is fixed for a whole episode: every step of an episode is seen through the same eight cameras;
-- ``tcp``: the eye as written, looking at the current TCP, zoomed to a sphere of the sampling radius R0 around it
-  (every candidate of the step is inside it): the camera follows the gripper from state to state.
+- ``tcp``: the eye as written, looking at the current TCP, zoomed to a sphere of ``follow_radius`` around it: a
+  close-up that follows the gripper from state to state, where the short candidates of a grasp or a placement
+  (a centimetre or two: 6-10 px in a view of the whole workspace) are long enough to read.
 
 Keeping the eye keeps what hides what: occlusion by the arm or a body depends only on where the camera stands, so
 every framing of a view has the occlusions the oracle evaluator computes for its written eye (``oracle.py``).
@@ -26,8 +27,7 @@ from shared.cameras import Camera, ViewSpec
 FIXTURES = ("table", "pedestal")  # what every scene has: the cell, not the task
 WORKSPACE_MARGIN = 0.03  # metres around the task's bodies and the TCP
 FRAME_MARGIN = 0.04  # share of the frame left free around the workspace on its limiting side
-FOLLOW_RADIUS = 0.25  # metres around the TCP a following view shows: the sampling radius R0 (paper App. A)
-FOV_LIMITS = (12.0, 75.0)
+FOV_LIMITS = (8.0, 75.0)
 
 
 def workspace_box(
@@ -109,7 +109,7 @@ def frame(
     if spec.framing == "workspace" and workspace is not None:
         return aim(spec, corners(*workspace), width, height)
     if spec.framing == "tcp" and tcp is not None:
-        return aim(spec, sphere_points(tcp, FOLLOW_RADIUS), width, height, margin=0.0)
+        return aim(spec, sphere_points(tcp, spec.follow_radius), width, height, margin=0.0)
     return spec
 
 

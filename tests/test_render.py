@@ -12,7 +12,7 @@ import pytest
 from services.cli.supervisor import Supervisor
 from services.config import load_project_config
 from services.render.renderer import SceneMirror
-from shared import keys, palette, tasks
+from shared import framing, keys, palette, tasks
 from shared.cameras import Camera, load_views
 from shared.config import PROJECT_ROOT
 from shared.imaging import decode_png, set_of_marks
@@ -74,7 +74,12 @@ def _segment(cid: int, start, end) -> Segment:
 @pytest.mark.parametrize("view", sorted(VIEWS))
 def test_a_known_point_lands_on_its_projected_pixel(mirror, view):
     """The renderer gets the Camera's own matrices: the marker's silhouette is centred on Camera.project()."""
-    camera = Camera(VIEWS[view], W, H)
+    camera = mirror.camera(VIEWS[view], W, H)  # the view as the farm frames it
+    pixels, _ = camera.project(MARKER[None, :])
+    if not (
+        0 <= pixels[0, 0] < W and 0 <= pixels[0, 1] < H
+    ):  # the close-up looks elsewhere: the same eye at it
+        camera = Camera(framing.aim(VIEWS[view], framing.sphere_points(MARKER, 0.1), W, H), W, H)
     world = mirror.world
     away = np.array(cell.HOME_REFERENCE) + [
         np.pi,
@@ -103,15 +108,16 @@ def test_a_known_point_lands_on_its_projected_pixel(mirror, view):
 
 
 def test_each_candidate_has_the_same_colour_in_every_view(mirror):
+    # Inside the scene's workspace (the marker and the TCP), which the default views frame.
     segments = [
-        _segment(1, (-0.25, 0.05, 0.9), (-0.25, 0.15, 0.76)),
-        _segment(2, (0.0, 0.05, 0.9), (0.05, 0.2, 0.76)),
-        _segment(3, (0.25, 0.05, 0.9), (0.3, 0.1, 0.76)),
+        _segment(1, (-0.06, 0.02, 0.92), (-0.07, 0.12, 0.78)),
+        _segment(2, (0.0, 0.02, 0.92), (0.02, 0.2, 0.8)),
+        _segment(3, (0.06, 0.02, 0.92), (0.08, 0.08, 0.78)),
     ]
     seen = 0
     for view, spec in VIEWS.items():
         image = decode_png(mirror.render(spec, W, H, segments, marks=False, axes=[])).astype(int)
-        camera = Camera(spec, W, H)
+        camera = mirror.camera(spec, W, H)
         for segment in segments:
             ((u, v),) = np.round(camera.project(segment.waypoints[-1][None, :])[0]).astype(int)
             if not (4 <= u < W - 4 and 4 <= v < H - 4):
@@ -142,7 +148,7 @@ def test_hidden_parts_of_a_path_are_drawn_thin_and_dashed():
         path = _segment(2, (-0.25, 0.12, 0.78), (0.30, 0.12, 0.78))
         spec = VIEWS[1]  # the front view looks at the path through the wall's right half
         image = decode_png(m.render(spec, W, H, [path], marks=False, axes=[])).astype(int)
-        camera = Camera(spec, W, H)
+        camera = m.camera(spec, W, H)
         colour = np.array(palette.colour_rgb(2))
 
         def ink(x0: float, x1: float) -> float:

@@ -2,7 +2,7 @@
 
     ag up | demo | tasks                        run the system, one episode, the task list
     ag check-tasks | replay | refine | export | real2sim | home
-    ag bench tasks | render | latency | filter | rtde
+    ag bench tasks | render | latency | filter | rtde | legibility
 
 Every command is a module of ``services.cli`` with ``main(argv, prog) -> int``, its own ``--help``, ``--config`` /
 ``$AG_CONFIG`` and ``--set``, and the exit codes of ``services.cli.common`` (0 ok, 1 failed, 2 bad input, 130
@@ -35,6 +35,10 @@ BENCHES = {
     "render": ("services.cli.bench.render", "the render farm's request-to-images latency"),
     "latency": ("services.cli.bench.latency", "a decision step's latency against its critical path"),
     "filter": ("services.cli.bench.filter", "the twin's feasibility filter and validation time"),
+    "legibility": (
+        "services.cli.bench.legibility",
+        "can a model read the views: label collisions, legible candidates, workspace framing",
+    ),
     "rtde": (
         "services.cli.bench.rtde",
         "the RTDE driver's 125 Hz loop under CPU load, against the fake controller",

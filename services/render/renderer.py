@@ -86,6 +86,9 @@ class SceneMirror:
                 continue
             lo, hi = pb.getAABB(body, world.links[name], physicsClientId=world.client)
             boxes.append((np.array(lo), np.array(hi)))
+        if not boxes and "table" in world.ids:  # a scene with no task bodies: the whole table is the work
+            lo, hi = pb.getAABB(world.ids["table"], -1, physicsClientId=world.client)
+            boxes.append((np.array(lo), np.array(hi)))
         return framing.workspace_box(boxes, world.tcp()[0], cell.TABLE_HEIGHT)
 
     def _choose_renderer(self, client: int) -> None:
