@@ -113,15 +113,25 @@ def frame(
     return spec
 
 
-def box_fill(camera: Camera, lo: np.ndarray, hi: np.ndarray) -> float:
-    """Share of the image covered by the box's silhouette (the hull of its projected corners, clipped to the frame).
+def box_coverage(camera: Camera, lo: np.ndarray, hi: np.ndarray) -> tuple[float, float]:
+    """(share of the image the box's silhouette covers, share of the silhouette inside the image).
 
-    Rasterised at the camera's resolution, so a box larger than the frame counts 1.0 and one behind the camera 0.0.
+    The silhouette is the hull of the projected corners, rasterised at the camera's resolution for the first share
+    (a box larger than the frame covers 1.0, one behind the camera 0.0); the second says how much of the box a
+    close-up leaves out.
     """
     pixels, depth = camera.project(corners(lo, hi))
     if np.any(depth <= 0.05):
-        return 0.0
-    hull = cv2.convexHull(np.round(np.clip(pixels, -1e6, 1e6) * 16).astype(np.int32))
+        return 0.0, 0.0
+    points = np.clip(pixels, -1e6, 1e6)
+    hull = cv2.convexHull(np.round(points * 16).astype(np.int32))
     mask = np.zeros((camera.height, camera.width), dtype=np.uint8)
     cv2.fillConvexPoly(mask, hull, 1, lineType=cv2.LINE_8, shift=4)
-    return float(mask.mean())
+    inside = float(mask.sum())
+    area = float(cv2.contourArea(cv2.convexHull(points.astype(np.float32))))
+    return inside / mask.size, min(1.0, inside / area) if area > 0 else 0.0
+
+
+def box_fill(camera: Camera, lo: np.ndarray, hi: np.ndarray) -> float:
+    """Share of the image covered by the box's silhouette (``box_coverage``'s first share)."""
+    return box_coverage(camera, lo, hi)[0]

@@ -11,7 +11,8 @@ mask and depth buffer of that same render:
   than the renderer's occlusion margin, not counting a body the endpoint lies in: the object a grasp closes on,
   the cup the TCP dips into); and its label is inside the frame and collides with no other label or marker. A
   hidden endpoint is named by what hides it: ``robot`` (the arm or the gripper) or a body;
-- workspace fill: the share of the image covered by a given workspace box (``shared.framing.box_fill``).
+- workspace fill: the share of the image covered by a given workspace box, and the share of that box's silhouette
+  that is inside the frame (``shared.framing.box_coverage``).
 """
 
 from __future__ import annotations
@@ -56,6 +57,7 @@ class ViewReading:
     colliding_pairs: int
     labels_outside: int
     workspace_fill: float
+    workspace_shown: float  # share of the workspace's silhouette inside the frame (a close-up shows a part)
 
     @property
     def legible(self) -> int:
@@ -136,5 +138,5 @@ def read_view(
     ]
     bad, pairs = colliding_pairs(drawn.labels)
     outside = sum(not p.box.inside(width, height) for p in drawn.labels)
-    fill = framing.box_fill(drawn.camera, *workspace)
-    return view, ViewReading(spec.id, readings, pairs, bad, outside, fill)
+    fill, shown = framing.box_coverage(drawn.camera, *workspace)
+    return view, ViewReading(spec.id, readings, pairs, bad, outside, fill, shown)

@@ -25,7 +25,6 @@ import numpy as np
 
 from shared import palette
 from shared.cameras import Camera
-from shared.geometry import densify
 from shared.labels import Box, LabelRequest, Marker, Placement, place_labels
 from shared.messages import Segment
 
@@ -87,12 +86,25 @@ def _text_size(text: str, scale: float, thickness: int, pad: int) -> tuple[int, 
     return tw + 2 * pad, th + base + 2 * pad - 1, base
 
 
+def _densify(points: np.ndarray, spacing: float) -> np.ndarray:
+    """``shared.geometry.densify`` without a Python loop (the same points): it runs for every path of every view."""
+    points = np.asarray(points, dtype=np.float64)
+    if len(points) < 2:
+        return points.copy()
+    gaps = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    counts = np.maximum(1, np.ceil(gaps / spacing).astype(np.int64))
+    piece = np.repeat(np.arange(len(gaps)), counts)
+    k = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts) + 1
+    a, b = points[piece], points[piece + 1]
+    return np.vstack([points[:1], a + (b - a) * (k / counts[piece])[:, None]])
+
+
 class _Path:
     """A candidate's projected, depth-tested path."""
 
     def __init__(self, camera: Camera, depth: np.ndarray, segment: Segment) -> None:
         self.segment = segment
-        points = densify(segment.waypoints, 0.005)
+        points = _densify(segment.waypoints, 0.005)
         self.pixels, self.distances = camera.project(points)
         self.front = self.distances > NEAR
         u = np.clip(np.round(self.pixels[:, 0]).astype(int), 0, camera.width - 1)

@@ -10,12 +10,14 @@ from __future__ import annotations
 
 import importlib.util
 import logging
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from services.render import overlay
+from services.render.layers import StaticLayer, composite
 from shared import framing
 from shared.cameras import Camera, ViewSpec
 from shared.errors import StateError
@@ -54,6 +56,8 @@ class SceneMirror:
         self.world: World | None = None
         self.state: TwinState | None = None
         self.workspace: tuple[np.ndarray, np.ndarray] | None = None
+        self.static: StaticLayer | None = None
+        self._cameras: OrderedDict[tuple[object, ...], Camera] = OrderedDict()
         self._pb_renderer = pb.ER_TINY_RENDERER
 
     @property
@@ -70,12 +74,15 @@ class SceneMirror:
         return self.world
 
     def load(self, scene: SceneSpec) -> None:
-        if self.world is not None:
-            self.world.close()
+        self.close()
         self._pb_renderer, self.renderer_name = pb.ER_TINY_RENDERER, "tiny"
         self.world = World(scene, gravity=False, on_connect=self._choose_renderer)
         self.state = None
-        self.workspace = self._workspace(self.world)
+        self.workspace = self._workspace(self.world)  # before the static layer hides its bodies
+        self._cameras.clear()
+        # TinyRenderer only: EGL draws the whole scene in one pass (its cost does not grow with covered pixels).
+        if self._pb_renderer == pb.ER_TINY_RENDERER:
+            self.static = StaticLayer(scene, self.world)
 
     @staticmethod
     def _workspace(world: World) -> tuple[np.ndarray, np.ndarray]:
@@ -106,6 +113,9 @@ class SceneMirror:
         self.state = state
 
     def close(self) -> None:
+        if self.static is not None:
+            self.static.close()
+            self.static = None
         if self.world is not None:
             self.world.close()
             self.world = None
@@ -113,8 +123,28 @@ class SceneMirror:
     # ------------------------------------------------------------------------------------------ drawing
     def camera(self, spec: ViewSpec, width: int, height: int) -> Camera:
         """The camera ``spec`` renders through now: its framing applied to this episode's workspace and TCP."""
-        tcp = np.array(self.state.tcp.position) if self.state is not None else None
-        return Camera(framing.frame(spec, self.workspace, tcp, width, height), width, height)
+        tcp = tuple(self.state.tcp.position) if self.state is not None and spec.framing == "tcp" else None
+        # A workspace view is one camera for the whole episode, a close-up one per TCP position.
+        key = (
+            spec.eye,
+            spec.target,
+            spec.up,
+            spec.fov_deg,
+            spec.framing,
+            spec.follow_radius,
+            width,
+            height,
+            tcp,
+        )
+        camera = self._cameras.get(key)
+        if camera is None:
+            framed = framing.frame(
+                spec, self.workspace, None if tcp is None else np.array(tcp), width, height
+            )
+            camera = self._cameras[key] = Camera(framed, width, height)
+            while len(self._cameras) > 64:
+                self._cameras.popitem(last=False)
+        return camera
 
     def render(
         self,
@@ -156,7 +186,13 @@ class SceneMirror:
             physicsClientId=world.client,
         )
         image = np.ascontiguousarray(np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3])
-        depth = camera.depth_from_buffer(np.asarray(depth_buffer, dtype=np.float64).reshape(height, width))
+        buffer = np.array(depth_buffer, dtype=np.float32).reshape(
+            height, width
+        )  # a copy: composited in place
+        segments_mask = np.asarray(mask, dtype=np.int64).reshape(height, width) if segmentation else None
+        if self.static is not None:
+            image, buffer, segments_mask = composite(self.static.draw(camera), image, buffer, segments_mask)
+        depth = camera.depth_from_buffer(buffer)  # float32: sub-millimetre at these distances
         for name in axes:
             position, orientation = world.pose(name) if name in world.ids else (None, None)
             if position is not None:
@@ -174,7 +210,6 @@ class SceneMirror:
         anchors = overlay.draw_endpoints(image, paths, camera)
         numbered = [(n, world.pose(name)[0]) for n, name, _ in set_of_marks(world.scene)] if marks else []
         overlay.label_all(image, drawn, paths, anchors, numbered, ink)
-        segments_mask = np.asarray(mask, dtype=np.int64).reshape(height, width) if segmentation else None
         return View(image, depth, segments_mask, drawn)
 
     @staticmethod

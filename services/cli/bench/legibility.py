@@ -264,6 +264,9 @@ def _summary(readings: list[ViewReading]) -> dict[str, Any]:
         "label_overlap_rate": round(sum(r.colliding_pairs for r in readings) / pairs, 4) if pairs else 0.0,
         "legible_rate": round(sum(r.legible for r in readings) / candidates, 4) if candidates else 0.0,
         "workspace_fill": round(statistics.fmean(r.workspace_fill for r in readings), 4) if readings else 0.0,
+        "workspace_shown": round(statistics.fmean(r.workspace_shown for r in readings), 4)
+        if readings
+        else 0.0,
         "labels_outside_frame": sum(r.labels_outside for r in readings),
         "short_path_rate": round(sum(c.path_px < 12 for r in readings for c in r.candidates) / candidates, 4)
         if candidates
