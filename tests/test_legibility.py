@@ -217,6 +217,32 @@ def test_rendering_stays_deterministic_and_the_mask_does_not_change_the_colours(
     assert np.array_equal(masked.image, decode_png(first))
 
 
+def test_the_static_layer_composite_is_the_single_render():
+    """Static bodies drawn in their own client and composited by depth give the pixels of one render of it all."""
+    scene = tasks.load_task("shape_matching").reset(0)  # table, pedestal and the slotted board are static
+    mirror = SceneMirror("tiny")
+    plain = World(scene, gravity=False)
+    try:
+        mirror.load(scene)
+        mirror.apply(plain.snapshot("e", 1))
+        assert mirror.static is not None and set(mirror.static.names) == {"table", "pedestal", "board"}
+        for spec in load_views().values():
+            camera = mirror.camera(spec, W, H)
+            _, _, rgba, _, _ = pb.getCameraImage(
+                W, H, camera.view_list, camera.projection_list, renderer=pb.ER_TINY_RENDERER,
+                physicsClientId=plain.client,
+            )  # fmt: skip
+            single = np.asarray(rgba, dtype=np.uint8).reshape(H, W, 4)[:, :, :3]
+            drawn = mirror.draw(spec, W, H, [], False, []).image
+            (u, v) = camera.project(np.array(plain.tcp()[0])[None, :])[0][0]
+            rows, cols = np.ogrid[:H, :W]
+            ring = (cols - u) ** 2 + (rows - v) ** 2 <= 11**2  # the TCP ring, the only overlay drawn here
+            assert np.array_equal(drawn[~ring], single[~ring]), spec.name
+    finally:
+        plain.close()
+        mirror.close()
+
+
 # ------------------------------------------------------------------------------------------------ benchmark
 def test_the_benchmark_prints_its_measures(capsys):
     code = bench.main(["--tasks", "sponge_stacking", "--scenes", "2", "--json"])
