@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 
 from shared.cameras import Camera, ViewSpec
+from shared.errors import ConfigError
 
 FIXTURES = ("table", "pedestal")  # what every scene has: the cell, not the task
 WORKSPACE_MARGIN = 0.03  # metres around the task's bodies and the TCP
@@ -49,10 +50,12 @@ def corners(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
 
 
-def _basis(forward: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _basis(forward: np.ndarray, up: np.ndarray, view: int) -> tuple[np.ndarray, np.ndarray]:
     side = np.cross(forward, up)
-    if float(np.linalg.norm(side)) < 1e-6:
-        raise ValueError("a view's up vector is parallel to its line of sight")
+    # Nearly parallel is as bad as parallel: the image would turn half round as the aim crosses the up vector
+    # (a view straight down needs a horizontal ``up``).
+    if float(np.linalg.norm(side)) < 0.1:
+        raise ConfigError(f"view {view}: its up vector {tuple(up)} is (nearly) along its line of sight")
     side /= np.linalg.norm(side)
     return side, np.cross(side, forward)
 
@@ -72,15 +75,15 @@ def aim(
     forward /= np.linalg.norm(forward)
     aspect = width / height
     for _ in range(6):
-        side, true_up = _basis(forward, up)
+        side, true_up = _basis(forward, up, spec.id)
         depth = rel @ forward
         if np.any(depth <= 0.05):
-            raise ValueError(f"view {spec.id}: the workspace is not in front of its eye")
+            raise ConfigError(f"view {spec.id}: the workspace is not in front of its eye {spec.eye}")
         x, y = (rel @ side) / depth, (rel @ true_up) / depth
         cx, cy = (x.max() + x.min()) / 2, (y.max() + y.min()) / 2
         forward = forward + cx * side + cy * true_up
         forward /= np.linalg.norm(forward)
-    side, true_up = _basis(forward, up)
+    side, true_up = _basis(forward, up, spec.id)
     depth = rel @ forward
     x, y = (rel @ side) / depth, (rel @ true_up) / depth
     half = max((y.max() - y.min()) / 2, (x.max() - x.min()) / 2 / aspect) / (1 - 2 * margin)

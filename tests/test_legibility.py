@@ -172,6 +172,25 @@ def test_workspace_framing_keeps_the_eye_and_fills_the_frame_with_the_workspace(
         assert fill > 2 * framing.box_fill(Camera(load_views(PAPER)[spec.id], W, H), lo, hi), spec.name
 
 
+def test_every_task_sees_the_top_view_the_same_way_up():
+    """Framing re-aims the straight-down view per task; its horizontal up vector keeps the robot at the top."""
+    top = next(v for v in load_views().values() if v.name == "top")
+    for name in tasks.task_names():
+        scene = tasks.load_task(name).reset(0)
+        mirror = SceneMirror("tiny")
+        try:
+            mirror.load(scene)
+            camera = mirror.camera(top, W, H)
+            (base, plus_x), _ = camera.project(np.array([[0.0, -0.34, 0.7], [0.3, 0.0, 0.7]]))
+            assert base[1] < H / 3, name  # the robot's base: at the top of the image
+            assert plus_x[0] < W / 2, name  # +x: to the left, as in the paper's top view
+        finally:
+            mirror.close()
+    paper = Camera(load_views(PAPER)[5], W, H)
+    (base, plus_x), _ = paper.project(np.array([[0.0, -0.34, 0.7], [0.3, 0.0, 0.7]]))
+    assert base[1] < H / 3 and plus_x[0] < W / 2
+
+
 def test_the_close_up_follows_the_tcp(sponge):
     mirror, _, state = sponge
     spec = next(v for v in load_views().values() if v.framing == "tcp")

@@ -86,7 +86,9 @@ def _contains(mirror: SceneMirror, name: str, point: np.ndarray) -> bool:
         return False
     spec = world.specs[name]
     position, orientation = world.pose(name)
-    return min(signed_distance(spec, position, orientation, point), grip_distance(spec, position, orientation, point)) <= INSIDE  # fmt: skip
+    surface = signed_distance(spec, position, orientation, point)
+    envelope = grip_distance(spec, position, orientation, point)  # a cup's or a ring's solid envelope
+    return min(surface, envelope) <= INSIDE
 
 
 def occluder(mirror: SceneMirror, view: View, candidate: DrawnCandidate, endpoint: np.ndarray) -> str | None:

@@ -245,12 +245,30 @@ def _leader(image: np.ndarray, placement: Placement, rgb: tuple[int, int, int], 
     cv2.line(image, start, end, rgb, 2 if outline else 1, cv2.LINE_AA)
 
 
-def _box(image: np.ndarray, box: Box, fill: tuple[int, int, int], text: str, ink: tuple[int, int, int],
-         scale: float, thickness: int, pad: int) -> None:  # fmt: skip
+@dataclass(frozen=True)
+class _Style:
+    scale: float
+    thickness: int
+    pad: int
+
+
+CANDIDATE_STYLE = _Style(LABEL_SCALE, LABEL_THICKNESS, LABEL_PAD)
+MARK_STYLE = _Style(MARK_SCALE, MARK_THICKNESS, MARK_PAD)
+
+
+def _box(
+    image: np.ndarray,
+    box: Box,
+    fill: tuple[int, int, int],
+    text: str,
+    ink: tuple[int, int, int],
+    style: _Style,
+) -> None:
     cv2.rectangle(image, (box.x0, box.y0), (box.x1 - 1, box.y1 - 1), fill, -1)
     cv2.rectangle(image, (box.x0, box.y0), (box.x1 - 1, box.y1 - 1), BLACK, 1)
-    _, _, base = _text_size(text, scale, thickness, pad)
-    cv2.putText(image, text, (box.x0 + pad, box.y1 - pad - base), FONT, scale, ink, thickness, cv2.LINE_AA)
+    _, _, base = _text_size(text, style.scale, style.thickness, style.pad)
+    origin = (box.x0 + style.pad, box.y1 - style.pad - base)
+    cv2.putText(image, text, origin, FONT, style.scale, ink, style.thickness, cv2.LINE_AA)
 
 
 def label_all(
@@ -288,13 +306,12 @@ def label_all(
     for key in mark_keys:  # marks first: candidate labels are what the model must read, they go on top
         p = placements[key]
         _leader(image, p, BLACK, outline=False)
-        _box(image, p.box, WHITE, key.split(":")[1], BLACK, MARK_SCALE, MARK_THICKNESS, MARK_PAD)
+        _box(image, p.box, WHITE, key.split(":")[1], BLACK, MARK_STYLE)
         drawn.marks.append(p)
     for key, (text, rgb) in texts.items():
         p = placements[key]
         _leader(image, p, rgb, outline=True)
-        _box(image, p.box, rgb, text, BLACK if _luminance(rgb) > 0.45 else WHITE, LABEL_SCALE, LABEL_THICKNESS,
-             LABEL_PAD)  # fmt: skip
+        _box(image, p.box, rgb, text, BLACK if _luminance(rgb) > 0.45 else WHITE, CANDIDATE_STYLE)
     labels = {p.key: p for p in placements.values()}
     for path, (marker, at_end) in zip(paths, anchors, strict=True):
         end = path.pixels[-1]
