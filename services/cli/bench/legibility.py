@@ -51,7 +51,9 @@ from services.cli.common import (
 )
 from services.cli.reference import ReferenceSolver, ScriptFailure
 from services.config import ProjectConfig
+from services.control.config import PlannerConfig
 from services.control.planner import DirectionalPrior, ProposalSampler, schedule
+from services.control.store import EpisodeStore
 from services.evaluator.config import OracleEvaluatorConfig
 from services.evaluator.oracle import Oracle
 from services.fusion.decider import Decider
@@ -67,12 +69,14 @@ from shared.messages import (
     LAYOUT_VIEW,
     AssessReply,
     AssessRequest,
+    DecideReply,
     DecideRequest,
     FilterRequest,
     Gripper,
     SceneSpec,
     Segment,
     TwinState,
+    ValidateReply,
     ViewImage,
 )
 from shared.sim import cell
@@ -107,7 +111,9 @@ class TaskScenes:
 class _Recorder(ReferenceSolver):
     """The reference solution, keeping the state and a control-loop candidate set before each of its moves."""
 
-    def __init__(self, twin: DigitalTwin, sampler: ProposalSampler, planner: Any, seed: int) -> None:
+    def __init__(
+        self, twin: DigitalTwin, sampler: ProposalSampler, planner: PlannerConfig, seed: int
+    ) -> None:
         super().__init__(twin)
         self.sampler, self.planner = sampler, planner
         self.rng = np.random.default_rng(seed)
@@ -115,7 +121,7 @@ class _Recorder(ReferenceSolver):
         self.tcp_points: list[np.ndarray] = [self.tcp()]
         self._stage_steps: dict[int, int] = defaultdict(int)
 
-    def move(self, stage: int, target: np.ndarray, gripper: Gripper = "none") -> Any:
+    def move(self, stage: int, target: np.ndarray, gripper: Gripper = "none") -> ValidateReply:
         state = self.twin.snapshot()
         here = np.array(state.tcp.position)
         t_stage = self._stage_steps[stage]
@@ -168,8 +174,6 @@ def reference_scenes(config: ProjectConfig, names: list[str], seed: int, per_tas
 
 def store_scenes(config: ProjectConfig, path: str, episodes: int) -> list[TaskScenes]:
     """The recorded steps of a study: every step with its state, feasible segments and active views."""
-    from services.control.store import EpisodeStore  # only this source needs the store
-
     store = EpisodeStore.existing(resolve_path(path))
     out = []
     try:
@@ -241,7 +245,9 @@ class _Fusion:
             raise AGError("no scene to assess")
         return self.oracles[name].assess(request, *self.context)
 
-    def choose(self, task: tasks.TaskSpec, scene: SceneSpec, step: Scene, active: list[int], index: int):
+    def choose(
+        self, task: tasks.TaskSpec, scene: SceneSpec, step: Scene, active: list[int], index: int
+    ) -> DecideReply:
         request = DecideRequest(
             episode_id=f"legibility-{task.name}",
             step=index,
