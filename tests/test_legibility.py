@@ -12,6 +12,7 @@ import pytest
 
 from services.cli.bench import legibility as bench
 from services.config import load_project_config
+from services.render.labels import LabelRequest, Marker, colliding_pairs, place_labels
 from services.render.legibility import read_view
 from services.render.overlay import LABEL_PAD, LABEL_SCALE, LABEL_THICKNESS, _text_size
 from services.render.renderer import SceneMirror
@@ -19,7 +20,6 @@ from shared import framing, palette, tasks
 from shared.cameras import Camera, ViewSpec, load_views
 from shared.config import PROJECT_ROOT
 from shared.imaging import decode_png
-from shared.labels import LabelRequest, Marker, colliding_pairs, place_labels
 from shared.messages import Segment
 from shared.sim.bullet import pb
 from shared.sim.world import World

@@ -4,7 +4,7 @@ For one view of one step (``read_view``), drawn exactly as the render farm draws
 mask and depth buffer of that same render:
 
 - label collisions: of every pair of labels in the view (candidate ids and Set-of-Mark numbers), the pairs whose
-  boxes intersect or where one covers the other's marker (``shared.labels.colliding_pairs``); and the labels that
+  boxes intersect or where one covers the other's marker (``services.render.labels.colliding_pairs``); and the labels that
   leave the frame;
 - per candidate, legible when: its path is at least ``MIN_PATH_PX`` long inside the frame; its endpoint is inside
   the frame and not hidden (at most half of the pixels around it show a surface nearer than the endpoint by more
@@ -22,11 +22,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services.render.labels import Placement, colliding_pairs
 from services.render.overlay import OCCLUSION_MARGIN, Drawn, DrawnCandidate
 from services.render.renderer import SceneMirror, View
 from shared import framing
 from shared.cameras import ViewSpec
-from shared.labels import Placement, colliding_pairs
 from shared.messages import Segment
 from shared.sim.shapes import grip_distance, signed_distance
 

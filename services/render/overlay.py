@@ -10,7 +10,7 @@ path stays ≥ 3 px, an endpoint dot 11 px across and a label's text about 10 px
   crowd the TCP stay on top.
 - An arrow head just before the endpoint gives the direction; the endpoint is a filled dot (a hollow ring when the
   endpoint itself is hidden behind geometry); the TCP where every path starts is a black-and-white ring.
-- Labels (candidate ids, Set-of-Mark numbers) are placed by ``shared.labels.place_labels``: never on another label
+- Labels (candidate ids, Set-of-Mark numbers) are placed by ``services.render.labels.place_labels``: never on another label
   or on any marker, always inside the frame, with a leader line when pushed away from a crowded anchor. A candidate's
   label is a box in its colour with its id; a mark is a white box with its number.
 """
@@ -23,9 +23,9 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from services.render.labels import Box, LabelRequest, Marker, Placement, place_labels
 from shared import palette
 from shared.cameras import Camera
-from shared.labels import Box, LabelRequest, Marker, Placement, place_labels
 from shared.messages import Segment
 
 OCCLUSION_MARGIN = 0.015  # metres: a path point this far behind the visible surface counts as hidden
