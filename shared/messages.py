@@ -515,6 +515,9 @@ class DecideRequest(Message):
 class CandidateScore(Message):
     id: int
     score: float  # S_j (Eq. 3)
+    # The fused per-criterion scores (safety, alignment, efficiency, plausibility): Eq. 3 before the criterion
+    # weights, sum_v alpha_v mean_m s_{m,v,j,k}. None where the decision had none (PIVOT-style picks).
+    criteria: tuple[float, float, float, float] | None = None
 
 
 class ViewScore(Message):

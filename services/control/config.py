@@ -43,7 +43,51 @@ class PlannerConfig(ConfigModel):
     n_min: int = Field(3, ge=1, le=32, description="candidates late in a stage")
     min_length: float = Field(0.01, gt=0, description="shortest sampled segment, metres")
     exploration: float = Field(
-        0.34, ge=0, le=1, description="share of guided proposals drawn uniformly instead"
+        0.34,
+        ge=0,
+        le=1,
+        description="share of guided proposals drawn uniformly on the sphere instead (project's; the paper: 0)",
+    )
+    lengths: Literal["log_uniform", "uniform"] = Field(
+        "log_uniform",
+        description="segment lengths up to R: log_uniform (project's: every scale equally likely, so centimetre "
+        "moves that finish a grasp are proposed) or uniform (the paper states only the radius)",
+    )
+    prior: Literal["best_gradient", "score_weighted"] = Field(
+        "best_gradient",
+        description="the directional prior's axis: best_gradient (project's: the best direction turned toward the "
+        "score gradient) or score_weighted (the paper's text: the directions weighted by their scores S_j)",
+    )
+    barren_reset: bool = Field(
+        True,
+        description="a step with nothing feasible restarts the stage's schedule and drops guidance (project's); "
+        "false: the schedule and the last guidance carry on (the paper has no such rule)",
+    )
+    constrained_proposals: bool = Field(
+        True,
+        description="project's addition: proposals respect the stage's motion constraint: along a held "
+        "articulated link's joint within its range, inside a carried body's lift band, with what hangs below "
+        "the TCP above the table; false: the paper's free sampling (the filter drops what violates them)",
+    )
+    hold_alignment: float | None = Field(
+        4.0,
+        ge=1,
+        le=10,
+        description="project's: a chosen candidate whose fused task alignment is below this is not executed (the "
+        "evaluators judge it moves away from the stage goal; 4 is the oracle's no-progress score): the step is "
+        "held and the next samples again from the same state with its scores as guidance; null: the paper's "
+        "rule, the best candidate always proceeds",
+    )
+    hold_shrink: float | None = Field(
+        0.5,
+        gt=0,
+        lt=1,
+        description="project's: a held step multiplies the sampling radius by this (a trust region: every candidate "
+        "overshot or missed), a step that moves divides it again, up to the schedule's R; null: R follows only "
+        "the schedule (the paper)",
+    )
+    max_holds: int = Field(
+        3, ge=1, description="consecutive held steps after which the best candidate proceeds anyway"
     )
     max_steps: int = Field(80, ge=1, description="steps before an episode gives up (a task may set fewer)")
     pivot_iterations: int = Field(

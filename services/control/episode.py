@@ -13,13 +13,20 @@ import logging
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 
 from services.config import ProjectConfig
-from services.control.planner import DirectionalPrior, ProposalSampler, Schedule, schedule
+from services.control.planner import (
+    DirectionalPrior,
+    MotionConstraint,
+    ProposalSampler,
+    Schedule,
+    motion_constraint,
+    schedule,
+)
 from services.control.records import CandidateRecord, EpisodeRecord, StepRecord
 from services.control.store import EpisodeStore
 from shared import keys, tasks
@@ -38,6 +45,7 @@ from shared.messages import (
     FilterRequest,
     Proposal,
     ResetRequest,
+    SceneSpec,
     Segment,
     TwinState,
     ValidateReply,
@@ -49,7 +57,7 @@ log = logging.getLogger("ag.control")
 
 @dataclass
 class _Outcome:
-    kind: str  # barren | rejected | moved | halted
+    kind: str  # barren | held | rejected | moved | halted
     # A barren step caused by services (no evaluator answered) waits before the next; "nothing feasible" is the
     # twin's answer about the geometry, and the next step's new sample needs no wait.
     backoff: bool = False
@@ -83,6 +91,8 @@ class EpisodeRunner:
         self._seq = 0
         self._aborted: str | None = None
         self._axis_goal: AxisGoal | None = None  # the last filter's object orientation target
+        self._scene: SceneSpec | None = None  # the twin's scene of this episode, from its reset
+        self._holds = 0  # consecutive held steps (``[planner] hold_alignment``)
         cell = config.cell
         self.twin_key = lambda ep: ep.key(cell, config.twin.instance)
         self.exec_key = lambda ep: ep.key(cell, config.executor.instance)
@@ -156,8 +166,10 @@ class EpisodeRunner:
         )
         record.backend = begin.backend
         record.scene = reset.scene.model_dump(mode="json")
+        self._scene = reset.scene
         state = reset.state
         stage, stage_step, barren = 0, 0, 0
+        trust = math.inf  # the held-step trust region on R (``[planner] hold_shrink``)
         prior: DirectionalPrior | None = None
         active_views: list[int] = []
         view_prior: list[tuple[int, float]] = []
@@ -167,6 +179,8 @@ class EpisodeRunner:
                 raise asyncio.CancelledError
             uniform = record.variant == "vgtg"
             plan = schedule(planner, 0 if uniform else stage_step)
+            if trust < plan.radius and not uniform:
+                plan = replace(plan, radius=trust)
             step = StepRecord(
                 index=index,
                 stage=stage,
@@ -192,7 +206,10 @@ class EpisodeRunner:
             record.cost_usd += sum(float(e.get("cost_usd", 0.0)) for e in step.evaluators)
             if outcome.kind == "barren":
                 barren += 1
-                prior, stage_step = None, 0  # fall back to the stage's initial R and θ, no guidance
+                if planner.barren_reset:
+                    prior, stage_step = None, 0  # fall back to the stage's initial R and θ, no guidance
+                else:
+                    stage_step += 1
                 if barren >= planner.max_barren_steps:
                     return "failed", f"{barren} barren steps in a row: {step.outcome}"
                 if outcome.backoff:
@@ -209,6 +226,14 @@ class EpisodeRunner:
             ] or view_prior
             if outcome.kind == "halted":
                 return "failed", step.outcome
+            self._holds = self._holds + 1 if outcome.kind == "held" else 0
+            if planner.hold_shrink is not None:
+                # A trust region on the sampling radius: a held step (every candidate moved away from the goal)
+                # halves it, a step that moved the robot lets it grow back toward the schedule's R.
+                if outcome.kind == "held":
+                    trust = max(2 * planner.min_length, min(trust, plan.radius) * planner.hold_shrink)
+                elif outcome.kind == "moved":
+                    trust = trust / planner.hold_shrink
             prior = outcome.prior
             if outcome.state is not None:
                 state = outcome.state
@@ -223,7 +248,7 @@ class EpisodeRunner:
             if outcome.transition:
                 stage = min(stage + 1, len(self.task.stages) - 1)
                 record.stage = stage
-                stage_step, prior = 0, None
+                stage_step, prior, trust = 0, None, math.inf
             else:
                 stage_step += 1
         return "failed", f"step limit of {max_steps} reached in stage {self.task.stages[stage].name}"
@@ -323,7 +348,8 @@ class EpisodeRunner:
         picked endpoints (with a floor on its spread) and resampled, for a few iterations; the last best pick is
         executed. Candidate generation, filtering, rendering and execution are the same as AntiGrounding's."""
         planner = self.config.planner
-        proposals = self.sampler.propose(origin, plan, None, self.rng)
+        constraint = self._constraint(step, state)
+        proposals = self.sampler.propose(origin, plan, None, self.rng, constraint)
         segments: list[Segment] = []
         decision: DecideReply | None = None
         calls = tokens = 0
@@ -346,7 +372,7 @@ class EpisodeRunner:
             ends = np.array([s.waypoints[-1] for s in picked])
             mean = ends.mean(axis=0)
             spread = np.maximum(ends.std(axis=0), planner.pivot_min_std)
-            proposals = self.sampler.gaussian(mean, spread, plan.count, self.rng)
+            proposals = self.sampler.gaussian(mean, spread, plan.count, self.rng, origin, constraint)
         step.vlm_calls, step.tokens = calls, tokens
         return segments, decision
 
@@ -368,7 +394,8 @@ class EpisodeRunner:
                 return _Outcome("barren")
             decision = pivot_decision
         else:
-            segments = await self._filter(step, state, self.sampler.propose(origin, plan, prior, self.rng))
+            proposals = self.sampler.propose(origin, plan, prior, self.rng, self._constraint(step, state))
+            segments = await self._filter(step, state, proposals)
             if not segments:
                 step.outcome = "no feasible candidate"
                 return _Outcome("barren")
@@ -379,9 +406,14 @@ class EpisodeRunner:
         chosen = next(s for s in segments if s.id == decision.chosen)
         self.event("chosen", step.index, id=decision.chosen, score=step.chosen_score, signals=step.signals)
         scores = {s.id: s.score for s in decision.scores}
+        rule = self.config.planner.prior
         next_prior = DirectionalPrior.from_scores(
-            origin, [s.waypoints[-1] for s in segments], [scores.get(s.id, 0.0) for s in segments]
+            origin, [s.waypoints[-1] for s in segments], [scores.get(s.id, 0.0) for s in segments], rule
         )
+        held = self._hold(decision)
+        if held is not None:
+            step.outcome = held
+            return _Outcome("held", prior=next_prior)
 
         t = time.perf_counter()
         validation: ValidateReply = await self.bus.request(
@@ -406,7 +438,9 @@ class EpisodeRunner:
             penalised = [
                 scores.get(s.id, 0.0) if s.id != chosen.id else min(scores.values()) - 1.0 for s in segments
             ]
-            retry_prior = DirectionalPrior.from_scores(origin, [s.waypoints[-1] for s in segments], penalised)
+            retry_prior = DirectionalPrior.from_scores(
+                origin, [s.waypoints[-1] for s in segments], penalised, rule
+            )
             return _Outcome("rejected", prior=retry_prior)
 
         # Committed before the robot moves: a crash after this line never loses a step that moved the robot.
@@ -453,6 +487,34 @@ class EpisodeRunner:
             prior=next_prior,
             transition=transition,
             complete=signals.task_complete,
+        )
+
+    def _constraint(self, step: StepRecord, state: TwinState) -> MotionConstraint | None:
+        """The stage's motion constraint for the sampler (``[planner] constrained_proposals``), or None."""
+        if not self.config.planner.constrained_proposals or self._scene is None:
+            return None
+        return motion_constraint(self.task, step.stage, self._scene, state)
+
+    def _hold(self, decision: DecideReply) -> str | None:
+        """Why the chosen candidate is not executed (``[planner] hold_alignment``), or None when it proceeds.
+
+        The evaluators judged every candidate's task alignment; when even the chosen one moves away from the stage
+        goal, executing it would cost a step to undo. Holding keeps the state and samples again, guided by the
+        scores. After ``max_holds`` held steps in a row the best candidate proceeds (the evaluators may be wrong).
+        """
+        planner = self.config.planner
+        if (
+            planner.hold_alignment is None
+            or self.record.variant == "pivot"
+            or self._holds >= planner.max_holds
+        ):
+            return None
+        chosen = next((s for s in decision.scores if s.id == decision.chosen), None)
+        if chosen is None or chosen.criteria is None or chosen.criteria[1] >= planner.hold_alignment:
+            return None
+        return (
+            f"held: the best candidate T{chosen.id} has task alignment {chosen.criteria[1]:.1f} < "
+            f"{planner.hold_alignment:g}: no candidate advances the stage"
         )
 
     def _record_decision(self, step: StepRecord, decision: DecideReply) -> None:

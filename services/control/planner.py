@@ -1,9 +1,14 @@
 """Score-guided proposal sampling and the coarse-to-fine schedules of paper Appendix A.
 
 Every feasible candidate's final score S_j shapes a directional prior; the next proposal set draws directions
-uniformly from a spherical cap of half-angle θ around the prior's axis (a share drawn uniformly from the whole
-sphere keeps exploring) and log-uniform lengths up to R. A stage transition resets guidance and the schedules (t' = 0). Without guidance,
-and always for ablation AG-VGTG, directions are uniform on the sphere with the original R0 and N0.
+uniformly from a spherical cap of half-angle θ around the prior's axis (with ``[planner] exploration``, a share drawn
+uniformly from the whole sphere keeps exploring) and lengths up to R (``[planner] lengths``). A stage transition
+resets guidance and the schedules (t' = 0). Without guidance, and always for ablation AG-VGTG, directions are uniform
+on the sphere with the original R0 and N0.
+
+Where the stage constrains the motion (``MotionConstraint``, ``[planner] constrained_proposals``, the project's
+addition), each sampled target is projected onto what the constraint allows: a held drawer moves only along its
+rail, a carried body with a lift limit only inside its height band; what hangs below the TCP stays above the table.
 """
 
 from __future__ import annotations
@@ -14,7 +19,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.control.config import PlannerConfig
-from shared.messages import Proposal
+from shared import tasks
+from shared.messages import Proposal, SceneSpec, TwinState
+from shared.sim import cell, ur5e
+from shared.sim.shapes import half_height
+
+TABLE_CLEARANCE = 0.003  # metres between the table and the lowest thing hanging below a proposed TCP
+LIFT_MARGIN = 0.004  # metres inside a carried body's height band (its lift limit, the table)
 
 
 @dataclass(frozen=True)
@@ -38,17 +49,22 @@ def schedule(config: PlannerConfig, stage_step: int) -> Schedule:
 class DirectionalPrior:
     """Where the next proposals point: a unit axis estimated from every scored direction of the last step.
 
-    The axis is the best candidate's direction turned toward the score gradient over directions,
-    g = Σ_j (S_j - mean S) d_j: every feasible candidate's score counts, better-than-average directions pull and
-    worse ones push. With the best direction alone, a step whose candidates all pointed the wrong way could never
-    turn back; the gradient term turns the axis toward where the scores rise.
+    ``best_gradient`` (the project's default): the best candidate's direction turned toward the score gradient over
+    directions, g = Σ_j (S_j - mean S) d_j: every feasible candidate's score counts, better-than-average directions
+    pull and worse ones push. With the best direction alone, a step whose candidates all pointed the wrong way could
+    never turn back; the gradient term turns the axis toward where the scores rise. ``score_weighted`` (the paper's
+    text, §III-C: "their final scores S_j weight their directions"): the axis is Σ_j S_j d_j.
     """
 
     axis: np.ndarray  # (3,) unit
 
     @classmethod
     def from_scores(
-        cls, origin: np.ndarray, endpoints: list[np.ndarray], scores: list[float]
+        cls,
+        origin: np.ndarray,
+        endpoints: list[np.ndarray],
+        scores: list[float],
+        rule: str = "best_gradient",
     ) -> DirectionalPrior | None:
         directions, kept = [], []
         for end, score in zip(endpoints, scores, strict=True):
@@ -61,6 +77,11 @@ class DirectionalPrior:
             return None
         d = np.array(directions)
         s = np.asarray(kept, dtype=np.float64)
+        if rule == "score_weighted":
+            axis = (s[:, None] * d).sum(axis=0)
+            if float(np.linalg.norm(axis)) < 1e-9:
+                return None
+            return cls(axis / np.linalg.norm(axis))
         axis = d[int(np.argmax(s))].copy()
         gradient = ((s - s.mean())[:, None] * d).sum(axis=0)
         if float(np.linalg.norm(gradient)) > 1e-9:
@@ -68,6 +89,60 @@ class DirectionalPrior:
         if float(np.linalg.norm(axis)) < 1e-9:  # the gradient exactly opposes the best direction
             axis = d[int(np.argmax(s))]
         return cls(axis / np.linalg.norm(axis))
+
+
+@dataclass(frozen=True)
+class MotionConstraint:
+    """Where the stage lets the TCP go from here; proposals are projected onto it.
+
+    ``axis``: a held prismatic link moves the TCP only along this unit axis, by ``travel`` (the joint's remaining
+    range, metres, negative = back). ``heights``: the TCP heights allowed (a carried body kept inside its lift band,
+    what hangs below the TCP kept above the table).
+    """
+
+    axis: np.ndarray | None = None
+    travel: tuple[float, float] = (-math.inf, math.inf)
+    heights: tuple[float, float] = (-math.inf, math.inf)
+
+    def project(self, origin: np.ndarray, target: np.ndarray) -> np.ndarray:
+        target = np.array(target, dtype=np.float64)
+        if self.axis is not None:
+            along = float(np.clip((target - origin) @ self.axis, *self.travel))
+            target = origin + along * self.axis
+        else:
+            target[2] = float(np.clip(target[2], *self.heights))
+        return target
+
+
+def motion_constraint(
+    task: tasks.TaskSpec, stage_index: int, scene: SceneSpec, state: TwinState
+) -> MotionConstraint:
+    """The constraint of ``stage_index`` in ``state``: from the scene model and the task's stage, not privileged.
+
+    Holding an articulated link (a drawer by its knob), the TCP can only follow the joint, within its limits.
+    Otherwise the lowest thing below the TCP (the fingertips, or the held body's bottom) stays above the table, and a
+    held body with a lift limit (``max_lift``) stays inside it.
+    """
+    stage = task.stages[stage_index]
+    tcp_z = float(state.tcp.position[2])
+    held = state.attached
+    if held is not None:
+        spec = tasks.body_spec(scene, held)
+        if spec.joint is not None:
+            axis = tasks.joint_axis(scene, tasks.state_poses(state), held)
+            joint = tasks.joint_position(state, held)
+            return MotionConstraint(axis=axis, travel=(spec.joint.lower - joint, spec.joint.upper - joint))
+        position, _ = tasks.body_pose(scene, state, held)
+        lifted = float(position[2]) - (cell.TABLE_HEIGHT + half_height(spec))  # above resting on the table
+        low = tcp_z - lifted + TABLE_CLEARANCE
+        high = math.inf
+        if stage.max_lift is not None and stage.object == held:
+            low = tcp_z - lifted + LIFT_MARGIN
+            high = tcp_z - lifted + stage.max_lift - LIFT_MARGIN
+        return MotionConstraint(heights=(low, max(low, high)))
+    return MotionConstraint(
+        heights=(cell.TABLE_HEIGHT + ur5e.FINGERTIP_BELOW_TCP + TABLE_CLEARANCE, math.inf)
+    )
 
 
 def sample_cap(axis: np.ndarray, half_angle: float, rng: np.random.Generator) -> np.ndarray:
@@ -100,39 +175,63 @@ class ProposalSampler:
         plan: Schedule,
         prior: DirectionalPrior | None,
         rng: np.random.Generator,
+        constraint: MotionConstraint | None = None,
     ) -> list[Proposal]:
         proposals = []
         for candidate_id in range(1, plan.count + 1):
-            target = self._one(origin, plan, prior, rng)
+            target = self._one(origin, plan, prior, rng, constraint)
             proposals.append(Proposal(id=candidate_id, target=tuple(float(x) for x in target)))
         return proposals
 
     def gaussian(
-        self, mean: np.ndarray, spread: np.ndarray, count: int, rng: np.random.Generator
+        self,
+        mean: np.ndarray,
+        spread: np.ndarray,
+        count: int,
+        rng: np.random.Generator,
+        origin: np.ndarray | None = None,
+        constraint: MotionConstraint | None = None,
     ) -> list[Proposal]:
-        """Targets drawn from a diagonal Gaussian (the PIVOT-style baseline's refit), inside the sampling box."""
+        """Targets drawn from a diagonal Gaussian (the PIVOT-style baseline's refit), inside the sampling box (and
+        projected onto ``constraint`` from ``origin``, as every proposal is)."""
         proposals = []
         for candidate_id in range(1, count + 1):
-            target = np.clip(rng.normal(mean, spread), self.box_min, self.box_max)
+            target = rng.normal(mean, spread)
+            if constraint is not None and origin is not None:
+                target = constraint.project(origin, target)
+            target = np.clip(target, self.box_min, self.box_max)
             proposals.append(Proposal(id=candidate_id, target=tuple(float(x) for x in target)))
         return proposals
 
+    def _length(self, radius: float, rng: np.random.Generator) -> float:
+        low, high = self.config.min_length, max(radius, self.config.min_length)
+        if self.config.lengths == "uniform":
+            return float(rng.uniform(low, high))
+        # Log-uniform: the distance still to go is unknown, so every scale is equally likely; uniform lengths would
+        # almost never propose the centimetre moves that finish a grasp or a placement.
+        return float(low * (high / low) ** rng.uniform())
+
     def _one(
-        self, origin: np.ndarray, plan: Schedule, prior: DirectionalPrior | None, rng: np.random.Generator
+        self,
+        origin: np.ndarray,
+        plan: Schedule,
+        prior: DirectionalPrior | None,
+        rng: np.random.Generator,
+        constraint: MotionConstraint | None,
     ) -> np.ndarray:
         target = origin
-        for _ in range(32):  # resample targets outside the sampling box
+        for _ in range(32):  # resample targets outside the sampling box, or too short once projected
             # A uniform share keeps exploring: without it a prior built from a step whose candidates all pointed
             # the wrong way can never turn back (every cap lies around a wrong direction).
             if prior is None or rng.uniform() < self.config.exploration:
                 direction = sample_sphere(rng)
             else:
                 direction = sample_cap(prior.axis, plan.theta, rng)
-            # Log-uniform lengths up to R: the distance still to go is unknown, so every scale is equally likely;
-            # uniform lengths would almost never propose the centimetre moves that finish a grasp or a placement.
-            low, high = self.config.min_length, max(plan.radius, self.config.min_length)
-            length = low * (high / low) ** rng.uniform()
-            target = origin + length * direction
+            target = origin + self._length(plan.radius, rng) * direction
+            if constraint is not None:
+                target = constraint.project(origin, target)
+                if float(np.linalg.norm(target - origin)) < self.config.min_length:
+                    continue
             if np.all(target >= self.box_min) and np.all(target <= self.box_max):
                 return target
         return np.clip(target, self.box_min, self.box_max)

@@ -45,6 +45,12 @@ class OracleEvaluatorConfig(ConfigModel):
         0.0, ge=0, le=120, description="injected latency per call, to emulate a slow VLM"
     )
     timeout_s: float = Field(10.0, gt=0, description="fusion's deadline for one call to this evaluator")
+    progress: Literal["cost_to_go", "straight"] = Field(
+        "cost_to_go",
+        description="what task alignment and efficiency measure progress by: cost_to_go, the length of the "
+        "shortest free path of the tool (and what it holds) to the stage goal, over or around what is in the way "
+        "(services/evaluator/costmap.py); straight: the straight-line approach funnel, blind to obstacles",
+    )
 
 
 class Quirks(ConfigModel):

@@ -5,9 +5,12 @@ response schema a VLM answers in (``AssessReply``), so fusion cannot tell the di
 
 - safety: clearance of the path from every body other than the intended target, relative to how close the stage
   goal itself must come to that body;
-- task alignment: progress of the endpoint toward the current stage goal along an approach funnel (stay above the
-  goal until horizontally close), orientation targets being part of the goal;
-- efficiency: path directness (progress per metre travelled);
+- task alignment: progress of the endpoint toward the current stage goal, measured by the cost to go
+  (``services.evaluator.costmap``): the length of the shortest path the tool, with what it holds, can really take
+  to the goal, over what it can clear (a drawer's walls, a bin's rim) and around what it cannot (a maze's walls
+  under the carried turtle's lift limit), plus the approach funnel (stay above the goal until horizontally close);
+  a held link's goal lies along its rail;
+- efficiency: path directness (cost-to-go progress per metre travelled);
 - physical plausibility: reachability and joint margins at the endpoint;
 - view clarity q: projected separation of the candidates' endpoints, how many are in frame, foreshortening of the
   paths, whether the goal is in frame.
@@ -28,6 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.evaluator.config import OracleEvaluatorConfig
+from services.evaluator.costmap import CostToGo, scene_cost
 from services.evaluator.signals import predict_signals
 from shared import tasks
 from shared.cameras import Camera, ViewSpec
@@ -154,12 +158,63 @@ def target_occlusion(eye: np.ndarray, scene: SceneSpec, state: TwinState, target
     return hidden / len(points)
 
 
+def funnel_penalty(point: np.ndarray, goal: np.ndarray, approach_height: float) -> float:
+    """Extra cost of being low while still horizontally away from ``goal``: approach it from above."""
+    horizontal = float(np.linalg.norm(point[:2] - goal[:2]))
+    required = min(approach_height, 1.5 * horizontal)
+    return 2.0 * max(0.0, required - float(point[2] - goal[2]))
+
+
 def approach_potential(point: np.ndarray, goal: np.ndarray, approach_height: float) -> float:
     """Distance to ``goal`` along a funnel: until horizontally close, staying ``approach_height`` above it is free."""
     horizontal = float(np.linalg.norm(point[:2] - goal[:2]))
     rise = float(point[2] - goal[2])
-    required = min(approach_height, 1.5 * horizontal)
-    return horizontal + abs(rise) + 2.0 * max(0.0, required - rise)
+    return horizontal + abs(rise) + funnel_penalty(point, goal, approach_height)
+
+
+@dataclass(frozen=True)
+class Progress:
+    """What the oracle measures a stage's progress by: the cost to go to its goal (straight when ``cost`` is None)."""
+
+    goal: np.ndarray
+    approach_height: float
+    cost: CostToGo | None = None
+
+    def __call__(self, point: np.ndarray) -> float:
+        if self.cost is None:
+            return approach_potential(point, self.goal, self.approach_height)
+        return self.cost.cost(point) + funnel_penalty(point, self.goal, self.approach_height)
+
+
+def stage_progress(
+    task: tasks.TaskSpec,
+    stage: int,
+    scene: SceneSpec,
+    state: TwinState,
+    goal: tasks.StageGoal,
+    around_obstacles: bool = True,
+) -> Progress:
+    """The stage's progress measure. Privileged: it reads every body's true pose and shape.
+
+    The tool is the gripper's finger pads and palm with what it holds; everything else is in the way, the body a
+    grasp stage reaches for included: the pads must come down beside it, not onto it (its goal cell is left free:
+    the last move closes the jaw around it). A pulled link moves only along its rail, where the straight distance
+    is the cost to go. A held body with a lift limit adds a ceiling.
+    """
+    spec = task.stages[stage]
+    held = state.attached
+    if not around_obstacles or spec.kind == "pull" or (held is not None and _is_link(scene, held)):
+        return Progress(goal.final_tcp, goal.approach_height)
+    ceiling = None
+    if goal.max_lift is not None and goal.rest_height is not None and held is not None and held == goal.held:
+        lifted = float(state.body(held).position[2]) - goal.rest_height
+        ceiling = float(state.tcp.position[2]) + goal.max_lift - lifted
+    cost = scene_cost(scene, state, goal.final_tcp, held, ceiling)
+    return Progress(goal.final_tcp, goal.approach_height, cost)
+
+
+def _is_link(scene: SceneSpec, name: str) -> bool:
+    return any(b.name == name and b.joint is not None for b in scene.bodies)
 
 
 class Oracle:
@@ -201,14 +256,18 @@ class Oracle:
         goal = tasks.stage_goal(task, stage, scene, state)
         poses = {b.name: (np.array(b.position), np.array(b.orientation)) for b in state.bodies}
         obstacles = [b for b in scene.bodies if b.name not in (goal.target, state.attached)]
+        progress = stage_progress(
+            task, stage, scene, state, goal, around_obstacles=self.config.progress == "cost_to_go"
+        )
         q_now = np.array(state.joints)
         scores = {}
         for segment in segments:
+            before, after = progress(segment.waypoints[0]), progress(segment.waypoints[-1])
             scores[segment.id] = np.array(
                 [
                     self._safety(segment, goal, obstacles, poses),
-                    self._alignment(segment, goal),
-                    self._efficiency(segment, goal),
+                    self._alignment(before, after),
+                    self._efficiency(segment, before, after),
                     self._plausibility(segment, q_now),
                 ]
             )
@@ -237,19 +296,19 @@ class Oracle:
             worst = min(worst, float(np.clip(closest / threshold, 0.0, 1.0)))
         return 1.0 + 9.0 * worst
 
-    def _alignment(self, segment: Segment, goal: tasks.StageGoal) -> float:
-        start = approach_potential(segment.waypoints[0], goal.tcp_position, goal.approach_height)
-        end = approach_potential(segment.waypoints[-1], goal.tcp_position, goal.approach_height)
-        progress = (start - end) / max(start, 0.02)
+    @staticmethod
+    def _alignment(before: float, after: float) -> float:
+        """4 for no progress, 10 for reaching the goal; moving away costs half as much per unit as progress earns."""
+        progress = (before - after) / max(before, 0.02)
         value = 4.0 + 6.0 * progress if progress >= 0 else 4.0 + 3.0 * progress
         return float(np.clip(value, 1.0, 10.0))
 
-    def _efficiency(self, segment: Segment, goal: tasks.StageGoal) -> float:
+    @staticmethod
+    def _efficiency(segment: Segment, before: float, after: float) -> float:
+        """Cost-to-go progress per metre travelled: 10 straight along the shortest path, 1 straight back."""
         length = path_length(segment.waypoints)
         if length < 1e-4:
             return 1.0
-        before = float(np.linalg.norm(segment.waypoints[0] - goal.tcp_position))
-        after = float(np.linalg.norm(segment.waypoints[-1] - goal.tcp_position))
         directness = (before - after) / length
         return float(1.0 + 9.0 * np.clip((directness + 1.0) / 2.0, 0.0, 1.0))
 

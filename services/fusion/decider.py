@@ -324,14 +324,18 @@ class Decider:
                 clarity[view] = float(np.mean(qs))
                 sigma[view] = eq.disagreement(per_view[view], self.weights)
         alpha = eq.fusion_weights(clarity, sigma, self.config.lambda_c)
-        scores = eq.final_scores(per_view, alpha, self.weights)
+        criteria = eq.fused_criteria(per_view, alpha)
+        scores = eq.weighted(criteria, self.weights)
         chosen = ids[int(np.argmax(scores))]
         for vs in view_scores:
             if vs.view in per_view:
                 vs.clarity, vs.sigma, vs.alpha = clarity[vs.view], sigma[vs.view], alpha[vs.view]
         return DecideReply(
             chosen=chosen,
-            scores=[CandidateScore(id=i, score=float(s)) for i, s in zip(ids, scores, strict=True)],
+            scores=[
+                CandidateScore(id=i, score=float(s), criteria=tuple(float(c) for c in k))  # type: ignore[arg-type]
+                for i, s, k in zip(ids, scores, criteria, strict=True)
+            ],
             signals=self._vote([answers[n].signals for n in valid_evaluators]),
             **base,
         )

@@ -61,15 +61,20 @@ def fusion_weights(clarity: dict[int, float], sigma: dict[int, float], lambda_c:
     return {v: value / total for v, value in raw.items()}
 
 
-def final_scores(per_view: dict[int, np.ndarray], alpha: dict[int, float], weights: np.ndarray) -> np.ndarray:
-    """Eq. 3: ``per_view[v]`` is (M_v, |F|, 4) for each retained view; returns S_j for every candidate."""
+def fused_criteria(per_view: dict[int, np.ndarray], alpha: dict[int, float]) -> np.ndarray:
+    """Eq. 3 before the criterion weights: (|F|, 4) of sum_v alpha_v mean_m s_{m,v,j,k}."""
     total: np.ndarray | None = None
     for view, scores in per_view.items():
-        contribution = alpha[view] * weighted(np.asarray(scores, dtype=np.float64).mean(axis=0), weights)
+        contribution = alpha[view] * np.asarray(scores, dtype=np.float64).mean(axis=0)
         total = contribution if total is None else total + contribution
     if total is None:
         raise ValueError("no view to fuse")
     return total
+
+
+def final_scores(per_view: dict[int, np.ndarray], alpha: dict[int, float], weights: np.ndarray) -> np.ndarray:
+    """Eq. 3: ``per_view[v]`` is (M_v, |F|, 4) for each retained view; returns S_j for every candidate."""
+    return weighted(fused_criteria(per_view, alpha), weights)
 
 
 def replace_views(

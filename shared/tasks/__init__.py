@@ -24,7 +24,15 @@ from shared.tasks.objects import (
     MazeObject,
     ObjectBase,
 )
-from shared.tasks.poses import Poses, body_pose, body_spec, joint_from_pose, state_poses
+from shared.tasks.poses import (
+    Poses,
+    body_pose,
+    body_spec,
+    joint_axis,
+    joint_from_pose,
+    joint_position,
+    state_poses,
+)
 from shared.tasks.spec import TaskSpec, home_joints
 from shared.tasks.stages import StageKind, StageSpec
 from shared.tasks.success import Observed, succeeded, succeeded_in_state
@@ -49,7 +57,9 @@ __all__ = [
     "grasp_axis",
     "grasp_orientation",
     "home_joints",
+    "joint_axis",
     "joint_from_pose",
+    "joint_position",
     "load_task",
     "load_task_file",
     "route_progress",

@@ -49,6 +49,13 @@ class StageGoal:
     object_orientation: np.ndarray | None = None
     max_lift: float | None = None  # the held body may not rise more than this above its resting height
     rest_height: float | None = None  # the held body's resting centre height on the table
+    # Where the stage finally wants the TCP when ``tcp_position`` is an intermediate via point (a route's next
+    # vertex): what a cost to go around the obstacles measures toward. None: ``tcp_position`` is final.
+    destination: np.ndarray | None = None
+
+    @property
+    def final_tcp(self) -> np.ndarray:
+        return self.tcp_position if self.destination is None else self.destination
 
 
 def grasp_axis(task: TaskSpec, spec: BodySpec) -> float | None:
@@ -138,6 +145,7 @@ def stage_goal(task: TaskSpec, stage_index: int, scene: SceneSpec, state: TwinSt
         return _pull_goal(task, stage, scene, state, spec, holding)
     goal_position, goal_orientation, gripper = _object_goal(task, stage, scene, state, spec)
     rest = cell.TABLE_HEIGHT + half_height(spec)
+    end = _route_end(stage, scene, state, spec) if stage.kind == "navigate" else None
     if not holding:
         # Not holding the object (a grasp that did not happen): aim the TCP where the object should go.
         return StageGoal(
@@ -151,6 +159,7 @@ def stage_goal(task: TaskSpec, stage_index: int, scene: SceneSpec, state: TwinSt
             goal_orientation,
             stage.max_lift,
             rest,
+            end,
         )
     tcp_position, tcp_target = _carried_tcp(state, goal_position, goal_orientation)
     return StageGoal(
@@ -164,6 +173,7 @@ def stage_goal(task: TaskSpec, stage_index: int, scene: SceneSpec, state: TwinSt
         object_orientation=goal_orientation,
         max_lift=stage.max_lift,
         rest_height=rest,
+        destination=None if end is None else _carried_tcp(state, end, None)[0],
     )
 
 
@@ -233,19 +243,33 @@ def tilted(orientation: np.ndarray, toward: np.ndarray, tilt: float) -> np.ndarr
     return quat_multiply(rotation, orientation)
 
 
+def _route_points(stage: StageSpec, scene: SceneSpec, state: TwinState) -> np.ndarray:
+    """The route's via points in the world (xy)."""
+    assert stage.target is not None
+    frame_position, frame_orientation = body_pose(scene, state, stage.target)
+    frame = pose_matrix(frame_position, frame_orientation)
+    return np.array([(frame @ np.array([x, y, 0.0, 1.0]))[:2] for x, y in stage.route])
+
+
+def _route_height(stage: StageSpec, spec: BodySpec) -> float:
+    """The carried body's centre height along a route: just off the floor, well inside its lift limit."""
+    lift = min(0.008, (stage.max_lift or 0.02) / 2)
+    return cell.TABLE_HEIGHT + half_height(spec) + lift
+
+
 def _route_goal(
     stage: StageSpec, scene: SceneSpec, state: TwinState, spec: BodySpec, obj_position: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray | None, Gripper]:
     """The next via point of the route ahead of the object (release at the last one), kept low."""
-    assert stage.target is not None
-    frame_position, frame_orientation = body_pose(scene, state, stage.target)
-    frame = pose_matrix(frame_position, frame_orientation)
-    points = np.array([(frame @ np.array([x, y, 0.0, 1.0]))[:2] for x, y in stage.route])
+    points = _route_points(stage, scene, state)
     index = route_progress(points, obj_position[:2], stage.release_tolerance)
-    lift = min(0.008, (stage.max_lift or 0.02) / 2)
-    z = cell.TABLE_HEIGHT + half_height(spec) + lift
     last = index == len(points) - 1
-    return np.array([points[index][0], points[index][1], z]), None, "open" if last else "none"
+    return np.array([*points[index], _route_height(stage, spec)]), None, "open" if last else "none"
+
+
+def _route_end(stage: StageSpec, scene: SceneSpec, state: TwinState, spec: BodySpec) -> np.ndarray:
+    """Where the route finally takes the object (its last via point)."""
+    return np.array([*_route_points(stage, scene, state)[-1], _route_height(stage, spec)])
 
 
 def route_progress(points: np.ndarray, position: np.ndarray, reached: float) -> int:
