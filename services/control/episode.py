@@ -509,6 +509,9 @@ class EpisodeRunner:
             or self._holds >= planner.max_holds
         ):
             return None
+        signals = decision.signals
+        if signals.gripper != "none" or signals.stage_transition or signals.task_complete:
+            return None  # the evaluators expect the chosen motion to act there: it proceeds
         chosen = next((s for s in decision.scores if s.id == decision.chosen), None)
         if chosen is None or chosen.criteria is None or chosen.criteria[1] >= planner.hold_alignment:
             return None

@@ -15,7 +15,11 @@ from shared.messages import Gripper, SceneSpec, TwinState
 from shared.sim.shapes import grip_distance
 from shared.tasks import GRASP_REACH, StageGoal, TaskSpec, body_pose, body_spec
 
-GRASP_MARGIN = 0.004  # metres inside the jaw's reach before a careful evaluator calls "close"
+# Metres inside the jaw's reach before a careful evaluator calls "close": the whole reach, so the TCP must be on or
+# inside what it grasps. The world differs from the twin by a few millimetres (object pose noise, 2 mm std); a
+# grasp the twin catches only at the edge of its reach misses there (observed: a cup caught 4 mm above its rim in
+# the twin, closed on nothing in the world).
+GRASP_MARGIN = 0.008
 RELEASE_DROP = 0.03  # metres above its goal a carried body may be released from (it drops onto its support)
 POUR_ANGLE_TOLERANCE = math.radians(8.0)
 

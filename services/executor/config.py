@@ -39,7 +39,9 @@ class SimWorldConfig(ConfigModel):
     )
     settle_steps: int = Field(60, ge=0, description="physics steps after a gripper action or a stop")
     particle_settle_steps: int = Field(
-        600, ge=0, description="at most this many extra steps after a segment until particles are at rest"
+        600,
+        ge=0,
+        description="at most this many extra steps after a segment until a released body and the particles are at rest",
     )
 
 

@@ -64,5 +64,7 @@ class TwinConfig(ConfigModel):
     )
     reset_settle_steps: int = Field(30, ge=0, description="physics steps that let a fresh scene come to rest")
     particle_settle_steps: int = Field(
-        600, ge=0, description="at most this many extra steps after an action until particles are at rest"
+        600,
+        ge=0,
+        description="at most this many extra steps after an action until a released body and the particles are at rest",
     )

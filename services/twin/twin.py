@@ -493,6 +493,10 @@ class DigitalTwin:
             if position[2] < floor:
                 raise Violation(f"dropped:{name}")
             if name in movers:
+                if name == released and float(np.linalg.norm(world.velocity(name)[0])) > 0.05:
+                    raise Violation(
+                        f"unstable:{name}"
+                    )  # still moving after its settle: not a state to plan from
                 continue
             before = saved.poses[name][0]
             if float(np.linalg.norm(position - before)) > self.config.disturbance_tolerance and not any(

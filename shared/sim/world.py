@@ -728,14 +728,27 @@ class World:
         self, gripper: str, reach: float, settle_steps: int, particle_settle_steps: int
     ) -> tuple[str | None, str | None]:
         """How a segment ends, the same in the twin's validation and the simulated world: the gripper action, a
-        fixed settle only where the jaw acted (the arm has converged on its last target already), then the
-        particles come to rest adaptively (with 120 of them a physics step costs ~4 ms). Returns (grasped,
-        released) as ``gripper_action`` does."""
+        fixed settle only where the jaw acted (the arm has converged on its last target already), then a released
+        body and the particles come to rest adaptively, each within ``particle_settle_steps`` (with 120 particles a
+        physics step costs ~4 ms). Returns (grasped, released) as ``gripper_action`` does."""
         grasped, released = self.gripper_action(gripper, reach)
         if gripper != "none":
             self.step(settle_steps)
+        if released is not None:
+            # A released body may still be falling or sliding (dropped into a bin): a state committed before it
+            # rests would make every later rollout from it see the body move (observed: a tissue pack still at
+            # 0.19 m/s after the fixed settle, every following validation refused as "disturbed").
+            self.settle_body(released, particle_settle_steps)
         self.settle_particles(particle_settle_steps)
         return grasped, released
+
+    def settle_body(self, name: str, max_steps: int, speed: float = 0.005) -> None:
+        """Step until ``name`` moves slower than ``speed`` (m/s, and 10x that in rad/s), at most ``max_steps``."""
+        for start in range(0, max_steps, 10):
+            linear, angular = self.velocity(name)
+            if float(np.linalg.norm(linear)) < speed and float(np.linalg.norm(angular)) < 10 * speed:
+                return
+            self.step(min(10, max_steps - start))
 
     def move_to(self, scene: SceneSpec) -> None:
         """Put every body, particle and the arm where ``scene`` has them, at rest (same bodies, new poses)."""
