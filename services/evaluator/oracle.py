@@ -263,13 +263,6 @@ class Oracle:
         scores = {}
         for segment in segments:
             before, after = progress(segment.waypoints[0]), progress(segment.waypoints[-1])
-            # The stage's goal is a region (the object between the fingers, the carried body within its release
-            # tolerance), not the goal point: an endpoint where the stage is achieved has no cost left to go.
-            achieved = predict_signals(
-                task, stage, scene, state, goal, segment.waypoints[-1], segment.orientations[-1]
-            )
-            if achieved.stage_transition or achieved.task_complete:
-                after = 0.0
             scores[segment.id] = np.array(
                 [
                     self._safety(segment, goal, obstacles, poses),
