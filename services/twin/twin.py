@@ -51,6 +51,9 @@ from shared.sim.world import ROBOT, Contact, World
 log = logging.getLogger("ag.twin")
 
 
+STARTED_JITTER = 0.001  # metres a contact of the committed state may deepen under dynamics without counting
+
+
 class Violation(Exception):
     def __init__(self, reason: str) -> None:
         super().__init__(reason)
@@ -284,6 +287,7 @@ class DigitalTwin:
         held: str | None,
         physics: bool = False,
         riders: frozenset[str] = frozenset(),
+        started: dict[tuple[str, str], float] | None = None,
     ) -> str | None:
         """First violation among ``contacts`` in the paper's order, or None when the contacts are allowed.
 
@@ -294,6 +298,10 @@ class DigitalTwin:
         bodies apart instead of letting them interpenetrate (a held object driven into the table stays shallow).
         Contacts with particles (water) are never violations: a cup is meant to hold and pour them; nor are those of
         the held body with ``riders``, the bodies resting in it (a drawer's walls push the screwdriver it carries).
+        ``started``: the depth of every contact the committed state already had; such a contact no deeper than it
+        started (1 mm of jitter) is not a violation: the gate judges what a motion does, and a state it committed
+        must not make every motion out of it fail (observed: fingers pressed 9 mm into a sponge by settling, every
+        segment refused at waypoint 1, moving away included, until the step budget ran out).
         """
         margin = self.config.physics_margin if physics else 0.0
         slop, tolerance = self.config.contact_slop + margin, self.config.penetration_tolerance + margin
@@ -304,6 +312,8 @@ class DigitalTwin:
             a, b = contact.a, contact.b
             if liquid is not None and liquid in (a, b):
                 continue
+            if started is not None and contact.distance >= started.get((a, b), np.inf) - STARTED_JITTER:
+                continue  # no deeper than in the committed state: leaving a contact is never refused
             if held is not None and held in (a, b) and (b if a == held else a) in riders:
                 continue
             a_robot, b_robot = a.startswith(f"{ROBOT}:"), b.startswith(f"{ROBOT}:")
@@ -443,10 +453,17 @@ class DigitalTwin:
         bodies = [world.robot] + ([world.ids[held]] if held else [])
         limit = (context.max_lift or 0.0) + self.config.physics_margin
         riders = self._riders(world, held)
+        pb.performCollisionDetection(physicsClientId=world.client)
+        started = {(c.a, c.b): c.distance for c in world.current_contacts(bodies) if c.distance < 0}
 
         def check(index: int) -> None:
             reason = self.classify(
-                world.current_contacts(bodies), context.target, held, physics=True, riders=riders
+                world.current_contacts(bodies),
+                context.target,
+                held,
+                physics=True,
+                riders=riders,
+                started=started,
             )
             if reason is None and held is not None and context.max_lift is not None:
                 assert context.rest_height is not None
