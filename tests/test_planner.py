@@ -1,4 +1,5 @@
-"""Score-guided proposals and the Appendix A schedules."""
+"""Score-guided proposals and the Appendix A schedules, and proposals that respect a stage's motion constraint
+(a held drawer knob on its rail, a carried turtle inside its lift band) checked against the real twin."""
 
 from __future__ import annotations
 
@@ -9,7 +10,20 @@ import numpy as np
 import pytest
 
 from services.control.config import PlannerConfig
-from services.control.planner import DirectionalPrior, ProposalSampler, sample_cap, schedule
+from services.control.planner import (
+    LIFT_MARGIN,
+    DirectionalPrior,
+    ProposalSampler,
+    motion_constraint,
+    sample_cap,
+    schedule,
+)
+from services.twin.config import TwinConfig
+from services.twin.reference import ReferenceSolver
+from services.twin.twin import DigitalTwin
+from shared import tasks
+from shared.messages import FilterRequest
+from shared.sim import cell
 
 CONFIG = PlannerConfig()
 
@@ -87,3 +101,96 @@ def test_proposals_respect_lengths_and_the_sampling_box():
             assert np.all(target >= CONFIG.sample_box_min) and np.all(target <= CONFIG.sample_box_max)
             assert np.linalg.norm(target - origin) <= plan.radius + 1e-9
     assert [p.id for p in sampler.propose(origin, schedule(CONFIG, 0), None, rng)] == list(range(1, 9))
+
+
+def test_the_score_weighted_prior_is_the_papers_weighted_mean_of_directions():
+    origin = np.zeros(3)
+    ends = [np.array([1.0, 0, 0]), np.array([0, 1.0, 0])]
+    prior = DirectionalPrior.from_scores(origin, ends, [3.0, 1.0], rule="score_weighted")
+    assert prior.axis == pytest.approx(np.array([3.0, 1.0, 0.0]) / math.hypot(3.0, 1.0))
+
+
+def test_uniform_lengths_fill_the_radius_evenly():
+    sampler = ProposalSampler(CONFIG.model_copy(update={"lengths": "uniform"}))
+    origin = np.array([0.0, 0.0, 0.95])
+    plan = schedule(CONFIG, 0)
+    rng = np.random.default_rng(0)
+    lengths = [
+        np.linalg.norm(np.array(p.target) - origin)
+        for _ in range(100)
+        for p in sampler.propose(origin, plan, None, rng)
+    ]
+    # Uniform in [min_length, R]: the median sits half way; log-uniform would put it at sqrt(min_length * R).
+    assert np.median(lengths) == pytest.approx((CONFIG.min_length + plan.radius) / 2, rel=0.1)
+
+
+# ----------------------------------------------------------------------------------- constrained proposals
+SECRET = b"test-secret-0123456789abcdef"
+
+
+def _twin_after(task: str, seed: int, stages: int) -> DigitalTwin:
+    twin = DigitalTwin(TwinConfig(), "c0", SECRET)
+    twin.reset("ep", task, seed)
+    solver = ReferenceSolver(twin)
+    for index, stage in enumerate(twin.task.stages[:stages]):
+        getattr(solver, f"_{stage.kind}")(index, stage)
+    return twin
+
+
+def _filtered(twin: DigitalTwin, stage: int, proposals) -> list[str]:
+    reply = twin.filter(
+        FilterRequest(episode_id="ep", version=twin.version, stage=stage, proposals=proposals)
+    )
+    return [o.reason.split("@")[0] for o in reply.outcomes]
+
+
+def test_a_held_drawer_knob_gets_proposals_along_its_rail():
+    twin = _twin_after("drawer_retrieval", 0, 1)  # the knob is held; stage 1 pulls the drawer open
+    try:
+        state = twin.snapshot()
+        assert state.attached == "drawer"
+        constraint = motion_constraint(twin.task, 1, twin.scene, state)
+        axis = tasks.joint_axis(twin.scene, tasks.state_poses(state), "drawer")
+        assert constraint.axis == pytest.approx(axis)
+        origin = np.array(state.tcp.position)
+        joint = tasks.joint_position(state, "drawer")
+        spec = tasks.body_spec(twin.scene, "drawer").joint
+        sampler = ProposalSampler(CONFIG)
+        rng = np.random.default_rng(0)
+        plan = schedule(CONFIG, 0)
+        proposals = sampler.propose(origin, plan, None, rng, constraint)
+        for p in proposals:
+            delta = np.array(p.target) - origin
+            along = float(delta @ axis)
+            assert np.linalg.norm(delta - along * axis) < 1e-9  # on the rail
+            assert spec.lower - 1e-9 <= joint + along <= spec.upper + 1e-9  # within the joint's range
+            assert abs(along) >= CONFIG.min_length - 1e-9
+        # The twin keeps every one of them; free directions mostly tear the knob off its rail.
+        assert not any(r.startswith("dropped") or "detached" in r for r in _filtered(twin, 1, proposals))
+        free = sampler.propose(origin, plan, None, np.random.default_rng(0))
+        assert sum("detached" in r for r in _filtered(twin, 1, free)) >= len(free) // 2
+    finally:
+        twin.close()
+
+
+def test_a_carried_body_with_a_lift_limit_gets_proposals_inside_its_band():
+    twin = _twin_after("maze_navigation", 0, 1)  # the turtle is held; stage 1 keeps it below the wall tops
+    try:
+        state = twin.snapshot()
+        stage = twin.task.stages[1]
+        constraint = motion_constraint(twin.task, 1, twin.scene, state)
+        turtle = tasks.body_spec(twin.scene, "turtle")
+        rest = cell.TABLE_HEIGHT + turtle.size[2] / 2
+        lifted = state.body("turtle").position[2] - rest
+        tcp_z = state.tcp.position[2]
+        low, high = constraint.heights
+        assert low == pytest.approx(tcp_z - lifted + LIFT_MARGIN)
+        assert high == pytest.approx(tcp_z - lifted + stage.max_lift - LIFT_MARGIN)
+        origin = np.array(state.tcp.position)
+        proposals = ProposalSampler(CONFIG).propose(
+            origin, schedule(CONFIG, 0), None, np.random.default_rng(1), constraint
+        )
+        assert all(low - 1e-9 <= p.target[2] <= high + 1e-9 for p in proposals)
+        assert not any("lifted" in r or "table" in r for r in _filtered(twin, 1, proposals))
+    finally:
+        twin.close()

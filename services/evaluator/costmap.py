@@ -206,6 +206,14 @@ class CostToGo:
     def floor_at(self, point: np.ndarray) -> float:
         return float(self.floor[self._cell(point)])
 
+    def _inside(self, point: np.ndarray) -> bool:
+        """Whether the tool at ``point`` overlaps something, even allowing for the grid's sampling (a neighbour)."""
+        i0, j0 = self._cell(point)
+        if (i0, j0) == self.goal_cell:
+            return False
+        around = self.floor[max(i0 - 1, 0) : i0 + 2, max(j0 - 1, 0) : j0 + 2]
+        return float(point[2]) < float(around.min()) - FREE_SLACK
+
     def _geodesic(self, level_index: int) -> np.ndarray:
         """2-D geodesic distance to the goal's cell through the cells whose floor is at most the level."""
         if level_index in self._fields:
@@ -279,6 +287,8 @@ class CostToGo:
         straight = horizontal + abs(zp - zg)
         if self.ceiling is not None and zp > self.ceiling + FREE_SLACK:
             return straight + UNREACHABLE
+        if self._inside(point):
+            return straight + UNREACHABLE  # the tool would be in something here: no free path starts from it
         # The lowest usable level is the highest floor level at or below max(z_p, z_g); above it, each level
         # opens more of the grid at the price of climbing to it.
         below = np.flatnonzero(self.levels <= h0 + FREE_SLACK)

@@ -1,0 +1,138 @@
+"""The oracle's cost to go (privileged: true shapes and poses): around a maze wall the carried turtle cannot be
+lifted over, up and out of a drawer before across to the mat, and the plain straight funnel distance where nothing
+is in the way. Scenes and states come from the real twin driven by the tasks' reference solutions."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.evaluator.config import OracleEvaluatorConfig
+from services.evaluator.oracle import Oracle, approach_potential, stage_progress
+from services.twin.config import TwinConfig
+from services.twin.reference import ReferenceSolver
+from services.twin.twin import DigitalTwin
+from shared.cameras import load_views
+from shared.geometry import quat_to_matrix
+from shared.messages import Segment
+
+SECRET = b"test-secret-0123456789abcdef"
+
+
+def _twin_after(task: str, seed: int, stages: int) -> DigitalTwin:
+    """A twin reset to ``task`` whose first ``stages`` stages the reference solution has done."""
+    twin = DigitalTwin(TwinConfig(), "c0", SECRET)
+    twin.reset("ep", task, seed)
+    solver = ReferenceSolver(twin)
+    for index, stage in enumerate(twin.task.stages[:stages]):
+        getattr(solver, f"_{stage.kind}")(index, stage)
+    return twin
+
+
+def _segment(twin: DigitalTwin, cid: int, target: np.ndarray) -> Segment:
+    here = np.array(twin.snapshot().tcp.position)
+    waypoints = np.linspace(here, target, 8)
+    return Segment(id=cid, waypoints=waypoints, orientations=np.tile(twin.snapshot().tcp.orientation, (8, 1)))
+
+
+@pytest.fixture(scope="module")
+def maze():
+    twin = _twin_after("maze_navigation", 3, 1)  # the turtle is held at its start cell
+    yield twin
+    twin.close()
+
+
+def test_the_cost_to_go_ranks_a_detour_above_a_wall_blocked_straight_move(maze):
+    state = maze.snapshot()
+    assert state.attached == "turtle"
+    goal = maze.stage_goal(1)
+    progress = stage_progress(maze.task, 1, maze.scene, state, goal)
+    here = np.array(state.tcp.position)
+    exit_ = goal.final_tcp
+    toward = (exit_ - here) * [1, 1, 0]
+    straight = here + 0.06 * toward / np.linalg.norm(
+        toward
+    )  # toward the exit, into the wall below the start row
+    detour = here + np.array([0.06, 0.0, 0.0])  # along the start corridor, where the route goes first
+    # The straight move ends nearer the exit as the crow flies, yet the walls make it the worse one.
+    assert np.linalg.norm(straight - exit_) < np.linalg.norm(detour - exit_)
+    assert progress(detour) < progress(here) < progress(straight)
+    # The oracle's task alignment says the same: the detour advances the stage, the straight move does not.
+    o = Oracle(OracleEvaluatorConfig(name="o", provider="oracle"), load_views(), 320, 240)
+    truth, _ = o.true_scores(
+        maze.task, maze.scene, state, 1, [_segment(maze, 1, straight), _segment(maze, 2, detour)]
+    )
+    assert truth[2][1] > 4.0 > truth[1][1]  # alignment: 4 is no progress
+
+
+def test_the_straight_funnel_would_rank_them_the_other_way(maze):
+    """What the cost to go fixes: the obstacle-blind distance prefers the wall."""
+    state = maze.snapshot()
+    goal = maze.stage_goal(1)
+    blind = stage_progress(maze.task, 1, maze.scene, state, goal, around_obstacles=False)
+    here = np.array(state.tcp.position)
+    toward = (goal.final_tcp - here) * [1, 1, 0]
+    straight = here + 0.06 * toward / np.linalg.norm(toward)
+    detour = here + np.array([0.06, 0.0, 0.0])
+    assert blind(straight) < blind(detour)
+
+
+def test_the_cost_to_go_lifts_the_screwdriver_out_of_the_drawer_before_crossing():
+    twin = _twin_after("drawer_retrieval", 1, 3)  # drawer open, screwdriver held inside it
+    try:
+        state = twin.snapshot()
+        assert state.attached == "screwdriver"
+        goal = twin.stage_goal(3)
+        progress = stage_progress(twin.task, 3, twin.scene, state, goal)
+        here = np.array(state.tcp.position)
+        toward = (goal.final_tcp - here) * [1, 1, 0]
+        toward /= np.linalg.norm(toward)
+        up = here + np.array([0.0, 0.0, 0.04])
+        # 4 cm up beats 4 cm toward the mat: that puts the screwdriver into the drawer's front wall, from where
+        # no free path leads on.
+        assert progress(up) < progress(here) < progress(here + 0.04 * toward)
+        # Over the walls the way to the mat is as long as the funnel says.
+        high = here + np.array([0.0, 0.0, 0.15])
+        assert progress(high) == pytest.approx(
+            approach_potential(high, goal.final_tcp, goal.approach_height), abs=0.01
+        )
+    finally:
+        twin.close()
+
+
+def test_with_nothing_in_the_way_the_cost_is_the_straight_funnel_distance():
+    twin = DigitalTwin(TwinConfig(), "c0", SECRET)
+    try:
+        twin.reset("ep", "sponge_stacking", 0)
+        state = twin.snapshot()
+        goal = twin.stage_goal(0)
+        progress = stage_progress(twin.task, 0, twin.scene, state, goal)
+        here = np.array(state.tcp.position)
+        for offset in ([0.05, 0.0, 0.0], [0.0, -0.05, -0.03], [-0.04, 0.04, -0.1]):
+            point = here + np.array(offset)
+            assert progress(point) == pytest.approx(
+                approach_potential(point, goal.final_tcp, goal.approach_height), rel=1e-6
+            )
+    finally:
+        twin.close()
+
+
+def test_a_grasp_is_approached_from_above_the_gap_between_the_fingers():
+    """The pads must come down beside the object: low beside the sponge across the jaw is worse than above it."""
+    twin = DigitalTwin(TwinConfig(), "c0", SECRET)
+    try:
+        twin.reset("ep", "sponge_stacking", 0)
+        goal = twin.stage_goal(0)
+        # Turn the jaw to the grasp orientation first, as the stage's segments do.
+        ReferenceSolver(twin).move(0, goal.tcp_position + np.array([0.0, 0.0, 0.1]))
+        state = twin.snapshot()
+        goal = twin.stage_goal(0)
+        progress = stage_progress(twin.task, 0, twin.scene, state, goal)
+        across = quat_to_matrix(state.tcp.orientation)[:, 1] * [1, 1, 0]  # the jaw closes along the TCP's y
+        across /= np.linalg.norm(across)
+        above = goal.tcp_position + np.array([0.0, 0.0, 0.04])
+        pad_on_top = goal.tcp_position + 0.025 * across + np.array([0.0, 0.0, 0.02])
+        assert np.linalg.norm(pad_on_top - goal.tcp_position) < np.linalg.norm(above - goal.tcp_position)
+        assert progress(above) < progress(pad_on_top)
+    finally:
+        twin.close()
