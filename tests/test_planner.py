@@ -26,6 +26,7 @@ from shared.messages import FilterRequest
 from shared.sim import cell
 
 CONFIG = PlannerConfig()
+PAPER = PlannerConfig(n_min=3)  # Appendix A: N anneals from 8 to 3
 
 
 @pytest.mark.parametrize(
@@ -37,14 +38,14 @@ CONFIG = PlannerConfig()
     ],
 )
 def test_schedules_follow_appendix_a(t, count, radius, theta_deg):
-    plan = schedule(CONFIG, t)
+    plan = schedule(PAPER, t)
     assert plan.count == count
     assert plan.radius == pytest.approx(radius)
     assert math.degrees(plan.theta) == pytest.approx(theta_deg)
 
 
 def test_schedules_anneal_monotonically_to_their_floors():
-    plans = [schedule(CONFIG, t) for t in range(30)]
+    plans = [schedule(PAPER, t) for t in range(30)]
     assert all(
         a.radius >= b.radius and a.theta >= b.theta and a.count >= b.count
         for a, b in itertools.pairwise(plans)

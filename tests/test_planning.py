@@ -8,6 +8,9 @@ import signal
 
 import pytest
 
+from services.control.config import PlannerConfig
+from services.control.planner import schedule
+
 from .conftest import run_episode, running_system
 
 pytestmark = pytest.mark.slow
@@ -51,7 +54,10 @@ async def test_every_variant_runs_an_episode_with_its_own_behaviour(system):
         assert all(v["rank_score"] is None for v in step["views"])
     # vgtg: no schedule, no guidance: N0 and R0 on every step
     assert all(s["count"] == 8 and s["radius"] == pytest.approx(0.25) for s in records["vgtg"]["steps"])
-    assert [s["count"] for s in records["full"]["steps"][:3]] == [8, 6, 4]
+    planner = PlannerConfig(n_min=5)  # the project's default (configs/default.toml)
+    assert [s["count"] for s in records["full"]["steps"][:3]] == [
+        schedule(planner, t).count for t in range(3)
+    ]
     # rcrm: no orientation-sensitive rigid transfer
     assert all(s["orientation_target"] is None for s in records["rcrm"]["steps"])
     # pivot: pick, refit, resample for the configured iterations on the canonical view

@@ -40,10 +40,16 @@ class PlannerConfig(ConfigModel):
     theta_min_deg: float = Field(30.0, gt=0, le=180)
     lambda_theta: float = Field(0.712, ge=0)
     n0: int = Field(8, ge=1, le=32, description="candidates at the start of a stage")
-    n_min: int = Field(3, ge=1, le=32, description="candidates late in a stage")
+    n_min: int = Field(
+        5,
+        ge=1,
+        le=32,
+        description="candidates late in a stage (project's 5; the paper: 3). A step's candidates share one "
+        "evaluator round, so fewer save no round, and 3 refine far slower",
+    )
     min_length: float = Field(0.01, gt=0, description="shortest sampled segment, metres")
     exploration: float = Field(
-        0.34,
+        0.1,
         ge=0,
         le=1,
         description="share of guided proposals drawn uniformly on the sphere instead (project's; the paper: 0)",

@@ -121,8 +121,13 @@ def body_prisms(body: BodySpec, position: np.ndarray, orientation: np.ndarray) -
 
 def tool_prisms(state: TwinState) -> list[Prism]:
     """The finger pads and the palm at the state's TCP pose and jaw opening, in the world."""
-    tcp = pose_matrix(state.tcp.position, state.tcp.orientation)
-    half, thick = state.opening / 2, ur5e.FINGER_THICKNESS
+    return gripper_prisms(np.array(state.tcp.position), np.array(state.tcp.orientation), state.opening)
+
+
+def gripper_prisms(position: np.ndarray, orientation: np.ndarray, opening: float) -> list[Prism]:
+    """The two finger pads, then the palm, for the TCP at ``position``/``orientation`` and a jaw ``opening``."""
+    tcp = pose_matrix(position, orientation)
+    half, thick = opening / 2, ur5e.FINGER_THICKNESS
     pad_depth = ur5e.FINGERTIP_BELOW_TCP
     palm_low = (
         ur5e.PALM_DEPTH - ur5e.TCP_OFFSET
@@ -142,6 +147,15 @@ def tool_prisms(state: TwinState) -> list[Prism]:
 def _normals(polygon: np.ndarray) -> np.ndarray:
     edges = np.roll(polygon, -1, axis=0) - polygon
     return np.stack([edges[:, 1], -edges[:, 0]], axis=1)
+
+
+def pads_clear(pads: list[Prism], body: list[Prism], slack: float = FREE_SLACK) -> bool:
+    """Whether no finger pad rests on or in ``body``: each pad's bottom above every part its footprint overlaps."""
+    for pad in pads:
+        for part in body:
+            if part.top > pad.bottom + slack and _overlapping(part.polygon, pad.polygon, np.zeros((1, 2)))[0]:
+                return False
+    return True
 
 
 def _overlapping(obstacle: np.ndarray, tool: np.ndarray, offsets: np.ndarray) -> np.ndarray:
@@ -174,22 +188,10 @@ class CostToGo:
     _fields: dict[int, np.ndarray] = field(init=False, default_factory=dict)
 
     def __post_init__(self) -> None:
-        self.xs = np.arange(self.box_min[0], self.box_max[0] + CELL / 2, CELL)
-        self.ys = np.arange(self.box_min[1], self.box_max[1] + CELL / 2, CELL)
-        grid = np.stack(np.meshgrid(self.xs, self.ys, indexing="ij"), axis=-1).reshape(-1, 2)
+        self.xs, self.ys, grid = _grid(self.box_min, self.box_max)
         depth = max(float(self.tcp[2] - t.bottom) for t in self.tool)
         floor = np.full(len(grid), cell.TABLE_HEIGHT + depth)
-        for part in self.tool:
-            # The tool part's footprint relative to the TCP, and how far its bottom hangs below the TCP.
-            footprint, below = part.polygon - self.tcp[:2], float(self.tcp[2] - part.bottom)
-            reach_lo, reach_hi = footprint.min(axis=0), footprint.max(axis=0)
-            for obstacle in self.obstacles:
-                lo, hi = obstacle.polygon.min(axis=0) - reach_hi, obstacle.polygon.max(axis=0) - reach_lo
-                near = np.flatnonzero(np.all((grid >= lo) & (grid <= hi), axis=1))
-                if len(near) == 0:
-                    continue
-                hits = near[_overlapping(obstacle.polygon, footprint, grid[near])]
-                floor[hits] = np.maximum(floor[hits], obstacle.top + below)
+        _raise_floor(floor, grid, self.obstacles, self.tool, self.tcp)
         self.floor = floor.reshape(len(self.xs), len(self.ys))
         levels = np.unique(np.ceil(self.floor / LEVEL_STEP) * LEVEL_STEP)
         if self.ceiling is not None:
@@ -303,6 +305,71 @@ class CostToGo:
         return best if np.isfinite(best) else straight + UNREACHABLE
 
 
+def _grid(
+    box_min: tuple[float, float], box_max: tuple[float, float]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    xs = np.arange(box_min[0], box_max[0] + CELL / 2, CELL)
+    ys = np.arange(box_min[1], box_max[1] + CELL / 2, CELL)
+    return xs, ys, np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
+
+
+def _raise_floor(
+    floor: np.ndarray, grid: np.ndarray, obstacles: list[Prism], tool: list[Prism], tcp: np.ndarray
+) -> None:
+    """Raise ``floor`` (one TCP height per grid point) wherever a tool prism would overlap an obstacle prism."""
+    for part in tool:
+        # The tool part's footprint relative to the TCP, and how far its bottom hangs below the TCP.
+        footprint, below = part.polygon - tcp[:2], float(tcp[2] - part.bottom)
+        reach_lo, reach_hi = footprint.min(axis=0), footprint.max(axis=0)
+        for obstacle in obstacles:
+            lo, hi = obstacle.polygon.min(axis=0) - reach_hi, obstacle.polygon.max(axis=0) - reach_lo
+            near = np.flatnonzero(np.all((grid >= lo) & (grid <= hi), axis=1))
+            if len(near) == 0:
+                continue
+            hits = near[_overlapping(obstacle.polygon, footprint, grid[near])]
+            floor[hits] = np.maximum(floor[hits], obstacle.top + below)
+
+
+def inflated(tool: list[Prism], margin: float) -> list[Prism]:
+    """The tool's prisms grown by ``margin`` on every side of their footprint (a square's corners: conservative)."""
+    corners = np.array([[dx, dy] for dx in (-margin, margin) for dy in (-margin, margin)])
+    return [
+        Prism(convex_hull((t.polygon[:, None, :] + corners[None, :, :]).reshape(-1, 2)), t.bottom, t.top)
+        for t in tool
+    ]
+
+
+@dataclass
+class ToolClearance:
+    """Per body, how high the TCP must be for the tool, grown by ``margin``, to pass over it (−inf: never under it).
+
+    The oracle's safety uses it: how close the gripper's pads and what it holds come to each body along a path,
+    with a margin for what the world may differ by (a few millimetres of pose error).
+    """
+
+    bodies: dict[str, list[Prism]]
+    tool: list[Prism]
+    tcp: np.ndarray
+    margin: float
+    box_min: tuple[float, float] = (-0.50, -0.28)
+    box_max: tuple[float, float] = (0.50, 0.28)
+
+    def __post_init__(self) -> None:
+        self.xs, self.ys, grid = _grid(self.box_min, self.box_max)
+        grown = inflated(self.tool, self.margin)
+        self.floors: dict[str, np.ndarray] = {}
+        for name, prisms in self.bodies.items():
+            floor = np.full(len(grid), -np.inf)
+            _raise_floor(floor, grid, prisms, grown, self.tcp)
+            self.floors[name] = floor.reshape(len(self.xs), len(self.ys))
+
+    def clearance(self, name: str, points: np.ndarray) -> np.ndarray:
+        """Height of the TCP above what ``name`` requires at each point (inf where the tool never overlaps it)."""
+        i = np.clip(np.round((points[:, 0] - self.box_min[0]) / CELL).astype(int), 0, len(self.xs) - 1)
+        j = np.clip(np.round((points[:, 1] - self.box_min[1]) / CELL).astype(int), 0, len(self.ys) - 1)
+        return points[:, 2] - self.floors[name][i, j]
+
+
 def scene_cost(
     scene: SceneSpec,
     state: TwinState,
@@ -329,3 +396,21 @@ def scene_cost(
     return CostToGo(
         obstacles, tool, np.array(state.tcp.position), np.asarray(goal), ceiling, box_min, box_max
     )
+
+
+def scene_clearance(
+    scene: SceneSpec, state: TwinState, names: list[str], held: str | None, margin: float
+) -> ToolClearance:
+    """``ToolClearance`` of ``state``'s tool (with ``held`` at its current pose) for the bodies ``names``."""
+    poses = {b.name: (np.array(b.position), np.array(b.orientation)) for b in state.bodies}
+    tool = tool_prisms(state)
+    bodies: dict[str, list[Prism]] = {}
+    for body in scene.bodies:
+        position, orientation = poses.get(
+            body.name, (np.array(body.pose.position), np.array(body.pose.orientation))
+        )
+        if body.name == held:
+            tool.extend(body_prisms(body, position, orientation))
+        elif body.name in names:
+            bodies[body.name] = body_prisms(body, position, orientation)
+    return ToolClearance(bodies, tool, np.array(state.tcp.position), margin)

@@ -3,8 +3,9 @@
 It reads the true scene, the committed state and the task's declared stage goals, and answers in exactly the
 response schema a VLM answers in (``AssessReply``), so fusion cannot tell the difference except by the provider name:
 
-- safety: clearance of the path from every body other than the intended target, relative to how close the stage
-  goal itself must come to that body;
+- safety: clearance of the path, and of the pads and the held body along it (grown by a few millimetres for the
+  world's pose errors), from every body other than the intended target, relative to how close the stage goal
+  itself must come to that body; a path that comes no closer to a body than it started is clear of it;
 - task alignment: progress of the endpoint toward the current stage goal, measured by the cost to go
   (``services.evaluator.costmap``): the length of the shortest path the tool, with what it holds, can really take
   to the goal, over what it can clear (a drawer's walls, a bin's rim) and around what it cannot (a maze's walls
@@ -31,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.evaluator.config import OracleEvaluatorConfig
-from services.evaluator.costmap import CostToGo, scene_cost
+from services.evaluator.costmap import CostToGo, ToolClearance, scene_clearance, scene_cost
 from services.evaluator.signals import predict_signals
 from shared import tasks
 from shared.cameras import Camera, ViewSpec
@@ -56,6 +57,8 @@ NOISE_GROWTH = 2.0  # a view of clarity 0 perceives with (1 + NOISE_GROWTH) time
 RAY_STEP = 0.01  # metres between occlusion samples along a line of sight
 ARM_RADIUS = 0.045  # the UR5e links as capsules between DH frame origins
 GRIPPER_RADIUS = 0.035
+FIXTURES = {b.name for b in cell.fixtures()}  # the table and the pedestal: the filter keeps the tool off them
+TOOL_MARGIN = 0.005  # metres the pads and a held body are grown by for safety: the world differs by a few mm
 
 
 @dataclass(frozen=True)
@@ -259,13 +262,17 @@ class Oracle:
         progress = stage_progress(
             task, stage, scene, state, goal, around_obstacles=self.config.progress == "cost_to_go"
         )
+        clearance = None
+        if state.attached is None or not _is_link(scene, state.attached):
+            near = [b.name for b in obstacles if b.name not in FIXTURES]
+            clearance = scene_clearance(scene, state, near, state.attached, TOOL_MARGIN)
         q_now = np.array(state.joints)
         scores = {}
         for segment in segments:
             before, after = progress(segment.waypoints[0]), progress(segment.waypoints[-1])
             scores[segment.id] = np.array(
                 [
-                    self._safety(segment, goal, obstacles, poses),
+                    self._safety(segment, goal, obstacles, poses, clearance),
                     self._alignment(before, after),
                     self._efficiency(segment, before, after),
                     self._plausibility(segment, q_now),
@@ -279,9 +286,10 @@ class Oracle:
         goal: tasks.StageGoal,
         obstacles: list[BodySpec],
         poses: dict[str, tuple[np.ndarray, np.ndarray]],
+        clearance: ToolClearance | None = None,
     ) -> float:
         points = densify(segment.waypoints, 0.01)
-        worst = 1.0
+        worst = 1.0 if clearance is None else self._tool_clearance(points, goal, clearance)
         for body in obstacles:
             # Movable bodies are where the state says; fixtures never move from their scene pose.
             position, orientation = poses.get(
@@ -293,8 +301,29 @@ class Oracle:
                 signed_distance(body, position, orientation, p) for p in points[:: max(1, len(points) // 25)]
             )
             closest = min(closest, signed_distance(body, position, orientation, points[-1]))
+            start = signed_distance(body, position, orientation, points[0])
+            if closest >= min(start, threshold) - 0.001:
+                continue  # no closer than it started (backing out of a cup, up from a released ring)
             worst = min(worst, float(np.clip(closest / threshold, 0.0, 1.0)))
         return 1.0 + 9.0 * worst
+
+    @staticmethod
+    def _tool_clearance(points: np.ndarray, goal: tasks.StageGoal, clearance: ToolClearance) -> float:
+        """0..1: how far the pads and the held body stay above each body they pass over (grown by the margin),
+        relative to how close the stage goal itself must come to it; a path that comes no closer than it started
+        (lifting out of a drawer) is fine."""
+        worst = 1.0
+        for name in clearance.bodies:
+            heights = clearance.clearance(name, points)
+            start, closest = float(heights[0]), float(heights[1:].min()) if len(heights) > 1 else np.inf
+            if not np.isfinite(closest):
+                continue  # the tool never passes over it
+            needed = float(clearance.clearance(name, goal.final_tcp[None, :])[0])
+            threshold = float(np.clip(needed, 0.005, 0.02))
+            if closest >= min(start, threshold) - 0.001:
+                continue
+            worst = min(worst, float(np.clip(closest / threshold, 0.0, 1.0)))
+        return worst
 
     @staticmethod
     def _alignment(before: float, after: float) -> float:

@@ -10,16 +10,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services.evaluator.costmap import body_prisms, gripper_prisms, pads_clear
 from shared.geometry import matrix_pose, pose_matrix, quat_angle
 from shared.messages import Gripper, SceneSpec, TwinState
+from shared.sim import ur5e
 from shared.sim.shapes import grip_distance
 from shared.tasks import GRASP_REACH, StageGoal, TaskSpec, body_pose, body_spec
 
-# Metres inside the jaw's reach before a careful evaluator calls "close": the whole reach, so the TCP must be on or
-# inside what it grasps. The world differs from the twin by a few millimetres (object pose noise, 2 mm std); a
-# grasp the twin catches only at the edge of its reach misses there (observed: a cup caught 4 mm above its rim in
-# the twin, closed on nothing in the world).
-GRASP_MARGIN = 0.008
+GRASP_MARGIN = 0.004  # metres inside the jaw's reach before a careful evaluator calls "close"
 RELEASE_DROP = 0.03  # metres above its goal a carried body may be released from (it drops onto its support)
 POUR_ANGLE_TOLERANCE = math.radians(8.0)
 
@@ -42,8 +40,8 @@ def predict_signals(
 ) -> PredictedSignals:
     """The signals that are right if the TCP ends at this pose: what a perfect evaluator would answer.
 
-    Grasp stages close when the object is clearly between the fingers (a margin inside the jaw's reach), and first
-    reopen a jaw that closed on nothing; place-like stages open when the carried body would be released where the
+    Grasp stages close when the object is clearly between the fingers (a margin inside the jaw's reach, and no
+    finger pad on it), and first reopen a jaw that closed on nothing; place-like stages open when the carried body would be released where the
     task counts as done (a short drop onto the support is fine); pull opens once the link is drawn far enough;
     carry moves on at the hover pose and pour once the tilt is reached. The last stage's transition is the
     completion signal.
@@ -56,8 +54,13 @@ def predict_signals(
         if state.attached is None and state.gripper_closed:
             return PredictedSignals(gripper="open", stage_transition=False, task_complete=False)
         position, orientation = body_pose(scene, state, spec.object)
-        distance = grip_distance(body_spec(scene, spec.object), position, orientation, end_position)
-        if state.attached is None and distance <= GRASP_REACH - GRASP_MARGIN:
+        body = body_spec(scene, spec.object)
+        distance = grip_distance(body, position, orientation, end_position)
+        # The object must be between the open fingers, not under one: a pad resting on a rim is allowed contact
+        # in the twin but pushes the object away in the world (observed: a cup shoved 4 mm, the grasp missed).
+        pads = gripper_prisms(end_position, end_orientation, ur5e.MAX_OPENING)[:2]
+        around = pads_clear(pads, body_prisms(body, position, orientation))
+        if state.attached is None and distance <= GRASP_REACH - GRASP_MARGIN and around:
             return PredictedSignals("close", done.stage_transition, done.task_complete)
         return nothing
     if state.attached != spec.object or state.grasp is None or goal.object_position is None:
