@@ -92,6 +92,12 @@ class PlannerConfig(ConfigModel):
         "overshot or missed), a step that moves divides it again, up to the schedule's R; null: R follows only "
         "the schedule (the paper)",
     )
+    hold_widen: float | None = Field(
+        2.0,
+        ge=1,
+        description="project's: after held steps the cap half-angle is multiplied by this per held step (up to "
+        "theta0): the last cone held no direction that advanced the stage; null: θ follows only the schedule",
+    )
     max_holds: int = Field(
         3, ge=1, description="consecutive held steps after which the best candidate proceeds anyway"
     )

@@ -181,6 +181,10 @@ class EpisodeRunner:
             plan = schedule(planner, 0 if uniform else stage_step)
             if trust < plan.radius and not uniform:
                 plan = replace(plan, radius=trust)
+            if self._holds and planner.hold_widen is not None and not uniform:
+                # Every candidate of the last step moved away: the prior's cone held no good direction.
+                theta = plan.theta * planner.hold_widen**self._holds
+                plan = replace(plan, theta=min(planner.theta0, theta))
             step = StepRecord(
                 index=index,
                 stage=stage,

@@ -57,8 +57,9 @@ NOISE_GROWTH = 2.0  # a view of clarity 0 perceives with (1 + NOISE_GROWTH) time
 RAY_STEP = 0.01  # metres between occlusion samples along a line of sight
 ARM_RADIUS = 0.045  # the UR5e links as capsules between DH frame origins
 GRIPPER_RADIUS = 0.035
-FIXTURES = {b.name for b in cell.fixtures()}  # the table and the pedestal: the filter keeps the tool off them
 TOOL_MARGIN = 0.005  # metres the pads and a held body are grown by for safety: the world differs by a few mm
+CLOSE_ABOVE = 0.02  # metres above a movable body within which sideways travel counts against safety
+SIDEWAYS_SCALE = 0.02  # metres of such travel that bring the tool-clearance factor to 0
 
 
 @dataclass(frozen=True)
@@ -264,7 +265,9 @@ class Oracle:
         )
         clearance = None
         if state.attached is None or not _is_link(scene, state.attached):
-            near = [b.name for b in obstacles if b.name not in FIXTURES]
+            # Only movable bodies: fixtures are where the twin has them in the world too, and the filter's exact
+            # contact check is enough for them.
+            near = [b.name for b in obstacles if b.mass > 0]
             clearance = scene_clearance(scene, state, near, state.attached, TOOL_MARGIN)
         q_now = np.array(state.joints)
         scores = {}
@@ -309,20 +312,24 @@ class Oracle:
 
     @staticmethod
     def _tool_clearance(points: np.ndarray, goal: tasks.StageGoal, clearance: ToolClearance) -> float:
-        """0..1: how far the pads and the held body stay above each body they pass over (grown by the margin),
-        relative to how close the stage goal itself must come to it; a path that comes no closer than it started
-        (lifting out of a drawer) is fine."""
+        """0..1: how little the pads and the held body travel sideways while close above a movable body.
+
+        Close means within the larger of a margin and how close the stage goal itself must come to that body, with
+        the tool grown by the world's few millimetres of pose error: a pad sliding over a just-released tape roll
+        drags it off its stack in the world although the twin's contact check passes. Moving straight up and away
+        travels no distance sideways and is fine.
+        """
         worst = 1.0
         for name in clearance.bodies:
             heights = clearance.clearance(name, points)
-            start, closest = float(heights[0]), float(heights[1:].min()) if len(heights) > 1 else np.inf
-            if not np.isfinite(closest):
+            if not np.isfinite(heights).any():
                 continue  # the tool never passes over it
             needed = float(clearance.clearance(name, goal.final_tcp[None, :])[0])
-            threshold = float(np.clip(needed, 0.005, 0.02))
-            if closest >= min(start, threshold) - 0.001:
-                continue
-            worst = min(worst, float(np.clip(closest / threshold, 0.0, 1.0)))
+            threshold = float(np.clip(needed, 0.005, CLOSE_ABOVE))
+            close = np.minimum(heights[:-1], heights[1:]) < threshold
+            sideways = np.linalg.norm(np.diff(points[:, :2], axis=0), axis=1)
+            travelled = float(sideways[close].sum())
+            worst = min(worst, float(np.clip(1.0 - travelled / SIDEWAYS_SCALE, 0.0, 1.0)))
         return worst
 
     @staticmethod
