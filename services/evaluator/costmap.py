@@ -119,6 +119,17 @@ def body_prisms(body: BodySpec, position: np.ndarray, orientation: np.ndarray) -
     return out
 
 
+def held_prism(body: BodySpec, position: np.ndarray, orientation: np.ndarray) -> Prism:
+    """A held body as one prism, the hull of its parts: what it carries in a cavity does not matter for where it
+    may go, and one prism instead of a cup's sixteen wall pieces keeps the floor map cheap."""
+    parts = body_prisms(body, position, orientation)
+    return Prism(
+        convex_hull(np.concatenate([p.polygon for p in parts])),
+        min(p.bottom for p in parts),
+        max(p.top for p in parts),
+    )
+
+
 def tool_prisms(state: TwinState) -> list[Prism]:
     """The finger pads and the palm at the state's TCP pose and jaw opening, in the world."""
     return gripper_prisms(np.array(state.tcp.position), np.array(state.tcp.orientation), state.opening)
@@ -152,8 +163,13 @@ def _normals(polygon: np.ndarray) -> np.ndarray:
 def pads_clear(pads: list[Prism], body: list[Prism], slack: float = FREE_SLACK) -> bool:
     """Whether no finger pad rests on or in ``body``: each pad's bottom above every part its footprint overlaps."""
     for pad in pads:
+        lo, hi = pad.polygon.min(axis=0), pad.polygon.max(axis=0)
         for part in body:
-            if part.top > pad.bottom + slack and _overlapping(part.polygon, pad.polygon, np.zeros((1, 2)))[0]:
+            if part.top <= pad.bottom + slack:
+                continue
+            if np.any(part.polygon.max(axis=0) < lo) or np.any(part.polygon.min(axis=0) > hi):
+                continue  # their bounding boxes do not meet
+            if _overlapping(part.polygon, pad.polygon, np.zeros((1, 2)))[0]:
                 return False
     return True
 
@@ -322,6 +338,8 @@ def _raise_floor(
         footprint, below = part.polygon - tcp[:2], float(tcp[2] - part.bottom)
         reach_lo, reach_hi = footprint.min(axis=0), footprint.max(axis=0)
         for obstacle in obstacles:
+            if obstacle.top + below <= cell.TABLE_HEIGHT:
+                continue  # never above the table's own floor for this part (the palm over low things)
             lo, hi = obstacle.polygon.min(axis=0) - reach_hi, obstacle.polygon.max(axis=0) - reach_lo
             near = np.flatnonzero(np.all((grid >= lo) & (grid <= hi), axis=1))
             if len(near) == 0:
@@ -390,7 +408,7 @@ def scene_cost(
             body.name, (np.array(body.pose.position), np.array(body.pose.orientation))
         )
         if body.name == held:
-            tool.extend(body_prisms(body, position, orientation))
+            tool.append(held_prism(body, position, orientation))
         else:
             obstacles.extend(body_prisms(body, position, orientation))
     return CostToGo(
@@ -410,7 +428,7 @@ def scene_clearance(
             body.name, (np.array(body.pose.position), np.array(body.pose.orientation))
         )
         if body.name == held:
-            tool.extend(body_prisms(body, position, orientation))
+            tool.append(held_prism(body, position, orientation))
         elif body.name in names:
             bodies[body.name] = body_prisms(body, position, orientation)
     return ToolClearance(bodies, tool, np.array(state.tcp.position), margin)

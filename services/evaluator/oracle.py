@@ -12,7 +12,8 @@ response schema a VLM answers in (``AssessReply``), so fusion cannot tell the di
   under the carried turtle's lift limit), plus the approach funnel (stay above the goal until horizontally close);
   a held link's goal lies along its rail;
 - efficiency: path directness (cost-to-go progress per metre travelled);
-- physical plausibility: reachability and joint margins at the endpoint;
+- physical plausibility: reachability and joint margins at the endpoint; no finger pad touching the body a grasp
+  reaches for on the way (the twin tolerates a few millimetres of such contact, the world gets pushed);
 - view clarity q: projected separation of the candidates' endpoints, how many are in frame, foreshortening of the
   paths, whether the goal is in frame.
 
@@ -32,7 +33,16 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.evaluator.config import OracleEvaluatorConfig
-from services.evaluator.costmap import CostToGo, ToolClearance, scene_clearance, scene_cost
+from services.evaluator.costmap import (
+    CostToGo,
+    Prism,
+    ToolClearance,
+    body_prisms,
+    gripper_prisms,
+    pads_clear,
+    scene_clearance,
+    scene_cost,
+)
 from services.evaluator.signals import predict_signals
 from shared import tasks
 from shared.cameras import Camera, ViewSpec
@@ -58,6 +68,7 @@ RAY_STEP = 0.01  # metres between occlusion samples along a line of sight
 ARM_RADIUS = 0.045  # the UR5e links as capsules between DH frame origins
 GRIPPER_RADIUS = 0.035
 TOOL_MARGIN = 0.005  # metres the pads and a held body are grown by for safety: the world differs by a few mm
+PAD_CONTACT_FACTOR = 0.3  # plausibility left to a motion whose pad touches the grasp target
 CLOSE_ABOVE = 0.02  # metres above a movable body within which sideways travel counts against safety
 SIDEWAYS_SCALE = 0.02  # metres of such travel that bring the tool-clearance factor to 0
 
@@ -217,6 +228,23 @@ def stage_progress(
     return Progress(goal.final_tcp, goal.approach_height, cost)
 
 
+def _pads_touch(segment: Segment, body: list[Prism], opening: float) -> bool:
+    """Whether a finger pad overlaps ``body`` at the end, or on the way (sampled, turning included) when it did
+    not at the start: getting the pads off the body is not held against a motion, landing them on it is."""
+
+    def touching(index: int) -> bool:
+        pads = gripper_prisms(segment.waypoints[index], segment.orientations[index], opening)[:2]
+        return not pads_clear(pads, body, slack=0.001)
+
+    last = len(segment.waypoints) - 1
+    if touching(last):
+        return True
+    if touching(0):
+        return False
+    step = max(1, last // 6)
+    return any(touching(index) for index in range(step, last, step))
+
+
 def _is_link(scene: SceneSpec, name: str) -> bool:
     return any(b.name == name and b.joint is not None for b in scene.bodies)
 
@@ -269,6 +297,14 @@ class Oracle:
             # contact check is enough for them.
             near = [b.name for b in obstacles if b.mass > 0]
             clearance = scene_clearance(scene, state, near, state.attached, TOOL_MARGIN)
+        # A grasp's target may be touched by the closing jaw only: pads that brush it on the way (a rim under a
+        # turning pad, within the twin's penetration tolerance) push it in the world.
+        spec = task.stages[stage]
+        reached = (
+            body_prisms(tasks.body_spec(scene, spec.object), *tasks.body_pose(scene, state, spec.object))
+            if spec.kind == "grasp" and state.attached is None
+            else None
+        )
         q_now = np.array(state.joints)
         scores = {}
         for segment in segments:
@@ -278,7 +314,7 @@ class Oracle:
                     self._safety(segment, goal, obstacles, poses, clearance),
                     self._alignment(before, after),
                     self._efficiency(segment, before, after),
-                    self._plausibility(segment, q_now),
+                    self._plausibility(segment, q_now, reached, state.opening),
                 ]
             )
         return scores, goal
@@ -348,13 +384,24 @@ class Oracle:
         directness = (before - after) / length
         return float(1.0 + 9.0 * np.clip((directness + 1.0) / 2.0, 0.0, 1.0))
 
-    def _plausibility(self, segment: Segment, q_now: np.ndarray) -> float:
+    def _plausibility(
+        self,
+        segment: Segment,
+        q_now: np.ndarray,
+        reached: list[Prism] | None = None,
+        opening: float = ur5e.MAX_OPENING,
+    ) -> float:
+        """Reachability and joint margins at the endpoint; a pad that touches the grasp target on the way (or at
+        the end) makes the motion implausible: the jaw is meant to close around it, not to land on it."""
         q = self.kin.ik(segment.waypoints[-1], segment.orientations[-1], q_now)
         if q is None:
             return 1.0
         margin = float(np.min(np.minimum(q - ur5e.JOINT_LOWER, ur5e.JOINT_UPPER - q)))
         wrist = abs(math.sin(q[4]))  # wrist singularity when q5 -> 0
-        return float(1.0 + 9.0 * np.clip(margin / 0.8, 0.0, 1.0) * np.clip(wrist / 0.3, 0.0, 1.0))
+        factor = float(np.clip(margin / 0.8, 0.0, 1.0) * np.clip(wrist / 0.3, 0.0, 1.0))
+        if reached is not None and _pads_touch(segment, reached, opening):
+            factor *= PAD_CONTACT_FACTOR
+        return 1.0 + 9.0 * factor
 
     # ------------------------------------------------------------------------------------------ clarity
     def view_clarity(
