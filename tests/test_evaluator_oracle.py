@@ -111,7 +111,7 @@ def test_the_same_seed_gives_the_same_answer_and_another_seed_another(world):
     other = oracle(seed=4).assess(request(state, [1, 4, 7]), TASK, scene, state)
     assert first.views == again.views and first.signals == again.signals
     assert first.views != other.views
-    assert first.template_version == "oracle-v2" and first.provider == "oracle"
+    assert first.template_version == "oracle-v3" and first.provider == "oracle"
 
 
 def test_without_noise_the_oracle_answers_the_true_scores_in_every_view(world):

@@ -61,7 +61,7 @@ from shared.messages import (
 from shared.sim import cell, ur5e
 from shared.sim.shapes import half_height, signed_distance
 
-TEMPLATE_VERSION = "oracle-v2"
+TEMPLATE_VERSION = "oracle-v3"  # v3: cost to go around obstacles, tool clearance, pad contact
 DEFAULT_WEIGHTS = np.array([0.25, 0.35, 0.20, 0.20])
 NOISE_GROWTH = 2.0  # a view of clarity 0 perceives with (1 + NOISE_GROWTH) times the noise of a perfect one
 RAY_STEP = 0.01  # metres between occlusion samples along a line of sight
