@@ -91,11 +91,25 @@ def test_the_cost_to_go_lifts_the_screwdriver_out_of_the_drawer_before_crossing(
         # 4 cm up beats 4 cm toward the mat: that puts the screwdriver into the drawer's front wall, from where
         # no free path leads on.
         assert progress(up) < progress(here) < progress(here + 0.04 * toward)
-        # Over the walls the way to the mat is as long as the funnel says.
+        # Over the walls the way to the mat is as long as the obstacle-blind funnel says.
+        blind = stage_progress(twin.task, 3, twin.scene, state, goal, around_obstacles=False)
         high = here + np.array([0.0, 0.0, 0.15])
-        assert progress(high) == pytest.approx(
-            approach_potential(high, goal.final_tcp, goal.approach_height), abs=0.01
-        )
+        assert progress(high) == pytest.approx(blind(high), abs=0.01)
+    finally:
+        twin.close()
+
+
+def test_inside_the_drop_band_only_the_horizontal_offset_is_left_to_go():
+    """A placement works from a band of heights (the body drops onto its support): a precise candidate higher up in
+    the band beats a sloppier one lower down."""
+    twin = _twin_after("sponge_stacking", 0, 1)  # the yellow sponge is held
+    try:
+        state = twin.snapshot()
+        goal = twin.stage_goal(1)
+        progress = stage_progress(twin.task, 1, twin.scene, state, goal)
+        precise_high = goal.final_tcp + np.array([0.002, 0.0, 0.02])
+        sloppy_low = goal.final_tcp + np.array([0.008, 0.0, 0.002])
+        assert progress(precise_high) < progress(sloppy_low)
     finally:
         twin.close()
 

@@ -296,10 +296,12 @@ class CostToGo:
         return best
 
     # -------------------------------------------------------------------------------------------- query
-    def cost(self, point: np.ndarray) -> float:
-        """Horizontal plus vertical length of the shortest free path from ``point`` to the goal (metres)."""
+    def cost(self, point: np.ndarray, goal_z: float | None = None) -> float:
+        """Horizontal plus vertical length of the shortest free path from ``point`` to the goal (metres); with
+        ``goal_z`` the goal's height is taken as that (where in a band of goal heights the path would end)."""
         point = np.asarray(point, dtype=np.float64)
-        zp, zg = float(point[2]), float(self.goal[2])
+        zp = float(point[2])
+        zg = float(self.goal[2]) if goal_z is None else float(goal_z)
         h0 = max(zp, zg)
         horizontal = float(np.linalg.norm(point[:2] - self.goal[:2]))
         straight = horizontal + abs(zp - zg)

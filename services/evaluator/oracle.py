@@ -43,7 +43,7 @@ from services.evaluator.costmap import (
     scene_clearance,
     scene_cost,
 )
-from services.evaluator.signals import predict_signals
+from services.evaluator.signals import RELEASE_BELOW, RELEASE_DROP, predict_signals
 from shared import tasks
 from shared.cameras import Camera, ViewSpec
 from shared.geometry import densify, path_length, quat_to_matrix
@@ -194,11 +194,16 @@ class Progress:
     goal: np.ndarray
     approach_height: float
     cost: CostToGo | None = None
+    # The TCP heights from which the stage's release works (the body drops onto its support): inside the band only
+    # the horizontal offset is left to go, so the most precise candidate in it is the best one. None: a point goal.
+    band: tuple[float, float] | None = None
 
     def __call__(self, point: np.ndarray) -> float:
+        goal_z = None if self.band is None else float(np.clip(point[2], *self.band))
         if self.cost is None:
-            return approach_potential(point, self.goal, self.approach_height)
-        return self.cost.cost(point) + funnel_penalty(point, self.goal, self.approach_height)
+            goal = self.goal if goal_z is None else np.array([*self.goal[:2], goal_z])
+            return approach_potential(point, goal, self.approach_height)
+        return self.cost.cost(point, goal_z) + funnel_penalty(point, self.goal, self.approach_height)
 
 
 def stage_progress(
@@ -218,14 +223,18 @@ def stage_progress(
     """
     spec = task.stages[stage]
     held = state.attached
+    band = None
+    if spec.kind in ("place", "place_into", "navigate") and held == spec.object:
+        z = float(goal.final_tcp[2])
+        band = (z - RELEASE_BELOW, z + RELEASE_DROP)
     if not around_obstacles or spec.kind == "pull" or (held is not None and _is_link(scene, held)):
-        return Progress(goal.final_tcp, goal.approach_height)
+        return Progress(goal.final_tcp, goal.approach_height, band=band)
     ceiling = None
     if goal.max_lift is not None and goal.rest_height is not None and held is not None and held == goal.held:
         lifted = float(state.body(held).position[2]) - goal.rest_height
         ceiling = float(state.tcp.position[2]) + goal.max_lift - lifted
     cost = scene_cost(scene, state, goal.final_tcp, held, ceiling)
-    return Progress(goal.final_tcp, goal.approach_height, cost)
+    return Progress(goal.final_tcp, goal.approach_height, cost, band)
 
 
 def _pads_touch(segment: Segment, body: list[Prism], opening: float) -> bool:

@@ -19,6 +19,7 @@ from shared.tasks import GRASP_REACH, StageGoal, TaskSpec, body_pose, body_spec
 
 GRASP_MARGIN = 0.004  # metres inside the jaw's reach before a careful evaluator calls "close"
 RELEASE_DROP = 0.03  # metres above its goal a carried body may be released from (it drops onto its support)
+RELEASE_BELOW = 0.01  # metres below its goal it may be released at (pressed onto its support)
 POUR_ANGLE_TOLERANCE = math.radians(8.0)
 
 
@@ -84,7 +85,7 @@ def predict_signals(
     if goal.gripper != "open":  # a route's intermediate via point
         return nothing
     tolerance = spec.release_tolerance
-    if float(np.linalg.norm(offset[:2])) <= tolerance and -0.01 <= float(offset[2]) <= RELEASE_DROP:
+    if float(np.linalg.norm(offset[:2])) <= tolerance and -RELEASE_BELOW <= float(offset[2]) <= RELEASE_DROP:
         if goal.object_orientation is not None:
             error = quat_angle(matrix_pose(object_at)[1], goal.object_orientation)
             if error > math.radians(6.0):
