@@ -43,7 +43,7 @@ from services.evaluator.costmap import (
     scene_clearance,
     scene_cost,
 )
-from services.evaluator.signals import RELEASE_BELOW, RELEASE_DROP, predict_signals
+from services.evaluator.signals import RELEASE_BELOW, predict_signals
 from shared import tasks
 from shared.cameras import Camera, ViewSpec
 from shared.geometry import densify, path_length, quat_to_matrix
@@ -68,6 +68,7 @@ RAY_STEP = 0.01  # metres between occlusion samples along a line of sight
 ARM_RADIUS = 0.045  # the UR5e links as capsules between DH frame origins
 GRIPPER_RADIUS = 0.035
 TOOL_MARGIN = 0.005  # metres the pads and a held body are grown by for safety: the world differs by a few mm
+PLACE_BAND_ABOVE = 0.01  # metres above a placement's goal within which only the horizontal offset is left to go
 PAD_CONTACT_FACTOR = 0.3  # plausibility left to a motion whose pad touches the grasp target
 CLOSE_ABOVE = 0.02  # metres above a movable body within which sideways travel counts against safety
 SIDEWAYS_SCALE = 0.02  # metres of such travel that bring the tool-clearance factor to 0
@@ -226,7 +227,9 @@ def stage_progress(
     band = None
     if spec.kind in ("place", "place_into", "navigate") and held == spec.object:
         z = float(goal.final_tcp[2])
-        band = (z - RELEASE_BELOW, z + RELEASE_DROP)
+        # Up to 1 cm above the goal: the signals allow a release from 3 cm, but a body dropped that far bounces
+        # (a tape roll released 5 mm off-centre from 3 cm ended 8 mm off in the twin itself).
+        band = (z - RELEASE_BELOW, z + PLACE_BAND_ABOVE)
     if not around_obstacles or spec.kind == "pull" or (held is not None and _is_link(scene, held)):
         return Progress(goal.final_tcp, goal.approach_height, band=band)
     ceiling = None
