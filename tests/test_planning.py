@@ -4,6 +4,7 @@ than the eager one for the same decision."""
 
 from __future__ import annotations
 
+import math
 import signal
 
 import pytest
@@ -116,3 +117,32 @@ async def test_nothing_feasible_gives_up_after_the_barren_budget_without_waiting
     )
     # A backoff would have slept 5 s (the cap) after each of the first two steps.
     assert record["finished_at"] - record["created_at"] < 5.0
+
+
+PAPER = (
+    "planner.exploration=0",
+    'planner.lengths="uniform"',
+    'planner.prior="score_weighted"',
+    "planner.barren_reset=false",
+    "planner.n_min=3",
+    "planner.constrained_proposals=false",
+    "planner.hold_alignment=0",
+    "planner.hold_shrink=1",
+    "planner.hold_widen=1",
+)
+
+
+async def test_the_papers_literal_loop_is_one_set_of_settings_away(tmp_path):
+    """Every departure (services/control/README.md) set to the paper's value: N, R and θ follow Appendix A on every
+    step (N 8 -> 3, no trust region, no widened cap) and every chosen candidate proceeds (no held step)."""
+    async with running_system(tmp_path, *PAPER, "planner.max_steps=5") as (_, client, _):
+        record = await run_episode(client, {"task": "sponge_stacking", "seed": 2})
+    steps = record["steps"]
+    assert len(steps) == 5
+    paper = PlannerConfig(n_min=3)
+    for step in steps:
+        plan = schedule(paper, step["stage_step"])
+        assert step["count"] == plan.count and step["radius"] == pytest.approx(plan.radius)
+        assert step["theta_deg"] == pytest.approx(math.degrees(plan.theta))
+        assert not step["outcome"].startswith("held")
+    assert [s["stage_step"] for s in steps][:2] == [0, 1] and steps[1]["count"] == 6  # 8 -> 6 -> 4 -> 4 -> 3

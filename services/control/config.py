@@ -75,28 +75,28 @@ class PlannerConfig(ConfigModel):
         "articulated link's joint within its range, inside a carried body's lift band, with what hangs below "
         "the TCP above the table; false: the paper's free sampling (the filter drops what violates them)",
     )
-    hold_alignment: float | None = Field(
+    hold_alignment: float = Field(
         4.0,
-        ge=1,
+        ge=0,
         le=10,
         description="project's: a chosen candidate whose fused task alignment is below this is not executed (the "
         "evaluators judge it moves away from the stage goal; 4 is the oracle's no-progress score): the step is "
-        "held and the next samples again from the same state with its scores as guidance; null: the paper's "
-        "rule, the best candidate always proceeds",
+        "held and the next samples again from the same state with its scores as guidance; 0: the paper's rule, "
+        "the best candidate always proceeds",
     )
-    hold_shrink: float | None = Field(
+    hold_shrink: float = Field(
         0.5,
         gt=0,
-        lt=1,
+        le=1,
         description="project's: a held step multiplies the sampling radius by this (a trust region: every candidate "
-        "overshot or missed), a step that moves divides it again, up to the schedule's R; null: R follows only "
-        "the schedule (the paper)",
+        "overshot or missed), a step that moves divides it again, up to the schedule's R; 1: R follows only the "
+        "schedule (the paper)",
     )
-    hold_widen: float | None = Field(
+    hold_widen: float = Field(
         2.0,
         ge=1,
         description="project's: after held steps the cap half-angle is multiplied by this per held step (up to "
-        "theta0): the last cone held no direction that advanced the stage; null: θ follows only the schedule",
+        "theta0): the last cone held no direction that advanced the stage; 1: θ follows only the schedule (the paper)",
     )
     max_holds: int = Field(
         3, ge=1, description="consecutive held steps after which the best candidate proceeds anyway"

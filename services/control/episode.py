@@ -181,7 +181,7 @@ class EpisodeRunner:
             plan = schedule(planner, 0 if uniform else stage_step)
             if trust < plan.radius and not uniform:
                 plan = replace(plan, radius=trust)
-            if self._holds and planner.hold_widen is not None and not uniform:
+            if self._holds and planner.hold_widen > 1 and not uniform:
                 # Every candidate of the last step moved away: the prior's cone held no good direction.
                 theta = plan.theta * planner.hold_widen**self._holds
                 plan = replace(plan, theta=min(planner.theta0, theta))
@@ -231,7 +231,7 @@ class EpisodeRunner:
             if outcome.kind == "halted":
                 return "failed", step.outcome
             self._holds = self._holds + 1 if outcome.kind == "held" else 0
-            if planner.hold_shrink is not None:
+            if planner.hold_shrink < 1:
                 # A trust region on the sampling radius: a held step (every candidate moved away from the goal)
                 # halves it, a step that moved the robot lets it grow back toward the schedule's R.
                 if outcome.kind == "held":
@@ -508,7 +508,7 @@ class EpisodeRunner:
         """
         planner = self.config.planner
         if (
-            planner.hold_alignment is None
+            planner.hold_alignment <= 0
             or self.record.variant == "pivot"
             or self._holds >= planner.max_holds
         ):
