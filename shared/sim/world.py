@@ -703,8 +703,20 @@ class World:
 
     def settle_particles(self, max_steps: int, speed: float = 0.05) -> None:
         """Step until every particle moves slower than ``speed`` (m/s), at most ``max_steps`` steps."""
+        self._settle(max_steps, lambda: self.particle_speed() >= speed)
+
+    def settle_body(self, name: str, max_steps: int, speed: float = 0.005) -> None:
+        """Step until ``name`` moves slower than ``speed`` (m/s, and 10x that in rad/s), at most ``max_steps``."""
+
+        def moving() -> bool:
+            linear, angular = self.velocity(name)
+            return float(np.linalg.norm(linear)) >= speed or float(np.linalg.norm(angular)) >= 10 * speed
+
+        self._settle(max_steps, moving)
+
+    def _settle(self, max_steps: int, moving: Callable[[], bool]) -> None:
         for start in range(0, max_steps, 10):
-            if self.particle_speed() < speed:
+            if not moving():
                 return
             self.step(min(10, max_steps - start))
 
@@ -735,20 +747,11 @@ class World:
         if gripper != "none":
             self.step(settle_steps)
         if released is not None:
-            # A released body may still be falling or sliding (dropped into a bin): a state committed before it
-            # rests would make every later rollout from it see the body move (observed: a tissue pack still at
-            # 0.19 m/s after the fixed settle, every following validation refused as "disturbed").
+            # A body dropped into a bin may still fall: a state committed before it rests makes every later rollout
+            # see it move (a tissue pack at 0.19 m/s after the fixed settle: every validation "disturbed").
             self.settle_body(released, particle_settle_steps)
         self.settle_particles(particle_settle_steps)
         return grasped, released
-
-    def settle_body(self, name: str, max_steps: int, speed: float = 0.005) -> None:
-        """Step until ``name`` moves slower than ``speed`` (m/s, and 10x that in rad/s), at most ``max_steps``."""
-        for start in range(0, max_steps, 10):
-            linear, angular = self.velocity(name)
-            if float(np.linalg.norm(linear)) < speed and float(np.linalg.norm(angular)) < 10 * speed:
-                return
-            self.step(min(10, max_steps - start))
 
     def move_to(self, scene: SceneSpec) -> None:
         """Put every body, particle and the arm where ``scene`` has them, at rest (same bodies, new poses)."""
