@@ -362,8 +362,8 @@ class Oracle:
     def _tool_clearance(points: np.ndarray, goal: tasks.StageGoal, clearance: ToolClearance) -> float:
         """0..1: how little the pads and the held body travel sideways while close above a movable body.
 
-        Close means within the larger of a margin and how close the stage goal itself must come to that body, with
-        the tool grown by the world's few millimetres of pose error: a pad sliding over a just-released tape roll
+        Close means less than 2 cm above it, or less than the stage goal itself needs (at least 5 mm), with the
+        tool grown by the world's few millimetres of pose error: a pad sliding over a just-released tape roll
         drags it off its stack in the world although the twin's contact check passes. Moving straight up and away
         travels no distance sideways and is fine.
         """
