@@ -41,9 +41,6 @@ from shared.sim.shapes import solid_parts
 CELL = 0.01  # grid spacing, metres
 LEVEL_STEP = 0.002  # floor heights are grouped to this resolution (metres)
 FREE_SLACK = 0.003  # a TCP this far below the floor still counts as free (contact slop, grid sampling)
-# Metres the world (the simulated cell, or the real one) may have a movable body from where the twin has it: the
-# simulated world draws 2 mm per axis, and contacts shift bodies further. The oracle leaves this much room.
-WORLD_MARGIN = 0.005
 UNREACHABLE = 1.0  # metres added to the straight-line cost where no free path exists
 PALM = (ur5e.PALM_DEPTH, ur5e.TCP_OFFSET)  # the palm spans these depths above the TCP (flange .. palm bottom)
 FIELD_CACHE_SIZE = 32  # geodesic fields kept across steps (a stage's fields repeat while nothing moves)
@@ -161,18 +158,6 @@ def gripper_prisms(position: np.ndarray, orientation: np.ndarray, opening: float
 def _normals(polygon: np.ndarray) -> np.ndarray:
     edges = np.roll(polygon, -1, axis=0) - polygon
     return np.stack([edges[:, 1], -edges[:, 0]], axis=1)
-
-
-def jaw_margin(body: list[Prism], jaw_axis: np.ndarray) -> float:
-    """Room the open jaw leaves around ``body`` on each side along ``jaw_axis`` (world), halved and capped at
-    ``WORLD_MARGIN``: what the pads can keep from it (a slipper leaves 5.5 mm a side, a tape roll 8.5 mm)."""
-    axis = np.asarray(jaw_axis[:2], dtype=np.float64)
-    if float(np.linalg.norm(axis)) < 1e-9:
-        return 0.0
-    axis = axis / np.linalg.norm(axis)
-    projected = np.concatenate([part.polygon @ axis for part in body])
-    room = (ur5e.MAX_OPENING - float(projected.max() - projected.min())) / 2
-    return float(np.clip(room / 2, 0.0, WORLD_MARGIN))
 
 
 def pads_clear(pads: list[Prism], body: list[Prism], slack: float = FREE_SLACK) -> bool:

@@ -34,14 +34,11 @@ import numpy as np
 
 from services.evaluator.config import OracleEvaluatorConfig
 from services.evaluator.costmap import (
-    WORLD_MARGIN,
     CostToGo,
     Prism,
     ToolClearance,
     body_prisms,
     gripper_prisms,
-    inflated,
-    jaw_margin,
     pads_clear,
     scene_clearance,
     scene_cost,
@@ -70,9 +67,8 @@ NOISE_GROWTH = 2.0  # a view of clarity 0 perceives with (1 + NOISE_GROWTH) time
 RAY_STEP = 0.01  # metres between occlusion samples along a line of sight
 ARM_RADIUS = 0.045  # the UR5e links as capsules between DH frame origins
 GRIPPER_RADIUS = 0.035
-PLACE_BAND_ABOVE = (
-    0.01  # metres above a placement's goal within which only the horizontal offset is left to go
-)
+TOOL_MARGIN = 0.005  # metres the pads and a held body are grown by for safety: the world differs by a few mm
+PLACE_BAND_ABOVE = 0.01  # metres above a placement's goal within which only the horizontal offset is left to go
 PAD_CONTACT_FACTOR = 0.3  # plausibility left to a motion whose pad touches the grasp target
 CLOSE_ABOVE = 0.02  # metres above a movable body within which sideways travel counts against safety
 SIDEWAYS_SCALE = 0.02  # metres of such travel that bring the tool-clearance factor to 0
@@ -245,14 +241,12 @@ def stage_progress(
 
 
 def _pads_touch(segment: Segment, body: list[Prism], opening: float) -> bool:
-    """Whether a finger pad comes within the jaw's spare room of ``body`` (``jaw_margin``: the world has it a few mm
-    elsewhere) at the end, or on the way (sampled, turning included) when it did not at the start: getting the pads
-    off the body is not held against a motion, landing them on it is."""
+    """Whether a finger pad overlaps ``body`` at the end, or on the way (sampled, turning included) when it did
+    not at the start: getting the pads off the body is not held against a motion, landing them on it is."""
 
     def touching(index: int) -> bool:
         pads = gripper_prisms(segment.waypoints[index], segment.orientations[index], opening)[:2]
-        jaw = quat_to_matrix(segment.orientations[index])[:, 1]
-        return not pads_clear(inflated(pads, jaw_margin(body, jaw)), body, slack=0.001)
+        return not pads_clear(pads, body, slack=0.001)
 
     last = len(segment.waypoints) - 1
     if touching(last):
@@ -314,7 +308,7 @@ class Oracle:
             # Only movable bodies: fixtures are where the twin has them in the world too, and the filter's exact
             # contact check is enough for them.
             near = [b.name for b in obstacles if b.mass > 0]
-            clearance = scene_clearance(scene, state, near, state.attached, WORLD_MARGIN)
+            clearance = scene_clearance(scene, state, near, state.attached, TOOL_MARGIN)
         # A grasp's target may be touched by the closing jaw only: pads that brush it on the way (a rim under a
         # turning pad, within the twin's penetration tolerance) push it in the world.
         spec = task.stages[stage]
