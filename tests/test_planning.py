@@ -55,7 +55,7 @@ async def test_every_variant_runs_an_episode_with_its_own_behaviour(system):
         assert all(v["rank_score"] is None for v in step["views"])
     # vgtg: no schedule, no guidance: N0 and R0 on every step
     assert all(s["count"] == 8 and s["radius"] == pytest.approx(0.25) for s in records["vgtg"]["steps"])
-    planner = PlannerConfig(n_min=5)  # the project's default (configs/default.toml)
+    planner = PlannerConfig()  # the project's default (configs/default.toml sets the same n_min)
     assert [s["count"] for s in records["full"]["steps"][:3]] == [
         schedule(planner, t).count for t in range(3)
     ]

@@ -41,11 +41,11 @@ class PlannerConfig(ConfigModel):
     lambda_theta: float = Field(0.712, ge=0)
     n0: int = Field(8, ge=1, le=32, description="candidates at the start of a stage")
     n_min: int = Field(
-        5,
+        8,
         ge=1,
         le=32,
-        description="candidates late in a stage (project's 5; the paper: 3). A step's candidates share one "
-        "evaluator round, so fewer save no round, and 3 refine far slower",
+        description="candidates late in a stage (project's 8: N does not anneal; the paper: 3). A step's candidates "
+        "share one evaluator round, so fewer save no round, and fewer refine far slower",
     )
     min_length: float = Field(0.01, gt=0, description="shortest sampled segment, metres")
     exploration: float = Field(
