@@ -123,13 +123,14 @@ def test_failed_episodes_are_categorized_from_their_own_records(reason, steps, c
 def tiny_benchmark(tmp_path_factory):
     """2 tasks x 2 episodes x 2 variants on two cells of real service processes, with a noisy oracle."""
     out = tmp_path_factory.mktemp("bench")
-    # Two tasks the oracle-driven loop finishes within 60 steps often enough to give both outcomes.
+    # Two tasks, and a step budget some of their episodes need more than (with this noisy oracle they took 13 to
+    # 48 steps), so that both outcomes occur.
     names = ["sponge_stacking", "slipper_arrangement"]
     assert set(names) <= set(tasks.task_names())
     started = time.monotonic()
     result = subprocess.run(
         [*AG, "bench", "tasks", "--tasks", ",".join(names), "--variants", "full,mvecw", "--episodes", "2",
-         "--workers", "2", "--no-render", "--json", "--out", str(out), "--set", NOISY, "--set", "planner.max_steps=60"],
+         "--workers", "2", "--no-render", "--json", "--out", str(out), "--set", NOISY, "--set", "planner.max_steps=21"],
         env=subprocess_env(), capture_output=True, text=True, timeout=900,
     )  # fmt: skip
     assert result.returncode == 0, result.stderr[-3000:]
