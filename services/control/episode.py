@@ -507,11 +507,7 @@ class EpisodeRunner:
         scores. After ``max_holds`` held steps in a row the best candidate proceeds (the evaluators may be wrong).
         """
         planner = self.config.planner
-        if (
-            planner.hold_alignment <= 0
-            or self.record.variant == "pivot"
-            or self._holds >= planner.max_holds
-        ):
+        if planner.hold_alignment <= 0 or self.record.variant == "pivot" or self._holds >= planner.max_holds:
             return None
         signals = decision.signals
         if signals.gripper != "none" or signals.stage_transition or signals.task_complete:

@@ -68,7 +68,9 @@ RAY_STEP = 0.01  # metres between occlusion samples along a line of sight
 ARM_RADIUS = 0.045  # the UR5e links as capsules between DH frame origins
 GRIPPER_RADIUS = 0.035
 TOOL_MARGIN = 0.005  # metres the pads and a held body are grown by for safety: the world differs by a few mm
-PLACE_BAND_ABOVE = 0.01  # metres above a placement's goal within which only the horizontal offset is left to go
+PLACE_BAND_ABOVE = (
+    0.01  # metres above a placement's goal within which only the horizontal offset is left to go
+)
 PAD_CONTACT_FACTOR = 0.3  # plausibility left to a motion whose pad touches the grasp target
 CLOSE_ABOVE = 0.02  # metres above a movable body within which sideways travel counts against safety
 SIDEWAYS_SCALE = 0.02  # metres of such travel that bring the tool-clearance factor to 0
