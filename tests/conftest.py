@@ -16,6 +16,9 @@ import pytest
 
 from services.cli import Supervisor
 from services.config import ProjectConfig, load_project_config
+from services.twin.config import TwinConfig
+from services.twin.reference import ReferenceSolver
+from services.twin.twin import DigitalTwin
 from shared.bus import Bus, free_tcp_port
 from shared.config import PROJECT_ROOT, ZenohSettings
 from shared.service import Service
@@ -181,3 +184,14 @@ async def run_episode(client: httpx.AsyncClient, body: dict, timeout: float = 15
     response = await client.post("/episodes", json=body)
     assert response.status_code == 201, response.text
     return await episode_until(client, response.json()["id"], ended, timeout)
+
+
+def twin_after(task: str, seed: int, stages: int) -> DigitalTwin:
+    """A twin reset to ``task`` whose first ``stages`` stages its reference solution has done (real twin, public
+    operations only). The caller closes it."""
+    twin = DigitalTwin(TwinConfig(), "c0", SECRET.encode())
+    twin.reset("ep", task, seed)
+    solver = ReferenceSolver(twin)
+    for index, stage in enumerate(twin.task.stages[:stages]):
+        getattr(solver, f"_{stage.kind}")(index, stage)
+    return twin

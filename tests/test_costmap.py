@@ -9,24 +9,12 @@ import pytest
 
 from services.evaluator.config import OracleEvaluatorConfig
 from services.evaluator.oracle import Oracle, approach_potential, stage_progress
-from services.twin.config import TwinConfig
 from services.twin.reference import ReferenceSolver
 from services.twin.twin import DigitalTwin
 from shared.cameras import load_views
 from shared.geometry import quat_to_matrix
 from shared.messages import Segment
-
-SECRET = b"test-secret-0123456789abcdef"
-
-
-def _twin_after(task: str, seed: int, stages: int) -> DigitalTwin:
-    """A twin reset to ``task`` whose first ``stages`` stages the reference solution has done."""
-    twin = DigitalTwin(TwinConfig(), "c0", SECRET)
-    twin.reset("ep", task, seed)
-    solver = ReferenceSolver(twin)
-    for index, stage in enumerate(twin.task.stages[:stages]):
-        getattr(solver, f"_{stage.kind}")(index, stage)
-    return twin
+from tests.conftest import twin_after
 
 
 def _segment(twin: DigitalTwin, cid: int, target: np.ndarray) -> Segment:
@@ -37,7 +25,7 @@ def _segment(twin: DigitalTwin, cid: int, target: np.ndarray) -> Segment:
 
 @pytest.fixture(scope="module")
 def maze():
-    twin = _twin_after("maze_navigation", 3, 1)  # the turtle is held at its start cell
+    twin = twin_after("maze_navigation", 3, 1)  # the turtle is held at its start cell
     yield twin
     twin.close()
 
@@ -78,7 +66,7 @@ def test_the_straight_funnel_would_rank_them_the_other_way(maze):
 
 
 def test_the_cost_to_go_lifts_the_screwdriver_out_of_the_drawer_before_crossing():
-    twin = _twin_after("drawer_retrieval", 1, 3)  # drawer open, screwdriver held inside it
+    twin = twin_after("drawer_retrieval", 1, 3)  # drawer open, screwdriver held inside it
     try:
         state = twin.snapshot()
         assert state.attached == "screwdriver"
@@ -102,7 +90,7 @@ def test_the_cost_to_go_lifts_the_screwdriver_out_of_the_drawer_before_crossing(
 def test_inside_the_drop_band_only_the_horizontal_offset_is_left_to_go():
     """A placement works from a band of heights (the body drops onto its support): a precise candidate higher up in
     the band beats a sloppier one lower down."""
-    twin = _twin_after("sponge_stacking", 0, 1)  # the yellow sponge is held
+    twin = twin_after("sponge_stacking", 0, 1)  # the yellow sponge is held
     try:
         state = twin.snapshot()
         goal = twin.stage_goal(1)
@@ -115,9 +103,8 @@ def test_inside_the_drop_band_only_the_horizontal_offset_is_left_to_go():
 
 
 def test_with_nothing_in_the_way_the_cost_is_the_straight_funnel_distance():
-    twin = DigitalTwin(TwinConfig(), "c0", SECRET)
+    twin = twin_after("sponge_stacking", 0, 0)
     try:
-        twin.reset("ep", "sponge_stacking", 0)
         state = twin.snapshot()
         goal = twin.stage_goal(0)
         progress = stage_progress(twin.task, 0, twin.scene, state, goal)
@@ -133,9 +120,8 @@ def test_with_nothing_in_the_way_the_cost_is_the_straight_funnel_distance():
 
 def test_a_grasp_is_approached_from_above_the_gap_between_the_fingers():
     """The pads must come down beside the object: low beside the sponge across the jaw is worse than above it."""
-    twin = DigitalTwin(TwinConfig(), "c0", SECRET)
+    twin = twin_after("sponge_stacking", 0, 0)
     try:
-        twin.reset("ep", "sponge_stacking", 0)
         goal = twin.stage_goal(0)
         # Turn the jaw to the grasp orientation first, as the stage's segments do.
         ReferenceSolver(twin).move(0, goal.tcp_position + np.array([0.0, 0.0, 0.1]))

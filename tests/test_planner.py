@@ -18,12 +18,11 @@ from services.control.planner import (
     sample_cap,
     schedule,
 )
-from services.twin.config import TwinConfig
-from services.twin.reference import ReferenceSolver
 from services.twin.twin import DigitalTwin
 from shared import tasks
 from shared.messages import FilterRequest
 from shared.sim import cell
+from tests.conftest import twin_after
 
 CONFIG = PlannerConfig()
 PAPER = PlannerConfig(n_min=3)  # Appendix A: N anneals from 8 to 3
@@ -126,18 +125,6 @@ def test_uniform_lengths_fill_the_radius_evenly():
 
 
 # ----------------------------------------------------------------------------------- constrained proposals
-SECRET = b"test-secret-0123456789abcdef"
-
-
-def _twin_after(task: str, seed: int, stages: int) -> DigitalTwin:
-    twin = DigitalTwin(TwinConfig(), "c0", SECRET)
-    twin.reset("ep", task, seed)
-    solver = ReferenceSolver(twin)
-    for index, stage in enumerate(twin.task.stages[:stages]):
-        getattr(solver, f"_{stage.kind}")(index, stage)
-    return twin
-
-
 def _filtered(twin: DigitalTwin, stage: int, proposals) -> list[str]:
     reply = twin.filter(
         FilterRequest(episode_id="ep", version=twin.version, stage=stage, proposals=proposals)
@@ -146,7 +133,7 @@ def _filtered(twin: DigitalTwin, stage: int, proposals) -> list[str]:
 
 
 def test_a_held_drawer_knob_gets_proposals_along_its_rail():
-    twin = _twin_after("drawer_retrieval", 0, 1)  # the knob is held; stage 1 pulls the drawer open
+    twin = twin_after("drawer_retrieval", 0, 1)  # the knob is held; stage 1 pulls the drawer open
     try:
         state = twin.snapshot()
         assert state.attached == "drawer"
@@ -175,7 +162,7 @@ def test_a_held_drawer_knob_gets_proposals_along_its_rail():
 
 
 def test_a_carried_body_with_a_lift_limit_gets_proposals_inside_its_band():
-    twin = _twin_after("maze_navigation", 0, 1)  # the turtle is held; stage 1 keeps it below the wall tops
+    twin = twin_after("maze_navigation", 0, 1)  # the turtle is held; stage 1 keeps it below the wall tops
     try:
         state = twin.snapshot()
         stage = twin.task.stages[1]
