@@ -21,8 +21,11 @@ from typing import Any
 import httpx
 import pytest
 
+from services.cli.reference import ReferenceSolver
 from services.cli.supervisor import Supervisor
 from services.config import ProjectConfig, load_project_config
+from services.twin.config import TwinConfig
+from services.twin.twin import DigitalTwin
 from shared import keys
 from shared.bus import Bus, free_tcp_port
 from shared.codec import Message
@@ -299,3 +302,14 @@ async def run_episode(client: httpx.AsyncClient, body: dict, timeout: float = 15
     episode = response.json()["id"]
     await episode_until(client, episode, ended, timeout)
     return await whole_episode(client, episode)
+
+
+def twin_after(task: str, seed: int, stages: int) -> DigitalTwin:
+    """A twin reset to ``task`` whose first ``stages`` stages its reference solution has done (real twin, public
+    operations only). The caller closes it."""
+    twin = DigitalTwin(TwinConfig(), "c0", SECRET.encode())
+    twin.reset("ep", task, seed)
+    solver = ReferenceSolver(twin)
+    for index, stage in enumerate(twin.task.stages[:stages]):
+        getattr(solver, f"_{stage.kind}")(index, stage)
+    return twin

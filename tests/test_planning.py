@@ -4,9 +4,13 @@ than the eager one for the same decision."""
 
 from __future__ import annotations
 
+import math
 import signal
 
 import pytest
+
+from services.control.config import PlannerConfig
+from services.control.planner import schedule
 
 from .conftest import run_episode, running_system
 
@@ -51,7 +55,10 @@ async def test_every_variant_runs_an_episode_with_its_own_behaviour(system):
         assert all(v["rank_score"] is None for v in step["views"])
     # vgtg: no schedule, no guidance: N0 and R0 on every step
     assert all(s["count"] == 8 and s["radius"] == pytest.approx(0.25) for s in records["vgtg"]["steps"])
-    assert [s["count"] for s in records["full"]["steps"][:3]] == [8, 6, 4]
+    planner = PlannerConfig()  # the project's default (configs/default.toml sets the same n_min)
+    assert [s["count"] for s in records["full"]["steps"][:3]] == [
+        schedule(planner, t).count for t in range(3)
+    ]
     # rcrm: no orientation-sensitive rigid transfer
     assert all(s["orientation_target"] is None for s in records["rcrm"]["steps"])
     # pivot: pick, refit, resample for the configured iterations on the canonical view
@@ -110,3 +117,32 @@ async def test_nothing_feasible_gives_up_after_the_barren_budget_without_waiting
     )
     # A backoff would have slept 5 s (the cap) after each of the first two steps.
     assert record["finished_at"] - record["created_at"] < 5.0
+
+
+PAPER = (
+    "planner.exploration=0",
+    'planner.lengths="uniform"',
+    'planner.prior="score_weighted"',
+    "planner.barren_reset=false",
+    "planner.n_min=3",
+    "planner.constrained_proposals=false",
+    "planner.hold_alignment=0",
+    "planner.hold_shrink=1",
+    "planner.hold_widen=1",
+)
+
+
+async def test_the_papers_literal_loop_is_one_set_of_settings_away(tmp_path):
+    """Every departure (services/control/README.md) set to the paper's value: N, R and θ follow Appendix A on every
+    step (N 8 -> 3, no trust region, no widened cap) and every chosen candidate proceeds (no held step)."""
+    async with running_system(tmp_path, *PAPER, "planner.max_steps=5") as (_, client, _):
+        record = await run_episode(client, {"task": "sponge_stacking", "seed": 2})
+    steps = record["steps"]
+    assert len(steps) == 5
+    paper = PlannerConfig(n_min=3)
+    for step in steps:
+        plan = schedule(paper, step["stage_step"])
+        assert step["count"] == plan.count and step["radius"] == pytest.approx(plan.radius)
+        assert step["theta_deg"] == pytest.approx(math.degrees(plan.theta))
+        assert not step["outcome"].startswith("held")
+    assert [s["stage_step"] for s in steps][:2] == [0, 1] and steps[1]["count"] == 6  # 8 -> 6 -> 4 -> 4 -> 3

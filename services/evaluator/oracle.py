@@ -3,12 +3,17 @@
 It reads the true scene, the committed state and the task's declared stage goals, and answers in exactly the
 response schema a VLM answers in (``AssessReply``), so fusion cannot tell the difference except by the provider name:
 
-- safety: clearance of the path from every body other than the intended target, relative to how close the stage
-  goal itself must come to that body;
-- task alignment: progress of the endpoint toward the current stage goal along an approach funnel (stay above the
-  goal until horizontally close), orientation targets being part of the goal;
-- efficiency: path directness (progress per metre travelled);
-- physical plausibility: reachability and joint margins at the endpoint;
+- safety: clearance of the path, and of the pads and the held body along it (grown by a few millimetres for the
+  world's pose errors), from every body other than the intended target, relative to how close the stage goal
+  itself must come to that body; a path that comes no closer to a body than it started is clear of it;
+- task alignment: progress of the endpoint toward the current stage goal, measured by the cost to go
+  (``services.evaluator.costmap``): the length of the shortest path the tool, with what it holds, can really take
+  to the goal, over what it can clear (a drawer's walls, a bin's rim) and around what it cannot (a maze's walls
+  under the carried turtle's lift limit), plus the approach funnel (stay above the goal until horizontally close);
+  a held link's goal lies along its rail;
+- efficiency: path directness (cost-to-go progress per metre travelled);
+- physical plausibility: reachability and joint margins at the endpoint; no finger pad touching the body a grasp
+  reaches for on the way (the twin tolerates a few millimetres of such contact, the world gets pushed);
 - view clarity q: projected separation of the candidates' endpoints, how many are in frame, foreshortening of the
   paths, whether the goal is in frame.
 
@@ -28,7 +33,17 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.evaluator.config import OracleEvaluatorConfig
-from services.evaluator.signals import predict_signals
+from services.evaluator.costmap import (
+    CostToGo,
+    Prism,
+    ToolClearance,
+    body_prisms,
+    gripper_prisms,
+    pads_clear,
+    scene_clearance,
+    scene_cost,
+)
+from services.evaluator.signals import RELEASE_BELOW, predict_signals
 from shared import tasks
 from shared.cameras import Camera, ViewSpec
 from shared.geometry import densify, path_length, quat_to_matrix
@@ -47,12 +62,19 @@ from shared.messages import (
 from shared.sim import cell, ur5e
 from shared.sim.shapes import half_height, signed_distance
 
-TEMPLATE_VERSION = "oracle-v2"
+TEMPLATE_VERSION = "oracle-v3"  # v3: cost to go around obstacles, tool clearance, pad contact
 DEFAULT_WEIGHTS = np.array(PAPER_WEIGHTS)  # the oracle weighs its own best candidate as the paper does
 NOISE_GROWTH = 2.0  # a view of clarity 0 perceives with (1 + NOISE_GROWTH) times the noise of a perfect one
 RAY_STEP = 0.01  # metres between occlusion samples along a line of sight
 ARM_RADIUS = 0.045  # the UR5e links as capsules between DH frame origins
 GRIPPER_RADIUS = 0.035
+TOOL_MARGIN = 0.005  # metres the pads and a held body are grown by for safety: the world differs by a few mm
+PLACE_BAND_ABOVE = (
+    0.01  # metres above a placement's goal within which only the horizontal offset is left to go
+)
+PAD_CONTACT_FACTOR = 0.3  # plausibility left to a motion whose pad touches the grasp target
+CLOSE_ABOVE = 0.02  # metres above a movable body within which sideways travel counts against safety
+SIDEWAYS_SCALE = 0.02  # metres of such travel that bring the tool-clearance factor to 0
 
 
 @dataclass(frozen=True)
@@ -155,12 +177,91 @@ def target_occlusion(eye: np.ndarray, scene: SceneSpec, state: TwinState, target
     return hidden / len(points)
 
 
+def funnel_penalty(point: np.ndarray, goal: np.ndarray, approach_height: float) -> float:
+    """Extra cost of being low while still horizontally away from ``goal``: approach it from above."""
+    horizontal = float(np.linalg.norm(point[:2] - goal[:2]))
+    required = min(approach_height, 1.5 * horizontal)
+    return 2.0 * max(0.0, required - float(point[2] - goal[2]))
+
+
 def approach_potential(point: np.ndarray, goal: np.ndarray, approach_height: float) -> float:
     """Distance to ``goal`` along a funnel: until horizontally close, staying ``approach_height`` above it is free."""
     horizontal = float(np.linalg.norm(point[:2] - goal[:2]))
     rise = float(point[2] - goal[2])
-    required = min(approach_height, 1.5 * horizontal)
-    return horizontal + abs(rise) + 2.0 * max(0.0, required - rise)
+    return horizontal + abs(rise) + funnel_penalty(point, goal, approach_height)
+
+
+@dataclass(frozen=True)
+class Progress:
+    """What the oracle measures a stage's progress by: the cost to go to its goal (straight when ``cost`` is None)."""
+
+    goal: np.ndarray
+    approach_height: float
+    cost: CostToGo | None = None
+    # The TCP heights from which the stage's release works (the body drops onto its support): inside the band only
+    # the horizontal offset is left to go, so the most precise candidate in it is the best one. None: a point goal.
+    band: tuple[float, float] | None = None
+
+    def __call__(self, point: np.ndarray) -> float:
+        goal_z = None if self.band is None else float(np.clip(point[2], *self.band))
+        if self.cost is None:
+            goal = self.goal if goal_z is None else np.array([*self.goal[:2], goal_z])
+            return approach_potential(point, goal, self.approach_height)
+        return self.cost.cost(point, goal_z) + funnel_penalty(point, self.goal, self.approach_height)
+
+
+def stage_progress(
+    task: tasks.TaskSpec,
+    stage: int,
+    scene: SceneSpec,
+    state: TwinState,
+    goal: tasks.StageGoal,
+    around_obstacles: bool = True,
+) -> Progress:
+    """The stage's progress measure. Privileged: it reads every body's true pose and shape.
+
+    The tool is the gripper's finger pads and palm with what it holds; everything else is in the way, the body a
+    grasp stage reaches for included: the pads must come down beside it, not onto it (its goal cell is left free:
+    the last move closes the jaw around it). A pulled link moves only along its rail, where the straight distance
+    is the cost to go. A held body with a lift limit adds a ceiling.
+    """
+    spec = task.stages[stage]
+    held = state.attached
+    band = None
+    if spec.kind in ("place", "place_into", "navigate") and held == spec.object:
+        z = float(goal.final_tcp[2])
+        # Up to 1 cm above the goal: the signals allow a release from 3 cm, but a body dropped that far bounces
+        # (a tape roll released 5 mm off-centre from 3 cm ended 8 mm off in the twin itself).
+        band = (z - RELEASE_BELOW, z + PLACE_BAND_ABOVE)
+    if not around_obstacles or spec.kind == "pull" or (held is not None and _is_link(scene, held)):
+        return Progress(goal.final_tcp, goal.approach_height, band=band)
+    ceiling = None
+    if goal.max_lift is not None and goal.rest_height is not None and held is not None and held == goal.held:
+        lifted = float(state.body(held).position[2]) - goal.rest_height
+        ceiling = float(state.tcp.position[2]) + goal.max_lift - lifted
+    cost = scene_cost(scene, state, goal.final_tcp, held, ceiling)
+    return Progress(goal.final_tcp, goal.approach_height, cost, band)
+
+
+def _pads_touch(segment: Segment, body: list[Prism], opening: float) -> bool:
+    """Whether a finger pad overlaps ``body`` at the end, or on the way (sampled, turning included) when it did
+    not at the start: getting the pads off the body is not held against a motion, landing them on it is."""
+
+    def touching(index: int) -> bool:
+        pads = gripper_prisms(segment.waypoints[index], segment.orientations[index], opening)[:2]
+        return not pads_clear(pads, body, slack=0.001)
+
+    last = len(segment.waypoints) - 1
+    if touching(last):
+        return True
+    if touching(0):
+        return False
+    step = max(1, last // 6)
+    return any(touching(index) for index in range(step, last, step))
+
+
+def _is_link(scene: SceneSpec, name: str) -> bool:
+    return any(b.name == name and b.joint is not None for b in scene.bodies)
 
 
 class Oracle:
@@ -202,15 +303,33 @@ class Oracle:
         goal = tasks.stage_goal(task, stage, scene, state)
         poses = {b.name: (np.array(b.position), np.array(b.orientation)) for b in state.bodies}
         obstacles = [b for b in scene.bodies if b.name not in (goal.target, state.attached)]
+        progress = stage_progress(
+            task, stage, scene, state, goal, around_obstacles=self.config.progress == "cost_to_go"
+        )
+        clearance = None
+        if state.attached is None or not _is_link(scene, state.attached):
+            # Only movable bodies: fixtures are where the twin has them in the world too, and the filter's exact
+            # contact check is enough for them.
+            near = [b.name for b in obstacles if b.mass > 0]
+            clearance = scene_clearance(scene, state, near, state.attached, TOOL_MARGIN)
+        # A grasp's target may be touched by the closing jaw only: pads that brush it on the way (a rim under a
+        # turning pad, within the twin's penetration tolerance) push it in the world.
+        spec = task.stages[stage]
+        reached = (
+            body_prisms(tasks.body_spec(scene, spec.object), *tasks.body_pose(scene, state, spec.object))
+            if spec.kind == "grasp" and state.attached is None
+            else None
+        )
         q_now = np.array(state.joints)
         scores = {}
         for segment in segments:
+            before, after = progress(segment.waypoints[0]), progress(segment.waypoints[-1])
             scores[segment.id] = np.array(
                 [
-                    self._safety(segment, goal, obstacles, poses),
-                    self._alignment(segment, goal),
-                    self._efficiency(segment, goal),
-                    self._plausibility(segment, q_now),
+                    self._safety(segment, goal, obstacles, poses, clearance),
+                    self._alignment(before, after),
+                    self._efficiency(segment, before, after),
+                    self._plausibility(segment, q_now, reached, state.opening),
                 ]
             )
         return scores, goal
@@ -221,9 +340,10 @@ class Oracle:
         goal: tasks.StageGoal,
         obstacles: list[BodySpec],
         poses: dict[str, tuple[np.ndarray, np.ndarray]],
+        clearance: ToolClearance | None = None,
     ) -> float:
         points = densify(segment.waypoints, 0.01)
-        worst = 1.0
+        worst = 1.0 if clearance is None else self._tool_clearance(points, goal, clearance)
         for body in obstacles:
             # Movable bodies are where the state says; fixtures never move from their scene pose.
             position, orientation = poses.get(
@@ -235,32 +355,68 @@ class Oracle:
                 signed_distance(body, position, orientation, p) for p in points[:: max(1, len(points) // 25)]
             )
             closest = min(closest, signed_distance(body, position, orientation, points[-1]))
+            start = signed_distance(body, position, orientation, points[0])
+            if closest >= min(start, threshold) - 0.001:
+                continue  # no closer than it started (backing out of a cup, up from a released ring)
             worst = min(worst, float(np.clip(closest / threshold, 0.0, 1.0)))
         return 1.0 + 9.0 * worst
 
-    def _alignment(self, segment: Segment, goal: tasks.StageGoal) -> float:
-        start = approach_potential(segment.waypoints[0], goal.tcp_position, goal.approach_height)
-        end = approach_potential(segment.waypoints[-1], goal.tcp_position, goal.approach_height)
-        progress = (start - end) / max(start, 0.02)
+    @staticmethod
+    def _tool_clearance(points: np.ndarray, goal: tasks.StageGoal, clearance: ToolClearance) -> float:
+        """0..1: how little the pads and the held body travel sideways while close above a movable body.
+
+        Close means less than 2 cm above it, or less than the stage goal itself needs (at least 5 mm), with the
+        tool grown by the world's few millimetres of pose error: a pad sliding over a just-released tape roll
+        drags it off its stack in the world although the twin's contact check passes. Moving straight up and away
+        travels no distance sideways and is fine.
+        """
+        worst = 1.0
+        for name in clearance.bodies:
+            heights = clearance.clearance(name, points)
+            if not np.isfinite(heights).any():
+                continue  # the tool never passes over it
+            needed = float(clearance.clearance(name, goal.final_tcp[None, :])[0])
+            threshold = float(np.clip(needed, 0.005, CLOSE_ABOVE))
+            close = np.minimum(heights[:-1], heights[1:]) < threshold
+            sideways = np.linalg.norm(np.diff(points[:, :2], axis=0), axis=1)
+            travelled = float(sideways[close].sum())
+            worst = min(worst, float(np.clip(1.0 - travelled / SIDEWAYS_SCALE, 0.0, 1.0)))
+        return worst
+
+    @staticmethod
+    def _alignment(before: float, after: float) -> float:
+        """4 for no progress, 10 for reaching the goal; moving away costs half as much per unit as progress earns."""
+        progress = (before - after) / max(before, 0.02)
         value = 4.0 + 6.0 * progress if progress >= 0 else 4.0 + 3.0 * progress
         return float(np.clip(value, 1.0, 10.0))
 
-    def _efficiency(self, segment: Segment, goal: tasks.StageGoal) -> float:
+    @staticmethod
+    def _efficiency(segment: Segment, before: float, after: float) -> float:
+        """Cost-to-go progress per metre travelled: 10 straight along the shortest path, 1 straight back."""
         length = path_length(segment.waypoints)
         if length < 1e-4:
             return 1.0
-        before = float(np.linalg.norm(segment.waypoints[0] - goal.tcp_position))
-        after = float(np.linalg.norm(segment.waypoints[-1] - goal.tcp_position))
         directness = (before - after) / length
         return float(1.0 + 9.0 * np.clip((directness + 1.0) / 2.0, 0.0, 1.0))
 
-    def _plausibility(self, segment: Segment, q_now: np.ndarray) -> float:
+    def _plausibility(
+        self,
+        segment: Segment,
+        q_now: np.ndarray,
+        reached: list[Prism] | None = None,
+        opening: float = ur5e.MAX_OPENING,
+    ) -> float:
+        """Reachability and joint margins at the endpoint; a pad that touches the grasp target on the way (or at
+        the end) makes the motion implausible: the jaw is meant to close around it, not to land on it."""
         q = self.kin.ik(segment.waypoints[-1], segment.orientations[-1], q_now)
         if q is None:
             return 1.0
         margin = float(np.min(np.minimum(q - ur5e.JOINT_LOWER, ur5e.JOINT_UPPER - q)))
         wrist = abs(math.sin(q[4]))  # wrist singularity when q5 -> 0
-        return float(1.0 + 9.0 * np.clip(margin / 0.8, 0.0, 1.0) * np.clip(wrist / 0.3, 0.0, 1.0))
+        factor = float(np.clip(margin / 0.8, 0.0, 1.0) * np.clip(wrist / 0.3, 0.0, 1.0))
+        if reached is not None and _pads_touch(segment, reached, opening):
+            factor *= PAD_CONTACT_FACTOR
+        return 1.0 + 9.0 * factor
 
     # ------------------------------------------------------------------------------------------ clarity
     def view_clarity(

@@ -331,7 +331,9 @@ class Decider:
         ]
         return DecideReply(
             chosen=fused.chosen,
-            scores=[CandidateScore(id=i, score=s) for i, s in fused.scores.items()],
+            scores=[
+                CandidateScore(id=i, score=s, criteria=fused.criteria.get(i)) for i, s in fused.scores.items()
+            ],
             signals=fused.signals,
             reason=fused.reason,
             views=views,

@@ -68,6 +68,8 @@ class Fusion:
     clarity: dict[int, float] = field(default_factory=dict)  # q_v, averaged over the valid evaluators
     sigma: dict[int, float] = field(default_factory=dict)  # σ_v (Eq. 7)
     alpha: dict[int, float] = field(default_factory=dict)  # α_v (Eq. 2)
+    # Eq. 3 before the criterion weights, per candidate: Σ_v α_v mean_m s_{m,v,j,k} (safety, alignment, ...)
+    criteria: dict[int, tuple[float, float, float, float]] = field(default_factory=dict)
 
 
 def fuse(
@@ -132,7 +134,8 @@ def fuse(
             clarity[view] = float(np.mean(qs))
             sigma[view] = eq.disagreement(per_view[view], weights)
     alpha = eq.fusion_weights(clarity, sigma, lambda_c)
-    scores = eq.final_scores(per_view, alpha, weights)
+    criteria = eq.fused_criteria(per_view, alpha)
+    scores = eq.weighted(criteria, weights)
     return Fusion(
         chosen=ids[int(np.argmax(scores))],
         scores={i: float(s) for i, s in zip(ids, scores, strict=True)},
@@ -141,4 +144,5 @@ def fuse(
         clarity=clarity,
         sigma=sigma,
         alpha=alpha,
+        criteria={i: tuple(float(c) for c in row) for i, row in zip(ids, criteria, strict=True)},  # type: ignore[misc]
     )

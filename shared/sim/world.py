@@ -554,8 +554,20 @@ class World:
 
     def settle_particles(self, max_steps: int, speed: float = 0.05) -> None:
         """Step until every particle moves slower than ``speed`` (m/s), at most ``max_steps`` steps."""
+        self._settle(max_steps, lambda: self.particle_speed() >= speed)
+
+    def settle_body(self, name: str, max_steps: int, speed: float = 0.005) -> None:
+        """Step until ``name`` moves slower than ``speed`` (m/s, and 10x that in rad/s), at most ``max_steps``."""
+
+        def moving() -> bool:
+            linear, angular = self.velocity(name)
+            return float(np.linalg.norm(linear)) >= speed or float(np.linalg.norm(angular)) >= 10 * speed
+
+        self._settle(max_steps, moving)
+
+    def _settle(self, max_steps: int, moving: Callable[[], bool]) -> None:
         for start in range(0, max_steps, 10):
-            if self.particle_speed() < speed:
+            if not moving():
                 return
             self.step(min(10, max_steps - start))
 
@@ -579,12 +591,16 @@ class World:
         self, gripper: str, reach: float, settle_steps: int, particle_settle_steps: int
     ) -> tuple[str | None, str | None]:
         """How a segment ends, the same in the twin's validation and the simulated world: the gripper action, a
-        fixed settle only where the jaw acted (the arm has converged on its last target already), then the
-        particles come to rest adaptively (with 120 of them a physics step costs ~4 ms). Returns (grasped,
-        released) as ``gripper_action`` does."""
+        fixed settle only where the jaw acted (the arm has converged on its last target already), then a released
+        body and the particles come to rest adaptively, each within ``particle_settle_steps`` (with 120 particles a
+        physics step costs ~4 ms). Returns (grasped, released) as ``gripper_action`` does."""
         grasped, released = self.gripper_action(gripper, reach)
         if gripper != "none":
             self.step(settle_steps)
+        if released is not None:
+            # A body dropped into a bin may still fall: a state committed before it rests makes every later rollout
+            # see it move (a tissue pack at 0.19 m/s after the fixed settle: every validation "disturbed").
+            self.settle_body(released, particle_settle_steps)
         self.settle_particles(particle_settle_steps)
         return grasped, released
 
