@@ -75,11 +75,12 @@ def predict_signals(
         return nothing
     if spec.kind in ("carry", "pour"):
         close = float(np.linalg.norm(offset)) <= 0.02
-        if spec.kind == "pour":
-            assert goal.object_orientation is not None
+        if spec.kind == "pour":  # a pour's goal always has the tilted orientation
+            tilt = goal.object_orientation
             close = (
                 close
-                and quat_angle(matrix_pose(object_at)[1], goal.object_orientation) <= POUR_ANGLE_TOLERANCE
+                and tilt is not None
+                and quat_angle(matrix_pose(object_at)[1], tilt) <= POUR_ANGLE_TOLERANCE
             )
         return done if close else nothing
     if goal.gripper != "open":  # a route's intermediate via point

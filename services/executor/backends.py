@@ -24,7 +24,7 @@ import numpy as np
 from services.executor.config import ExecutorConfig, SimWorldConfig
 from services.executor.motion import Trajectory
 from shared import tasks
-from shared.errors import KinematicsError, SafetyError
+from shared.errors import KinematicsError, SafetyError, StateError
 from shared.geometry import quat_from_yaw, quat_multiply
 from shared.messages import BodySpec, BodyState, Gripper, Pose, SceneSpec, Segment
 from shared.sim import cell, ur5e
@@ -202,7 +202,8 @@ class SimWorldBackend(RobotBackend):
 
     def success(self) -> tuple[bool, str] | None:
         world = self._world()
-        assert self.task is not None and self.scene is not None
+        if self.task is None or self.scene is None:
+            raise StateError("the simulated world holds no scene: begin an episode first")
         poses = {name: world.pose(name) for name in world.movable()}
         return tasks.succeeded(self.task, self.scene, poses, world.attached, world.particle_positions())
 

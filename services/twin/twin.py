@@ -114,10 +114,10 @@ class DigitalTwin:
         return self._commit_start(episode_id, scene)
 
     def _commit_start(self, episode_id: str, scene: SceneSpec) -> ResetReply:
-        assert self.world is not None
+        world = self._world()
         # Let resting contacts settle so the first committed state is already at rest.
-        self.world.step(self.config.reset_settle_steps)
-        self.world.settle_particles(self.config.particle_settle_steps)
+        world.step(self.config.reset_settle_steps)
+        world.settle_particles(self.config.particle_settle_steps)
         self.version += 1
         state = self.snapshot()
         grant = tokens.issue(
@@ -149,11 +149,10 @@ class DigitalTwin:
             or not same_geometry(self.scene, imported.scene)
         ):
             return self.start(episode_id, imported.task, imported.scene)
-        assert self.sweeper is not None
         scene = imported.scene
         world.detach()
         world.move_to(scene)
-        self.sweeper.place_all(scene)
+        self._sweeper().place_all(scene)
         self.scene, self.episode_id = scene, episode_id
         return self._commit_start(episode_id, scene)
 
@@ -187,22 +186,31 @@ class DigitalTwin:
         if version != self.version:
             raise StaleStateError(f"request is for state v{version}, the twin is at v{self.version}")
 
+    def _sweeper(self) -> SweepScene:
+        if self.sweeper is None:
+            raise StaleStateError("the twin holds no scene yet: reset an episode first")
+        return self.sweeper
+
+    def _task_scene(self) -> tuple[tasks.TaskSpec, SceneSpec]:
+        if self.task is None or self.scene is None:
+            raise StaleStateError("the twin holds no scene yet: reset an episode first")
+        return self.task, self.scene
+
     def stage_goal(self, stage: int) -> tasks.StageGoal:
-        assert self.task is not None and self.scene is not None
-        if stage >= len(self.task.stages):
-            raise TaskError(f"task {self.task.name} has {len(self.task.stages)} stages, not stage {stage}")
-        return tasks.stage_goal(self.task, stage, self.scene, self.snapshot())
+        task, scene = self._task_scene()
+        if stage >= len(task.stages):
+            raise TaskError(f"task {task.name} has {len(task.stages)} stages, not stage {stage}")
+        return tasks.stage_goal(task, stage, scene, self.snapshot())
 
     # ---------------------------------------------------------------------------------------------- filter
     def filter(self, request: FilterRequest) -> FilterReply:
         started = time.perf_counter()
         self._check_version(request.episode_id, request.version)
-        world = self._world()
-        assert self.sweeper is not None
+        world, sweeper = self._world(), self._sweeper()
         goal = self.stage_goal(request.stage)
         orientation_target = goal.tcp_orientation if request.orientation else None
         start_position, start_orientation = world.tcp()
-        self.sweeper.sync(world)
+        sweeper.sync(world)
         outcomes = [
             self._sweep(proposal, world.q, start_position, start_orientation, orientation_target, goal)
             for proposal in request.proposals
@@ -252,8 +260,7 @@ class DigitalTwin:
         orientation_target: np.ndarray | None,
         goal: tasks.StageGoal,
     ) -> FilterOutcome:
-        world, sweeper = self._world(), self.sweeper
-        assert sweeper is not None
+        world, sweeper = self._world(), self._sweeper()
         segment = self.interpolate(proposal, start_position, start_orientation, orientation_target)
         poses = _pose_matrices(segment)
         q = start_q.copy()
@@ -273,8 +280,7 @@ class DigitalTwin:
             if reason is None:
                 reason = held_reason
             if reason is None and limit is not None and sweeper.grasp_in_tcp is not None:
-                assert goal.rest_height is not None
-                height = float((world_tcp @ sweeper.grasp_in_tcp)[2, 3]) - goal.rest_height
+                height = float((world_tcp @ sweeper.grasp_in_tcp)[2, 3]) - goal.resting_height()
                 if height > limit:
                     reason = f"lifted:{sweeper.held}"
             if reason is not None:
@@ -417,10 +423,10 @@ class DigitalTwin:
 
     def task_outcome(self) -> tuple[bool, str]:
         """The task's success predicates on the twin's committed state, with the reason."""
-        assert self.task is not None and self.scene is not None
+        task, scene = self._task_scene()
         world = self._world()
         poses = {name: world.pose(name) for name in world.movable()}
-        return tasks.succeeded(self.task, self.scene, poses, world.attached, world.particle_positions())
+        return tasks.succeeded(task, scene, poses, world.attached, world.particle_positions())
 
     def _context(self, world: World, segment: Segment) -> _Context:
         """The stage a validation belongs to, inferred from the state (the request names no stage).
@@ -428,8 +434,7 @@ class DigitalTwin:
         Holding a body: the first stage that carries it. Free gripper: the grasp stage whose object is nearest the
         segment's end (what the gripper is reaching for): its object is the intended contact.
         """
-        assert self.task is not None
-        stages = self.task.stages
+        stages = self._task_scene()[0].stages
         if world.attached is not None:
             for stage in stages:
                 if stage.kind != "grasp" and stage.object == world.attached:
@@ -467,7 +472,8 @@ class DigitalTwin:
                 started=started,
             )
             if reason is None and held is not None and context.max_lift is not None:
-                assert context.rest_height is not None
+                if context.rest_height is None:
+                    raise TaskError(f"a lift limit on {held} without its resting height")
                 if float(world.pose(held)[0][2]) - context.rest_height > limit:
                     reason = f"lifted:{held}"
             if reason is not None:

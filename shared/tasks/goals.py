@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from shared.errors import StateError, TaskError
 from shared.geometry import (
     invert,
     matrix_pose,
@@ -49,6 +50,13 @@ class StageGoal:
     object_orientation: np.ndarray | None = None
     max_lift: float | None = None  # the held body may not rise more than this above its resting height
     rest_height: float | None = None  # the held body's resting centre height on the table
+
+    def resting_height(self) -> float:
+        """The held body's resting centre height (set wherever a stage limits the lift)."""
+        if self.rest_height is None:
+            raise TaskError(f"the goal of a stage that holds {self.held} has no resting height")
+        return self.rest_height
+
     # Where the stage finally wants the TCP when ``tcp_position`` is an intermediate via point (a route's next
     # vertex): what a cost to go around the obstacles measures toward. None: ``tcp_position`` is final.
     destination: np.ndarray | None = None
@@ -104,8 +112,10 @@ def _carried_tcp(
 
     Without a goal orientation the TCP keeps its orientation: the object keeps its orientation as grasped.
     """
-    assert state.grasp is not None
-    object_in_tcp = pose_matrix(state.grasp.position, state.grasp.orientation)
+    grasp = state.grasp
+    if grasp is None:  # callers pass only a state that holds the object
+        raise StateError("a carried goal needs the object's pose in the gripper (the state holds nothing)")
+    object_in_tcp = pose_matrix(grasp.position, grasp.orientation)
     tcp_orientation = np.array(state.tcp.orientation)
     if goal_orientation is None:
         object_orientation = matrix_pose(pose_matrix((0, 0, 0), tcp_orientation) @ object_in_tcp)[1]
@@ -113,7 +123,7 @@ def _carried_tcp(
         target = None
     else:
         world_object = pose_matrix(goal_position, goal_orientation)
-        target = rigid_transfer(goal_orientation, np.array(state.grasp.orientation))
+        target = rigid_transfer(goal_orientation, np.array(grasp.orientation))
     tcp_position, _ = matrix_pose(world_object @ invert(object_in_tcp))
     return tcp_position, target
 
@@ -191,23 +201,24 @@ def _object_goal(
     task: TaskSpec, stage: StageSpec, scene: SceneSpec, state: TwinState, spec: BodySpec
 ) -> tuple[np.ndarray, np.ndarray | None, Gripper]:
     """Where (and how turned) the carried object should end up in this stage, and the gripper command there."""
-    assert stage.target is not None
+    target = stage.required_target()
     obj_position, obj_orientation = body_pose(scene, state, stage.object)
-    ref_position, ref_orientation = body_pose(scene, state, stage.target)
+    ref_position, ref_orientation = body_pose(scene, state, target)
     period = yaw_period(task, spec)
     if stage.kind in ("place", "place_into"):
         ref = pose_matrix(ref_position, ref_orientation)
         offset = stage.offset
         if stage.kind == "place_into" and stage.slot is not None:
-            board = task.object(stage.target)
-            assert isinstance(board, BoardObject)
+            board = task.object(target)
+            if not isinstance(board, BoardObject):  # validation requires a board
+                raise TaskError(f"stage {stage.name}: {target!r} has no slots")
             slot = board.slot(stage.slot)
             offset = (slot.x, slot.y)
         point = ref @ np.array([offset[0], offset[1], 0.0, 1.0])
         if stage.kind == "place":
-            base = support_top(scene, state, stage.support or stage.target)
+            base = support_top(scene, state, stage.support or target)
         else:  # over the rim of the container (or the board's top)
-            base = support_top(scene, state, stage.target)
+            base = support_top(scene, state, target)
         goal = np.array([point[0], point[1], base + half_height(spec) + stage.clearance])
         orientation = None
         if stage.orientation == "match_yaw":
@@ -220,7 +231,7 @@ def _object_goal(
     towards = ref_position[:2] - obj_position[:2]
     distance = float(np.linalg.norm(towards))
     u = towards / distance if distance > 1e-6 else np.array([1.0, 0.0])
-    top = support_top(scene, state, stage.target)
+    top = support_top(scene, state, target)
     goal = np.array([*(ref_position[:2] - stage.standoff * u), top + stage.hover])
     if stage.kind == "carry":
         return goal, None, "none"
@@ -245,8 +256,7 @@ def tilted(orientation: np.ndarray, toward: np.ndarray, tilt: float) -> np.ndarr
 
 def _route_points(stage: StageSpec, scene: SceneSpec, state: TwinState) -> np.ndarray:
     """The route's via points in the world (xy)."""
-    assert stage.target is not None
-    frame_position, frame_orientation = body_pose(scene, state, stage.target)
+    frame_position, frame_orientation = body_pose(scene, state, stage.required_target())
     frame = pose_matrix(frame_position, frame_orientation)
     return np.array([(frame @ np.array([x, y, 0.0, 1.0]))[:2] for x, y in stage.route])
 
@@ -298,12 +308,12 @@ def route_progress(points: np.ndarray, position: np.ndarray, reached: float) -> 
 def _pull_goal(
     task: TaskSpec, stage: StageSpec, scene: SceneSpec, state: TwinState, spec: BodySpec, holding: bool
 ) -> StageGoal:
-    assert spec.joint is not None and stage.distance is not None
+    joint, distance = spec.joint_spec(), stage.required_distance()
     current = joint_position(state, stage.object)
-    _, parent_orientation = body_pose(scene, state, spec.joint.parent)
-    axis = quat_to_matrix(parent_orientation) @ np.asarray(spec.joint.axis, dtype=np.float64)
+    _, parent_orientation = body_pose(scene, state, joint.parent)
+    axis = quat_to_matrix(parent_orientation) @ np.asarray(joint.axis, dtype=np.float64)
     axis = axis / np.linalg.norm(axis)
-    travel = (stage.distance - current) * axis
+    travel = (distance - current) * axis
     obj_position, _ = body_pose(scene, state, stage.object)
     if holding:
         tcp = np.array(state.tcp.position) + travel

@@ -14,6 +14,7 @@ from typing import Literal
 from pydantic import Field, model_validator
 
 from shared.config import ConfigModel
+from shared.errors import TaskError
 from shared.tasks.objects import PLACE_CLEARANCE
 
 StageKind = Literal["grasp", "place", "place_into", "pull", "navigate", "carry", "pour"]
@@ -64,6 +65,18 @@ class StageSpec(ConfigModel):
         if self.kind == "pour" and self.orientation != "tilt":
             raise ValueError("a pour stage needs orientation = 'tilt'")
         return self
+
+    def required_target(self) -> str:
+        """The stage's target (validation requires one for every kind that uses it)."""
+        if self.target is None:
+            raise TaskError(f"stage {self.name}: a {self.kind} stage needs a target")
+        return self.target
+
+    def required_distance(self) -> float:
+        """A pull stage's joint position to reach (validation requires it)."""
+        if self.distance is None:
+            raise TaskError(f"stage {self.name}: a pull stage needs a distance")
+        return self.distance
 
     @property
     def contact(self) -> str:
