@@ -136,6 +136,7 @@ class Bus:
         self._entities: list[Any] = []
         self._tasks: set[asyncio.Future[Any]] = set()
         self._closed = False
+        self._presence: Presence | None = None
 
     # ------------------------------------------------------------------------------------------ lifecycle
     @classmethod
@@ -342,6 +343,31 @@ class Bus:
                     continue
         return sorted(set(found))
 
+    def presence(self) -> Presence:
+        """The live service instances of this cell (one liveliness subscription, declared on first use)."""
+        if self._presence is None:
+            self._presence = Presence()
+            self.watch_alive(None, self._presence.update)
+        return self._presence
+
+    async def request_while_alive(
+        self, key: str, endpoint: Endpoint[Req, Rep], message: Req, timeout: float, service: str, instance: str
+    ) -> Rep:
+        """``request``, given up as ``NoResponder`` as soon as the serving instance's liveliness token goes (it died
+        mid-request: its reply will never come) instead of at the deadline."""
+        gone = self.presence().gone(service, instance)
+        ask = asyncio.ensure_future(self.request(key, endpoint, message, timeout))
+        try:
+            await asyncio.wait({ask, gone}, return_when=asyncio.FIRST_COMPLETED)
+            if not ask.done():
+                ask.cancel()
+                raise NoResponder(f"{key}: {service}/{instance} went away during the request (liveliness token gone)")
+            return ask.result()
+        finally:
+            gone.cancel()
+            if not ask.done():
+                ask.cancel()
+
     def watch_alive(self, service: str | None, on_change: Callable[[str, str, bool], None]) -> None:
         """Call ``on_change(service, instance, alive)`` on the loop for tokens appearing/disappearing (with history)."""
 
@@ -359,6 +385,47 @@ class Bus:
                 alive_pattern(self.cell, service), on_sample, history=True
             )
         )
+
+
+class Presence:
+    """Which service instances hold a liveliness token, kept current by one subscription per bus (``Bus.presence``).
+
+    ``gone(service, instance)`` is a future that completes when that instance's token disappears (its session
+    closed or its process died: under 10 ms; a frozen process only after the 10 s lease, docs/zenoh.md), so a caller
+    waiting on its reply learns at once that none will come.
+    """
+
+    def __init__(self) -> None:
+        self.alive: set[tuple[str, str]] = set()
+        self._gone: dict[tuple[str, str], list[asyncio.Future[None]]] = {}
+
+    def update(self, service: str, instance: str, alive: bool) -> None:
+        key = (service, instance)
+        if alive:
+            self.alive.add(key)
+            return
+        self.alive.discard(key)
+        for future in self._gone.pop(key, []):
+            if not future.done():
+                future.set_result(None)
+
+    def has(self, service: str, instance: str) -> bool:
+        return (service, instance) in self.alive
+
+    def gone(self, service: str, instance: str) -> asyncio.Future[None]:
+        """Completes when the instance's token disappears; cancel it when no longer needed (it then unregisters)."""
+        key = (service, instance)
+        future: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        self._gone.setdefault(key, []).append(future)
+        future.add_done_callback(lambda done: self._forget(key, done))
+        return future
+
+    def _forget(self, key: tuple[str, str], future: asyncio.Future[None]) -> None:
+        waiting = self._gone.get(key)
+        if waiting is not None and future in waiting:
+            waiting.remove(future)
+            if not waiting:
+                del self._gone[key]
 
 
 class _BusContext:

@@ -18,6 +18,7 @@ side as ``RemoteError`` with the same code, so a caller can branch on ``code`` w
     ├── StaleStateError        a request names a state version the receiver does not hold
     ├── TokenError             a validation token that does not verify (forged, altered, replayed, stale)
     ├── SafetyError            the executor refuses a motion (workspace box, limits, abort)
+    │   ├── MotionRefused      a segment refused before anything moved (the twin can be rolled back)
     │   └── StopFailed         a stop could not be delivered to the robot (the executor is faulted)
     └── ProviderError          a VLM provider call failed (HTTP status, connection, deadline, malformed body)
         └── CacheMiss          replay mode: the response cache holds no answer for this request
@@ -107,6 +108,13 @@ class TokenError(AGError):
 
 class SafetyError(AGError):
     code = "unsafe"
+
+
+class MotionRefused(SafetyError):
+    """The executor refused a segment before anything moved (a limit, the workspace box, the robot's own checks):
+    the robot is where it was, so the twin can return to the state before that segment."""
+
+    code = "refused"
 
 
 class StopFailed(SafetyError):

@@ -96,6 +96,7 @@ TWIN_RESET = Endpoint("twin", "reset", m.ResetRequest, m.ResetReply)
 TWIN_FILTER = Endpoint("twin", "filter", m.FilterRequest, m.FilterReply)
 TWIN_VALIDATE = Endpoint("twin", "validate", m.ValidateRequest, m.ValidateReply)
 TWIN_SCENE = Endpoint("twin", "scene", m.SceneRequest, m.SceneReply)
+TWIN_ROLLBACK = Endpoint("twin", "rollback", m.RollbackRequest, m.RollbackReply)
 TWIN_STATE = Topic("twin", "state", m.TwinState)
 # render
 RENDER_VIEWS = Endpoint("render", "views", m.RenderRequest, m.RenderReply)

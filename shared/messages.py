@@ -391,6 +391,19 @@ class ResetReply(Message):
     grant: ValidatedSegment
 
 
+class RollbackRequest(Message):
+    """Return the twin to the state before its last committed segment, because the robot did not execute it."""
+
+    episode_id: str
+    from_version: int  # the version that segment committed (the twin must be there)
+    to_version: int  # the version before it
+    reason: str = ""
+
+
+class RollbackReply(Message):
+    state: TwinState
+
+
 class ValidateReply(Message):
     ok: bool
     reason: str
@@ -567,6 +580,7 @@ class EvaluatorOutcome(Message):
     evaluator: str
     ok: bool
     reason: str = ""
+    answered: bool = False  # at least one reply came back this step (none: an outage, not an opinion)
     calls: int = 0
     prompt_tokens: int = 0
     completion_tokens: int = 0

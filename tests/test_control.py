@@ -8,6 +8,7 @@ import json
 import signal
 import subprocess
 import sys
+import time
 
 import httpx
 import pytest
@@ -209,9 +210,46 @@ async def test_killed_render_and_evaluator_workers_do_not_end_the_episode(tmp_pa
         # The episode ran to its own end: the task done, or its step limit; not a failure caused by the kills.
         assert record["status"] == "succeeded" or "step limit" in record["reason"], record["reason"]
         after = record["steps"][killed_at:]
-        waited = [s for s in after if s["outcome"].startswith("no decision")]
+        waited = [s for s in after if s["outcome"].startswith(("no decision", "outage"))]
         moved = [s for s in after if s["outcome"].startswith("executed")]
         assert len(waited) < 6 and len(moved) >= 5, [s["outcome"] for s in after]
+
+
+async def test_a_frozen_evaluator_and_a_killed_fusion_cost_time_not_the_episode(tmp_path):
+    """An evaluator that stops answering for 30 s (SIGSTOP: its token outlives it by the 10 s lease) and a fusion
+    that dies mid-episode are outages: the robot stands still, the loop waits for them to come back (ag up restarts
+    fusion; control sees its token go and does not wait out the decide deadline) and the episode goes on."""
+    async with running_system(tmp_path, "fusion.render=false") as (supervisor, client, _):
+        episode = await _start(client)
+        await episode_until(client, episode, lambda r: r["steps"] >= 2)
+        oracle = _child(supervisor, "evaluator", "oracle")
+        oracle.process.send_signal(signal.SIGSTOP)
+        try:
+            await asyncio.sleep(30.0)  # longer than the 6-step barren budget lasted before (about 26 s)
+        finally:
+            oracle.process.send_signal(signal.SIGCONT)
+        frozen_until = (await client.get(f"/episodes/{episode}")).json()["steps"]
+        await episode_until(
+            client, episode, lambda r: r["steps"] >= frozen_until + 2 or ended(r), timeout=120
+        )
+        fusion = _child(supervisor, "fusion", "main")
+        killed = time.monotonic()
+        fusion.process.send_signal(signal.SIGKILL)
+        await episode_until(client, episode, ended, timeout=240)
+        record = await whole_episode(client, episode)
+        assert record["status"] == "succeeded", record["reason"]
+        outages = [s for s in record["steps"] if s["outcome"].startswith("outage")]
+        assert any("no evaluator answered" in s["outcome"] for s in outages), [
+            s["outcome"] for s in record["steps"]
+        ]
+        assert any("fusion did not answer" in s["outcome"] for s in outages) or fusion.restarts == 1
+        assert fusion.restarts == 1  # ag up brought it back
+        # The dead fusion was noticed by its token, not by the 180 s decide deadline.
+        decided = [s for s in record["steps"] if "fusion did not answer" in s["outcome"]]
+        assert all(s["timings_ms"]["decide_ms"] < 30_000 for s in decided)
+        assert time.monotonic() - killed < 180
+        events = (await client.get(f"/episodes/{episode}/events", params={"live": "false"})).text
+        assert "event: outage" in events and "event: outage_over" in events
 
 
 async def test_secrets_never_reach_the_store(tmp_path, monkeypatch):

@@ -236,7 +236,7 @@ async def test_the_validated_waypoints_are_servoed_exactly_at_125_hz_and_nothing
     high = await validated(client_bus, step.state, (0.0, 0.32, 0.0))
     with pytest.raises(RemoteError) as caught:
         await execute(client_bus, high)
-    assert caught.value.code == "unsafe" and "workspace box" in caught.value.remote_message
+    assert caught.value.code == "refused" and "workspace box" in caught.value.remote_message
     assert len(fake.records("servoL")) == len(servo)
 
 

@@ -27,7 +27,17 @@ from shared.bus import Bus
 from shared.config import PROJECT_ROOT
 from shared.errors import ConfigError, RemoteError
 from shared.geometry import interpolate_segment, quat_from_axis_angle, quat_multiply
-from shared.messages import BeginRequest, ExecuteRequest, HealthRequest, ResetRequest, Segment
+from shared.messages import (
+    BeginRequest,
+    ExecuteRequest,
+    FilterRequest,
+    HealthRequest,
+    Proposal,
+    ResetRequest,
+    RollbackRequest,
+    Segment,
+    ValidateRequest,
+)
 from tests.conftest import make_config
 
 TIMEOUT = 30.0
@@ -101,7 +111,8 @@ async def test_the_executors_own_limits_refuse_before_any_backend_moves(
     for expected, (waypoints, orientations) in cases.items():
         with pytest.raises(RemoteError) as caught:
             await execute(client_bus, signed(secret, reset, waypoints, orientations))
-        assert caught.value.code == "unsafe" and expected in caught.value.remote_message, expected
+        # Refused before anything moved (``refused``, not a halt): the twin may go back, the episode on.
+        assert caught.value.code == "refused" and expected in caught.value.remote_message, expected
     assert executor.executed == 0 and executor.halted is None
     if backend == "dry-run":
         assert executor.backend.executed == []
@@ -157,3 +168,65 @@ def test_the_rtde_section_is_validated_with_the_rest_of_the_config():
         load_project_config(default, ["executor.rtde.watchdog_hz=2"])
     config, _ = load_project_config(PROJECT_ROOT / "configs" / "compose.toml")
     assert "rtde" in config.executor.backends and config.executor.rtde.host == "ursim"
+
+
+async def test_a_refused_segment_puts_the_twin_back_where_the_robot_is(
+    start_service, client_bus, tmp_path: Path, endpoint: str
+):
+    """The twin commits a validated segment before the robot moves; when the executor then refuses it (here its
+    workspace box ends 2 cm above the TCP), the twin returns exactly to the state before, at the version the
+    executor never left, and the next segment runs from there."""
+    twin = await start_service(TwinService, "main")
+    reset = await client_bus.request(
+        keys.TWIN_RESET.key("c0", "main"),
+        keys.TWIN_RESET,
+        ResetRequest(episode_id="ep1", task="sponge_stacking", seed=0),
+        TIMEOUT,
+    )
+    tcp = np.array(reset.state.tcp.position)
+    project = make_config(tmp_path, endpoint, f"executor.workspace.max=[0.6, 0.4, {tcp[2] + 0.02:.4f}]")
+    executor = await start_service(ExecutorService, "main", project)
+    await client_bus.request(
+        keys.EXEC_BEGIN.key("c0", "main"),
+        keys.EXEC_BEGIN,
+        BeginRequest(grant=reset.grant, scene=reset.scene),
+        TIMEOUT,
+    )
+
+    async def validated(offset):
+        filtered = await client_bus.request(
+            keys.TWIN_FILTER.key("c0", "main"), keys.TWIN_FILTER,
+            FilterRequest(episode_id="ep1", version=twin.twin.version, stage=0,
+                          proposals=[Proposal(id=1, target=tuple(tcp + np.array(offset)))]),
+            TIMEOUT,
+        )  # fmt: skip
+        segment = filtered.outcomes[0].segment
+        return await client_bus.request(
+            keys.TWIN_VALIDATE.key("c0", "main"), keys.TWIN_VALIDATE,
+            ValidateRequest(episode_id="ep1", version=twin.twin.version, segment=segment), TIMEOUT,
+        )  # fmt: skip
+
+    up = await validated((0.0, 0.0, 0.05))  # the twin commits it: v+1
+    assert up.ok and twin.twin.version == reset.state.version + 1
+    with pytest.raises(RemoteError) as refused:
+        await execute(client_bus, ExecuteRequest(validated=up.validated, predicted=up.state))
+    assert refused.value.code == "refused" and "workspace box" in refused.value.remote_message
+    assert executor.halted is None and executor.version == reset.state.version  # nothing moved
+    back = await client_bus.request(
+        keys.TWIN_ROLLBACK.key("c0", "main"), keys.TWIN_ROLLBACK,
+        RollbackRequest(episode_id="ep1", from_version=up.state.version, to_version=reset.state.version),
+        TIMEOUT,
+    )  # fmt: skip
+    assert back.state.version == reset.state.version == twin.twin.version
+    assert tokens.state_digest(back.state) == tokens.state_digest(reset.state)  # exactly the state before
+    with pytest.raises(RemoteError) as again:  # only the last commit can be undone, once
+        await client_bus.request(
+            keys.TWIN_ROLLBACK.key("c0", "main"), keys.TWIN_ROLLBACK,
+            RollbackRequest(episode_id="ep1", from_version=up.state.version, to_version=reset.state.version),
+            TIMEOUT,
+        )  # fmt: skip
+    assert again.value.code == "stale_version"
+    sideways = await validated((0.03, 0.0, 0.0))
+    assert sideways.ok and sideways.validated.from_version == reset.state.version
+    reply = await execute(client_bus, ExecuteRequest(validated=sideways.validated, predicted=sideways.state))
+    assert reply.ok, reply.reason

@@ -258,4 +258,4 @@ async def test_executor_runs_only_validated_segments_once_and_inside_the_box(sta
         await client_bus.request(
             exec_key, keys.EXEC_EXECUTE, ExecuteRequest(validated=up.validated, predicted=up.state), TIMEOUT
         )
-    assert caught.value.code == "unsafe" and "workspace box" in caught.value.remote_message
+    assert caught.value.code == "refused" and "workspace box" in caught.value.remote_message

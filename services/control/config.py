@@ -111,11 +111,17 @@ class PlannerConfig(ConfigModel):
     max_barren_steps: int = Field(
         6, ge=1, description="consecutive steps with nothing feasible/valid before giving up"
     )
+    max_outage_s: float = Field(
+        120.0,
+        gt=0,
+        description="how long the loop waits, the robot still, for evaluators (or fusion) that answer nothing to "
+        "come back; steps of an outage count toward neither the barren budget nor the step budget",
+    )
     barren_backoff_s: float = Field(
         0.5,
         ge=0,
-        description="after a step no evaluator answered, wait this many seconds times the barren-step count "
-        "(cap 5 s); a step with nothing feasible does not wait",
+        description="during an outage (a step no evaluator or fusion answered) wait this many seconds times the "
+        "outage's step count before the next (cap 5 s); a step with nothing feasible does not wait",
     )
     sample_box_min: tuple[float, float, float] = (-0.50, -0.28, 0.705)
     sample_box_max: tuple[float, float, float] = (0.50, 0.28, 1.20)

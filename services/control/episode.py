@@ -31,7 +31,7 @@ from services.control.records import CandidateRecord, EpisodeRecord, StepRecord
 from services.control.store import EpisodeStore
 from shared import keys, tasks
 from shared.bus import Bus
-from shared.errors import AGError
+from shared.errors import AGError, MotionRefused, NoResponder, RemoteError, RequestTimeout
 from shared.messages import (
     LAYOUT_VIEW,
     AbortRequest,
@@ -46,6 +46,7 @@ from shared.messages import (
     JudgedBy,
     Proposal,
     ResetRequest,
+    RollbackRequest,
     SceneSpec,
     Segment,
     TwinState,
@@ -56,12 +57,13 @@ from shared.messages import (
 log = logging.getLogger("ag.control")
 
 
+class _Outage(Exception):
+    """Nothing was decided because nobody answered (fusion gone, or every evaluator silent): not an opinion."""
+
+
 @dataclass
 class _Outcome:
-    kind: str  # barren | held | rejected | moved | halted
-    # A barren step caused by services (no evaluator answered) waits before the next; "nothing feasible" is the
-    # twin's answer about the geometry, and the next step's new sample needs no wait.
-    backoff: bool = False
+    kind: str  # barren | outage | held | rejected | moved | halted
     state: TwinState | None = None
     prior: DirectionalPrior | None = None
     transition: bool = False
@@ -220,7 +222,12 @@ class EpisodeRunner:
         active_views: list[int] = []
         view_prior: list[tuple[int, float]] = []
         max_steps = min(self.task.max_steps, planner.max_steps)
-        for index in range(max_steps):
+        # An outage (nobody answered: an evaluator API stalled, fusion restarting) is not evidence about the scene:
+        # its steps count toward neither budget; the robot stands still while the loop waits up to max_outage_s.
+        outage_since: float | None = None
+        outage_steps, planned, index = 0, 0, -1
+        while planned < max_steps:
+            index += 1
             if self._aborted:
                 raise asyncio.CancelledError
             uniform = record.variant == "vgtg"
@@ -254,6 +261,25 @@ class EpisodeRunner:
             record.vlm_calls += step.vlm_calls
             record.tokens += step.tokens
             record.cost_usd += sum(float(e.get("cost_usd", 0.0)) for e in step.evaluators)
+            if outcome.kind == "outage":
+                now = time.monotonic()
+                if outage_since is None:
+                    outage_since = now
+                    self.event("outage", index, reason=step.outcome)
+                    log.warning("episode %s: outage: %s", record.id, step.outcome)
+                waited = now - outage_since
+                if waited > planner.max_outage_s:
+                    return "failed", (
+                        f"an outage of {waited:.0f} s (over planner.max_outage_s = {planner.max_outage_s:.0f}): "
+                        f"{step.outcome}"
+                    )
+                outage_steps += 1
+                await asyncio.sleep(min(planner.barren_backoff_s * outage_steps, 5.0))
+                continue
+            if outage_since is not None:
+                self.event("outage_over", index, waited_s=round(time.monotonic() - outage_since, 1))
+                outage_since, outage_steps = None, 0
+            planned += 1
             if outcome.kind == "barren":
                 barren += 1
                 if planner.barren_reset:
@@ -262,10 +288,6 @@ class EpisodeRunner:
                     stage_step += 1
                 if barren >= planner.max_barren_steps:
                     return "failed", f"{barren} barren steps in a row: {step.outcome}"
-                if outcome.backoff:
-                    # A service that is restarting (an evaluator, a render worker) would have the whole barren
-                    # budget spent in a second by retrying at once.
-                    await asyncio.sleep(min(planner.barren_backoff_s * barren, 5.0))
                 continue
             barren = 0
             active_views = step.active_views or active_views
@@ -352,27 +374,33 @@ class EpisodeRunner:
             else []
         )
         t = time.perf_counter()
-        decision: DecideReply = await self.bus.request(
-            self.fusion_key,
-            keys.FUSION_DECIDE,
-            DecideRequest(
-                episode_id=record.id,
-                step=step.index,
-                version=state.version,
-                variant=record.variant,
-                task=self.task.context(step.stage).model_copy(update={"instruction": record.instruction}),
-                segments=segments,
-                evaluators=record.evaluators,
-                active_views=active_views,
-                axes=axes,
-                axis_goals=[self._axis_goal]
-                if self._axis_goal is not None and self._axis_goal.body in axes
-                else [],
-                view_prior=view_prior,
-                seed=record.seed,
-            ),
-            timeout=self.config.fusion.timeout_s,
-        )
+        try:
+            decision: DecideReply = await self.bus.request_while_alive(
+                self.fusion_key,
+                keys.FUSION_DECIDE,
+                DecideRequest(
+                    episode_id=record.id,
+                    step=step.index,
+                    version=state.version,
+                    variant=record.variant,
+                    task=self.task.context(step.stage).model_copy(update={"instruction": record.instruction}),
+                    segments=segments,
+                    evaluators=record.evaluators,
+                    active_views=active_views,
+                    axes=axes,
+                    axis_goals=[self._axis_goal]
+                    if self._axis_goal is not None and self._axis_goal.body in axes
+                    else [],
+                    view_prior=view_prior,
+                    seed=record.seed,
+                ),
+                timeout=self.config.fusion.timeout_s,
+                service="fusion",
+                instance=self.config.fusion.instance,
+            )
+        except (NoResponder, RequestTimeout) as exc:  # fusion is gone or silent: nothing was decided
+            step.timings_ms["decide_ms"] = (time.perf_counter() - t) * 1000
+            raise _Outage(f"fusion did not answer: {exc}") from None
         step.timings_ms["decide_ms"] = (
             step.timings_ms.get("decide_ms", 0.0) + (time.perf_counter() - t) * 1000
         )
@@ -431,22 +459,29 @@ class EpisodeRunner:
     ) -> _Outcome:
         record = self.record
         origin = np.array(state.tcp.position)
-        if record.variant == "pivot":
-            segments, pivot_decision = await self._pivot_rounds(step, state, plan, origin)
-            if not segments or pivot_decision is None:  # no decision only comes with no segments
-                step.outcome = "no feasible candidate"
-                return _Outcome("barren")
-            decision = pivot_decision
-        else:
-            proposals = self.sampler.propose(origin, plan, prior, self.rng, self._constraint(step, state))
-            segments = await self._filter(step, state, proposals)
-            if not segments:
-                step.outcome = "no feasible candidate"
-                return _Outcome("barren")
-            decision = await self._decide(step, state, segments, active_views, view_prior)
+        try:
+            if record.variant == "pivot":
+                segments, pivot_decision = await self._pivot_rounds(step, state, plan, origin)
+                if not segments or pivot_decision is None:  # no decision only comes with no segments
+                    step.outcome = "no feasible candidate"
+                    return _Outcome("barren")
+                decision = pivot_decision
+            else:
+                proposals = self.sampler.propose(origin, plan, prior, self.rng, self._constraint(step, state))
+                segments = await self._filter(step, state, proposals)
+                if not segments:
+                    step.outcome = "no feasible candidate"
+                    return _Outcome("barren")
+                decision = await self._decide(step, state, segments, active_views, view_prior)
+        except _Outage as exc:
+            step.outcome = f"outage: {exc}"
+            return _Outcome("outage")
         if decision.chosen is None:
-            step.outcome = f"no decision: {decision.reason}"
-            return _Outcome("barren", backoff=True)
+            if not any(e.answered for e in decision.evaluators):
+                step.outcome = f"outage: no evaluator answered: {decision.reason}"
+                return _Outcome("outage")
+            step.outcome = f"no decision: {decision.reason}"  # they answered, but nothing usable
+            return _Outcome("barren")
         chosen = next(s for s in segments if s.id == decision.chosen)
         self.event("chosen", step.index, id=decision.chosen, score=step.chosen_score, signals=step.signals)
         scores = {s.id: s.score for s in decision.scores}
@@ -491,12 +526,37 @@ class EpisodeRunner:
         step.outcome = f"validated T{chosen.id}, executing"
         self.store.save_step(record.id, step)
         t = time.perf_counter()
-        executed = await self.bus.request(
-            self.exec_key(keys.EXEC_EXECUTE),
-            keys.EXEC_EXECUTE,
-            ExecuteRequest(validated=validation.validated, predicted=validation.state),
-            timeout=self.config.control.executor_timeout_s,
-        )
+        try:
+            executed = await self.bus.request(
+                self.exec_key(keys.EXEC_EXECUTE),
+                keys.EXEC_EXECUTE,
+                ExecuteRequest(validated=validation.validated, predicted=validation.state),
+                timeout=self.config.control.executor_timeout_s,
+            )
+        except RemoteError as exc:
+            # The executor refused the segment (it answers an error only where it did not run it): the twin, which
+            # committed it, goes back to the state the robot is in.
+            step.timings_ms["execute_ms"] = (time.perf_counter() - t) * 1000
+            restored = await self._roll_back(state, validation.state, exc)
+            step.execution = {
+                "ok": False,
+                "reason": exc.remote_message,
+                "code": exc.code,
+                "twin_restored": restored,
+            }
+            if (
+                exc.code == MotionRefused.code and restored
+            ):  # nothing moved: plan again from where the robot is
+                step.outcome = f"executor refused T{chosen.id}: {exc.remote_message}; the twin is back at v{state.version}"
+                penalised = [
+                    scores.get(s.id, 0.0) if s.id != chosen.id else min(scores.values()) - 1.0
+                    for s in segments
+                ]
+                retry_prior = DirectionalPrior.from_scores(
+                    origin, [s.waypoints[-1] for s in segments], penalised, rule
+                )
+                return _Outcome("rejected", prior=retry_prior)
+            raise
         step.timings_ms["execute_ms"] = (time.perf_counter() - t) * 1000
         step.execution = {
             "ok": executed.ok,
@@ -532,6 +592,26 @@ class EpisodeRunner:
             transition=transition,
             complete=signals.task_complete,
         )
+
+    async def _roll_back(self, before: TwinState, committed: TwinState, cause: RemoteError) -> bool:
+        """Return the twin from ``committed`` to ``before`` (the executor did not run that segment); False when the
+        twin cannot (then the episode ends with the reason)."""
+        try:
+            await self.bus.request(
+                self.twin_key(keys.TWIN_ROLLBACK),
+                keys.TWIN_ROLLBACK,
+                RollbackRequest(
+                    episode_id=self.record.id,
+                    from_version=committed.version,
+                    to_version=before.version,
+                    reason=f"the executor refused the segment: {cause.remote_message}",
+                ),
+                timeout=self.config.control.twin_timeout_s,
+            )
+        except AGError as exc:
+            log.error("episode %s: the twin could not return to v%d: %s", self.record.id, before.version, exc)
+            return False
+        return True
 
     def _constraint(self, step: StepRecord, state: TwinState) -> MotionConstraint | None:
         """The stage's motion constraint for the sampler (``[planner] constrained_proposals``), or None."""

@@ -37,7 +37,7 @@ from services.executor.config import ExecutorConfig
 from services.executor.frames import BaseFrame
 from services.executor.motion import Trajectory
 from services.executor.rtde_driver import RELEASED
-from shared.errors import ConfigError, SafetyError, StopFailed
+from shared.errors import ConfigError, MotionRefused, SafetyError, StopFailed
 from shared.messages import Gripper, Pose, SceneSpec, Segment
 from shared.sim import ur5e
 
@@ -119,6 +119,9 @@ class DriverProcess:
                 if "error" in message:
                     if message.get("kind") == "connection":
                         self.lost = str(message["error"])
+                    if message.get("kind") == "safety" and op == "execute":
+                        # The driver's Refused: its checks (safety limits, the start) stopped it before a target.
+                        raise MotionRefused(f"rtde {op}: {message['error']}")
                     raise SafetyError(f"rtde {op}: {message['error']}")
                 result: dict[str, Any] = message["result"]
                 return result

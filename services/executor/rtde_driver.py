@@ -337,6 +337,9 @@ class Driver:
             raise Refused(f"the robot cannot move: {fault.reason}")
         if self.stop_requested.is_set():
             raise Refused("a stop was requested: begin a new episode first")
+        command = request.get("gripper", "none")
+        if command != "none" and self.gripper is None:  # checked before moving: every Refused moves nothing
+            raise Refused(f"the segment commands the gripper to {command}, no gripper is configured")
         self.within_limits(request.get("check_poses", []))
         actual = self.receive.getActualTCPPose()
         offset = sum((a - b) ** 2 for a, b in zip(actual[:3], poses[0][:3], strict=True)) ** 0.5
@@ -402,10 +405,7 @@ class Driver:
         finally:
             gc.enable()
         gripper: dict[str, Any] | None = None
-        command = request.get("gripper", "none")
-        if aborted is None and command != "none":
-            if self.gripper is None:
-                raise Refused(f"the segment commands the gripper to {command}, no gripper is configured")
+        if aborted is None and command != "none" and self.gripper is not None:
             try:
                 result = self.gripper.close(self.poll) if command == "close" else self.gripper.open(self.poll)
                 gripper = {"holding": result.holding, "position": result.position, "detail": result.detail}

@@ -29,7 +29,7 @@ from services.executor import motion
 from services.executor.backends import Observation, RobotBackend, make_backend
 from shared import keys, tokens
 from shared.bus import Bus
-from shared.errors import SafetyError, StopFailed, TokenError
+from shared.errors import MotionRefused, SafetyError, StopFailed, TokenError
 from shared.geometry import quat_angle
 from shared.messages import (
     AbortReply,
@@ -277,9 +277,15 @@ class ExecutorService(Service):
                 raise TokenError(
                     f"the grant starts at v{grant.from_version}, the robot is at v{self.version} (stale or replayed)"
                 )
-            segment = self._check_motion(grant)
             backend = self.backend
-            trajectory, peaks = await self._worker.run(self._plan, backend, segment)
+            try:
+                segment = self._check_motion(grant)
+                trajectory, peaks = await self._worker.run(self._plan, backend, segment)
+            except (
+                SafetyError
+            ) as exc:  # refused before anything moved: the episode may go on from where it is
+                log.warning("episode %s: refused a segment: %s", self.episode_id, exc.message)
+                raise MotionRefused(exc.message) from None
             self._nonces.append(grant.nonce)
             if self.halted:  # an abort arrived while the segment was being checked
                 raise SafetyError(f"episode {self.episode_id} is halted: {self.halted}")
@@ -289,6 +295,8 @@ class ExecutorService(Service):
                 observation: Observation = await self._worker.run(
                     backend.execute, segment, grant.gripper, trajectory
                 )
+            except MotionRefused:
+                raise  # the robot's own checks refused it before it moved: not a halt
             except SafetyError as exc:
                 self.halted = self.halted or exc.message
                 raise

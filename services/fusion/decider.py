@@ -56,9 +56,11 @@ class _Ledger:
             mine.completion_tokens += theirs.completion_tokens
             mine.cost_usd += theirs.cost_usd
             mine.latency_ms = max(mine.latency_ms, theirs.latency_ms)
-            if not spent_only and not theirs.ok:
-                mine.ok = False
-                mine.reason = mine.reason or theirs.reason
+            if not spent_only:
+                mine.answered = mine.answered or theirs.answered
+                if not theirs.ok:
+                    mine.ok = False
+                    mine.reason = mine.reason or theirs.reason
         if not spent_only:
             self.replies += other.replies
         return calls
@@ -67,6 +69,7 @@ class _Ledger:
         outcome = self.outcomes[name]
         outcome.latency_ms = max(outcome.latency_ms, latency_ms)
         if reply is not None:
+            outcome.answered = True
             self.replies.append(reply)
             outcome.calls += max(1, reply.usage.calls)
             outcome.prompt_tokens += reply.usage.prompt_tokens

@@ -13,6 +13,8 @@ from shared.messages import (
     FilterRequest,
     ResetReply,
     ResetRequest,
+    RollbackReply,
+    RollbackRequest,
     SceneReply,
     SceneRequest,
     ValidateReply,
@@ -37,6 +39,7 @@ class TwinService(Service):
         self.bus.serve(self.key(keys.TWIN_FILTER), keys.TWIN_FILTER, self.filter)
         self.bus.serve(self.key(keys.TWIN_VALIDATE), keys.TWIN_VALIDATE, self.validate)
         self.bus.serve(self.key(keys.TWIN_SCENE), keys.TWIN_SCENE, self.scene)
+        self.bus.serve(self.key(keys.TWIN_ROLLBACK), keys.TWIN_ROLLBACK, self.rollback)
 
     async def stop(self) -> None:
         await self._worker.run(self.twin.close)
@@ -59,6 +62,11 @@ class TwinService(Service):
         reply: ValidateReply = await self._worker.run(self.twin.validate, request)
         if reply.ok:
             self._publish_state(reply.state)
+        return reply
+
+    async def rollback(self, request: RollbackRequest) -> RollbackReply:
+        reply: RollbackReply = await self._worker.run(self.twin.rollback, request)
+        self._publish_state(reply.state)
         return reply
 
     async def scene(self, _: SceneRequest) -> SceneReply:

@@ -37,6 +37,8 @@ from shared.messages import (
     FilterRequest,
     Proposal,
     ResetReply,
+    RollbackReply,
+    RollbackRequest,
     SceneSpec,
     Segment,
     TwinState,
@@ -94,9 +96,13 @@ class DigitalTwin:
         self.episode_id = ""
         self.version = 0
         self._importer = Real2SimImporter()
+        # The state before the last committed segment, kept until the next commit: when the robot does not execute
+        # that segment (the executor refused it before anything moved) the twin returns to it exactly (``rollback``).
+        self._undo: tuple[int, _Saved] | None = None
 
     # ------------------------------------------------------------------------------------------- lifecycle
     def close(self) -> None:
+        self._undo = None  # its saved state goes with the world's client
         if self.world is not None:
             self.world.close()
             self.world = None
@@ -118,6 +124,7 @@ class DigitalTwin:
         # Let resting contacts settle so the first committed state is already at rest.
         world.step(self.config.reset_settle_steps)
         world.settle_particles(self.config.particle_settle_steps)
+        self._drop_undo(world)
         self.version += 1
         state = self.snapshot()
         grant = tokens.issue(
@@ -391,8 +398,9 @@ class DigitalTwin:
                 state=self.snapshot(),
                 elapsed_ms=(time.perf_counter() - started) * 1000,
             )
-        pb.removeState(saved.state_id, physicsClientId=world.client)
         from_version = self.version
+        self._drop_undo(world)
+        self._undo = (from_version, saved)
         self.version += 1
         state = self.snapshot()
         validated = tokens.issue(
@@ -417,6 +425,38 @@ class DigitalTwin:
             task_success=self.task_success(),
             elapsed_ms=(time.perf_counter() - started) * 1000,
         )
+
+    def rollback(self, request: RollbackRequest) -> RollbackReply:
+        """Back to the state before the last committed segment: the robot did not execute it.
+
+        Only that one step can be undone, and only while the twin is still at the state it committed; the version
+        returns to the one before, so the executor (which never left it) and the twin agree again.
+        """
+        if request.episode_id != self.episode_id:
+            raise StaleStateError(f"the twin holds episode {self.episode_id!r}, not {request.episode_id!r}")
+        world = self._world()
+        if self._undo is None or self.version != request.from_version or self._undo[0] != request.to_version:
+            have = "nothing" if self._undo is None else f"v{self.version} -> v{self._undo[0]}"
+            raise StaleStateError(
+                f"cannot roll back v{request.from_version} -> v{request.to_version}: the twin can undo {have}"
+            )
+        to_version, saved = self._undo
+        self._undo = None
+        self._restore(world, saved)
+        self.version = to_version
+        log.warning(
+            "episode %s: back from v%d to v%d (%s)",
+            self.episode_id,
+            request.from_version,
+            to_version,
+            request.reason,
+        )
+        return RollbackReply(state=self.snapshot())
+
+    def _drop_undo(self, world: World) -> None:
+        if self._undo is not None:
+            pb.removeState(self._undo[1].state_id, physicsClientId=world.client)
+            self._undo = None
 
     def task_success(self) -> bool:
         return self.task_outcome()[0]
