@@ -12,6 +12,7 @@ import time
 
 import httpx
 import pytest
+from rerun.chunk import RrdReader
 
 from services.cli.supervisor import Supervisor
 from shared import keys
@@ -49,8 +50,47 @@ async def _health(supervisor: Supervisor, service: str, instance: str):
     return await supervisor.hub.request(endpoint.key("c0", instance), endpoint, HealthRequest(), 5.0)
 
 
+def _rerun_entities(path) -> dict[str, set[str]]:
+    """Entity path -> its component columns, read back with Rerun's own reader."""
+    entities: dict[str, set[str]] = {}
+    for chunk in RrdReader(path).stream():
+        names = chunk.to_record_batch().schema.names
+        entities.setdefault(chunk.entity_path, set()).update(n for n in names if ":" in n)
+    return entities
+
+
+def _assert_recording(path, steps: int, views: list[int]) -> None:
+    entities = _rerun_entities(path)
+    for entity in (
+        "/world/candidates/feasible",
+        "/world/chosen",
+        "/world/tcp",
+        "/views/layout",
+        "/scores/chosen",
+    ):
+        assert entity in entities, sorted(entities)
+    assert "LineStrips3D:strips" in entities["/world/chosen"]
+    assert "EncodedImage:blob" in entities["/views/layout"]
+    assert all("EncodedImage:blob" in entities[f"/views/view_{v}"] for v in views)
+    bodies = [e for e in entities if e.startswith("/world/bodies/") and e.count("/") == 3]
+    assert "/world/bodies/yellow_sponge" in bodies and all(
+        "Transform3D:translation" in entities[b] for b in bodies
+    )
+    assert any(
+        "Boxes3D:half_sizes" in entities[e] for e in entities if e.startswith("/world/bodies/yellow_sponge/")
+    )
+    ticks = {
+        row
+        for chunk in RrdReader(path).stream()
+        if chunk.entity_path == "/step/outcome"
+        for row in chunk.to_record_batch().column("step").to_pylist()
+    }
+    assert ticks == set(range(steps))
+
+
 async def test_steps_images_events_and_metrics_are_served(tmp_path):
-    async with running_system(tmp_path, "planner.max_steps=4") as (_, client, _):
+    live = f'control.rerun="{tmp_path}/live/{{episode}}.rrd"'
+    async with running_system(tmp_path, "planner.max_steps=4", live) as (_, client, _):
         episode = await _start(client)
         # Live server-sent events from the start to the finished event.
         kinds = []
@@ -113,6 +153,21 @@ async def test_steps_images_events_and_metrics_are_served(tmp_path):
         names = {name for s in saved["steps"] for name in s["images"].values()}
         assert names and names == {p.name for p in (folder / "images").iterdir()}
         assert len((folder / "events.jsonl").read_text().splitlines()) == len(ids) + 3
+        # The same episode as a Rerun recording, exported and logged live while it ran.
+        exported = await asyncio.to_thread(
+            subprocess.run,
+            [sys.executable, "-m", "services.cli", "export", episode, "--rerun", str(tmp_path / "out.rrd"),
+             "--set", f'control.store="{tmp_path}/episodes.sqlite"'],
+            capture_output=True, text=True, timeout=60, env=subprocess_env(),
+        )  # fmt: skip
+        assert exported.returncode == 0, exported.stderr
+        _assert_recording(tmp_path / "out.rrd", 4, step["active_views"])
+        live_file = tmp_path / "live" / f"{episode}.rrd"  # closed (flushed) as the episode's task ends
+        await eventually(
+            lambda: _assert_recording(live_file, 4, step["active_views"]) or True,
+            "the live recording",
+            retry=(AssertionError, ValueError, OSError),
+        )
 
 
 async def test_motion_endpoints_need_the_bearer_token_when_one_is_set(tmp_path, monkeypatch):

@@ -1,12 +1,15 @@
 """``ag export EPISODE``: one episode of the store as a self-contained folder.
 
-    ag export EPISODE [--out DIR] [--store PATH] [--config FILE] [--set KEY=VALUE]
+    ag export EPISODE [--out DIR] [--rerun FILE.rrd] [--store PATH] [--config FILE] [--set KEY=VALUE]
 
     <out>/<episode>/episode.json     the episode record with every step (what the REST API serves)
     <out>/<episode>/events.jsonl     its events, one JSON object per line
     <out>/<episode>/images/          every stored image the steps name, under its content-addressed name
 
 The folder is what replay and offline prompt refinement read; it holds names of evaluators, never their keys.
+
+``--rerun FILE.rrd`` writes the episode as a Rerun recording instead (services/control/recording.py lists its
+entities): open it with ``rerun FILE.rrd`` (the viewer ships with ``rerun-sdk``).
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from services.cli.common import (
     tool_parser,
 )
 from services.control.store import EpisodeStore
+from shared.errors import ConfigError
 
 
 def export_episode(store: EpisodeStore, episode_id: str, out: Path) -> Path:
@@ -50,6 +54,7 @@ def main(argv: list[str], prog: str = "ag export") -> int:
     parser.add_argument(
         "--out", default="exports", help="folder to write <episode>/ into (default ./exports)"
     )
+    parser.add_argument("--rerun", metavar="FILE.rrd", help="write a Rerun recording of the episode instead")
     add_store_arg(parser)
     add_config_args(parser)
     args = parser.parse_args(argv)
@@ -57,7 +62,16 @@ def main(argv: list[str], prog: str = "ag export") -> int:
     def body() -> int:
         config, _ = load_config(args)
         with read_store(args, config) as store:
-            print(export_episode(store, args.episode, Path(args.out)))
+            if args.rerun:
+                try:  # rerun-sdk only where asked for
+                    from services.control.recording import write_recording
+                except ModuleNotFoundError as exc:
+                    raise ConfigError(
+                        f"--rerun needs rerun-sdk ({exc.name} is not installed): ./deploy/install.sh installs it"
+                    ) from exc
+                print(write_recording(store.require(args.episode), store.image_path, Path(args.rerun)))
+            else:
+                print(export_episode(store, args.episode, Path(args.out)))
         return EXIT_OK
 
     return run(prog, body)

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import importlib.util
 import math
 from typing import Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 
 from shared.config import ConfigModel
 
@@ -28,6 +29,21 @@ class ControlConfig(ConfigModel):
         description="bearer auth on the endpoints that start or stop motion; auto: required when the rtde backend is "
         "enabled, otherwise used when the token variable is set",
     )
+    rerun: str = Field(
+        "off",
+        description='live Rerun recording of every episode (services/control/recording.py): "off", "spawn" (the '
+        "Rerun viewer on this machine), or a FILE.rrd ({episode} in it is the episode id; without it, -<id> is added "
+        "before the suffix); needs rerun-sdk (the bench extra)",
+    )
+
+    @field_validator("rerun")
+    @classmethod
+    def _rerun(cls, value: str) -> str:
+        if value not in ("off", "spawn") and not value.endswith(".rrd"):
+            raise ValueError(f'expected "off", "spawn" or a file name ending in .rrd, got {value!r}')
+        if value != "off" and importlib.util.find_spec("rerun") is None:
+            raise ValueError("needs rerun-sdk, which is not installed (./deploy/install.sh installs it)")
+        return value
 
 
 class PlannerConfig(ConfigModel):

@@ -10,7 +10,7 @@ import socket
 import time
 import uuid
 from collections.abc import Iterator
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import uvicorn
 from fastapi import HTTPException
@@ -35,6 +35,9 @@ from shared.errors import AGError, ConfigError, TaskError
 from shared.logging import register_secret
 from shared.messages import ExecutorResetReply, ExecutorResetRequest, HealthRequest
 from shared.service import Service
+
+if TYPE_CHECKING:
+    from services.control.recording import EpisodeRecording
 
 log = logging.getLogger("ag.control")
 
@@ -147,14 +150,40 @@ class ControlService(Service):
             created_at=time.time(),
         )
         self.store.save_episode(record)
-        runner = EpisodeRunner(
-            self.bus, self.config, self.store, record, self.hub.publish, self.metrics.record_step
-        )
+        recording = self._recording(record)
+
+        def on_step(step: StepRecord) -> None:
+            self.metrics.record_step(step)
+            if recording is not None:
+                try:
+                    recording.log_step(step)
+                except Exception as exc:  # a recording is for people; it never stops an episode
+                    log.warning("rerun recording of episode %s: %s", record.id, exc)
+
+        runner = EpisodeRunner(self.bus, self.config, self.store, record, self.hub.publish, on_step)
         task = asyncio.create_task(runner.run(), name=f"episode-{record.id}")
         task.add_done_callback(lambda t: asyncio.ensure_future(self._finished(t)))
+        if recording is not None:
+            task.add_done_callback(lambda _: recording.close())
         self.runners[record.id] = (runner, task)
         self.metrics.started.inc()
         return record
+
+    def _recording(self, record: EpisodeRecord) -> EpisodeRecording | None:
+        """``[control] rerun``: the episode logged live to the Rerun viewer or to a file of its own."""
+        target = self.config.control.rerun
+        if target == "off":
+            return None
+        from services.control.recording import EpisodeRecording, recording_path  # rerun-sdk only when asked
+
+        try:
+            recording = EpisodeRecording(record, self.store.image_path)
+            if target == "spawn":
+                return recording.spawn()
+            return recording.save(resolve_path(str(recording_path(target, record.id))))
+        except Exception as exc:  # no viewer, an unwritable folder: the episode runs, unrecorded
+            log.warning("rerun recording of episode %s not started: %s", record.id, exc)
+            return None
 
     async def _finished(self, task: asyncio.Task[EpisodeRecord]) -> None:
         if not task.cancelled() and task.exception() is None:
