@@ -2,7 +2,7 @@
 
     ag up | demo | tasks                        run the system, one episode, the task list
     ag check-tasks | replay | refine | export | real2sim | home
-    ag bench tasks | render | latency | filter | rtde | api | legibility
+    ag bench tasks | render | latency | episode | filter | rtde | api | legibility
 
 Every command is a module of ``services.cli`` with ``main(argv, prog) -> int``, its own ``--help``, ``--config`` /
 ``$AG_CONFIG`` and ``--set``, and the exit codes of ``services.cli.common`` (0 ok, 1 failed, 2 bad input, 130
@@ -34,6 +34,7 @@ BENCHES = {
     "tasks": ("services.cli.bench.tasks", "seeded episodes over tasks, variants, evaluators; the report"),
     "render": ("services.cli.bench.render", "the render farm's request-to-images latency"),
     "latency": ("services.cli.bench.latency", "a decision step's latency against its critical path"),
+    "episode": ("services.cli.bench.episode", "one episode's wall time, serial against plan-ahead"),
     "filter": ("services.cli.bench.filter", "the twin's feasibility filter and validation time"),
     "legibility": (
         "services.cli.bench.legibility",

@@ -29,6 +29,12 @@ class ControlConfig(ConfigModel):
         description="bearer auth on the endpoints that start or stop motion; auto: required when the rtde backend is "
         "enabled, otherwise used when the token variable is set",
     )
+    plan_ahead: bool = Field(
+        True,
+        description="plan step k+1 (filter, renders, decision) from step k's validated state while the robot executes "
+        "step k; step k+1 validates only once step k executed as validated, and is discarded when it did not. "
+        "Decisions are the serial loop's; only the wall time differs (false: the paper's serial loop)",
+    )
     rerun: str = Field(
         "off",
         description='live Rerun recording of every episode (services/control/recording.py): "off", "spawn" (the '

@@ -9,11 +9,13 @@ command -> signals advance the stage or end the episode. Every request crosses Z
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import copy
 import logging
 import math
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, replace
+from collections.abc import Awaitable, Callable
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -27,6 +29,7 @@ from services.control.planner import (
     motion_constraint,
     schedule,
 )
+from services.control.progress import InFlight, Outcome, Progress
 from services.control.records import CandidateRecord, EpisodeRecord, StepRecord
 from services.control.store import EpisodeStore
 from shared import keys, tasks
@@ -61,15 +64,6 @@ class _Outage(Exception):
     """Nothing was decided because nobody answered (fusion gone, or every evaluator silent): not an opinion."""
 
 
-@dataclass
-class _Outcome:
-    kind: str  # barren | outage | held | rejected | moved | halted
-    state: TwinState | None = None
-    prior: DirectionalPrior | None = None
-    transition: bool = False
-    complete: bool = False
-
-
 class EpisodeRunner:
     """Runs one episode to its end; ``abort()`` stops it between or during steps and stops the robot."""
 
@@ -95,7 +89,7 @@ class EpisodeRunner:
         self._aborted: str | None = None
         self._axis_goal: AxisGoal | None = None  # the last filter's object orientation target
         self._scene: SceneSpec | None = None  # the twin's scene of this episode, from its reset
-        self._holds = 0  # consecutive held steps (``[planner] hold_alignment``)
+        self._in_flight: InFlight | None = None  # plan-ahead: the step the robot is executing
         cell = config.cell
         self.twin_key = lambda ep: ep.key(cell, config.twin.instance)
         self.exec_key = lambda ep: ep.key(cell, config.executor.instance)
@@ -199,7 +193,7 @@ class EpisodeRunner:
         return status, reason
 
     async def _loop(self) -> tuple[str, str]:
-        record, planner = self.record, self.config.planner
+        record = self.record
         reset = await self.bus.request(
             self.twin_key(keys.TWIN_RESET),
             keys.TWIN_RESET,
@@ -215,109 +209,188 @@ class EpisodeRunner:
         record.backend = begin.backend
         record.scene = reset.scene.model_dump(mode="json")
         self._scene = reset.scene
-        state = reset.state
-        stage, stage_step, barren = 0, 0, 0
-        trust = math.inf  # the held-step trust region on R (``[planner] hold_shrink``)
-        prior: DirectionalPrior | None = None
-        active_views: list[int] = []
-        view_prior: list[tuple[int, float]] = []
+        progress = Progress(state=reset.state)
+        try:
+            return await self._steps(progress)
+        finally:
+            if self._in_flight is not None and not self._in_flight.task.done():
+                # Ending early (abort, an error) with a segment still running: stop waiting for it; run() stops
+                # the robot next. Its step stays recorded as validated and executing.
+                self._in_flight.task.cancel()
+                with contextlib.suppress(BaseException):
+                    await self._in_flight.task
+            self._in_flight = None
+
+    async def _steps(self, progress: Progress) -> tuple[str, str]:
+        """Plan, validate and execute steps until the episode ends; with ``[control] plan_ahead`` each step's
+        planning overlaps the previous step's execution (``InFlight``)."""
+        record, planner = self.record, self.config.planner
         max_steps = min(self.task.max_steps, planner.max_steps)
-        # An outage (nobody answered: an evaluator API stalled, fusion restarting) is not evidence about the scene:
-        # its steps count toward neither budget; the robot stands still while the loop waits up to max_outage_s.
-        outage_since: float | None = None
-        outage_steps, planned, index = 0, 0, -1
-        while planned < max_steps:
+        index = -1
+        while progress.planned < max_steps:
             index += 1
             if self._aborted:
                 raise asyncio.CancelledError
             uniform = record.variant == "vgtg"
-            plan = schedule(planner, 0 if uniform else stage_step)
-            if trust < plan.radius and not uniform:
-                plan = replace(plan, radius=trust)
-            if self._holds and planner.hold_widen > 1 and not uniform:
+            plan = schedule(planner, 0 if uniform else progress.stage_step)
+            if progress.trust < plan.radius and not uniform:
+                plan = replace(plan, radius=progress.trust)
+            if progress.holds and planner.hold_widen > 1 and not uniform:
                 # Every candidate of the last step moved away: the prior's cone held no good direction.
-                theta = plan.theta * planner.hold_widen**self._holds
+                theta = plan.theta * planner.hold_widen**progress.holds
                 plan = replace(plan, theta=min(planner.theta0, theta))
             step = StepRecord(
                 index=index,
-                stage=stage,
-                stage_name=self.task.stages[stage].name,
-                stage_step=stage_step,
+                stage=progress.stage,
+                stage_name=self.task.stages[progress.stage].name,
+                stage_step=progress.stage_step,
                 count=plan.count,
                 radius=plan.radius,
                 theta_deg=math.degrees(plan.theta),
-                version=state.version,
-                state=state.model_dump(mode="json"),
+                version=progress.state.version,
+                state=progress.state.model_dump(mode="json"),
             )
-            self.event("step_started", index, stage=stage, version=state.version)
+            self.event("step_started", index, stage=progress.stage, version=progress.state.version)
             started = time.perf_counter()
-            outcome = await self._step(
-                step, state, plan, None if uniform else prior, active_views, view_prior
-            )
+            ahead = self._in_flight
+            try:
+                outcome = await self._step(
+                    step,
+                    progress,
+                    plan,
+                    None if uniform else progress.prior,
+                    ahead.executed if ahead is not None else None,
+                )
+            except AGError:
+                # Planned ahead on a state the robot never reached (the twin went back to where it is): the
+                # error is this step's premise failing, not the episode's.
+                if ahead is None or await ahead.executed():
+                    raise
+                outcome = Outcome("discarded")
             step.timings_ms["total_ms"] = (time.perf_counter() - started) * 1000
-            record.steps.append(step)
-            self.store.save_step(record.id, step)
-            self._on_step(step)
-            record.vlm_calls += step.vlm_calls
-            record.tokens += step.tokens
-            record.cost_usd += sum(float(e.get("cost_usd", 0.0)) for e in step.evaluators)
-            if outcome.kind == "outage":
-                now = time.monotonic()
-                if outage_since is None:
-                    outage_since = now
-                    self.event("outage", index, reason=step.outcome)
-                    log.warning("episode %s: outage: %s", record.id, step.outcome)
-                waited = now - outage_since
-                if waited > planner.max_outage_s:
-                    return "failed", (
-                        f"an outage of {waited:.0f} s (over planner.max_outage_s = {planner.max_outage_s:.0f}): "
-                        f"{step.outcome}"
+            if ahead is not None:  # at most one step ahead: the previous step settles before this one goes on
+                executed = await ahead.executed()
+                self._in_flight = None
+                self._finish(ahead.step)
+                if not executed:
+                    step.outcome = (
+                        f"discarded: planned ahead on step {ahead.step.index}'s validated state, which the robot "
+                        f"did not reach ({ahead.step.outcome})"
                     )
-                outage_steps += 1
-                await asyncio.sleep(min(planner.barren_backoff_s * outage_steps, 5.0))
-                continue
-            if outage_since is not None:
-                self.event("outage_over", index, waited_s=round(time.monotonic() - outage_since, 1))
-                outage_since, outage_steps = None, 0
-            planned += 1
-            if outcome.kind == "barren":
-                barren += 1
-                if planner.barren_reset:
-                    prior, stage_step = None, 0  # fall back to the stage's initial R and θ, no guidance
-                else:
-                    stage_step += 1
-                if barren >= planner.max_barren_steps:
-                    return "failed", f"{barren} barren steps in a row: {step.outcome}"
-                continue
-            barren = 0
-            active_views = step.active_views or active_views
-            view_prior = [
-                (int(v["view"]), float(v["rank_score"]))
-                for v in step.views
-                if v.get("rank_score") is not None
-            ] or view_prior
-            if outcome.kind == "halted":
-                return "failed", step.outcome
-            self._holds = self._holds + 1 if outcome.kind == "held" else 0
-            if planner.hold_shrink < 1:
-                # A trust region on the sampling radius: a held step (every candidate moved away from the goal)
-                # halves it, a step that moved the robot lets it grow back toward the schedule's R.
-                if outcome.kind == "held":
-                    trust = max(2 * planner.min_length, min(trust, plan.radius) * planner.hold_shrink)
-                elif outcome.kind == "moved":
-                    trust = trust / planner.hold_shrink
-            prior = outcome.prior
-            if outcome.state is not None:
-                state = outcome.state
-            if outcome.complete:
-                return self._judge(index, step)
-            if outcome.transition:
-                stage = min(stage + 1, len(self.task.stages) - 1)
-                record.stage = stage
-                stage_step, prior, trust = 0, None, math.inf
+                    self._add(step, final=True)
+                    self.event("discarded", index, previous=ahead.step.index)
+                    # Back to the bookkeeping before the previous step's expected outcome, and on with its real one.
+                    progress = ahead.before
+                    ended = await self._advance(progress, ahead.step, ahead.task.result(), ahead.plan)
+                    if ended is not None:
+                        return ended
+                    continue
+            if outcome.pending is not None and not outcome.complete:
+                # The robot executes this step while the next one is planned from its validated state.
+                self._in_flight = InFlight(step, outcome.pending, copy.deepcopy(progress), plan)
+                self._add(step, final=False)
             else:
-                stage_step += 1
-        return "failed", f"step limit of {max_steps} reached in stage {self.task.stages[stage].name}"
+                if outcome.pending is not None:  # the last step: its outcome is judged on what the robot did
+                    outcome = await outcome.pending
+                self._add(step, final=True)
+            ended = await self._advance(progress, step, outcome, plan)
+            if ended is not None:
+                return await self._settled(ended)
+        stage_name = self.task.stages[progress.stage].name
+        return await self._settled(("failed", f"step limit of {max_steps} reached in stage {stage_name}"))
+
+    async def _settled(self, ended: tuple[str, str]) -> tuple[str, str]:
+        """The episode's end, after the robot finished a step still executing (a halt there is the end's cause)."""
+        flight, self._in_flight = self._in_flight, None
+        if flight is None:
+            return ended
+        executed = await flight.executed()
+        self._finish(flight.step)
+        if not executed and flight.task.result().kind == "halted":  # result() raises the execution's error
+            return "failed", flight.step.outcome
+        return ended
+
+    def _add(self, step: StepRecord, final: bool) -> None:
+        """A step joins the record (saved; its costs counted); ``final``: it will not change any more."""
+        record = self.record
+        record.steps.append(step)
+        self.store.save_step(record.id, step)
+        record.vlm_calls += step.vlm_calls
+        record.tokens += step.tokens
+        record.cost_usd += sum(float(e.get("cost_usd", 0.0)) for e in step.evaluators)
+        if final:
+            self._on_step(step)
+
+    def _finish(self, step: StepRecord) -> None:
+        """A planned-ahead step's execution ended: its record is final."""
+        self.store.save_step(self.record.id, step)
+        self._on_step(step)
+
+    async def _advance(
+        self, progress: Progress, step: StepRecord, outcome: Outcome, plan: Schedule
+    ) -> tuple[str, str] | None:
+        """The loop's bookkeeping after a step: budgets, stage, trust region, guidance; the episode's end or None."""
+        record, planner = self.record, self.config.planner
+        if outcome.kind == "outage":
+            # An outage (nobody answered: an evaluator API stalled, fusion restarting) is not evidence about the
+            # scene: its steps count toward neither budget; the robot stands still while the loop waits up to
+            # max_outage_s.
+            now = time.monotonic()
+            if progress.outage_since is None:
+                progress.outage_since = now
+                self.event("outage", step.index, reason=step.outcome)
+                log.warning("episode %s: outage: %s", record.id, step.outcome)
+            waited = now - progress.outage_since
+            if waited > planner.max_outage_s:
+                return "failed", (
+                    f"an outage of {waited:.0f} s (over planner.max_outage_s = {planner.max_outage_s:.0f}): "
+                    f"{step.outcome}"
+                )
+            progress.outage_steps += 1
+            await asyncio.sleep(min(planner.barren_backoff_s * progress.outage_steps, 5.0))
+            return None
+        if progress.outage_since is not None:
+            self.event("outage_over", step.index, waited_s=round(time.monotonic() - progress.outage_since, 1))
+            progress.outage_since, progress.outage_steps = None, 0
+        progress.planned += 1
+        if outcome.kind == "barren":
+            progress.barren += 1
+            if planner.barren_reset:
+                progress.prior, progress.stage_step = None, 0  # the stage's initial R and θ, no guidance
+            else:
+                progress.stage_step += 1
+            if progress.barren >= planner.max_barren_steps:
+                return "failed", f"{progress.barren} barren steps in a row: {step.outcome}"
+            return None
+        progress.barren = 0
+        progress.active_views = step.active_views or progress.active_views
+        progress.view_prior = [
+            (int(v["view"]), float(v["rank_score"])) for v in step.views if v.get("rank_score") is not None
+        ] or progress.view_prior
+        if outcome.kind == "halted":
+            return "failed", step.outcome
+        progress.holds = progress.holds + 1 if outcome.kind == "held" else 0
+        if planner.hold_shrink < 1:
+            # A trust region on the sampling radius: a held step (every candidate moved away from the goal)
+            # halves it, a step that moved the robot lets it grow back toward the schedule's R.
+            if outcome.kind == "held":
+                progress.trust = max(
+                    2 * planner.min_length, min(progress.trust, plan.radius) * planner.hold_shrink
+                )
+            elif outcome.kind == "moved":
+                progress.trust = progress.trust / planner.hold_shrink
+        progress.prior = outcome.prior
+        if outcome.state is not None:
+            progress.state = outcome.state
+        if outcome.complete:
+            return self._judge(step.index, step)
+        if outcome.transition:
+            progress.stage = min(progress.stage + 1, len(self.task.stages) - 1)
+            record.stage = progress.stage
+            progress.stage_step, progress.prior, progress.trust = 0, None, math.inf
+        else:
+            progress.stage_step += 1
+        return None
 
     # ---------------------------------------------------------------------------------------------- step
     async def _filter(self, step: StepRecord, state: TwinState, proposals: list[Proposal]) -> list[Segment]:
@@ -451,37 +524,42 @@ class EpisodeRunner:
     async def _step(
         self,
         step: StepRecord,
-        state: TwinState,
+        progress: Progress,
         plan: Schedule,
         prior: DirectionalPrior | None,
-        active_views: list[int],
-        view_prior: list[tuple[int, float]],
-    ) -> _Outcome:
+        previous_executed: Callable[[], Awaitable[bool]] | None = None,
+    ) -> Outcome:
+        """One step up to its validated segment's execution: run (serial), or started (``pending``, plan-ahead).
+
+        ``previous_executed``: plan-ahead, the previous step is still executing; awaited before this step validates
+        (the twin is never more than one validated step ahead of the robot), and False discards this step.
+        """
         record = self.record
+        state, active_views, view_prior = progress.state, progress.active_views, progress.view_prior
         origin = np.array(state.tcp.position)
         try:
             if record.variant == "pivot":
                 segments, pivot_decision = await self._pivot_rounds(step, state, plan, origin)
                 if not segments or pivot_decision is None:  # no decision only comes with no segments
                     step.outcome = "no feasible candidate"
-                    return _Outcome("barren")
+                    return Outcome("barren")
                 decision = pivot_decision
             else:
                 proposals = self.sampler.propose(origin, plan, prior, self.rng, self._constraint(step, state))
                 segments = await self._filter(step, state, proposals)
                 if not segments:
                     step.outcome = "no feasible candidate"
-                    return _Outcome("barren")
+                    return Outcome("barren")
                 decision = await self._decide(step, state, segments, active_views, view_prior)
         except _Outage as exc:
             step.outcome = f"outage: {exc}"
-            return _Outcome("outage")
+            return Outcome("outage")
         if decision.chosen is None:
             if not any(e.answered for e in decision.evaluators):
                 step.outcome = f"outage: no evaluator answered: {decision.reason}"
-                return _Outcome("outage")
+                return Outcome("outage")
             step.outcome = f"no decision: {decision.reason}"  # they answered, but nothing usable
-            return _Outcome("barren")
+            return Outcome("barren")
         chosen = next(s for s in segments if s.id == decision.chosen)
         self.event("chosen", step.index, id=decision.chosen, score=step.chosen_score, signals=step.signals)
         scores = {s.id: s.score for s in decision.scores}
@@ -489,10 +567,16 @@ class EpisodeRunner:
         next_prior = DirectionalPrior.from_scores(
             origin, [s.waypoints[-1] for s in segments], [scores.get(s.id, 0.0) for s in segments], rule
         )
-        held = self._hold(decision)
+        held = self._hold(decision, progress.holds)
         if held is not None:
             step.outcome = held
-            return _Outcome("held", prior=next_prior)
+            return Outcome("held", prior=next_prior)
+        if previous_executed is not None:
+            t = time.perf_counter()
+            executed = await previous_executed()
+            step.timings_ms["wait_ms"] = (time.perf_counter() - t) * 1000
+            if not executed:
+                return Outcome("discarded")
 
         t = time.perf_counter()
         validation: ValidateReply = await self.bus.request(
@@ -520,11 +604,34 @@ class EpisodeRunner:
             retry_prior = DirectionalPrior.from_scores(
                 origin, [s.waypoints[-1] for s in segments], penalised, rule
             )
-            return _Outcome("rejected", prior=retry_prior)
+            return Outcome("rejected", prior=retry_prior)
 
         # Committed before the robot moves: a crash after this line never loses a step that moved the robot.
         step.outcome = f"validated T{chosen.id}, executing"
         self.store.save_step(record.id, step)
+        execution = self._execute(
+            step, state, chosen, validation, decision, segments, scores, origin, next_prior
+        )
+        if not self.config.control.plan_ahead:
+            return await execution
+        expected = self._moved(chosen, validation, decision, next_prior)
+        expected.pending = asyncio.create_task(execution, name=f"execute-{record.id}-{step.index}")
+        return expected
+
+    async def _execute(
+        self,
+        step: StepRecord,
+        state: TwinState,
+        chosen: Segment,
+        validation: ValidateReply,
+        decision: DecideReply,
+        segments: list[Segment],
+        scores: dict[int, float],
+        origin: np.ndarray,
+        next_prior: DirectionalPrior,
+    ) -> Outcome:
+        """The executor runs exactly the validated segment; what the robot did decides the step's outcome."""
+        rule = self.config.planner.prior
         t = time.perf_counter()
         try:
             executed = await self.bus.request(
@@ -555,7 +662,7 @@ class EpisodeRunner:
                 retry_prior = DirectionalPrior.from_scores(
                     origin, [s.waypoints[-1] for s in segments], penalised, rule
                 )
-                return _Outcome("rejected", prior=retry_prior)
+                return Outcome("rejected", prior=retry_prior)
             raise
         step.timings_ms["execute_ms"] = (time.perf_counter() - t) * 1000
         step.execution = {
@@ -570,14 +677,9 @@ class EpisodeRunner:
         self.event("executed", step.index, ok=executed.ok, divergence_tcp_m=executed.divergence.tcp_m)
         if not executed.ok:
             step.outcome = f"executor stopped the episode: {executed.reason}"
-            return _Outcome("halted")
+            return Outcome("halted")
 
         signals = decision.signals
-        transition = signals.stage_transition
-        if transition and signals.gripper == "close" and validation.grasped is None:
-            transition = False  # the evaluators expected a grasp that did not happen: stay in the stage
-        if transition and signals.gripper == "open" and validation.released is None:
-            transition = False
         step.outcome = f"executed T{chosen.id}" + (
             f", gripper {signals.gripper}" if signals.gripper != "none" else ""
         )
@@ -585,7 +687,20 @@ class EpisodeRunner:
             step.outcome += f" (grasped {validation.grasped})"
         if validation.released:
             step.outcome += f" (released {validation.released})"
-        return _Outcome(
+        return self._moved(chosen, validation, decision, next_prior)
+
+    @staticmethod
+    def _moved(
+        chosen: Segment, validation: ValidateReply, decision: DecideReply, next_prior: DirectionalPrior
+    ) -> Outcome:
+        """Where a step leads once the robot reached its validated state."""
+        signals = decision.signals
+        transition = signals.stage_transition
+        if transition and signals.gripper == "close" and validation.grasped is None:
+            transition = False  # the evaluators expected a grasp that did not happen: stay in the stage
+        if transition and signals.gripper == "open" and validation.released is None:
+            transition = False
+        return Outcome(
             "moved",
             state=validation.state,
             prior=next_prior,
@@ -619,7 +734,7 @@ class EpisodeRunner:
             return None
         return motion_constraint(self.task, step.stage, self._scene, state)
 
-    def _hold(self, decision: DecideReply) -> str | None:
+    def _hold(self, decision: DecideReply, holds: int) -> str | None:
         """Why the chosen candidate is not executed (``[planner] hold_alignment``), or None when it proceeds.
 
         The evaluators judged every candidate's task alignment; when even the chosen one moves away from the stage
@@ -627,7 +742,7 @@ class EpisodeRunner:
         scores. After ``max_holds`` held steps in a row the best candidate proceeds (the evaluators may be wrong).
         """
         planner = self.config.planner
-        if planner.hold_alignment <= 0 or self.record.variant == "pivot" or self._holds >= planner.max_holds:
+        if planner.hold_alignment <= 0 or self.record.variant == "pivot" or holds >= planner.max_holds:
             return None
         signals = decision.signals
         if signals.gripper != "none" or signals.stage_transition or signals.task_complete:

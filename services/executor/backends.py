@@ -17,6 +17,7 @@ import abc
 import hashlib
 import math
 import threading
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -153,9 +154,12 @@ class SimWorldBackend(RobotBackend):
         # The world's robot follows the same timed samples the real one would: one sample per control period.
         substeps = max(1, round(trajectory.dt / world.time_step))
         reached = [0]
+        started = time.monotonic()
 
         def check(index: int) -> None:
             reached[0] = index
+            if self.config.realtime:  # sample k is due at k dt, as on the robot's controller
+                self._stop.wait(max(0.0, started + index * trajectory.dt - time.monotonic()))
             if self._stop.is_set():
                 raise _Stopped
 

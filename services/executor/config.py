@@ -43,6 +43,11 @@ class SimWorldConfig(ConfigModel):
         ge=0,
         description="at most this many extra steps after a segment until a released body and the particles are at rest",
     )
+    realtime: bool = Field(
+        False,
+        description="pace a segment at its time law's duration, as the UR5e would take it (false: as fast as the "
+        "physics runs); what plan-ahead and `ag bench episode` need to measure robot time honestly",
+    )
 
 
 class RtdeConfig(ConfigModel):

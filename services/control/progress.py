@@ -1,0 +1,64 @@
+"""The episode loop's state between steps (``Progress``), what a step leads to (``Outcome``), and a step the robot
+is still executing while the next one is planned (``InFlight``, ``[control] plan_ahead``)."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from dataclasses import dataclass, field
+
+from services.control.planner import DirectionalPrior, Schedule
+from services.control.records import StepRecord
+from shared.messages import TwinState
+
+
+@dataclass
+class Outcome:
+    kind: str  # barren | outage | held | rejected | moved | halted | discarded
+    state: TwinState | None = None
+    prior: DirectionalPrior | None = None
+    transition: bool = False
+    complete: bool = False
+    # [control] plan_ahead: the validated step's execution, still running; the fields above are what it leads to
+    # when the robot reaches the validated state (``kind == "moved"``), the task's result is what it did.
+    pending: asyncio.Task[Outcome] | None = None
+
+
+@dataclass
+class Progress:
+    """The loop's bookkeeping between steps: where planning stands, the budgets, the guidance."""
+
+    state: TwinState  # the committed state the next step plans from
+    stage: int = 0
+    stage_step: int = 0  # t'
+    planned: int = 0  # steps that count toward max_steps (outages and discarded steps do not)
+    barren: int = 0
+    trust: float = math.inf  # the held-step trust region on R (``[planner] hold_shrink``)
+    holds: int = 0  # consecutive held steps (``[planner] hold_alignment``)
+    prior: DirectionalPrior | None = None
+    active_views: list[int] = field(default_factory=list)
+    view_prior: list[tuple[int, float]] = field(default_factory=list)
+    outage_since: float | None = None
+    outage_steps: int = 0
+
+
+@dataclass
+class InFlight:
+    """Plan-ahead: a validated step the robot is executing while the next step is planned from its state."""
+
+    step: StepRecord
+    task: asyncio.Task[Outcome]
+    before: Progress  # the bookkeeping before this step's expected outcome was applied
+    plan: Schedule
+
+    async def executed(self) -> bool:
+        """Wait for the robot; whether it reached the state the step was validated to."""
+        try:
+            outcome = await asyncio.shield(self.task)
+        except asyncio.CancelledError:
+            if self.task.cancelled():
+                return False
+            raise
+        except Exception:
+            return False
+        return outcome.kind == "moved"
