@@ -100,21 +100,27 @@ def _decisions(steps: list[StepRecord]) -> list[tuple[Any, ...]]:
     ]
 
 
-def _bound_s(steps: list[StepRecord]) -> float:
-    total = 0.0
+def _plan_execute_s(steps: list[StepRecord], serial: bool) -> list[tuple[float, float]]:
+    """(plan, execute) seconds per counted step: plan is the step's own time without its wait for the robot (and,
+    serially, without its own execution)."""
+    rows = []
     for step in steps:
         if step.outcome.startswith("discarded"):
             continue
-        plan = step.timings_ms.get("total_ms", 0.0) - step.timings_ms.get("wait_ms", 0.0)
-        total += max(plan, step.timings_ms.get("execute_ms", 0.0))
-    return total / 1000
+        execute = step.timings_ms.get("execute_ms", 0.0)
+        own = step.timings_ms.get("total_ms", 0.0) - step.timings_ms.get("wait_ms", 0.0)
+        if serial:  # the serial loop's step time includes its execution
+            own -= execute
+        rows.append((own / 1000, execute / 1000))
+    return rows
 
 
 async def _measure(args: argparse.Namespace) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="ag-bench-episode-") as tmp:
         serial, serial_s = await _episode(args, Path(tmp), plan_ahead=False)
         pipelined, pipelined_s = await _episode(args, Path(tmp), plan_ahead=True)
-    bound_s = _bound_s(pipelined.steps)
+    rows = _plan_execute_s(pipelined.steps, serial=False)
+    bound_s = sum(max(plan, execute) for plan, execute in rows)
     counted = [s for s in pipelined.steps if not s.outcome.startswith("discarded")]
     return {
         "serial_s": round(serial_s, 2),
@@ -123,6 +129,8 @@ async def _measure(args: argparse.Namespace) -> dict[str, Any]:
         "steps": len(counted),
         "same_decisions": _decisions(serial.steps) == _decisions(pipelined.steps),
         "discarded": len(pipelined.steps) - len(counted),
+        "plan_s": round(sum(plan for plan, _ in rows), 2),
+        "execute_s": round(sum(execute for _, execute in rows), 2),
         "pipelined_over_bound": round(pipelined_s / bound_s, 3) if bound_s else None,
         "pipelined_over_serial": round(pipelined_s / serial_s, 3) if serial_s else None,
         "serial_status": serial.status,
