@@ -8,7 +8,7 @@ import shutil
 import pytest
 from playwright.async_api import async_playwright
 
-from .conftest import running_system
+from .conftest import ended, episode_until, eventually, running_system
 
 pytestmark = pytest.mark.slow
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -109,6 +109,47 @@ async def test_the_dashboard_follows_an_episode_started_elsewhere_and_links_open
                 f"document.querySelector('#title').textContent.includes('{first}')", timeout=30_000
             )
             assert int(await page.locator("#step-count").inner_text()) >= 1
+            assert not errors, errors
+        finally:
+            await browser.close()
+
+
+async def test_an_executor_fault_is_shown_until_a_person_resets_it(tmp_path):
+    """A stop that does not take within ``stop_timeout_s`` faults the executor: here 10 ms, while the simulated
+    robot, stopped on a slow segment that is surely moving, settles for 5000 physics steps first; the page says so
+    above everything and resets it once a person gives their name."""
+    slow = ("executor.sim.realtime=true", "executor.max_tool_speed=0.02", "fusion.render=false")
+    stubborn = ("executor.sim.settle_steps=5000", "executor.stop_timeout_s=0.01")
+    async with (
+        running_system(tmp_path, *slow, *stubborn) as (_, client, _),
+        async_playwright() as playwright,
+    ):
+        episode = (await client.post("/episodes", json={"task": "sponge_stacking", "seed": 2})).json()["id"]
+
+        async def moving() -> bool:
+            instances = (await client.get("/health")).json()["instances"]
+            return any(i["service"] == "executor" and i["detail"].get("moving") for i in instances)
+
+        await eventually(moving, "a segment in motion", timeout=60)
+        await client.post(f"/episodes/{episode}/abort")
+        record = await episode_until(client, episode, ended)
+        assert "faulted" in record["reason"], record["reason"]
+        browser = await playwright.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
+        try:
+            page = await browser.new_page(viewport={"width": 1400, "height": 1000})
+            errors: list[str] = []
+            page.on("pageerror", lambda error: errors.append(str(error)))
+            await page.goto(str(client.base_url) + "/")
+            await page.wait_for_selector("#fault", state="visible", timeout=30_000)
+            assert "after the stop" in await page.locator("#fault-reason").inner_text()
+            await page.click("#fault-reset")  # without a name: refused on the page
+            assert "who checked" in await page.locator("#fault-error").inner_text()
+            await page.fill("#fault-operator", "ana")
+            await page.click("#fault-reset")
+            await page.wait_for_selector("#fault", state="hidden", timeout=30_000)
+            health = (await client.get("/health")).json()
+            executor = next(i for i in health["instances"] if i["service"] == "executor")
+            assert executor["detail"]["faulted"] is None
             assert not errors, errors
         finally:
             await browser.close()

@@ -134,7 +134,7 @@ class ExecutorService(Service):
             if self.moving and self.backend is not None:
                 self._fault(
                     self.backend,
-                    f"{reason}: the segment was still running {self.config.stop_timeout_s:.1f} s after the stop",
+                    f"{reason}: the segment was still running {self.config.stop_timeout_s:g} s after the stop",
                 )
         finally:
             self._stop_watch = None
