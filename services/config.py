@@ -11,7 +11,7 @@ from typing import Literal
 
 from pydantic import Field, field_validator, model_validator
 
-from services.control.config import ControlConfig, PlannerConfig
+from services.control.config import ControlConfig, PlannerConfig, PolicyConfig
 from services.evaluator.config import EvaluatorConfig
 from services.executor.config import ExecutorConfig
 from services.fusion.config import FusionConfig
@@ -35,6 +35,8 @@ class ProjectConfig(ConfigModel):
     executor: ExecutorConfig = Field(default_factory=ExecutorConfig)
     control: ControlConfig = Field(default_factory=ControlConfig)
     planner: PlannerConfig = Field(default_factory=PlannerConfig)
+    # External VLA policy servers, each an episode variant policy:<name> (none configured: nothing changes).
+    policies: list[PolicyConfig] = Field(default_factory=list)
 
     @field_validator("evaluators")
     @classmethod
@@ -43,6 +45,15 @@ class ProjectConfig(ConfigModel):
         duplicates = sorted({n for n in names if names.count(n) > 1})
         if duplicates:
             raise ValueError(f"evaluator names must be unique, repeated: {duplicates}")
+        return value
+
+    @field_validator("policies")
+    @classmethod
+    def _unique_policies(cls, value: list[PolicyConfig]) -> list[PolicyConfig]:
+        names = [p.name for p in value]
+        duplicates = sorted({n for n in names if names.count(n) > 1})
+        if duplicates:
+            raise ValueError(f"policy names must be unique, repeated: {duplicates}")
         return value
 
     @model_validator(mode="after")
@@ -59,6 +70,14 @@ class ProjectConfig(ConfigModel):
                 return spec
         raise ConfigError(
             f"no evaluator named {name!r} in the config (configured: {[e.name for e in self.evaluators]})"
+        )
+
+    def policy(self, name: str) -> PolicyConfig:
+        for spec in self.policies:
+            if spec.name == name:
+                return spec
+        raise ConfigError(
+            f"no policy named {name!r} in the config (configured: {[p.name for p in self.policies]})"
         )
 
 

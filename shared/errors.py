@@ -20,8 +20,10 @@ side as ``RemoteError`` with the same code, so a caller can branch on ``code`` w
     ├── SafetyError            the executor refuses a motion (workspace box, limits, abort)
     │   ├── MotionRefused      a segment refused before anything moved (the twin can be rolled back)
     │   └── StopFailed         a stop could not be delivered to the robot (the executor is faulted)
-    └── ProviderError          a VLM provider call failed (HTTP status, connection, deadline, malformed body)
-        └── CacheMiss          replay mode: the response cache holds no answer for this request
+    ├── ProviderError          a VLM provider call failed (HTTP status, connection, deadline, malformed body)
+    │   └── CacheMiss          replay mode: the response cache holds no answer for this request
+    └── PolicyError            a VLA policy server gave no usable action (connection, deadline, server error
+                               frame, NaN, wrong shape): the policy's step fails with the reason
 """
 
 from __future__ import annotations
@@ -131,3 +133,10 @@ class ProviderError(AGError):
 
 class CacheMiss(ProviderError):
     code = "cache_miss"
+
+
+class PolicyError(AGError):
+    """A policy server (openpi websocket, OpenVLA ``POST /act``) gave no usable action chunk; ``code`` is
+    ``policy_error`` or ``timeout``. The message names the policy, the server and what was wrong."""
+
+    code = "policy_error"

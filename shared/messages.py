@@ -8,10 +8,11 @@ planning step; an id's colour comes from ``shared.palette`` so that it is the sa
 
 from __future__ import annotations
 
-from typing import Any, Literal, get_args
+import re
+from typing import Annotated, Any, Literal, get_args
 
 import numpy as np
-from pydantic import Field, field_validator, model_validator
+from pydantic import AfterValidator, Field, field_validator, model_validator
 
 from shared.codec import Message, NDArray, shaped
 from shared.errors import MessageError
@@ -20,8 +21,36 @@ Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
 Gripper = Literal["open", "close", "none"]
 # The method (full) and its ablations (paper Table II), and the PIVOT-style baseline (DESIGN.md §5).
-Variant = Literal["full", "svt", "mvecw", "vgtg", "rcrm", "pivot"]
-VARIANTS: tuple[str, ...] = get_args(Variant)
+MethodVariant = Literal["full", "svt", "mvecw", "vgtg", "rcrm", "pivot"]
+VARIANTS: tuple[str, ...] = get_args(MethodVariant)
+# An external VLA policy configured under ``[[policies]]`` runs as the variant ``policy:<name>`` (paper Table I's
+# other rows: pi0, pi0.5, OpenVLA over their authors' servers); its actions pass the same filter, gate and grants.
+POLICY_PREFIX = "policy:"
+POLICY_NAME = r"[a-z0-9][a-z0-9_-]{0,47}"
+_POLICY_VARIANT = re.compile(rf"^{re.escape(POLICY_PREFIX)}{POLICY_NAME}$")
+
+
+def _check_variant(value: str) -> str:
+    if value in VARIANTS or _POLICY_VARIANT.match(value):
+        return value
+    raise ValueError(
+        f"{value!r} is not a variant: one of {', '.join(VARIANTS)}, or policy:<configured policy name>"
+    )
+
+
+def policy_name(variant: str) -> str | None:
+    """The policy a ``policy:<name>`` variant runs, or None for the method and its ablations."""
+    return variant[len(POLICY_PREFIX) :] if variant.startswith(POLICY_PREFIX) else None
+
+
+Variant = Annotated[
+    str,
+    AfterValidator(_check_variant),
+    Field(
+        json_schema_extra={"pattern": rf"^({'|'.join(VARIANTS)}|{re.escape(POLICY_PREFIX)}{POLICY_NAME})$"},
+        description=f"{', '.join(VARIANTS)}, or policy:<name> of a configured [[policies]] entry",
+    ),
+]
 # The prompt an evaluator is asked: four criteria (the method), one holistic score (AG-SVT), ranked picks (PIVOT).
 PromptKind = Literal["structured", "holistic", "pivot"]
 PROMPT_KINDS: tuple[str, ...] = get_args(PromptKind)
@@ -288,10 +317,16 @@ class TwinState(Message):
 
 # --------------------------------------------------------------------------------------------------- twin
 class Proposal(Message):
-    """A sampled candidate: a translational target for the TCP; the twin interpolates the segment."""
+    """A sampled candidate: a translational target for the TCP; the twin interpolates the segment.
+
+    ``orientation``: the TCP orientation to reach at the target (SLERPed along the segment, within the twin's
+    per-segment turn limit); it replaces the stage's orientation target. The planner leaves it None; a policy's
+    action that turns the tool (``[[policies]]``) sets it.
+    """
 
     id: int = Field(ge=1)
     target: Vec3
+    orientation: Quat | None = None
 
 
 class Segment(Message):

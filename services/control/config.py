@@ -143,3 +143,125 @@ class PlannerConfig(ConfigModel):
     @property
     def theta_min(self) -> float:
         return math.radians(self.theta_min_deg)
+
+
+class PolicyCamera(ConfigModel):
+    """One image of a policy's observation: a render view of the twin's state (no candidates drawn) at a size."""
+
+    key: str = Field(
+        min_length=1,
+        description="the observation key (openpi: e.g. 'observation/exterior_image_1_left', dots nest: "
+        "'images.cam_high'; OpenVLA: 'image', OpenVLA-OFT: 'full_image', 'wrist_image')",
+    )
+    view: int = Field(ge=0, description="a render view id of [render] views_file (a real camera: later)")
+    width: int = Field(224, ge=32, le=4096)
+    height: int = Field(224, ge=32, le=4096)
+    layout: Literal["hwc", "chw"] = Field(
+        "hwc", description="uint8 array layout: hwc (DROID, LIBERO, OpenVLA) or chw (ALOHA)"
+    )
+
+
+StateField = Literal["joints", "tcp", "gripper"]
+
+
+class PolicyConfig(ConfigModel):
+    """An external VLA policy server, run as the episode variant ``policy:<name>`` (README, "VLA baselines").
+
+    Its actions become TCP targets that the twin filters and validates and the executor executes under a grant,
+    exactly like AntiGrounding's segments; what the filter or the gate refuses is the policy's failed step.
+    """
+
+    name: str = Field(pattern=r"^[a-z0-9][a-z0-9_-]{0,47}$", description="the variant is policy:<name>")
+    provider: Literal["openpi", "openvla"] = Field(
+        description="openpi: the websocket policy server of openpi (pi0, pi0-FAST, pi0.5); openvla: POST /act "
+        "of OpenVLA's or OpenVLA-OFT's deploy.py"
+    )
+    url: str | None = Field(
+        None, description="ws://host:port (openpi) or http://host:port/act (openvla); or host and port"
+    )
+    host: str | None = Field(None, description="with port, instead of url")
+    port: int | None = Field(None, ge=1, le=65535)
+    api_key_env: str | None = Field(
+        None,
+        description="environment variable holding an API key, sent as 'Authorization: Api-Key <key>' (openpi) or "
+        "'Authorization: Bearer <key>' (openvla); never logged or stored",
+    )
+    timeout_s: float = Field(30.0, gt=0, description="deadline of one inference (and of connecting)")
+    cameras: list[PolicyCamera] = Field(default_factory=list, description="images of the observation")
+    state: dict[str, list[StateField]] = Field(
+        default_factory=dict,
+        description="observation key -> what it holds, concatenated as float32: joints (6, rad), tcp (position m "
+        "and axis-angle rad in the robot base frame, 6), gripper (0 open .. 1 closed, 1)",
+    )
+    prompt_key: str = Field("prompt", min_length=1, description="openpi: the instruction's key")
+    unnorm_key: str | None = Field(None, description="openvla: the dataset statistics un-normalising actions")
+    extra: dict[str, str | int | float | bool] = Field(
+        default_factory=dict, description="further fixed observation entries a server expects"
+    )
+    action: Literal["ee_delta", "joint_position", "joint_velocity"] = Field(
+        description="what an action's first dimensions are: ee_delta (dx dy dz m, then a rotation, in the robot "
+        "base frame), joint_position (6 rad), joint_velocity (6 rad/s, times control_dt_s)"
+    )
+    rotation: Literal["none", "rpy", "axis_angle"] = Field(
+        "rpy",
+        description="ee_delta: dimensions 3-5 as roll-pitch-yaw or axis-angle deltas; none: position only",
+    )
+    translation_scale: float = Field(1.0, gt=0, description="ee_delta: metres per unit of dx dy dz")
+    rotation_scale: float = Field(1.0, gt=0, description="ee_delta: radians per unit of the rotation delta")
+    control_dt_s: float = Field(0.1, gt=0, description="joint_velocity: seconds one action lasts")
+    gripper_index: int | None = Field(
+        None, ge=0, description="the action dimension that commands the gripper (None: the policy never does)"
+    )
+    gripper_threshold: float = Field(0.5, description="the gripper value that separates open from closed")
+    gripper_closed_when: Literal["above", "below"] = Field(
+        "above", description="closed above the threshold (pi0 DROID), or below it (OpenVLA Bridge: 1 = open)"
+    )
+    action_dim: int | None = Field(
+        None, ge=1, description="the expected action width; a chunk of another width fails the step"
+    )
+    chunk: int = Field(5, ge=1, le=256, description="actions executed from each chunk before asking again")
+    max_actions: int = Field(
+        200, ge=1, description="executed and refused actions before the episode gives up"
+    )
+    max_failures: int = Field(
+        6, ge=1, description="consecutive refused or failed actions before the episode gives up"
+    )
+
+    @model_validator(mode="after")
+    def _reachable(self) -> PolicyConfig:
+        if self.url is None and (self.host is None or self.port is None):
+            raise ValueError(f"policy {self.name}: set url, or host and port")
+        if self.url is not None and self.host is not None:
+            raise ValueError(f"policy {self.name}: set url or host, not both")
+        schemes = ("ws://", "wss://") if self.provider == "openpi" else ("http://", "https://")
+        if self.url is not None and not self.url.startswith(schemes):
+            raise ValueError(f"policy {self.name}: url {self.url!r} must start with {' or '.join(schemes)}")
+        minimum = self.motion_dims
+        if self.action_dim is not None and self.action_dim < minimum:
+            raise ValueError(
+                f"policy {self.name}: a {self.action} action needs at least {minimum} dimensions"
+            )
+        if self.gripper_index is not None and self.gripper_index < minimum:
+            raise ValueError(
+                f"policy {self.name}: gripper_index {self.gripper_index} overlaps the {self.action} dimensions "
+                f"0..{minimum - 1}"
+            )
+        return self
+
+    @property
+    def endpoint(self) -> str:
+        """Where the server listens: ws://host:port for openpi, http://host:port/act for openvla."""
+        if self.url is not None:
+            return self.url
+        if self.provider == "openpi":
+            return f"ws://{self.host}:{self.port}"
+        return f"http://{self.host}:{self.port}/act"
+
+    @property
+    def motion_dims(self) -> int:
+        """The action dimensions that move the arm: dx dy dz (and a rotation), or six joints."""
+        return 3 if self.action == "ee_delta" and self.rotation == "none" else 6
+
+    @property
+    def min_action_dim(self) -> int:
+        return max(self.motion_dims, (self.gripper_index or 0) + 1)

@@ -29,7 +29,15 @@ from services.twin.real2sim import Real2SimImporter, same_geometry
 from services.twin.sweep import SweepScene
 from shared import tasks, tokens
 from shared.errors import KinematicsError, StaleStateError, TaskError
-from shared.geometry import interpolate_segment, invert, pose_matrix, quat_angle, quats_to_matrices, slerp
+from shared.geometry import (
+    interpolate_segment,
+    invert,
+    normalize,
+    pose_matrix,
+    quat_angle,
+    quats_to_matrices,
+    slerp,
+)
 from shared.messages import (
     AxisGoal,
     FilterOutcome,
@@ -268,6 +276,10 @@ class DigitalTwin:
         goal: tasks.StageGoal,
     ) -> FilterOutcome:
         world, sweeper = self._world(), self._sweeper()
+        if (
+            proposal.orientation is not None
+        ):  # the caller's own orientation (a policy's action) over the stage's
+            orientation_target = normalize(np.array(proposal.orientation, dtype=np.float64))
         segment = self.interpolate(proposal, start_position, start_orientation, orientation_target)
         poses = _pose_matrices(segment)
         q = start_q.copy()
