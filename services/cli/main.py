@@ -1,7 +1,7 @@
 """The ``ag`` command: the whole system on one machine, and the tools around it (the tools layer's entry point).
 
     ag up | demo | tasks                        run the system, one episode, the task list
-    ag check-tasks | replay | refine | export | real2sim | home
+    ag check-tasks | replay | refine | export | real2sim | home | policy-server
     ag bench tasks | render | latency | filter | rtde | api | legibility
 
 Every command is a module of ``services.cli`` with ``main(argv, prog) -> int``, its own ``--help``, ``--config`` /
@@ -29,6 +29,10 @@ COMMANDS = {
     "export": ("services.cli.export", "one episode of the store as a self-contained folder"),
     "real2sim": ("services.cli.real2sim", "check a Real2Sim scene file and print its bodies' poses"),
     "home": ("services.cli.home", "move the UR5e to a scene's start pose (moveJ; needs --yes)"),
+    "policy-server": (
+        "services.cli.policy_server",
+        "a scripted openpi or OpenVLA protocol test server for [[policies]] (not a model)",
+    ),
 }
 BENCHES = {
     "tasks": ("services.cli.bench.tasks", "seeded episodes over tasks, variants, evaluators; the report"),

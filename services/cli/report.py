@@ -17,7 +17,7 @@ from typing import Any
 
 from services.control.records import EpisodeRecord, StepRecord
 from shared.errors import ConfigError
-from shared.messages import CRITERIA, VARIANTS
+from shared.messages import CRITERIA, VARIANTS, policy_name
 
 CATEGORIES = (
     "evaluator assessment",
@@ -28,6 +28,8 @@ CATEGORIES = (
     "divergence",
     "dropped object",
     "step limit",
+    "policy — actions refused by the filter or gate",
+    "policy — no usable action from the server",
 )
 
 
@@ -70,6 +72,11 @@ def categorize(record: EpisodeRecord) -> tuple[str, int | None]:
     dropped = [s for s in rejected if str(s.validation.get("reason", "")).startswith("dropped:")]
     if "divergence" in reason:
         return "divergence", last
+    if policy_name(record.variant) and "in a row refused or failed" in reason:
+        # The last failed step says which: the filter, the gate or the executor refused, or the server gave nothing.
+        if record.steps and "refused" in record.steps[-1].outcome:
+            return "policy — actions refused by the filter or gate", last
+        return "policy — no usable action from the server", last
     if "barren steps" in reason and "no feasible candidate" in reason:
         return "candidate generation — nothing feasible", last
     if "barren steps" in reason or "signalled completion" in reason:
@@ -142,6 +149,17 @@ def results(records: list[EpisodeRecord]) -> list[dict[str, Any]]:
     return rows
 
 
+def method_label(variant: str) -> str:
+    """A Table I row's name: the method, the PIVOT-style baseline, or a VLA policy (its actions through the twin's
+    filter and gate, the same as the method's)."""
+    name = policy_name(variant)
+    if name is not None:
+        return f"VLA policy {name} ({variant})"
+    if variant == "pivot":
+        return "PIVOT-style (pivot)"
+    return f"AntiGrounding ({variant})"
+
+
 def _pct(successes: int, episodes: int) -> str:
     return f"{100 * successes / episodes:.2f}" if episodes else "–"
 
@@ -149,7 +167,9 @@ def _pct(successes: int, episodes: int) -> str:
 def markdown(records: list[EpisodeRecord], link: str = "", run: dict[str, Any] | None = None) -> str:
     counts = tally(records)
     tasks = sorted({c.task for c in counts})
-    variants = [v for v in VARIANTS if any(c.variant == v for c in counts)]
+    present = {c.variant for c in counts}
+    # The method and its ablations in their fixed order, then the VLA policies (policy:<name>) by name.
+    variants = [v for v in VARIANTS if v in present] + sorted(v for v in present if policy_name(v))
     configs = sorted({c.evaluators for c in counts})
     lines = [
         "# AntiGrounding simulation study",
@@ -174,16 +194,22 @@ def markdown(records: list[EpisodeRecord], link: str = "", run: dict[str, Any] |
     ]  # fmt: skip
     for config in configs:
         main = "full" if "full" in variants else variants[0]
-        row = [counts.get(Cell(config, main, t), (0, 0)) for t in tasks]
-        total = (sum(s for s, _ in row), sum(n for _, n in row))
+        # Table I compares the method with the baselines: PIVOT and the VLA policies over their own servers.
+        methods = [main] + [v for v in variants if v != main and (v == "pivot" or policy_name(v))]
         lines += [
-            f"## Table I shape — {main}, evaluators {config} (successes / episodes per task)",
+            f"## Table I shape — {', '.join(methods)}, evaluators {config} (successes / episodes per task)",
             "",
             "| Method | " + " | ".join(tasks) + " | Overall (%) |",
             "|---|" + "---|" * len(tasks) + "---|",
-            f"| AntiGrounding ({main}) | " + " | ".join(f"{s}/{n}" for s, n in row) + f" | {_pct(*total)} |",
-            "",
         ]
+        for variant in methods:
+            row = [counts.get(Cell(config, variant, t), (0, 0)) for t in tasks]
+            total = (sum(s for s, _ in row), sum(n for _, n in row))
+            lines.append(
+                f"| {method_label(variant)} | " + " | ".join(f"{s}/{n}" if n else "–" for s, n in row)
+                + f" | {_pct(*total)} |"
+            )  # fmt: skip
+        lines.append("")
         lines += [
             f"## Table II shape — variants × tasks, evaluators {config} (successes / episodes, Wilson 95 % interval)",
             "",

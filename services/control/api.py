@@ -31,7 +31,14 @@ from services.control.records import (
     VerdictRequest,
 )
 from shared import palette, tasks
-from shared.messages import CRITERIA, VARIANTS, EpisodeStatus, ExecutorResetReply, ExecutorResetRequest
+from shared.messages import (
+    CRITERIA,
+    POLICY_PREFIX,
+    VARIANTS,
+    EpisodeStatus,
+    ExecutorResetReply,
+    ExecutorResetRequest,
+)
 
 if TYPE_CHECKING:
     from services.control.service import ControlService
@@ -101,7 +108,7 @@ def create_app(control: ControlService) -> FastAPI:
         json.dumps(
             {
                 "criteria": list(CRITERIA),
-                "variants": list(VARIANTS),
+                "variants": [*VARIANTS, *(f"{POLICY_PREFIX}{p.name}" for p in control.config.policies)],
                 "palette": [f"#{r:02x}{g:02x}{b:02x}" for _, (r, g, b) in palette.PALETTE],
             }
         ),

@@ -14,7 +14,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -27,11 +27,12 @@ from services.control.planner import (
     motion_constraint,
     schedule,
 )
+from services.control.policy_loop import PolicyEpisode
 from services.control.records import CandidateRecord, EpisodeRecord, StepRecord
 from services.control.store import EpisodeStore
 from shared import keys, tasks
 from shared.bus import Bus
-from shared.errors import AGError, MotionRefused, NoResponder, RemoteError, RequestTimeout
+from shared.errors import AGError, MotionRefused, NoResponder, RemoteError, RequestTimeout, StateError
 from shared.messages import (
     LAYOUT_VIEW,
     AbortRequest,
@@ -52,6 +53,7 @@ from shared.messages import (
     TwinState,
     ValidateReply,
     ValidateRequest,
+    policy_name,
 )
 
 log = logging.getLogger("ag.control")
@@ -116,6 +118,20 @@ class EpisodeRunner:
     def abort(self, reason: str) -> None:
         self._aborted = reason
 
+    @property
+    def aborted(self) -> bool:
+        return self._aborted is not None
+
+    def step_done(self, step: StepRecord) -> None:
+        """Record a finished step: the episode's list, the store, the step callback and the totals."""
+        record = self.record
+        record.steps.append(step)
+        self.store.save_step(record.id, step)
+        self._on_step(step)
+        record.vlm_calls += step.vlm_calls
+        record.tokens += step.tokens
+        record.cost_usd += sum(float(e.get("cost_usd", 0.0)) for e in step.evaluators)
+
     # ----------------------------------------------------------------------------------------------- run
     async def run(self) -> EpisodeRecord:
         record = self.record
@@ -123,7 +139,10 @@ class EpisodeRunner:
         self.store.save_episode(record)
         self.event("started", task=record.task, variant=record.variant, seed=record.seed)
         try:
-            status, reason = await self._loop()
+            name = policy_name(record.variant)
+            # A policy:<name> episode: an external VLA's actions through the same filter, gate and executor.
+            loop = self._loop() if name is None else PolicyEpisode(self, self.config.policy(name)).run()
+            status, reason = await loop
         except asyncio.CancelledError:
             status, reason = "aborted", self._aborted or "cancelled"
             status, reason = await self._stop_robot(status, reason)
@@ -198,8 +217,9 @@ class EpisodeRunner:
             return "failed", f"{reason}; the executor is faulted: {reply.faulted}"
         return status, reason
 
-    async def _loop(self) -> tuple[str, str]:
-        record, planner = self.record, self.config.planner
+    async def begin(self) -> TwinState:
+        """Reset the twin to the episode's task and seed and open the executor with the reset grant."""
+        record = self.record
         reset = await self.bus.request(
             self.twin_key(keys.TWIN_RESET),
             keys.TWIN_RESET,
@@ -215,7 +235,11 @@ class EpisodeRunner:
         record.backend = begin.backend
         record.scene = reset.scene.model_dump(mode="json")
         self._scene = reset.scene
-        state = reset.state
+        return reset.state
+
+    async def _loop(self) -> tuple[str, str]:
+        record, planner = self.record, self.config.planner
+        state = await self.begin()
         stage, stage_step, barren = 0, 0, 0
         trust = math.inf  # the held-step trust region on R (``[planner] hold_shrink``)
         prior: DirectionalPrior | None = None
@@ -255,12 +279,7 @@ class EpisodeRunner:
                 step, state, plan, None if uniform else prior, active_views, view_prior
             )
             step.timings_ms["total_ms"] = (time.perf_counter() - started) * 1000
-            record.steps.append(step)
-            self.store.save_step(record.id, step)
-            self._on_step(step)
-            record.vlm_calls += step.vlm_calls
-            record.tokens += step.tokens
-            record.cost_usd += sum(float(e.get("cost_usd", 0.0)) for e in step.evaluators)
+            self.step_done(step)
             if outcome.kind == "outage":
                 now = time.monotonic()
                 if outage_since is None:
@@ -320,8 +339,13 @@ class EpisodeRunner:
         return "failed", f"step limit of {max_steps} reached in stage {self.task.stages[stage].name}"
 
     # ---------------------------------------------------------------------------------------------- step
-    async def _filter(self, step: StepRecord, state: TwinState, proposals: list[Proposal]) -> list[Segment]:
-        """Ask the twin to filter ``proposals``; record every candidate with its reason; return the feasible set."""
+    async def filter_proposals(
+        self, step: StepRecord, state: TwinState, proposals: list[Proposal]
+    ) -> list[Segment]:
+        """Ask the twin to filter ``proposals``; record every candidate with its reason; return the feasible set.
+
+        The stage's orientation target applies except in AG-RCRM and for a policy, whose actions carry their own.
+        """
         record = self.record
         t = time.perf_counter()
         filtered: FilterReply = await self.bus.request(
@@ -332,7 +356,7 @@ class EpisodeRunner:
                 version=state.version,
                 stage=step.stage,
                 proposals=proposals,
-                orientation=record.variant != "rcrm",
+                orientation=record.variant != "rcrm" and policy_name(record.variant) is None,
             ),
             timeout=self.config.control.twin_timeout_s,
         )
@@ -426,7 +450,7 @@ class EpisodeRunner:
         decision: DecideReply | None = None
         calls = tokens = 0
         for iteration in range(planner.pivot_iterations):
-            segments = await self._filter(step, state, proposals)
+            segments = await self.filter_proposals(step, state, proposals)
             if not segments:
                 return segments, None
             decision = await self._decide(step, state, segments, [], [])
@@ -468,7 +492,7 @@ class EpisodeRunner:
                 decision = pivot_decision
             else:
                 proposals = self.sampler.propose(origin, plan, prior, self.rng, self._constraint(step, state))
-                segments = await self._filter(step, state, proposals)
+                segments = await self.filter_proposals(step, state, proposals)
                 if not segments:
                     step.outcome = "no feasible candidate"
                     return _Outcome("barren")
@@ -522,54 +546,16 @@ class EpisodeRunner:
             )
             return _Outcome("rejected", prior=retry_prior)
 
-        # Committed before the robot moves: a crash after this line never loses a step that moved the robot.
-        step.outcome = f"validated T{chosen.id}, executing"
-        self.store.save_step(record.id, step)
-        t = time.perf_counter()
-        try:
-            executed = await self.bus.request(
-                self.exec_key(keys.EXEC_EXECUTE),
-                keys.EXEC_EXECUTE,
-                ExecuteRequest(validated=validation.validated, predicted=validation.state),
-                timeout=self.config.control.executor_timeout_s,
+        executed = await self.execute(step, state, validation, f"T{chosen.id}")
+        if executed == "refused":  # nothing moved: plan again from where the robot is
+            penalised = [
+                scores.get(s.id, 0.0) if s.id != chosen.id else min(scores.values()) - 1.0 for s in segments
+            ]
+            retry_prior = DirectionalPrior.from_scores(
+                origin, [s.waypoints[-1] for s in segments], penalised, rule
             )
-        except RemoteError as exc:
-            # The executor refused the segment (it answers an error only where it did not run it): the twin, which
-            # committed it, goes back to the state the robot is in.
-            step.timings_ms["execute_ms"] = (time.perf_counter() - t) * 1000
-            restored = await self._roll_back(state, validation.state, exc)
-            step.execution = {
-                "ok": False,
-                "reason": exc.remote_message,
-                "code": exc.code,
-                "twin_restored": restored,
-            }
-            if (
-                exc.code == MotionRefused.code and restored
-            ):  # nothing moved: plan again from where the robot is
-                step.outcome = f"executor refused T{chosen.id}: {exc.remote_message}; the twin is back at v{state.version}"
-                penalised = [
-                    scores.get(s.id, 0.0) if s.id != chosen.id else min(scores.values()) - 1.0
-                    for s in segments
-                ]
-                retry_prior = DirectionalPrior.from_scores(
-                    origin, [s.waypoints[-1] for s in segments], penalised, rule
-                )
-                return _Outcome("rejected", prior=retry_prior)
-            raise
-        step.timings_ms["execute_ms"] = (time.perf_counter() - t) * 1000
-        step.execution = {
-            "ok": executed.ok,
-            "reason": executed.reason,
-            "backend": executed.backend,
-            "divergence_tcp_m": executed.divergence.tcp_m,
-            "divergence_objects_m": executed.divergence.objects_m,
-            "task_success": executed.task_success,
-            "task_detail": executed.task_detail,
-        }
-        self.event("executed", step.index, ok=executed.ok, divergence_tcp_m=executed.divergence.tcp_m)
-        if not executed.ok:
-            step.outcome = f"executor stopped the episode: {executed.reason}"
+            return _Outcome("rejected", prior=retry_prior)
+        if executed == "halted":
             return _Outcome("halted")
 
         signals = decision.signals
@@ -592,6 +578,60 @@ class EpisodeRunner:
             transition=transition,
             complete=signals.task_complete,
         )
+
+    async def execute(
+        self, step: StepRecord, state: TwinState, validation: ValidateReply, label: str
+    ) -> Literal["moved", "refused", "halted"]:
+        """Commit ``step`` to the store, then have the executor run exactly the validated segment.
+
+        ``refused``: the executor refused it before anything moved and the twin is back at ``state``; ``halted``:
+        the executor stopped the episode; any other executor error propagates, the twin restored first.
+        """
+        if validation.validated is None:
+            raise StateError(f"step {step.index}: {label} has no validation grant to execute")
+        # Committed before the robot moves: a crash after this line never loses a step that moved the robot.
+        step.outcome = f"validated {label}, executing"
+        self.store.save_step(self.record.id, step)
+        t = time.perf_counter()
+        try:
+            executed = await self.bus.request(
+                self.exec_key(keys.EXEC_EXECUTE),
+                keys.EXEC_EXECUTE,
+                ExecuteRequest(validated=validation.validated, predicted=validation.state),
+                timeout=self.config.control.executor_timeout_s,
+            )
+        except RemoteError as exc:
+            # The executor refused the segment (it answers an error only where it did not run it): the twin, which
+            # committed it, goes back to the state the robot is in.
+            step.timings_ms["execute_ms"] = (time.perf_counter() - t) * 1000
+            restored = await self._roll_back(state, validation.state, exc)
+            step.execution = {
+                "ok": False,
+                "reason": exc.remote_message,
+                "code": exc.code,
+                "twin_restored": restored,
+            }
+            if exc.code == MotionRefused.code and restored:
+                step.outcome = (
+                    f"executor refused {label}: {exc.remote_message}; the twin is back at v{state.version}"
+                )
+                return "refused"
+            raise
+        step.timings_ms["execute_ms"] = (time.perf_counter() - t) * 1000
+        step.execution = {
+            "ok": executed.ok,
+            "reason": executed.reason,
+            "backend": executed.backend,
+            "divergence_tcp_m": executed.divergence.tcp_m,
+            "divergence_objects_m": executed.divergence.objects_m,
+            "task_success": executed.task_success,
+            "task_detail": executed.task_detail,
+        }
+        self.event("executed", step.index, ok=executed.ok, divergence_tcp_m=executed.divergence.tcp_m)
+        if not executed.ok:
+            step.outcome = f"executor stopped the episode: {executed.reason}"
+            return "halted"
+        return "moved"
 
     async def _roll_back(self, before: TwinState, committed: TwinState, cause: RemoteError) -> bool:
         """Return the twin from ``committed`` to ``before`` (the executor did not run that segment); False when the

@@ -35,6 +35,7 @@ from websockets.asyncio.client import ClientConnection, connect
 
 from services.control.config import PolicyConfig
 from shared.errors import ConfigError, PolicyError
+from shared.logging import redact, register_secret
 
 # numpy dtype kinds that carry Python objects or raw records: never built from a peer's bytes (that is pickle's
 # territory); a server that sends them gets a clear error instead.
@@ -190,6 +191,7 @@ def _api_key(spec: PolicyConfig) -> str | None:
         raise ConfigError(
             f"policies.{spec.name}.api_key_env: the environment variable {spec.api_key_env} is not set"
         )
+    register_secret(key)  # a server that echoes it in an error still never gets it into a log or the store
     return key
 
 
@@ -250,7 +252,7 @@ class OpenPIClient:
             raise PolicyError(f"{where}: the connection closed: {exc}") from None
         if isinstance(answer, str):  # the server's traceback; it closes the connection after it
             await self._drop()
-            raise PolicyError(f"{where}: server error: {answer.strip()[-2000:]}")
+            raise PolicyError(f"{where}: server error: {redact(answer.strip()[-2000:])}")
         reply = unpack_msgpack(answer)
         if not isinstance(reply, dict) or "actions" not in reply:
             keys = sorted(map(str, reply)) if isinstance(reply, dict) else type(reply).__name__
@@ -293,7 +295,7 @@ class OpenVLAClient:
         except httpx.HTTPError as exc:
             raise PolicyError(f"{where}: {type(exc).__name__}: {exc}") from None
         if response.status_code != 200:
-            raise PolicyError(f"{where}: HTTP {response.status_code}: {response.text[:500]}")
+            raise PolicyError(f"{where}: HTTP {response.status_code}: {redact(response.text[:500])}")
         answer = loads_json_numpy(response.content)
         if isinstance(answer, str):
             if answer.strip() == "error":

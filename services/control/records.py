@@ -53,6 +53,8 @@ class StepRecord(BaseModel):
     rounds: int = 0  # evaluator rounds on the step's critical path
     speculative_calls: int = 0  # calls spent on a speculation that missed (in vlm_calls too)
     pivot: list[dict[str, Any]] = Field(default_factory=list)  # PIVOT-style baseline: each iteration's picks
+    # A policy:<name> episode: the query that gave the chunk, the action (as sent and as a TCP target), the gripper.
+    policy: dict[str, Any] = Field(default_factory=dict)
     outcome: str = ""  # what this step led to, in words
     # Stored images of the step: view id (as text) or "layout" -> content-addressed file name in the store.
     images: dict[str, str] = Field(default_factory=dict)

@@ -33,7 +33,7 @@ from shared.bus import Bus
 from shared.config import resolve_path
 from shared.errors import AGError, ConfigError, TaskError
 from shared.logging import register_secret
-from shared.messages import ExecutorResetReply, ExecutorResetRequest, HealthRequest
+from shared.messages import ExecutorResetReply, ExecutorResetRequest, HealthRequest, policy_name
 from shared.service import Service
 
 log = logging.getLogger("ag.control")
@@ -124,6 +124,12 @@ class ControlService(Service):
         if unknown:
             raise HTTPException(
                 422, f"evaluators: not configured: {unknown} (configured: {self.evaluator_names})"
+            )
+        policy = policy_name(body.variant)
+        configured = [p.name for p in self.config.policies]
+        if policy is not None and policy not in configured:
+            raise HTTPException(
+                422, f"variant: no policy named {policy!r} is configured (configured: {configured})"
             )
         backend = body.backend or self.config.executor.backend
         if backend not in self.config.executor.backends:

@@ -2,6 +2,7 @@
 
     ag bench tasks --tasks all --variants full,svt,mvecw,vgtg,rcrm,pivot --episodes 10 --seed 0 \\
         [--evaluators oracle,a,a+b] [--workers 2] [--join CELL,...] [--no-render] [--json] [--out DIR]
+    ag bench tasks --variants full,pivot,policy:pi05 ...    VLA policies of [[policies]] beside the method
 
 Every run has a run id (``<UTC time>-<random>``) and, by default, a folder of its own, ``var/bench/<run id>``
 (``var/bench/latest`` points at the newest); with ``--out DIR`` several runs may share a store, and each report
@@ -42,7 +43,7 @@ from shared import keys, tasks
 from shared.bus import Bus, free_tcp_port
 from shared.config import PROJECT_ROOT, ZenohSettings
 from shared.errors import AGError, ConfigError
-from shared.messages import VARIANTS, HealthRequest
+from shared.messages import POLICY_PREFIX, VARIANTS, HealthRequest, policy_name
 
 BENCH_DIR = PROJECT_ROOT / "var" / "bench"
 
@@ -66,9 +67,17 @@ def plan(args: argparse.Namespace, config: ProjectConfig) -> list[Job]:
     for name in names:
         tasks.load_task(name)  # a clear error for an unknown task, before anything starts
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
-    bad = [v for v in variants if v not in VARIANTS]
+    policies = {p.name: p for p in config.policies}
+    known = [*VARIANTS, *(f"{POLICY_PREFIX}{name}" for name in policies)]
+    bad = [v for v in variants if v not in known]
     if bad:
-        raise ConfigError(f"--variants: unknown {bad} (known: {', '.join(VARIANTS)})")
+        raise ConfigError(
+            f"--variants: unknown {bad} (known: {', '.join(known)}; policy:<name> needs a [[policies]] entry)"
+        )
+    if args.no_render:
+        seeing = [v for v in variants if (name := policy_name(v)) and policies[name].cameras]
+        if seeing:
+            raise ConfigError(f"--no-render: {seeing} observe camera views, which need the render workers")
     configured = {e.name for e in config.evaluators}
     setups = []
     for item in (args.evaluators or "+".join(sorted(configured))).split(","):
@@ -227,7 +236,11 @@ def main(argv: list[str], prog: str = "ag bench tasks") -> int:
     parser = tool_parser(prog, __doc__)
     add_config_args(parser)
     parser.add_argument("--tasks", default="all", help="comma-separated task names, or all")
-    parser.add_argument("--variants", default="full", help=f"comma-separated: {','.join(VARIANTS)}")
+    parser.add_argument(
+        "--variants",
+        default="full",
+        help=f"comma-separated: {','.join(VARIANTS)}, or policy:<name> of a [[policies]] entry",
+    )
     parser.add_argument(
         "--episodes", type=int, default=10, help="episodes per task, variant and evaluator setup"
     )

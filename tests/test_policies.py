@@ -1,0 +1,462 @@
+"""VLA policies over their authors' protocols (issue 17): the wire formats byte for byte against frames made by the
+protocols' own encoders, the clients against local servers that speak each protocol as the public servers do, the
+mapping of actions to TCP targets, and whole policy episodes through the real twin, render and executor services:
+a policy's action moves the robot only as a filtered, validated, granted segment, and what the filter refuses, or a
+chunk with NaN, or no answer in time, is a failed step with its reason.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from services.cli import report
+from services.cli.policy_server import OpenPIProtocolServer, OpenVLAProtocolServer, ScriptedPolicy
+from services.config import ProjectConfig
+from services.control.config import PolicyConfig
+from services.control.episode import EpisodeRunner
+from services.control.policy_clients import (
+    dumps_json_numpy,
+    loads_json_numpy,
+    pack_msgpack,
+    policy_client,
+    unpack_msgpack,
+    validate_chunk,
+)
+from services.control.policy_loop import WORLD_BASE, action_target, state_vector
+from services.control.records import EpisodeRecord, EpisodeRequest
+from services.control.store import EpisodeStore
+from services.executor.service import ExecutorService
+from services.render.service import RenderService
+from services.twin.service import TwinService
+from shared import tasks
+from shared.config import ConfigError
+from shared.errors import PolicyError
+from shared.geometry import quat_angle
+from shared.messages import Pose, TwinState
+from shared.sim import cell
+
+from .conftest import make_config
+
+FRAMES = Path(__file__).parent / "data" / "policy_frames"
+IMAGE = (np.arange(8 * 8 * 3) * 7 % 256).astype(np.uint8).reshape(8, 8, 3)
+JOINTS = np.array([0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0], dtype=np.float32)
+
+
+def spec(**fields: Any) -> PolicyConfig:
+    base: dict[str, Any] = {
+        "name": "p",
+        "provider": "openpi",
+        "host": "127.0.0.1",
+        "port": 1,
+        "action": "ee_delta",
+    }
+    return PolicyConfig.model_validate(base | fields)
+
+
+# ------------------------------------------------------------------------------------------- the wire
+def test_an_observation_packs_to_the_bytes_openpi_clients_msgpack_numpy_makes():
+    observation = {
+        "observation/exterior_image_1_left": IMAGE,
+        "observation/joint_position": JOINTS,
+        "observation/gripper_position": np.array([0.0], dtype=np.float32),
+        "prompt": "stack the sponges",
+    }
+    assert pack_msgpack(observation) == (FRAMES / "openpi_observation.msgpack").read_bytes()
+    back = unpack_msgpack((FRAMES / "openpi_observation.msgpack").read_bytes())
+    np.testing.assert_array_equal(back["observation/exterior_image_1_left"], IMAGE)
+    assert (
+        back["observation/exterior_image_1_left"].dtype == np.uint8 and back["prompt"] == "stack the sponges"
+    )
+
+
+def test_openpi_metadata_and_action_frames_decode_with_their_dtypes():
+    metadata = unpack_msgpack((FRAMES / "openpi_metadata.msgpack").read_bytes())
+    assert metadata == {"action_horizon": 10, "robot": "ur5e", "scale": 0.5}
+    assert type(metadata["scale"]) is np.float32  # a numpy scalar travels as __npgeneric__
+    answer = unpack_msgpack((FRAMES / "openpi_actions.msgpack").read_bytes())
+    expected = (np.arange(70, dtype=np.float32).reshape(10, 7) - 35) / 100
+    np.testing.assert_array_equal(answer["actions"], expected)
+    assert answer["actions"].dtype == np.float32 and answer["server_timing"] == {"infer_ms": 12.5}
+    assert pack_msgpack(answer) == (FRAMES / "openpi_actions.msgpack").read_bytes()
+
+
+def test_an_openvla_request_is_the_document_json_numpy_writes_and_its_answers_decode():
+    request = {"image": IMAGE, "instruction": "stack the sponges", "unnorm_key": "bridge_orig"}
+    assert dumps_json_numpy(request) == (FRAMES / "openvla_request.json").read_text()
+    action = np.array([0.01, -0.02, 0.003, 0.0, 0.1, -0.1, 1.0], dtype=np.float32)
+    np.testing.assert_array_equal(loads_json_numpy((FRAMES / "openvla_action.json").read_text()), action)
+    chunk = loads_json_numpy((FRAMES / "openvla_oft_actions.json").read_text())
+    np.testing.assert_array_equal(np.stack(chunk), np.stack([action, action * 2]))
+    double = loads_json_numpy((FRAMES / "openvla_double_encoded.json").read_text())
+    np.testing.assert_array_equal(loads_json_numpy(double), action)
+
+
+@pytest.mark.parametrize(
+    "frame",
+    [
+        pytest.param({b"__ndarray__": True, b"data": b"\0" * 8, b"dtype": "|O", b"shape": [1]}, id="object"),
+        pytest.param(
+            {b"__ndarray__": True, b"data": b"\0" * 8, b"dtype": "nonsense", b"shape": [1]}, id="dtype"
+        ),
+        pytest.param({b"__ndarray__": True, b"data": b"\0" * 7, b"dtype": "<f8", b"shape": [1]}, id="short"),
+    ],
+)
+def test_a_frame_with_an_unsafe_or_broken_array_is_a_policy_error(frame):
+    import msgpack
+
+    with pytest.raises(PolicyError):
+        unpack_msgpack(msgpack.packb({"actions": frame}))
+
+
+@pytest.mark.parametrize(
+    ("actions", "settings", "says"),
+    [
+        pytest.param(np.array([[0.0, np.nan, 0, 0, 0, 0, 0]]), {}, "holds nan at dimension 1", id="nan"),
+        pytest.param(np.full((2, 7), np.inf), {}, "holds inf", id="inf"),
+        pytest.param(np.zeros((2, 3, 7)), {}, "expected (H, D)", id="3d"),
+        pytest.param(np.zeros((0, 7)), {}, "expected (H, D)", id="empty"),
+        pytest.param(np.zeros((4, 8)), {"action_dim": 7}, "expected D = 7", id="width"),
+        pytest.param(np.zeros((4, 6)), {"gripper_index": 6}, "needs D >= 7", id="no-gripper-dim"),
+        pytest.param(np.array(["a", "b"]), {}, "not numbers", id="strings"),
+        pytest.param({"x": 1}, {}, "not an array", id="dict"),
+    ],
+)
+def test_unusable_chunks_are_refused_naming_what_is_wrong(actions, settings, says):
+    with pytest.raises(PolicyError, match="policy p: ") as caught:
+        validate_chunk(actions, spec(**settings))
+    assert says in caught.value.message
+
+
+def test_a_single_action_and_an_oft_list_become_chunks():
+    assert validate_chunk(np.zeros(7, dtype=np.float32), spec()).shape == (1, 7)
+    assert validate_chunk([np.zeros(7), np.ones(7)], spec()).shape == (2, 7)
+
+
+# ------------------------------------------------------------------------------------------ the config
+@pytest.mark.parametrize(
+    ("fields", "says"),
+    [
+        pytest.param({"host": None, "port": None}, "set url, or host and port", id="nowhere"),
+        pytest.param({"url": "http://x:1", "host": None}, "must start with ws:// or wss://", id="scheme"),
+        pytest.param({"gripper_index": 2}, "overlaps the ee_delta dimensions 0..5", id="gripper-overlap"),
+        pytest.param({"provider": "rt2"}, "provider", id="provider"),
+        pytest.param({"name": "Pi 0"}, "name", id="name"),
+    ],
+)
+def test_a_bad_policy_table_names_the_field(tmp_path, fields, says):
+    table = {"name": "p", "provider": "openpi", "host": "127.0.0.1", "port": 1, "action": "ee_delta"} | fields
+    inline = ", ".join(f"{k} = {json.dumps(v)}" for k, v in table.items() if v is not None)
+    with pytest.raises(ConfigError) as caught:
+        make_config(tmp_path, "tcp/127.0.0.1:1", f"policies=[{{{inline}}}]")
+    assert "policies.0" in caught.value.message and says in caught.value.message
+
+
+def test_policy_names_are_unique_and_variants_name_a_policy_or_a_method(tmp_path):
+    table = '{name = "p", provider = "openpi", host = "h", port = 1, action = "ee_delta"}'
+    with pytest.raises(ConfigError, match="policy names must be unique"):
+        make_config(tmp_path, "tcp/127.0.0.1:1", f"policies=[{table}, {table}]")
+    assert EpisodeRequest(task="sponge_stacking", variant="policy:pi05").variant == "policy:pi05"
+    for bad in ("policy:", "policy:Pi 0", "pi05", "fulll"):
+        with pytest.raises(ValueError, match="is not a variant"):
+            EpisodeRequest(task="sponge_stacking", variant=bad)
+
+
+# ------------------------------------------------------------------------------------ actions to targets
+def _state(**update: Any) -> TwinState:
+    joints = [-0.40435, -1.94133, 2.17040, -1.79986, -1.57080, -0.40435]
+    position, orientation = cell_kin().tcp_pose(joints)
+    base = {
+        "episode_id": "ep",
+        "scene_id": "s",
+        "version": 1,
+        "joints": joints,
+        "tcp": Pose(position=tuple(position), orientation=tuple(orientation)),
+        "gripper_closed": False,
+        "bodies": [],
+    }
+    return TwinState.model_validate(base | update)
+
+
+def cell_kin():
+    from shared.sim import ur5e
+
+    return ur5e.UR5eKinematics(cell.ROBOT_BASE, cell.ROBOT_BASE_YAW)
+
+
+def test_ee_deltas_are_in_the_robot_base_frame_and_turn_the_tool():
+    state = _state()
+    target = action_target(spec(rotation="rpy"), np.array([0.01, 0.0, 0.0, 0.0, 0.0, 0.1]), state)
+    # The base's x axis is the world's -y (the robot faces the table from its near edge).
+    np.testing.assert_allclose(target.position - np.array(state.tcp.position), [0.0, -0.01, 0.0], atol=1e-9)
+    assert quat_angle(target.orientation, state.tcp.orientation) == pytest.approx(0.1, abs=1e-6)
+    scaled = action_target(spec(rotation="none", translation_scale=0.05), np.array([0.0, 1.0, 0.0]), state)
+    np.testing.assert_allclose(scaled.position - np.array(state.tcp.position), [0.05, 0.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(scaled.orientation, state.tcp.orientation, atol=1e-12)
+    vector = state_vector(spec(), ["tcp", "gripper"], state)
+    np.testing.assert_allclose(
+        vector[:3], WORLD_BASE.T @ (np.array(state.tcp.position) - cell.ROBOT_BASE), atol=1e-6
+    )
+    assert vector[6] == 0.0 and vector.dtype == np.float32  # the jaw open
+
+
+def test_joint_actions_become_the_pose_the_ur5e_reaches_there():
+    state = _state()
+    q = np.array(state.joints) + np.array([0.05, -0.03, 0.02, 0.0, 0.0, 0.1])
+    expected_position, expected_orientation = cell_kin().tcp_pose(q)
+    by_position = action_target(spec(action="joint_position"), q, state)
+    np.testing.assert_allclose(by_position.position, expected_position, atol=1e-9)
+    assert quat_angle(by_position.orientation, expected_orientation) < 1e-6
+    velocity = (q - np.array(state.joints)) / 0.2
+    by_velocity = action_target(spec(action="joint_velocity", control_dt_s=0.2), velocity, state)
+    np.testing.assert_allclose(by_velocity.position, expected_position, atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    ("value", "closed_when", "closed_now", "command"),
+    [
+        pytest.param(0.9, "above", False, "close", id="pi0-closes"),
+        pytest.param(0.9, "above", True, "none", id="already-closed"),
+        pytest.param(0.1, "above", True, "open", id="pi0-opens"),
+        pytest.param(0.0, "below", False, "close", id="bridge-0-closes"),
+        pytest.param(1.0, "below", True, "open", id="bridge-1-opens"),
+    ],
+)
+def test_the_gripper_dimension_commands_only_a_change(value, closed_when, closed_now, command):
+    policy = spec(gripper_index=6, gripper_closed_when=closed_when)
+    action = np.array([0, 0, 0, 0, 0, 0, value], dtype=np.float64)
+    assert action_target(policy, action, _state(gripper_closed=closed_now)).gripper == command
+
+
+# ---------------------------------------------------------------------------------- clients and servers
+class Scripted:
+    """A test policy: answers from ``replies`` in order (an exception raises on the server, a float sleeps)."""
+
+    def __init__(self, *replies: Any) -> None:
+        self.replies = list(replies)
+        self.seen: list[dict[str, Any]] = []
+
+    async def __call__(self, observation: dict[str, Any]) -> Any:
+        self.seen.append(observation)
+        reply = self.replies.pop(0) if len(self.replies) > 1 else self.replies[0]
+        if isinstance(reply, float):
+            await asyncio.sleep(reply)
+            return {"actions": np.zeros((2, 7))}
+        if isinstance(reply, Exception):
+            raise reply
+        return reply
+
+
+async def test_the_openpi_client_reads_metadata_sends_the_key_and_survives_a_server_error(monkeypatch):
+    monkeypatch.setenv("TEST_OPENPI_KEY", "sk-test-0123456789")
+    chunk = np.arange(14, dtype=np.float32).reshape(2, 7) / 100
+    handler = Scripted({"actions": chunk}, RuntimeError("CUDA out of memory"), {"actions": chunk * 2})
+    server = OpenPIProtocolServer(handler, metadata={"action_horizon": 2}, api_key="sk-test-0123456789")
+    await server.start()
+    client = policy_client(spec(url=server.url, host=None, port=None, api_key_env="TEST_OPENPI_KEY"))
+    try:
+        observation = {"observation/image": IMAGE, "prompt": "stack"}
+        np.testing.assert_allclose(await client.infer(observation), chunk)
+        assert client.metadata == {"action_horizon": 2}
+        assert server.headers[-1]["authorization"] == "Api-Key sk-test-0123456789"
+        np.testing.assert_array_equal(handler.seen[0]["observation/image"], IMAGE)
+        with pytest.raises(PolicyError, match="server error: Traceback") as caught:
+            await client.infer(observation)
+        assert "CUDA out of memory" in caught.value.message
+        np.testing.assert_allclose(await client.infer(observation), chunk * 2)  # a new connection
+        assert len([h for h in server.headers if "authorization" in h]) == 2
+    finally:
+        await client.close()
+        await server.stop()
+
+
+async def test_an_openpi_server_without_the_key_or_that_is_silent_is_a_clear_error(monkeypatch):
+    handler = Scripted(5.0, {"actions": np.ones((2, 7))})
+    server = OpenPIProtocolServer(handler, api_key="sk-test-0123456789")
+    await server.start()
+    monkeypatch.setenv("WRONG_KEY", "sk-wrong-000000")
+    wrong = policy_client(spec(url=server.url, host=None, port=None, api_key_env="WRONG_KEY"))
+    with pytest.raises(PolicyError, match=r"cannot connect.*401"):
+        await wrong.infer({"prompt": "x"})
+    monkeypatch.setenv("RIGHT_KEY", "sk-test-0123456789")
+    client = policy_client(spec(url=server.url, host=None, port=None, api_key_env="RIGHT_KEY", timeout_s=0.3))
+    try:
+        started = time.monotonic()
+        with pytest.raises(PolicyError, match=r"no actions within 0\.3 s") as caught:
+            await client.infer({"prompt": "x"})
+        assert caught.value.code == "timeout" and time.monotonic() - started < 2.0
+        # The late answer of the silent call is not taken for the next one's: a fresh connection answers.
+        np.testing.assert_array_equal(await client.infer({"prompt": "y"}), np.ones((2, 7)))
+    finally:
+        await client.close()
+        await server.stop()
+    monkeypatch.delenv("RIGHT_KEY")
+    with pytest.raises(ConfigError, match=r"policies\.p\.api_key_env: the environment variable RIGHT_KEY"):
+        policy_client(spec(api_key_env="RIGHT_KEY"))
+
+
+async def test_the_openvla_client_speaks_act_for_openvla_and_oft_answers():
+    action = np.array([0.01, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0], dtype=np.float32)
+    handler = Scripted(
+        action,  # OpenVLA: one action
+        [action, action * 2, action * 3],  # OpenVLA-OFT: a list of actions
+        dumps_json_numpy(action),  # the double-encoded form
+        KeyError("full_image"),  # deploy.py answers the JSON string "error"
+        np.array([np.nan] * 7),
+    )
+    server = OpenVLAProtocolServer(handler)
+    await server.start()
+    client = policy_client(
+        spec(provider="openvla", url=server.url, host=None, port=None, unnorm_key="bridge_orig")
+    )
+    try:
+        observation = {"image": IMAGE, "instruction": "stack the sponges"}
+        np.testing.assert_allclose(await client.infer(observation), action[None])
+        assert handler.seen[0]["unnorm_key"] == "bridge_orig"
+        np.testing.assert_array_equal(handler.seen[0]["image"], IMAGE)
+        assert (await client.infer(observation)).shape == (3, 7)
+        np.testing.assert_allclose(await client.infer(observation), action[None])
+        with pytest.raises(PolicyError, match="server error: it answered 'error'"):
+            await client.infer(observation)
+        with pytest.raises(PolicyError, match="action 0 of the chunk holds nan at dimension 0"):
+            await client.infer(observation)
+    finally:
+        await client.close()
+        await server.stop()
+
+
+# ------------------------------------------------------------------------------------- whole episodes
+async def _episode(client_bus, project: ProjectConfig, store: EpisodeStore, variant: str) -> EpisodeRecord:
+    task = tasks.load_task("sponge_stacking")
+    record = EpisodeRecord(
+        id=uuid.uuid4().hex[:12],
+        task=task.name,
+        instruction=task.instruction,
+        seed=0,
+        variant=variant,
+        evaluators=["oracle"],
+        backend="sim",
+        status="pending",
+        created_at=time.time(),
+    )
+    store.save_episode(record)
+    return await EpisodeRunner(client_bus, project, store, record, store.save_event).run()
+
+
+def _with_policy(tmp_path: Path, endpoint: str, **table: Any) -> ProjectConfig:
+    inline = ", ".join(f"{k} = {_toml(v)}" for k, v in table.items())
+    return make_config(tmp_path, endpoint, f"policies=[{{{inline}}}]")
+
+
+def _toml(value: Any) -> str:
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{json.dumps(k)} = {_toml(v)}" for k, v in value.items()) + "}"
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml(v) for v in value) + "]"
+    return json.dumps(value)
+
+
+async def test_an_openpi_policy_moves_the_robot_only_as_filtered_validated_granted_segments(
+    start_service, client_bus, tmp_path, endpoint
+):
+    await start_service(TwinService, "main")
+    await start_service(ExecutorService, "main")
+    await start_service(RenderService, "w0")
+    start = _state()  # the reset pose of sponge_stacking (the base-frame TCP is about (-0.354, 0.006, 0.25))
+    tcp = WORLD_BASE.T @ (np.array(start.tcp.position) - cell.ROBOT_BASE)
+    goal = tcp + np.array([0.04, -0.03, -0.02])
+    policy = ScriptedPolicy(tuple(goal), step=0.015, horizon=4, state_key="observation/state", openpi=True)
+    server = OpenPIProtocolServer(policy)
+    await server.start()
+    project = _with_policy(
+        tmp_path,
+        endpoint,
+        name="pi05",
+        provider="openpi",
+        url=server.url,
+        action="ee_delta",
+        chunk=3,
+        max_actions=5,
+        cameras=[{"key": "observation/exterior_image_1_left", "view": 1, "width": 64, "height": 48}],
+        state={"observation/state": ["tcp", "gripper"], "observation/joint_position": ["joints"]},
+    )
+    try:
+        with EpisodeStore(tmp_path / "policy.sqlite") as store:
+            record = await _episode(client_bus, project, store, "policy:pi05")
+            kept = store.require(record.id)
+    finally:
+        await server.stop()
+    assert (
+        record.status == "failed" and record.reason == "policy pi05: the task is not achieved after 5 actions"
+    )
+    assert len(kept.steps) == 5 and policy.calls == 2  # chunks of 4, 3 actions executed from each
+    first = server.observations[0]
+    assert first["observation/exterior_image_1_left"].shape == (48, 64, 3)
+    assert first["observation/exterior_image_1_left"].dtype == np.uint8
+    np.testing.assert_allclose(first["observation/state"][:3], tcp, atol=1e-4)
+    assert first["observation/joint_position"].shape == (6,) and first["prompt"] == record.instruction
+    versions = [s.version for s in kept.steps]
+    assert versions == sorted(set(versions))  # every action a new committed state
+    for step in kept.steps:
+        assert step.outcome.startswith("executed action") and step.validation["ok"] and step.execution["ok"]
+        assert step.candidates[0].status == "ok" and step.policy["name"] == "pi05"
+        executed = np.array(step.segments[0]["waypoints"])[-1]
+        np.testing.assert_allclose(executed, step.policy["target"], atol=1e-4)  # exactly the policy's target
+    assert kept.steps[0].images.keys() == {"1"} and kept.steps[0].policy["query"]["shape"] == [4, 7]
+    final = TwinState.model_validate(kept.steps[-1].state)
+    moved = WORLD_BASE.T @ (np.array(final.tcp.position) - cell.ROBOT_BASE) - tcp
+    assert (
+        np.linalg.norm(moved) > 0.03
+    )  # four executed actions of 1.5 cm toward the goal (the fifth's state: next)
+
+
+async def test_refused_actions_and_unusable_chunks_are_the_policys_failed_steps(
+    start_service, client_bus, tmp_path, endpoint
+):
+    await start_service(TwinService, "main")
+    await start_service(ExecutorService, "main")
+    down = np.array([0.0, 0.0, -0.4, 0.0, 0.0, 0.0, 0.0], dtype=np.float32)  # 40 cm down: through the table
+    handler = Scripted(down, [down * 0.05, down], np.array([math.nan] * 7), 3.0)
+    server = OpenVLAProtocolServer(handler)
+    await server.start()
+    project = _with_policy(
+        tmp_path,
+        endpoint,
+        name="vla",
+        provider="openvla",
+        url=server.url,
+        action="ee_delta",
+        chunk=2,
+        timeout_s=0.5,
+        max_failures=3,
+        state={"state": ["tcp"]},
+    )
+    try:
+        with EpisodeStore(tmp_path / "policy.sqlite") as store:
+            record = await _episode(client_bus, project, store, "policy:vla")
+            kept = store.require(record.id)
+    finally:
+        await server.stop()
+    outcomes = [s.outcome for s in kept.steps]
+    assert outcomes[0].startswith("the filter refused action 0 of chunk 1 of policy vla: prefix:")
+    assert outcomes[1].startswith("executed action 0 of chunk 2")  # 2 cm down: allowed
+    assert outcomes[2].startswith("the filter refused action 1 of chunk 2 of policy vla: prefix:")
+    assert "holds nan at dimension 0" in outcomes[3]
+    assert "no actions within 0.5 s" in outcomes[4]
+    assert len(outcomes) == 5
+    assert record.status == "failed"
+    assert record.reason.startswith(
+        "policy vla: 3 actions in a row refused or failed; the last: policy vla gave"
+    )
+    for index in (0, 2):  # refused: nothing validated, nothing executed, the state unchanged
+        assert not kept.steps[index].validation and not kept.steps[index].execution
+        assert kept.steps[index + 1].version == kept.steps[index].version
+    assert report.categorize(kept)[0] == "policy — no usable action from the server"
