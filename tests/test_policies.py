@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+import sys
 import time
 import uuid
 from pathlib import Path
@@ -44,7 +45,7 @@ from shared.geometry import quat_angle
 from shared.messages import Pose, TwinState
 from shared.sim import cell
 
-from .conftest import make_config
+from .conftest import make_config, subprocess_env
 
 FRAMES = Path(__file__).parent / "data" / "policy_frames"
 IMAGE = (np.arange(8 * 8 * 3) * 7 % 256).astype(np.uint8).reshape(8, 8, 3)
@@ -395,7 +396,8 @@ async def test_an_openpi_policy_moves_the_robot_only_as_filtered_validated_grant
     finally:
         await server.stop()
     assert (
-        record.status == "failed" and record.reason == "policy pi05: the task is not achieved after 5 actions"
+        record.status == "failed"
+        and record.reason == "policy pi05: step limit of 5 actions reached, the task not achieved"
     )
     assert len(kept.steps) == 5 and policy.calls == 2  # chunks of 4, 3 actions executed from each
     first = server.observations[0]
@@ -460,3 +462,68 @@ async def test_refused_actions_and_unusable_chunks_are_the_policys_failed_steps(
         assert not kept.steps[index].validation and not kept.steps[index].execution
         assert kept.steps[index + 1].version == kept.steps[index].version
     assert report.categorize(kept)[0] == "policy — no usable action from the server"
+
+
+# ------------------------------------------------------------------------------------------ the benchmark
+AG = [sys.executable, "-m", "services.cli"]
+
+
+async def _ag(*argv: str) -> tuple[int, str, str]:
+    process = await asyncio.create_subprocess_exec(
+        *AG, *argv, env=subprocess_env(), stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE
+    )
+    out, err = await asyncio.wait_for(process.communicate(), 300)
+    return process.returncode or 0, out.decode(), err.decode()
+
+
+@pytest.mark.slow
+async def test_bench_tasks_reports_a_policy_row_beside_full_against_a_local_openpi_server(tmp_path):
+    policy = ScriptedPolicy(
+        (-0.30, 0.0, 0.20), step=0.02, horizon=3, state_key="observation/state", openpi=True
+    )
+    server = OpenPIProtocolServer(policy)
+    await server.start()
+    table = (
+        f'policies=[{{name = "pi05", provider = "openpi", url = "{server.url}", action = "ee_delta", chunk = 2, '
+        'max_actions = 4, state = {"observation/state" = ["tcp", "gripper"]}}]'
+    )
+    common = [
+        "--tasks",
+        "sponge_stacking",
+        "--episodes",
+        "1",
+        "--workers",
+        "1",
+        "--no-render",
+        "--set",
+        table,
+    ]
+    try:
+        code, _, err = await _ag("bench", "tasks", "--variants", "full,policy:nosuch", *common)
+        assert code == 2 and "--variants: unknown ['policy:nosuch']" in err
+        seeing = table.replace("max_actions = 4,", 'max_actions = 4, cameras = [{key = "image", view = 1}],')
+        code, _, err = await _ag("bench", "tasks", "--variants", "policy:pi05", *common[:-1], seeing)
+        assert code == 2 and "--no-render: ['policy:pi05'] observe camera views" in err
+        code, out, err = await _ag(
+            "bench", "tasks", "--variants", "full,policy:pi05", *common,
+            "--set", "planner.max_steps=3", "--json", "--out", str(tmp_path),
+        )  # fmt: skip
+    finally:
+        await server.stop()
+    assert code == 0, err[-3000:]
+    rows = {row["variant"]: row for row in json.loads(out.splitlines()[-1])["results"]}
+    assert rows.keys() == {"full", "policy:pi05"}
+    assert rows["policy:pi05"]["episodes"] == 1 and rows["policy:pi05"]["successes"] == 0
+    assert policy.calls == 2 and len(server.observations) == 2  # 4 actions, 2 from each chunk
+    markdown = (tmp_path / "report.md").read_text()
+    assert "## Table I shape — full, policy:pi05, evaluators oracle" in markdown
+    assert (
+        "| AntiGrounding (full) | 0/1 |" in markdown and "| VLA policy pi05 (policy:pi05) | 0/1 |" in markdown
+    )
+    with EpisodeStore.existing(tmp_path / "episodes.sqlite") as store:
+        episode = next(store.require(r.id) for r in store.list() if r.variant == "policy:pi05")
+    assert [s.outcome.split(" of chunk")[0] for s in episode.steps] == [
+        "executed action 0", "executed action 1", "executed action 0", "executed action 1",
+    ]  # fmt: skip
+    assert episode.reason == "policy pi05: step limit of 4 actions reached, the task not achieved"
+    assert report.categorize(episode)[0] == "step limit"

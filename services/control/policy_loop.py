@@ -197,7 +197,9 @@ class PolicyEpisode:
                 judged = self._judged(index, step, result.validation)
                 if judged is not None:
                     return judged
-            return "failed", f"policy {spec.name}: the task is not achieved after {spec.max_actions} actions"
+            return "failed", (
+                f"policy {spec.name}: step limit of {spec.max_actions} actions reached, the task not achieved"
+            )
         finally:
             await self.client.close()
 
