@@ -12,6 +12,7 @@ import json
 import math
 import sys
 import time
+import tomllib
 import uuid
 from pathlib import Path
 from typing import Any
@@ -39,8 +40,8 @@ from services.executor.service import ExecutorService
 from services.render.service import RenderService
 from services.twin.service import TwinService
 from shared import tasks
-from shared.config import ConfigError
-from shared.errors import PolicyError
+from shared.config import PROJECT_ROOT, read_toml, validate
+from shared.errors import ConfigError, PolicyError
 from shared.geometry import quat_angle
 from shared.messages import Pose, TwinState
 from shared.sim import cell
@@ -527,3 +528,22 @@ async def test_bench_tasks_reports_a_policy_row_beside_full_against_a_local_open
     ]  # fmt: skip
     assert episode.reason == "policy pi05: step limit of 4 actions reached, the task not achieved"
     assert report.categorize(episode)[0] == "step limit"
+
+
+def test_the_example_policies_in_the_default_config_validate_and_none_is_configured():
+    text = (PROJECT_ROOT / "configs" / "default.toml").read_text()
+    block = text.split("# --- example policies\n", 1)[1].split("# --- end of example policies", 1)[0]
+    uncommented = "\n".join(
+        line[2:] if line.startswith("# ") else line.lstrip("#") for line in block.splitlines()
+    )
+    tables = tomllib.loads(uncommented)["policies"]
+    project = validate(
+        ProjectConfig, {"evaluators": [{"name": "oracle", "provider": "oracle"}], "policies": tables}, "d"
+    )
+    assert [(p.name, p.provider, p.action) for p in project.policies] == [
+        ("pi05", "openpi", "joint_position"),
+        ("openvla", "openvla", "ee_delta"),
+        ("openvla-oft", "openvla", "ee_delta"),
+    ]
+    assert project.policy("openvla").endpoint == "http://gpu-host:8000/act"
+    assert validate(ProjectConfig, read_toml(PROJECT_ROOT / "configs" / "default.toml"), "d").policies == []
