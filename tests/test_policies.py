@@ -17,6 +17,7 @@ import uuid
 from pathlib import Path
 from typing import Any
 
+import httpx
 import numpy as np
 import pytest
 
@@ -35,15 +36,19 @@ from services.control.policy_clients import (
 )
 from services.control.policy_loop import WORLD_BASE, action_target, state_vector
 from services.control.records import EpisodeRecord, EpisodeRequest
+from services.control.service import ControlService
 from services.control.store import EpisodeStore
+from services.executor.config import WorkspaceBox
 from services.executor.service import ExecutorService
 from services.render.service import RenderService
+from services.twin.config import TwinConfig
 from services.twin.service import TwinService
+from services.twin.twin import DigitalTwin
 from shared import tasks
 from shared.config import PROJECT_ROOT, read_toml, validate
 from shared.errors import ConfigError, PolicyError
-from shared.geometry import quat_angle
-from shared.messages import Pose, TwinState
+from shared.geometry import quat_angle, quat_from_axis_angle, quat_multiply
+from shared.messages import FilterRequest, Pose, Proposal, TwinState
 from shared.sim import cell
 
 from .conftest import make_config, subprocess_env
@@ -422,12 +427,20 @@ async def test_an_openpi_policy_moves_the_robot_only_as_filtered_validated_grant
 
 
 async def test_refused_actions_and_unusable_chunks_are_the_policys_failed_steps(
-    start_service, client_bus, tmp_path, endpoint
+    start_service, client_bus, tmp_path, endpoint, config
 ):
     await start_service(TwinService, "main")
-    await start_service(ExecutorService, "main")
+    # The executor's own workspace box ends 2 cm above the start pose: a motion the twin allows, the robot refuses.
+    boxed = config.model_copy(
+        update={
+            "executor": config.executor.model_copy(update={"workspace": WorkspaceBox(max=(0.55, 0.30, 0.97))})
+        }
+    )
+    await start_service(ExecutorService, "main", boxed)
     down = np.array([0.0, 0.0, -0.4, 0.0, 0.0, 0.0, 0.0], dtype=np.float32)  # 40 cm down: through the table
-    handler = Scripted(down, [down * 0.05, down], np.array([math.nan] * 7), 3.0)
+    up = np.array([0.0, 0.0, 0.06, 0.0, 0.0, 0.0, 0.0], dtype=np.float32)  # out of the executor's box
+    small = down * 0.05  # 2 cm down: allowed
+    handler = Scripted(down, [small, down], up, small, np.array([math.nan] * 7), 3.0)
     server = OpenVLAProtocolServer(handler)
     await server.start()
     project = _with_policy(
@@ -450,18 +463,28 @@ async def test_refused_actions_and_unusable_chunks_are_the_policys_failed_steps(
         await server.stop()
     outcomes = [s.outcome for s in kept.steps]
     assert outcomes[0].startswith("the filter refused action 0 of chunk 1 of policy vla: prefix:")
-    assert outcomes[1].startswith("executed action 0 of chunk 2")  # 2 cm down: allowed
+    assert outcomes[1].startswith("executed action 0 of chunk 2")
     assert outcomes[2].startswith("the filter refused action 1 of chunk 2 of policy vla: prefix:")
-    assert "holds nan at dimension 0" in outcomes[3]
-    assert "no actions within 0.5 s" in outcomes[4]
-    assert len(outcomes) == 5
+    assert (
+        outcomes[3].startswith("executor refused action 0 of chunk 3: ")
+        and "the twin is back at v" in outcomes[3]
+    )
+    assert outcomes[4].startswith("executed action 0 of chunk 4")  # planned from the restored state
+    assert "holds nan at dimension 0" in outcomes[5]
+    assert "no actions within 0.5 s" in outcomes[6] and "no actions within 0.5 s" in outcomes[7]
+    assert len(outcomes) == 8
     assert record.status == "failed"
     assert record.reason.startswith(
         "policy vla: 3 actions in a row refused or failed; the last: policy vla gave"
     )
-    for index in (0, 2):  # refused: nothing validated, nothing executed, the state unchanged
+    for index in (0, 2):  # refused by the filter: nothing validated, nothing executed
         assert not kept.steps[index].validation and not kept.steps[index].execution
-        assert kept.steps[index + 1].version == kept.steps[index].version
+    refused = kept.steps[3]
+    assert refused.validation["ok"] and refused.execution == {
+        "ok": False, "reason": refused.execution["reason"], "code": "refused", "twin_restored": True,
+    }  # fmt: skip
+    # A refusal moves nothing: the next step plans from the state before it, the twin at that version.
+    assert kept.steps[2].version == kept.steps[3].version == kept.steps[4].version < kept.steps[5].version
     assert report.categorize(kept)[0] == "policy — no usable action from the server"
 
 
@@ -547,3 +570,52 @@ def test_the_example_policies_in_the_default_config_validate_and_none_is_configu
     ]
     assert project.policy("openvla").endpoint == "http://gpu-host:8000/act"
     assert validate(ProjectConfig, read_toml(PROJECT_ROOT / "configs" / "default.toml"), "d").policies == []
+
+
+# ------------------------------------------------------------------------------------------- the REST API
+async def test_the_api_offers_configured_policies_and_refuses_an_unconfigured_one(
+    start_service, tmp_path, endpoint
+):
+    project = _with_policy(
+        tmp_path, endpoint, name="pi05", provider="openpi", url="ws://127.0.0.1:9", action="ee_delta"
+    )
+    control = await start_service(ControlService, "main", project)
+    async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{control.port}", timeout=10) as client:
+        refused = await client.post("/episodes", json={"task": "sponge_stacking", "variant": "policy:nosuch"})
+        assert refused.status_code == 422
+        assert (
+            refused.json()["detail"]
+            == "variant: no policy named 'nosuch' is configured (configured: ['pi05'])"
+        )
+        malformed = await client.post("/episodes", json={"task": "sponge_stacking", "variant": "policy:"})
+        assert malformed.status_code == 422 and "is not a variant" in malformed.json()["detail"]
+        page = (await client.get("/")).text
+        assert '"variants": ["full", "svt", "mvecw", "vgtg", "rcrm", "pivot", "policy:pi05"]' in page
+        schema = (await client.get("/openapi.json")).json()["components"]["schemas"]["EpisodeRequest"]
+        assert "policy:" in schema["properties"]["variant"]["pattern"]
+
+
+def test_a_proposal_with_its_own_orientation_ends_there_instead_of_at_the_stages_target():
+    twin = DigitalTwin(TwinConfig(), "c0", b"0123456789abcdef0123456789abcdef")
+    try:
+        reset = twin.reset("ep", "sponge_stacking", 0)
+        here, turned = np.array(reset.state.tcp.position), np.array(reset.state.tcp.orientation)
+        turned = quat_multiply(quat_from_axis_angle((0.0, 0.0, 1.0), 0.3), turned)
+        reply = twin.filter(
+            FilterRequest(
+                episode_id="ep",
+                version=reset.state.version,
+                stage=0,
+                proposals=[
+                    Proposal(id=1, target=tuple(here + [0.0, 0.0, -0.02]), orientation=tuple(turned)),
+                    Proposal(id=2, target=tuple(here + [0.0, 0.0, -0.02])),
+                ],
+                orientation=False,
+            )
+        )
+    finally:
+        twin.close()
+    own, kept = (o.segment for o in reply.outcomes)
+    assert own is not None and kept is not None
+    assert quat_angle(own.orientations[-1], turned) < 1e-6
+    assert quat_angle(kept.orientations[-1], reset.state.tcp.orientation) < 1e-6
