@@ -208,7 +208,7 @@ def test_ee_deltas_are_in_the_robot_base_frame_and_turn_the_tool():
     scaled = action_target(spec(rotation="none", translation_scale=0.05), np.array([0.0, 1.0, 0.0]), state)
     np.testing.assert_allclose(scaled.position - np.array(state.tcp.position), [0.05, 0.0, 0.0], atol=1e-9)
     np.testing.assert_allclose(scaled.orientation, state.tcp.orientation, atol=1e-12)
-    vector = state_vector(spec(), ["tcp", "gripper"], state)
+    vector = state_vector(["tcp", "gripper"], state)
     np.testing.assert_allclose(
         vector[:3], WORLD_BASE.T @ (np.array(state.tcp.position) - cell.ROBOT_BASE), atol=1e-6
     )
@@ -440,7 +440,10 @@ async def test_refused_actions_and_unusable_chunks_are_the_policys_failed_steps(
     down = np.array([0.0, 0.0, -0.4, 0.0, 0.0, 0.0, 0.0], dtype=np.float32)  # 40 cm down: through the table
     up = np.array([0.0, 0.0, 0.06, 0.0, 0.0, 0.0, 0.0], dtype=np.float32)  # out of the executor's box
     small = down * 0.05  # 2 cm down: allowed
-    handler = Scripted(down, [small, down], up, small, np.array([math.nan] * 7), 3.0)
+    turn = np.array(
+        [0.0, 0.0, 0.0, 0.0, 0.0, 2.5, 0.0], dtype=np.float32
+    )  # 143 deg about z: over the twin's 120
+    handler = Scripted(down, [small, down], up, small, turn, np.array([math.nan] * 7), 3.0)
     server = OpenVLAProtocolServer(handler)
     await server.start()
     project = _with_policy(
@@ -470,8 +473,12 @@ async def test_refused_actions_and_unusable_chunks_are_the_policys_failed_steps(
         and "the twin is back at v" in outcomes[3]
     )
     assert outcomes[4].startswith("executed action 0 of chunk 4")  # planned from the restored state
-    assert "holds nan at dimension 0" in outcomes[5]
-    assert "no actions within 0.5 s" in outcomes[6] and "no actions within 0.5 s" in outcomes[7]
+    assert outcomes[5] == (
+        "the filter refused action 0 of chunk 5 of policy vla: a turn of 143.2 deg exceeds the twin's per-segment "
+        "limit (it would turn 120.0 deg)"
+    )
+    assert "holds nan at dimension 0" in outcomes[6]
+    assert "no actions within 0.5 s" in outcomes[7]
     assert len(outcomes) == 8
     assert record.status == "failed"
     assert record.reason.startswith(

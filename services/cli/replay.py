@@ -39,7 +39,7 @@ from shared import tasks
 from shared.cameras import load_views
 from shared.config import resolve_path
 from shared.errors import AGError
-from shared.messages import AssessReply, AssessRequest, SceneSpec, Segment, TwinState, prompt_for
+from shared.messages import AssessReply, AssessRequest, SceneSpec, Segment, TwinState, policy_name, prompt_for
 
 
 class Replayer:
@@ -145,6 +145,10 @@ class Replayer:
         if record.variant == "pivot":
             raise AGError(
                 "the PIVOT-style baseline's picks are not replayed (its rounds resample candidates)"
+            )
+        if policy_name(record.variant):
+            raise AGError(
+                f"episode {record.id} ran the VLA {record.variant}: it asked no evaluator, nothing to replay"
             )
         scene = SceneSpec.model_validate(record.scene)
         task = tasks.load_task(record.task)

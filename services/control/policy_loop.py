@@ -84,7 +84,7 @@ class Target:
     gripper: Gripper
 
 
-def state_vector(spec: PolicyConfig, fields: list[str], state: TwinState) -> np.ndarray:
+def state_vector(fields: list[str], state: TwinState) -> np.ndarray:
     """One observation state entry: joints (6), tcp (base-frame position and axis-angle, 6), gripper (1)."""
     parts: list[np.ndarray] = []
     for field in fields:
@@ -220,12 +220,16 @@ class PolicyEpisode:
     async def _step(self, step: StepRecord, state: TwinState) -> _Result:
         spec, runner = self.spec, self.runner
         if self.chunk is None or self.used >= min(len(self.chunk), spec.chunk):
+            # No observation (the render workers) or no usable chunk (the server): the step fails with the reason.
+            self.chunk = None
             try:
-                self.chunk = await self._query(step, state)
-            except (
-                AGError
-            ) as exc:  # the server, the renders: the step fails with the reason, the episode goes on
-                self.chunk = None
+                observation = await self._observe(step, state)
+            except AGError as exc:
+                step.outcome = f"no observation for policy {spec.name}: {exc.message}"
+                return _Result("failed")
+            try:
+                self.chunk = await self._query(step, observation)
+            except PolicyError as exc:
                 step.outcome = f"policy {spec.name} gave no action: {exc.message}"
                 return _Result("failed")
             self.used = 0
@@ -254,10 +258,17 @@ class PolicyEpisode:
             step.outcome = f"the filter refused {label} of policy {spec.name}: {candidate.reason}"
             return _Result("refused")
         segment = segments[0]
-        reached = quat_angle(segment.orientations[-1], target.orientation)
-        if reached > 1e-3:
-            # The twin splits a turn over the executor's per-segment limit; the policy asks again from there.
-            step.policy["turn_left_deg"] = round(math.degrees(reached), 2)
+        short = quat_angle(segment.orientations[-1], target.orientation)
+        if short > 1e-3:
+            # The twin turns the tool at most max_segment_turn_deg per segment (the executor's limit): executing less
+            # of the turn than the policy asked would change its action, as a prefix would.
+            self.chunk = None
+            asked = quat_angle(np.array(state.tcp.orientation), target.orientation)
+            step.outcome = (
+                f"the filter refused {label} of policy {spec.name}: a turn of {math.degrees(asked):.1f} deg exceeds "
+                f"the twin's per-segment limit (it would turn {math.degrees(asked - short):.1f} deg)"
+            )
+            return _Result("refused")
         step.chosen = 1
         t = time.perf_counter()
         validation: ValidateReply = await runner.bus.request(
@@ -295,42 +306,41 @@ class PolicyEpisode:
             step.outcome += f" (released {validation.released})"
         return _Result("moved", state=validation.state, validation=validation)
 
-    async def _query(self, step: StepRecord, state: TwinState) -> np.ndarray:
-        """Render the views, build the observation, and ask the server for a chunk (validated)."""
+    async def _observe(self, step: StepRecord, state: TwinState) -> dict[str, Any]:
+        """The observation the server expects: the rendered views, the state entries, the instruction, extras."""
         spec, runner = self.spec, self.runner
         observation: dict[str, Any] = {}
         t = time.perf_counter()
         for camera, png in zip(spec.cameras, await self._render(state), strict=True):
             image = decode_png(png)
-            _nest(
-                observation,
-                camera.key,
-                image if camera.layout == "hwc" else np.ascontiguousarray(image.transpose(2, 0, 1)),
-            )
+            if camera.layout == "chw":
+                image = np.ascontiguousarray(image.transpose(2, 0, 1))
+            _nest(observation, camera.key, image)
             step.images[str(camera.view)] = runner.store.put_image(png)
         step.active_views = [c.view for c in spec.cameras]
-        step.timings_ms["render_ms"] = (time.perf_counter() - t) * 1000
+        if spec.cameras:
+            step.timings_ms["render_ms"] = (time.perf_counter() - t) * 1000
         for key, fields in spec.state.items():
-            _nest(observation, key, state_vector(spec, fields, state))
-        _nest(
-            observation,
-            spec.prompt_key if spec.provider == "openpi" else "instruction",
-            runner.record.instruction,
-        )
+            _nest(observation, key, state_vector(fields, state))
+        prompt = spec.prompt_key if spec.provider == "openpi" else "instruction"
+        _nest(observation, prompt, runner.record.instruction)
         for key, value in spec.extra.items():
             _nest(observation, key, value)
+        return observation
+
+    async def _query(self, step: StepRecord, observation: dict[str, Any]) -> np.ndarray:
+        """One inference: the chunk, validated (``PolicyError`` says what was wrong)."""
         t = time.perf_counter()
         self.queries += 1
         try:
             chunk = await self.client.infer(observation)
         finally:
             step.timings_ms["policy_ms"] = (time.perf_counter() - t) * 1000
+        metadata = self.client.metadata
         step.policy["query"] = {
             "chunk": self.queries,
             "shape": list(chunk.shape),
-            "metadata": {
-                k: v for k, v in self.client.metadata.items() if isinstance(v, str | int | float | bool)
-            },
+            "metadata": {k: v for k, v in metadata.items() if isinstance(v, str | int | float | bool)},
         }
         return chunk
 
