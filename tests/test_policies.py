@@ -35,7 +35,7 @@ from services.control.policy_clients import (
     validate_chunk,
 )
 from services.control.policy_loop import WORLD_BASE, action_target, state_vector
-from services.control.records import EpisodeRecord, EpisodeRequest
+from services.control.records import EpisodeRecord, EpisodeRequest, StepRecord
 from services.control.service import ControlService
 from services.control.store import EpisodeStore
 from services.executor.config import WorkspaceBox
@@ -419,6 +419,9 @@ async def test_an_openpi_policy_moves_the_robot_only_as_filtered_validated_grant
         executed = np.array(step.segments[0]["waypoints"])[-1]
         np.testing.assert_allclose(executed, step.policy["target"], atol=1e-4)  # exactly the policy's target
     assert kept.steps[0].images.keys() == {"1"} and kept.steps[0].policy["query"]["shape"] == [4, 7]
+    # Every step shows what the policy last saw; the second query saw the arm moved.
+    assert [s.images for s in kept.steps[:3]] == [kept.steps[0].images] * 3
+    assert kept.steps[3].images["1"] != kept.steps[0].images["1"] and kept.steps[3].active_views == [1]
     final = TwinState.model_validate(kept.steps[-1].state)
     moved = WORLD_BASE.T @ (np.array(final.tcp.position) - cell.ROBOT_BASE) - tcp
     assert (
@@ -465,16 +468,16 @@ async def test_refused_actions_and_unusable_chunks_are_the_policys_failed_steps(
     finally:
         await server.stop()
     outcomes = [s.outcome for s in kept.steps]
-    assert outcomes[0].startswith("the filter refused action 0 of chunk 1 of policy vla: prefix:")
+    assert outcomes[0].startswith("filter refused action 0 of chunk 1 of policy vla: prefix:")
     assert outcomes[1].startswith("executed action 0 of chunk 2")
-    assert outcomes[2].startswith("the filter refused action 1 of chunk 2 of policy vla: prefix:")
+    assert outcomes[2].startswith("filter refused action 1 of chunk 2 of policy vla: prefix:")
     assert (
         outcomes[3].startswith("executor refused action 0 of chunk 3: ")
         and "the twin is back at v" in outcomes[3]
     )
     assert outcomes[4].startswith("executed action 0 of chunk 4")  # planned from the restored state
     assert outcomes[5] == (
-        "the filter refused action 0 of chunk 5 of policy vla: a turn of 143.2 deg exceeds the twin's per-segment "
+        "filter refused action 0 of chunk 5 of policy vla: a turn of 143.2 deg exceeds the twin's per-segment "
         "limit (it would turn 120.0 deg)"
     )
     assert "holds nan at dimension 0" in outcomes[6]
@@ -492,7 +495,7 @@ async def test_refused_actions_and_unusable_chunks_are_the_policys_failed_steps(
     }  # fmt: skip
     # A refusal moves nothing: the next step plans from the state before it, the twin at that version.
     assert kept.steps[2].version == kept.steps[3].version == kept.steps[4].version < kept.steps[5].version
-    assert report.categorize(kept)[0] == "policy — no usable action from the server"
+    assert report.categorize(kept)[0] == "policy — no usable action"
 
 
 # ------------------------------------------------------------------------------------------ the benchmark
@@ -626,3 +629,42 @@ def test_a_proposal_with_its_own_orientation_ends_there_instead_of_at_the_stages
     assert own is not None and kept is not None
     assert quat_angle(own.orientations[-1], turned) < 1e-6
     assert quat_angle(kept.orientations[-1], reset.state.tcp.orientation) < 1e-6
+
+
+@pytest.mark.parametrize(
+    ("last", "category"),
+    [
+        pytest.param(
+            "filter refused action 0 of chunk 3 of policy p: prefix:collision:table@4", "refused", id="filter"
+        ),
+        pytest.param(
+            "validation rejected action 1 of chunk 3 of policy p: dropped:sponge", "refused", id="gate"
+        ),
+        pytest.param(
+            "executor refused action 0 of chunk 3: outside the box; the twin is back at v4",
+            "refused",
+            id="exec",
+        ),
+        pytest.param(
+            "policy p gave no action: policy p at ws://h:1: no actions within 30 s", "no usable", id="server"
+        ),
+    ],
+)
+def test_failed_policy_episodes_are_categorized_by_their_last_step(last, category):
+    steps = [
+        StepRecord(
+            index=i, stage=0, stage_name="grasp", stage_step=i, count=1, radius=0, theta_deg=0, version=1
+        )
+        for i in range(3)
+    ]
+    steps[-1].outcome = last
+    record = EpisodeRecord(
+        id="e", task="sponge_stacking", instruction="", seed=0, variant="policy:p", evaluators=["oracle"],
+        backend="sim", status="failed", created_at=0, steps=steps,
+        reason=f"policy p: 3 actions in a row refused or failed; the last: {last}",
+    )  # fmt: skip
+    expected = {
+        "refused": "policy — actions refused by the filter or gate",
+        "no usable": "policy — no usable action",
+    }[category]
+    assert report.categorize(record) == (expected, 2)

@@ -29,7 +29,7 @@ CATEGORIES = (
     "dropped object",
     "step limit",
     "policy — actions refused by the filter or gate",
-    "policy — no usable action from the server",
+    "policy — no usable action",
 )
 
 
@@ -74,9 +74,10 @@ def categorize(record: EpisodeRecord) -> tuple[str, int | None]:
         return "divergence", last
     if policy_name(record.variant) and "in a row refused or failed" in reason:
         # The last failed step says which: the filter, the gate or the executor refused, or the server gave nothing.
-        if record.steps and "refused" in record.steps[-1].outcome:
+        refusals = ("filter refused", "validation rejected", "executor refused")
+        if record.steps and record.steps[-1].outcome.startswith(refusals):
             return "policy — actions refused by the filter or gate", last
-        return "policy — no usable action from the server", last
+        return "policy — no usable action", last
     if "barren steps" in reason and "no feasible candidate" in reason:
         return "candidate generation — nothing feasible", last
     if "barren steps" in reason or "signalled completion" in reason:

@@ -154,6 +154,10 @@ class PolicyEpisode:
         self.chunk: np.ndarray | None = None
         self.used = 0  # actions taken from the current chunk
         self.queries = 0
+        self.seen: tuple[dict[str, str], list[int]] = (
+            {},
+            [],
+        )  # the last observation's stored images and views
 
     async def run(self) -> tuple[str, str]:
         runner, spec = self.runner, self.spec
@@ -233,6 +237,8 @@ class PolicyEpisode:
                 step.outcome = f"policy {spec.name} gave no action: {exc.message}"
                 return _Result("failed")
             self.used = 0
+        else:  # what the policy last saw, for the dashboard and the record (content-addressed: no copy)
+            step.images, step.active_views = dict(self.seen[0]), list(self.seen[1])
         action = self.chunk[self.used]
         label = f"action {self.used} of chunk {self.queries}"
         self.used += 1
@@ -255,7 +261,7 @@ class PolicyEpisode:
         candidate = step.candidates[0]
         if candidate.status != "ok" or not segments:
             self.chunk = None  # the rest of the chunk was planned from a state that will not come about
-            step.outcome = f"the filter refused {label} of policy {spec.name}: {candidate.reason}"
+            step.outcome = f"filter refused {label} of policy {spec.name}: {candidate.reason}"
             return _Result("refused")
         segment = segments[0]
         short = quat_angle(segment.orientations[-1], target.orientation)
@@ -265,7 +271,7 @@ class PolicyEpisode:
             self.chunk = None
             asked = quat_angle(np.array(state.tcp.orientation), target.orientation)
             step.outcome = (
-                f"the filter refused {label} of policy {spec.name}: a turn of {math.degrees(asked):.1f} deg exceeds "
+                f"filter refused {label} of policy {spec.name}: a turn of {math.degrees(asked):.1f} deg exceeds "
                 f"the twin's per-segment limit (it would turn {math.degrees(asked - short):.1f} deg)"
             )
             return _Result("refused")
@@ -289,7 +295,7 @@ class PolicyEpisode:
         }
         if not validation.ok or validation.validated is None:
             self.chunk = None
-            step.outcome = f"the validation gate refused {label} of policy {spec.name}: {validation.reason}"
+            step.outcome = f"validation rejected {label} of policy {spec.name}: {validation.reason}"
             return _Result("refused")
         executed = await runner.execute(step, state, validation, label)
         if executed == "refused":
@@ -318,6 +324,7 @@ class PolicyEpisode:
             _nest(observation, camera.key, image)
             step.images[str(camera.view)] = runner.store.put_image(png)
         step.active_views = [c.view for c in spec.cameras]
+        self.seen = (dict(step.images), list(step.active_views))
         if spec.cameras:
             step.timings_ms["render_ms"] = (time.perf_counter() - t) * 1000
         for key, fields in spec.state.items():
