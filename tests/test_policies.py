@@ -511,15 +511,19 @@ async def _ag(*argv: str) -> tuple[int, str, str]:
 
 
 @pytest.mark.slow
-async def test_bench_tasks_reports_a_policy_row_beside_full_against_a_local_openpi_server(tmp_path):
+@pytest.mark.parametrize("protocol", ["openpi", "openvla"])
+async def test_bench_tasks_reports_a_policy_row_beside_full_against_a_local_protocol_server(
+    tmp_path, protocol
+):
+    openpi = protocol == "openpi"
     policy = ScriptedPolicy(
-        (-0.30, 0.0, 0.20), step=0.02, horizon=3, state_key="observation/state", openpi=True
+        (-0.30, 0.0, 0.20), step=0.02, horizon=3, state_key="observation/state", openpi=openpi
     )
-    server = OpenPIProtocolServer(policy)
+    server = OpenPIProtocolServer(policy) if openpi else OpenVLAProtocolServer(policy)
     await server.start()
     table = (
-        f'policies=[{{name = "pi05", provider = "openpi", url = "{server.url}", action = "ee_delta", chunk = 2, '
-        'max_actions = 4, state = {"observation/state" = ["tcp", "gripper"]}}]'
+        f'policies=[{{name = "pi05", provider = "{protocol}", url = "{server.url}", action = "ee_delta", '
+        'chunk = 2, max_actions = 4, state = {"observation/state" = ["tcp", "gripper"]}}]'
     )
     common = [
         "--tasks",
@@ -548,7 +552,9 @@ async def test_bench_tasks_reports_a_policy_row_beside_full_against_a_local_open
     rows = {row["variant"]: row for row in json.loads(out.splitlines()[-1])["results"]}
     assert rows.keys() == {"full", "policy:pi05"}
     assert rows["policy:pi05"]["episodes"] == 1 and rows["policy:pi05"]["successes"] == 0
-    assert policy.calls == 2 and len(server.observations) == 2  # 4 actions, 2 from each chunk
+    assert policy.calls == 2  # 4 actions, 2 from each chunk of 3
+    seen = server.observations if isinstance(server, OpenPIProtocolServer) else server.payloads
+    assert [o["observation/state"].shape for o in seen] == [(7,), (7,)]
     markdown = (tmp_path / "report.md").read_text()
     assert "## Table I shape — full, policy:pi05, evaluators oracle" in markdown
     assert (
