@@ -7,9 +7,10 @@ through the UR5e's forward kinematics) and a gripper command; the twin filters i
 gate runs it with physics, and the executor executes exactly the validated waypoints under the twin's grant. A
 policy can never move the robot around that path.
 
-What the filter or the gate refuses is the policy's failure: the step records the reason and nothing moves. A
-segment the filter would cut short is refused too (executing its prefix would silently change the policy's action),
-and the rest of the chunk, planned from a state that did not come about, is dropped: the next step asks again. A
+What the filter, the gate or the executor refuses is the policy's failure: the step records the reason and nothing
+moves (a refused execution puts the twin back). A segment the filter would cut short, or a turn it would split over
+segments, is refused too (executing less would silently change the policy's action), and the rest of the chunk,
+planned from a state that did not come about, is dropped: the next step asks again. A
 chunk with NaN, the wrong shape, a server error or no answer within the deadline fails the step with the reason.
 ``max_failures`` such steps in a row, or ``max_actions`` actions without the task achieved, end the episode.
 
