@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 
 from services.control.config import PolicyConfig
+from services.control.execution import execute
 from services.control.policy_clients import PolicyClient, policy_client
 from services.control.records import StepRecord
 from shared import keys
@@ -298,7 +299,10 @@ class PolicyEpisode:
             self.chunk = None
             step.outcome = f"validation rejected {label} of policy {spec.name}: {validation.reason}"
             return _Result("refused")
-        executed = await runner.execute(step, state, validation, label)
+        # Committed before the robot moves: a crash after this line never loses a step that moved the robot.
+        step.outcome = f"validated {label}, executing"
+        runner.store.save_step(runner.record.id, step)
+        executed = await execute(runner, step, state, validation, label)
         if executed == "refused":
             self.chunk = None
             return _Result("refused")
