@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from services.config import ProjectConfig
+from services.control.execution import execute
 from services.control.planner import (
     DirectionalPrior,
     MotionConstraint,
@@ -29,12 +30,13 @@ from services.control.planner import (
     motion_constraint,
     schedule,
 )
+from services.control.policy_loop import PolicyEpisode
 from services.control.progress import InFlight, Outcome, Progress
 from services.control.records import CandidateRecord, EpisodeRecord, StepRecord
 from services.control.store import EpisodeStore
 from shared import keys, tasks
 from shared.bus import Bus
-from shared.errors import AGError, MotionRefused, NoResponder, RemoteError, RequestTimeout
+from shared.errors import AGError, NoResponder, RequestTimeout
 from shared.messages import (
     LAYOUT_VIEW,
     AbortRequest,
@@ -43,18 +45,17 @@ from shared.messages import (
     DecideReply,
     DecideRequest,
     EpisodeEvent,
-    ExecuteRequest,
     FilterReply,
     FilterRequest,
     JudgedBy,
     Proposal,
     ResetRequest,
-    RollbackRequest,
     SceneSpec,
     Segment,
     TwinState,
     ValidateReply,
     ValidateRequest,
+    policy_name,
 )
 
 log = logging.getLogger("ag.control")
@@ -110,6 +111,10 @@ class EpisodeRunner:
     def abort(self, reason: str) -> None:
         self._aborted = reason
 
+    @property
+    def aborted(self) -> bool:
+        return self._aborted is not None
+
     # ----------------------------------------------------------------------------------------------- run
     async def run(self) -> EpisodeRecord:
         record = self.record
@@ -117,7 +122,10 @@ class EpisodeRunner:
         self.store.save_episode(record)
         self.event("started", task=record.task, variant=record.variant, seed=record.seed)
         try:
-            status, reason = await self._loop()
+            name = policy_name(record.variant)
+            # A policy:<name> episode: an external VLA's actions through the same filter, gate and executor.
+            loop = self._loop() if name is None else PolicyEpisode(self, self.config.policy(name)).run()
+            status, reason = await loop
         except asyncio.CancelledError:
             status, reason = "aborted", self._aborted or "cancelled"
             status, reason = await self._stop_robot(status, reason)
@@ -192,7 +200,8 @@ class EpisodeRunner:
             return "failed", f"{reason}; the executor is faulted: {reply.faulted}"
         return status, reason
 
-    async def _loop(self) -> tuple[str, str]:
+    async def begin(self) -> TwinState:
+        """Reset the twin to the episode's task and seed and open the executor with the reset grant."""
         record = self.record
         reset = await self.bus.request(
             self.twin_key(keys.TWIN_RESET),
@@ -209,7 +218,10 @@ class EpisodeRunner:
         record.backend = begin.backend
         record.scene = reset.scene.model_dump(mode="json")
         self._scene = reset.scene
-        progress = Progress(state=reset.state)
+        return reset.state
+
+    async def _loop(self) -> tuple[str, str]:
+        progress = Progress(state=await self.begin())
         try:
             return await self._steps(progress)
         finally:
@@ -321,6 +333,10 @@ class EpisodeRunner:
         if final:
             self._on_step(step)
 
+    def step_done(self, step: StepRecord) -> None:
+        """A step that will not change any more joins the record (a policy's: executed before it returns)."""
+        self._add(step, final=True)
+
     def _finish(self, step: StepRecord) -> None:
         """A planned-ahead step's execution ended: its record is final."""
         self.store.save_step(self.record.id, step)
@@ -393,8 +409,13 @@ class EpisodeRunner:
         return None
 
     # ---------------------------------------------------------------------------------------------- step
-    async def _filter(self, step: StepRecord, state: TwinState, proposals: list[Proposal]) -> list[Segment]:
-        """Ask the twin to filter ``proposals``; record every candidate with its reason; return the feasible set."""
+    async def filter_proposals(
+        self, step: StepRecord, state: TwinState, proposals: list[Proposal]
+    ) -> list[Segment]:
+        """Ask the twin to filter ``proposals``; record every candidate with its reason; return the feasible set.
+
+        The stage's orientation target applies except in AG-RCRM and for a policy, whose actions carry their own.
+        """
         record = self.record
         t = time.perf_counter()
         filtered: FilterReply = await self.bus.request(
@@ -405,7 +426,7 @@ class EpisodeRunner:
                 version=state.version,
                 stage=step.stage,
                 proposals=proposals,
-                orientation=record.variant != "rcrm",
+                orientation=record.variant != "rcrm" and policy_name(record.variant) is None,
             ),
             timeout=self.config.control.twin_timeout_s,
         )
@@ -499,7 +520,7 @@ class EpisodeRunner:
         decision: DecideReply | None = None
         calls = tokens = 0
         for iteration in range(planner.pivot_iterations):
-            segments = await self._filter(step, state, proposals)
+            segments = await self.filter_proposals(step, state, proposals)
             if not segments:
                 return segments, None
             decision = await self._decide(step, state, segments, [], [])
@@ -546,7 +567,7 @@ class EpisodeRunner:
                 decision = pivot_decision
             else:
                 proposals = self.sampler.propose(origin, plan, prior, self.rng, self._constraint(step, state))
-                segments = await self._filter(step, state, proposals)
+                segments = await self.filter_proposals(step, state, proposals)
                 if not segments:
                     step.outcome = "no feasible candidate"
                     return Outcome("barren")
@@ -631,54 +652,17 @@ class EpisodeRunner:
         next_prior: DirectionalPrior,
     ) -> Outcome:
         """The executor runs exactly the validated segment; what the robot did decides the step's outcome."""
-        rule = self.config.planner.prior
-        t = time.perf_counter()
-        try:
-            executed = await self.bus.request(
-                self.exec_key(keys.EXEC_EXECUTE),
-                keys.EXEC_EXECUTE,
-                ExecuteRequest(validated=validation.validated, predicted=validation.state),
-                timeout=self.config.control.executor_timeout_s,
+        executed = await execute(self, step, state, validation, f"T{chosen.id}")
+        if executed == "refused":  # nothing moved: plan again from where the robot is
+            penalised = [
+                scores.get(s.id, 0.0) if s.id != chosen.id else min(scores.values()) - 1.0 for s in segments
+            ]
+            retry_prior = DirectionalPrior.from_scores(
+                origin, [s.waypoints[-1] for s in segments], penalised, self.config.planner.prior
             )
-        except RemoteError as exc:
-            # The executor refused the segment (it answers an error only where it did not run it): the twin, which
-            # committed it, goes back to the state the robot is in.
-            step.timings_ms["execute_ms"] = (time.perf_counter() - t) * 1000
-            restored = await self._roll_back(state, validation.state, exc)
-            step.execution = {
-                "ok": False,
-                "reason": exc.remote_message,
-                "code": exc.code,
-                "twin_restored": restored,
-            }
-            if (
-                exc.code == MotionRefused.code and restored
-            ):  # nothing moved: plan again from where the robot is
-                step.outcome = f"executor refused T{chosen.id}: {exc.remote_message}; the twin is back at v{state.version}"
-                penalised = [
-                    scores.get(s.id, 0.0) if s.id != chosen.id else min(scores.values()) - 1.0
-                    for s in segments
-                ]
-                retry_prior = DirectionalPrior.from_scores(
-                    origin, [s.waypoints[-1] for s in segments], penalised, rule
-                )
-                return Outcome("rejected", prior=retry_prior)
-            raise
-        step.timings_ms["execute_ms"] = (time.perf_counter() - t) * 1000
-        step.execution = {
-            "ok": executed.ok,
-            "reason": executed.reason,
-            "backend": executed.backend,
-            "divergence_tcp_m": executed.divergence.tcp_m,
-            "divergence_objects_m": executed.divergence.objects_m,
-            "task_success": executed.task_success,
-            "task_detail": executed.task_detail,
-        }
-        self.event("executed", step.index, ok=executed.ok, divergence_tcp_m=executed.divergence.tcp_m)
-        if not executed.ok:
-            step.outcome = f"executor stopped the episode: {executed.reason}"
+            return Outcome("rejected", prior=retry_prior)
+        if executed == "halted":
             return Outcome("halted")
-
         signals = decision.signals
         step.outcome = f"executed T{chosen.id}" + (
             f", gripper {signals.gripper}" if signals.gripper != "none" else ""
@@ -707,26 +691,6 @@ class EpisodeRunner:
             transition=transition,
             complete=signals.task_complete,
         )
-
-    async def _roll_back(self, before: TwinState, committed: TwinState, cause: RemoteError) -> bool:
-        """Return the twin from ``committed`` to ``before`` (the executor did not run that segment); False when the
-        twin cannot (then the episode ends with the reason)."""
-        try:
-            await self.bus.request(
-                self.twin_key(keys.TWIN_ROLLBACK),
-                keys.TWIN_ROLLBACK,
-                RollbackRequest(
-                    episode_id=self.record.id,
-                    from_version=committed.version,
-                    to_version=before.version,
-                    reason=f"the executor refused the segment: {cause.remote_message}",
-                ),
-                timeout=self.config.control.twin_timeout_s,
-            )
-        except AGError as exc:
-            log.error("episode %s: the twin could not return to v%d: %s", self.record.id, before.version, exc)
-            return False
-        return True
 
     def _constraint(self, step: StepRecord, state: TwinState) -> MotionConstraint | None:
         """The stage's motion constraint for the sampler (``[planner] constrained_proposals``), or None."""

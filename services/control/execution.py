@@ -1,0 +1,96 @@
+"""Executing a validated segment, for both loops (the planner's and a VLA policy's), and undoing a refused one.
+
+The executor runs exactly the waypoints and gripper command the twin's grant names. When it refuses a segment before
+anything moved (``MotionRefused``: the workspace box, a limit, the robot's own checks) the twin, which committed the
+segment at validation, goes back to the state the robot is in (``rollback``), and the caller plans again from there.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import TYPE_CHECKING, Literal
+
+from services.control.records import StepRecord
+from shared import keys
+from shared.errors import AGError, MotionRefused, RemoteError, StateError
+from shared.messages import ExecuteRequest, RollbackRequest, TwinState, ValidateReply
+
+if TYPE_CHECKING:
+    from services.control.episode import EpisodeRunner
+
+log = logging.getLogger("ag.control")
+
+
+async def execute(
+    runner: EpisodeRunner, step: StepRecord, state: TwinState, validation: ValidateReply, label: str
+) -> Literal["moved", "refused", "halted"]:
+    """The executor runs exactly the validated segment (the step was saved as executing before).
+
+    ``refused``: the executor refused it before anything moved and the twin is back at ``state``; ``halted``: the
+    executor stopped the episode; any other executor error propagates, the twin restored first.
+    """
+    if validation.validated is None:
+        raise StateError(f"step {step.index}: {label} has no validation grant to execute")
+    t = time.perf_counter()
+    try:
+        executed = await runner.bus.request(
+            runner.exec_key(keys.EXEC_EXECUTE),
+            keys.EXEC_EXECUTE,
+            ExecuteRequest(validated=validation.validated, predicted=validation.state),
+            timeout=runner.config.control.executor_timeout_s,
+        )
+    except RemoteError as exc:
+        # The executor answers an error only where it did not run the segment: the twin goes back with the robot.
+        step.timings_ms["execute_ms"] = (time.perf_counter() - t) * 1000
+        restored = await roll_back(runner, state, validation.state, exc)
+        step.execution = {
+            "ok": False,
+            "reason": exc.remote_message,
+            "code": exc.code,
+            "twin_restored": restored,
+        }
+        if exc.code == MotionRefused.code and restored:
+            step.outcome = (
+                f"executor refused {label}: {exc.remote_message}; the twin is back at v{state.version}"
+            )
+            return "refused"
+        raise
+    step.timings_ms["execute_ms"] = (time.perf_counter() - t) * 1000
+    step.execution = {
+        "ok": executed.ok,
+        "reason": executed.reason,
+        "backend": executed.backend,
+        "divergence_tcp_m": executed.divergence.tcp_m,
+        "divergence_objects_m": executed.divergence.objects_m,
+        "task_success": executed.task_success,
+        "task_detail": executed.task_detail,
+    }
+    runner.event("executed", step.index, ok=executed.ok, divergence_tcp_m=executed.divergence.tcp_m)
+    if not executed.ok:
+        step.outcome = f"executor stopped the episode: {executed.reason}"
+        return "halted"
+    return "moved"
+
+
+async def roll_back(
+    runner: EpisodeRunner, before: TwinState, committed: TwinState, cause: RemoteError
+) -> bool:
+    """Return the twin from ``committed`` to ``before`` (the executor did not run that segment); False when the twin
+    cannot (then the episode ends with the reason)."""
+    try:
+        await runner.bus.request(
+            runner.twin_key(keys.TWIN_ROLLBACK),
+            keys.TWIN_ROLLBACK,
+            RollbackRequest(
+                episode_id=runner.record.id,
+                from_version=committed.version,
+                to_version=before.version,
+                reason=f"the executor refused the segment: {cause.remote_message}",
+            ),
+            timeout=runner.config.control.twin_timeout_s,
+        )
+    except AGError as exc:
+        log.error("episode %s: the twin could not return to v%d: %s", runner.record.id, before.version, exc)
+        return False
+    return True
