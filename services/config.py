@@ -15,6 +15,7 @@ from services.control.config import ControlConfig, PlannerConfig
 from services.evaluator.config import EvaluatorConfig
 from services.executor.config import ExecutorConfig
 from services.fusion.config import FusionConfig
+from services.perception.config import PerceptionConfig
 from services.render.config import RenderConfig
 from services.twin.config import TwinConfig
 from shared import config as config_io
@@ -35,6 +36,9 @@ class ProjectConfig(ConfigModel):
     executor: ExecutorConfig = Field(default_factory=ExecutorConfig)
     control: ControlConfig = Field(default_factory=ControlConfig)
     planner: PlannerConfig = Field(default_factory=PlannerConfig)
+    perception: list[PerceptionConfig] = Field(
+        default_factory=list, description="perception sources, one service each (services/perception)"
+    )
 
     @field_validator("evaluators")
     @classmethod
@@ -52,6 +56,20 @@ class ProjectConfig(ConfigModel):
                 f"fusion.quorum {self.fusion.quorum} exceeds the {len(self.evaluators)} configured evaluators"
             )
         return self
+
+    @field_validator("perception")
+    @classmethod
+    def _unique_sources(cls, value: list[PerceptionConfig]) -> list[PerceptionConfig]:
+        names = [p.name for p in value]
+        duplicates = sorted({n for n in names if names.count(n) > 1})
+        if duplicates:
+            raise ValueError(f"perception source names must be unique, repeated: {duplicates}")
+        return value
+
+    @property
+    def resync_enabled(self) -> bool:
+        """``[twin] resync``, by default on exactly when a perception source is configured."""
+        return self.twin.resync if self.twin.resync is not None else bool(self.perception)
 
     def evaluator(self, name: str) -> EvaluatorConfig:
         for spec in self.evaluators:

@@ -21,7 +21,7 @@ from shared.codec import Message
 Req = TypeVar("Req", bound=Message)
 Rep = TypeVar("Rep", bound=Message)
 
-SERVICES = ("twin", "render", "evaluator", "fusion", "executor", "control")
+SERVICES = ("twin", "render", "evaluator", "fusion", "executor", "control", "perception")
 
 
 def _check_chunk(what: str, value: str) -> str:
@@ -98,6 +98,8 @@ TWIN_VALIDATE = Endpoint("twin", "validate", m.ValidateRequest, m.ValidateReply)
 TWIN_SCENE = Endpoint("twin", "scene", m.SceneRequest, m.SceneReply)
 TWIN_ROLLBACK = Endpoint("twin", "rollback", m.RollbackRequest, m.RollbackReply)
 TWIN_STATE = Topic("twin", "state", m.TwinState)
+# Re-registration from observed poses, between steps only (control asks; never during a filter or a validation).
+TWIN_RESYNC = Endpoint("twin", "resync", m.ResyncRequest, m.ResyncReply)
 # render
 RENDER_VIEWS = Endpoint("render", "views", m.RenderRequest, m.RenderReply)
 # evaluators
@@ -109,3 +111,13 @@ EXEC_BEGIN = Endpoint("executor", "begin", m.BeginRequest, m.BeginReply)
 EXEC_EXECUTE = Endpoint("executor", "execute", m.ExecuteRequest, m.ExecuteReply)
 EXEC_ABORT = Endpoint("executor", "abort", m.AbortRequest, m.AbortReply)
 EXEC_RESET = Endpoint("executor", "reset", m.ExecutorResetRequest, m.ExecutorResetReply)
+EXEC_SYNC = Endpoint("executor", "sync", m.SyncRequest, m.SyncReply)
+# The simulated world's truth (sim backend only): what the ``sim`` perception source sees, with its own noise.
+EXEC_WORLD = Topic("executor", "world", m.WorldState)
+# perception: one instance per source (``ag/<cell>/perception/<source>/poses``)
+PERCEPTION_POSES = Topic("perception", "poses", m.PerceptionFrame)
+
+
+def perception_pattern(cell: str) -> str:
+    """Every perception source's poses: what the twin subscribes to."""
+    return f"ag/{_check_chunk('cell', cell)}/perception/*/poses"

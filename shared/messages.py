@@ -159,6 +159,18 @@ class JointSpec(Message):
         return self
 
 
+class MarkerSpec(Message):
+    """A square fiducial (ArUco) fixed on a body: its id, its black square's side and its pose in the body frame.
+
+    The marker frame is OpenCV's: origin at the square's centre, z out of the printed face, x to the right, y up as
+    the marker is printed (``cv2.aruco.generateImageMarker``). The default pose is the centre of a body's top face.
+    """
+
+    id: int = Field(ge=0, le=999)
+    size: float = Field(gt=0.005, le=0.5, description="side of the black square, metres")
+    pose: Pose | None = None  # None: centred on the top face, facing up
+
+
 class BodySpec(Message):
     """One rigid body of a scene, enough for any service to rebuild it (twin, render mirrors, oracle, sim world).
 
@@ -191,6 +203,7 @@ class BodySpec(Message):
     inertia: Vec3 | None = (
         None  # principal moments about the centre of mass, kg m^2 (default: from the shape)
     )
+    marker: MarkerSpec | None = None  # a fiducial printed on it, for the aruco perception source
 
     _positive = field_validator("size")(_positive_sizes)
 
@@ -368,10 +381,12 @@ class ValidatedSegment(Message):
     """What the executor may execute: bound to the twin's state chain by an HMAC ``token``.
 
     ``kind == "reset"`` grants the start of an episode (no motion; ``segment`` is None); ``"segment"`` grants exactly
-    ``segment`` and ``gripper`` from ``from_version`` to ``to_version``. See ``shared.tokens``.
+    ``segment`` and ``gripper`` from ``from_version`` to ``to_version``; ``"resync"`` (no motion) tells the executor
+    that the twin re-registered bodies from observations between steps: its version moves on, every grant for the
+    old version is void. See ``shared.tokens``.
     """
 
-    kind: Literal["reset", "segment"]
+    kind: Literal["reset", "segment", "resync"]
     cell: str
     episode_id: str
     scene_id: str
@@ -670,6 +685,89 @@ class ExecutorResetRequest(Message):
 
 class ExecutorResetReply(Message):
     cleared: str | None  # the fault that was cleared (None: there was none)
+
+
+class SyncRequest(Message):
+    """The twin re-registered bodies between steps (a ``resync`` grant): the executor's version moves on with it."""
+
+    grant: ValidatedSegment
+    state: TwinState  # the re-registered state the grant commits (its digest is the grant's)
+
+
+class SyncReply(Message):
+    version: int
+
+
+class WorldState(Message):
+    """The simulated world's truth (executor, ``sim`` backend only): what the ``sim`` perception source looks at.
+
+    Published after a begin and after every segment, at rest (``moving`` false), and as a segment starts
+    (``moving`` true: a camera sees nothing it could re-register from until the world is at rest again).
+    """
+
+    episode_id: str
+    seq: int = Field(ge=0)
+    stamp: float  # unix time the world was in this state, s
+    moving: bool = False
+    scene: SceneSpec  # the world's own (perturbed) scene: geometry for what a camera can see
+    joints: list[float]
+    tcp: Pose
+    attached: str | None = None
+    bodies: list[BodyState]
+
+
+# ---------------------------------------------------------------------------------------------- perception
+class ObservedPose(Message):
+    """A body's pose as a perception source saw it, in the world frame."""
+
+    body: str
+    pose: Pose
+    confidence: float = Field(ge=0, le=1)
+
+
+class PerceptionFrame(Message):
+    """One capture of a perception source: the bodies it saw (a body not listed was not seen), at capture time."""
+
+    source: str
+    seq: int = Field(ge=0)
+    stamp: (
+        float  # unix time of the capture, s (not of the publication: a source's latency is stamp -> arrival)
+    )
+    episode_id: str = ""  # the episode whose scene the source looks at, where it knows ("" otherwise)
+    poses: list[ObservedPose] = Field(default_factory=list)
+
+
+class ResyncRequest(Message):
+    """Between steps: re-register bodies from the observations captured after ``after`` (the world at rest)."""
+
+    episode_id: str
+    version: int
+    after: float  # unix time: only frames captured later count
+
+
+class Correction(Message):
+    """One body the twin moved to where a perception source saw it."""
+
+    body: str
+    source: str
+    position_m: float  # how far the body moved
+    rotation_deg: float  # how far it turned
+    held: bool = False  # corrected relative to the gripper (a held body slipped)
+    observations: int = 0  # observations in the window that agreed
+
+
+class ResyncReply(Message):
+    state: (
+        TwinState  # the twin's state afterwards (unchanged when nothing was corrected or the episode halts)
+    )
+    corrections: list[Correction] = Field(default_factory=list)
+    grant: ValidatedSegment | None = None  # ``resync`` grant for the executor; None when nothing moved
+    halt: str = (
+        ""  # a correction past the safety bound: the episode stops (re-registration never hides a fault)
+    )
+    frames: int = 0  # frames that were considered
+    waited_ms: float = 0.0
+    detail: str = ""  # why nothing was corrected, in words
 
 
 # ------------------------------------------------------------------------------------------------- control

@@ -2,7 +2,7 @@
 
     ag up | demo | tasks                        run the system, one episode, the task list
     ag check-tasks | replay | refine | export | real2sim | home
-    ag bench tasks | render | latency | filter | rtde | api | legibility
+    ag bench tasks | render | latency | filter | rtde | api | legibility | aruco
 
 Every command is a module of ``services.cli`` with ``main(argv, prog) -> int``, its own ``--help``, ``--config`` /
 ``$AG_CONFIG`` and ``--set``, and the exit codes of ``services.cli.common`` (0 ok, 1 failed, 2 bad input, 130
@@ -42,6 +42,10 @@ BENCHES = {
     "rtde": (
         "services.cli.bench.rtde",
         "the RTDE driver's 125 Hz loop under CPU load, against the fake controller",
+    ),
+    "aruco": (
+        "services.cli.bench.aruco",
+        "pose recovery of the aruco perception source from rendered frames",
     ),
     "api": ("services.cli.bench.api", "the REST API under dashboard-like load while an episode runs"),
 }

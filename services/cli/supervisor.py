@@ -2,7 +2,8 @@
 
 ``ag up`` is the one-machine equivalent of ``docker compose up``: the supervisor plays the Zenoh router's part (it
 listens on the endpoints the services dial, ``[zenoh] connect``), starts twin, executor, fusion, control, one
-evaluator worker per configured evaluator and the render workers, waits until every one has announced itself by its
+evaluator worker per configured evaluator, one perception service per ``[[perception]]`` source and the render
+workers, waits until every one has announced itself by its
 liveliness token, and on stop sends SIGTERM, then SIGKILL after a grace period. Children also stop by themselves if
 their parent dies (``shared.service.PARENT_ENV``). The benchmarks start cells of their own with it.
 """
@@ -30,7 +31,7 @@ from shared.tokens import new_secret
 
 log = logging.getLogger("ag")
 GRACE_S = 10.0
-RESTARTABLE = ("render", "evaluator", "fusion")
+RESTARTABLE = ("render", "evaluator", "fusion", "perception")
 MAX_RESTARTS = 5
 RESTART_DELAY_S = 0.5
 _LOCAL = ("tcp/127.0.0.1:", "tcp/localhost:", "tcp/[::1]:", "unixsock-stream/")
@@ -57,7 +58,15 @@ class Supervisor:
         config: ProjectConfig,
         config_path: Path,
         overrides: list[str],
-        services: tuple[str, ...] = ("twin", "executor", "render", "evaluator", "fusion", "control"),
+        services: tuple[str, ...] = (
+            "twin",
+            "executor",
+            "perception",
+            "render",
+            "evaluator",
+            "fusion",
+            "control",
+        ),
         listen_hub: bool = True,
     ) -> None:
         self.config = config
@@ -77,6 +86,7 @@ class Supervisor:
         layout = [
             ("twin", c.twin.instance),
             ("executor", c.executor.instance),
+            *[("perception", p.name) for p in c.perception],
             *[("render", f"w{k}") for k in range(workers)],
             *[("evaluator", e.name) for e in c.evaluators],
             ("fusion", c.fusion.instance),

@@ -28,6 +28,7 @@ from services.control.planner import (
     schedule,
 )
 from services.control.records import CandidateRecord, EpisodeRecord, StepRecord
+from services.control.resync import resync
 from services.control.store import EpisodeStore
 from shared import keys, tasks
 from shared.bus import Bus
@@ -226,10 +227,18 @@ class EpisodeRunner:
         # its steps count toward neither budget; the robot stands still while the loop waits up to max_outage_s.
         outage_since: float | None = None
         outage_steps, planned, index = 0, 0, -1
+        # When the world last came to rest (the begin, then every executed step): re-register from what was seen since.
+        rest_since: float | None = time.time() if self.config.resync_enabled else None
         while planned < max_steps:
             index += 1
             if self._aborted:
                 raise asyncio.CancelledError
+            resynced: dict[str, Any] = {}
+            if rest_since is not None:
+                synced = await resync(self.bus, self.config, record.id, state, rest_since)
+                rest_since, state, resynced = None, synced.state, synced.record
+                if synced.halt:
+                    return "failed", synced.halt
             uniform = record.variant == "vgtg"
             plan = schedule(planner, 0 if uniform else stage_step)
             if trust < plan.radius and not uniform:
@@ -248,6 +257,7 @@ class EpisodeRunner:
                 theta_deg=math.degrees(plan.theta),
                 version=state.version,
                 state=state.model_dump(mode="json"),
+                resync=resynced,
             )
             self.event("step_started", index, stage=stage, version=state.version)
             started = time.perf_counter()
@@ -309,6 +319,8 @@ class EpisodeRunner:
             prior = outcome.prior
             if outcome.state is not None:
                 state = outcome.state
+            if outcome.kind == "moved" and self.config.resync_enabled:
+                rest_since = time.time()
             if outcome.complete:
                 return self._judge(index, step)
             if outcome.transition:

@@ -54,6 +54,8 @@ class StepRecord(BaseModel):
     speculative_calls: int = 0  # calls spent on a speculation that missed (in vlm_calls too)
     pivot: list[dict[str, Any]] = Field(default_factory=list)  # PIVOT-style baseline: each iteration's picks
     outcome: str = ""  # what this step led to, in words
+    # Re-registration before this step planned ([twin] resync): which bodies moved, by how much, from which source.
+    resync: dict[str, Any] = Field(default_factory=dict)
     # Stored images of the step: view id (as text) or "layout" -> content-addressed file name in the store.
     images: dict[str, str] = Field(default_factory=dict)
 

@@ -66,6 +66,10 @@ class RobotBackend(abc.ABC):
         """The task outcome judged on this backend's world, where it can be judged."""
         return None
 
+    def world_scene(self) -> SceneSpec | None:
+        """The scene of a world whose truth this backend can see (the simulated world's), else None."""
+        return None
+
     def stop(self) -> None:
         """Stop any motion now (abort); callable from any thread.
 
@@ -199,6 +203,9 @@ class SimWorldBackend(RobotBackend):
 
     def stop(self) -> None:
         self._stop.set()
+
+    def world_scene(self) -> SceneSpec | None:
+        return self.scene
 
     def success(self) -> tuple[bool, str] | None:
         world = self._world()

@@ -42,8 +42,11 @@ from shared.messages import (
     ExecutorResetReply,
     ExecutorResetRequest,
     Segment,
+    SyncReply,
+    SyncRequest,
     TwinState,
     ValidatedSegment,
+    WorldState,
 )
 from shared.service import SerialWorker, Service
 from shared.sim.bodies import scene_id
@@ -85,12 +88,21 @@ class ExecutorService(Service):
         self._worker = SerialWorker("executor-robot")
         self._controllers_alive: set[str] = set()
         self._controllers: set[str] = set()  # control instances the running episode depends on
+        self._world_seq = 0
+        # With re-registration on, an object's divergence is the twin's to correct between steps, up to its safety
+        # bound: the monitor halts on objects only past that bound (the TCP's divergence still halts as before).
+        self.objects_limit = (
+            max(self.config.divergence_objects, config.twin.resync_max_correction)
+            if config.resync_enabled
+            else self.config.divergence_objects
+        )
 
     async def start(self) -> None:
         self.bus.serve(self.key(keys.EXEC_BEGIN), keys.EXEC_BEGIN, self.begin)
         self.bus.serve(self.key(keys.EXEC_EXECUTE), keys.EXEC_EXECUTE, self.execute)
         self.bus.serve(self.key(keys.EXEC_ABORT), keys.EXEC_ABORT, self.abort)
         self.bus.serve(self.key(keys.EXEC_RESET), keys.EXEC_RESET, self.reset)
+        self.bus.serve(self.key(keys.EXEC_SYNC), keys.EXEC_SYNC, self.sync)
         self.bus.watch_alive("control", self._on_control)
 
     async def stop(self) -> None:
@@ -248,6 +260,7 @@ class ExecutorService(Service):
             self.last = observation
             self.last_divergence = None
             self._controllers = set(self._controllers_alive)
+            self._publish_world(backend, observation)
         log.info(
             "episode %s begins on backend %s at v%d (controlled by %s)",
             grant.episode_id,
@@ -291,6 +304,8 @@ class ExecutorService(Service):
                 raise SafetyError(f"episode {self.episode_id} is halted: {self.halted}")
             self.moving = True
             self._motion_ended.clear()
+            if self.last is not None:
+                self._publish_world(backend, self.last, moving=True)
             try:
                 observation: Observation = await self._worker.run(
                     backend.execute, segment, grant.gripper, trajectory
@@ -304,6 +319,7 @@ class ExecutorService(Service):
                 self.moving = False
                 self._motion_ended.set()
             self.last = observation
+            self._publish_world(backend, observation)
             divergence = self._divergence(observation, request.predicted)
             self.last_divergence = divergence
             if observation.aborted:
@@ -354,10 +370,7 @@ class ExecutorService(Service):
     def _diverged(self, divergence: Divergence, observation: Observation, predicted: TwinState) -> str:
         """Why the world no longer matches the twin's committed prediction, or ""."""
         reasons = []
-        if (
-            divergence.tcp_m > self.config.divergence_tcp
-            or divergence.objects_m > self.config.divergence_objects
-        ):
+        if divergence.tcp_m > self.config.divergence_tcp or divergence.objects_m > self.objects_limit:
             reasons.append(
                 f"TCP {divergence.tcp_m * 1000:.0f} mm, "
                 f"{divergence.worst_object or 'objects'} {divergence.objects_m * 1000:.0f} mm"
@@ -385,6 +398,50 @@ class ExecutorService(Service):
                     if error > worst:
                         worst, worst_name = error, body.name
         return Divergence(tcp_m=tcp, tcp_rad=turn, objects_m=worst, worst_object=worst_name)
+
+    def _publish_world(self, backend: RobotBackend, observation: Observation, moving: bool = False) -> None:
+        """The simulated world's truth, for the ``sim`` perception source (nothing for a robot or a dry run)."""
+        scene = backend.world_scene()
+        if scene is None or observation.bodies is None or self.episode_id is None:
+            return
+        self._world_seq += 1
+        self.bus.publish(
+            self.key(keys.EXEC_WORLD),
+            keys.EXEC_WORLD,
+            WorldState(
+                episode_id=self.episode_id,
+                seq=self._world_seq,
+                stamp=time.time(),
+                moving=moving,
+                scene=scene,
+                joints=[] if observation.joints is None else [float(q) for q in observation.joints],
+                tcp=observation.tcp,
+                attached=observation.attached,
+                bodies=observation.bodies,
+            ),
+        )
+
+    async def sync(self, request: SyncRequest) -> SyncReply:
+        """The twin re-registered bodies between steps: move the version chain on (old grants are void)."""
+        grant = request.grant
+        self._verify(grant, "resync")
+        if tokens.state_digest(request.state) != grant.state_digest:
+            raise TokenError("the state sent is not the state the twin committed with this resync grant")
+        async with self._motion:
+            if self.episode_id is None:
+                raise SafetyError("no episode has begun on this executor")
+            if grant.episode_id != self.episode_id:
+                raise TokenError(
+                    f"the grant is for episode {grant.episode_id}, the executor runs {self.episode_id}"
+                )
+            if grant.from_version != self.version:
+                raise TokenError(
+                    f"the resync starts at v{grant.from_version}, the robot is at v{self.version} (stale or replayed)"
+                )
+            self._nonces.append(grant.nonce)
+            self.version = grant.to_version
+        log.info("episode %s: the twin re-registered, now at v%d", self.episode_id, self.version)
+        return SyncReply(version=self.version)
 
     def _refuse_if_faulted(self) -> None:
         if self.faulted:

@@ -68,3 +68,59 @@ class TwinConfig(ConfigModel):
         ge=0,
         description="at most this many extra steps after an action until a released body and the particles are at rest",
     )
+    resync: bool | None = Field(
+        None,
+        description="re-register bodies from observed poses between steps; default (unset): on when a "
+        "[[perception]] source is configured. The paper's behaviour is false (its sync is simulator-state "
+        "progression, not re-registration)",
+    )
+    resync_position: float = Field(
+        0.005, gt=0, description="an observation farther than this from the twin's body moves it, metres"
+    )
+    resync_rotation_deg: float = Field(
+        3.0,
+        gt=0,
+        description="an observation turned farther than this from the twin's body moves it, degrees",
+    )
+    resync_window: int = Field(
+        3,
+        ge=1,
+        le=50,
+        description="observations of a body (the latest frames) that must agree before it moves",
+    )
+    resync_frames: int = Field(
+        5,
+        ge=1,
+        le=100,
+        description="frames of every source a resync waits for (more than the window: a body missed in one frame "
+        "still has its window)",
+    )
+    resync_agreement: float = Field(
+        0.005, gt=0, description="every observation in the window within this of their median, metres"
+    )
+    resync_agreement_deg: float = Field(
+        3.0,
+        gt=0,
+        description="every observation in the window within this of their mean orientation, degrees",
+    )
+    resync_min_confidence: float = Field(
+        0.5, ge=0, le=1, description="observations less confident than this are ignored"
+    )
+    resync_max_correction: float = Field(
+        0.10,
+        gt=0,
+        description="safety bound: a correction farther than this halts the episode instead (metres); with "
+        "re-sync on, the executor's object divergence monitor uses it too",
+    )
+    resync_max_correction_deg: float = Field(
+        45.0, gt=0, le=180, description="safety bound on a correction's rotation, degrees (past it: halt)"
+    )
+    resync_wait_s: float = Field(
+        0.6,
+        ge=0,
+        le=10,
+        description="how long a resync waits for a window of fresh frames from every source it has heard",
+    )
+    resync_settle_steps: int = Field(
+        20, ge=0, description="physics steps after moving bodies (an observed pose a little inside another)"
+    )

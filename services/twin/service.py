@@ -2,17 +2,24 @@
 
 from __future__ import annotations
 
+import asyncio
+import time
 from typing import Any
 
 from services.config import ProjectConfig
+from services.twin.resync import ObservationBuffer
 from services.twin.twin import DigitalTwin
 from shared import keys, tokens
 from shared.bus import Bus
+from shared.errors import StateError
 from shared.messages import (
     FilterReply,
     FilterRequest,
+    PerceptionFrame,
     ResetReply,
     ResetRequest,
+    ResyncReply,
+    ResyncRequest,
     RollbackReply,
     RollbackRequest,
     SceneReply,
@@ -33,6 +40,9 @@ class TwinService(Service):
         # PyBullet is not thread-safe: every twin operation runs on this one thread, in arrival order,
         # while the asyncio loop stays free to answer health queries.
         self._worker = SerialWorker("twin-sim")
+        self.observations = ObservationBuffer()
+        self.resync_enabled = config.resync_enabled
+        self.resyncs = 0  # re-registrations that moved a body
 
     async def start(self) -> None:
         self.bus.serve(self.key(keys.TWIN_RESET), keys.TWIN_RESET, self.reset)
@@ -40,6 +50,13 @@ class TwinService(Service):
         self.bus.serve(self.key(keys.TWIN_VALIDATE), keys.TWIN_VALIDATE, self.validate)
         self.bus.serve(self.key(keys.TWIN_SCENE), keys.TWIN_SCENE, self.scene)
         self.bus.serve(self.key(keys.TWIN_ROLLBACK), keys.TWIN_ROLLBACK, self.rollback)
+        self.bus.serve(self.key(keys.TWIN_RESYNC), keys.TWIN_RESYNC, self.resync)
+        if self.resync_enabled:
+            self.bus.subscribe(keys.perception_pattern(self.bus.cell), PerceptionFrame, self._on_frame)
+
+    async def _on_frame(self, _key: str, frame: PerceptionFrame) -> None:
+        # Buffered only: frames are read between steps, on the twin's thread, when control asks (``resync``).
+        self.observations.add(frame)
 
     async def stop(self) -> None:
         await self._worker.run(self.twin.close)
@@ -69,6 +86,31 @@ class TwinService(Service):
         self._publish_state(reply.state)
         return reply
 
+    async def resync(self, request: ResyncRequest) -> ResyncReply:
+        """Between steps: wait briefly for a window of frames captured after ``request.after``, then re-register."""
+        if not self.resync_enabled:
+            raise StateError(
+                "re-registration is off here: set [twin] resync = true (or configure a [[perception]] source)"
+            )
+        started = time.monotonic()
+        window = max(self.config.twin.resync_frames, self.config.twin.resync_window)
+        deadline = started + self.config.twin.resync_wait_s
+        while True:
+            heard = self.observations.sources()
+            frames = self.observations.since(request.after, request.episode_id)
+            # Every source heard lately has a window of fresh frames (none heard: nothing to wait for).
+            if all(len(frames.get(s, [])) >= window for s in heard):
+                break
+            if time.monotonic() >= deadline:
+                break
+            await asyncio.sleep(0.005)
+        reply: ResyncReply = await self._worker.run(self.twin.resync, request, frames)
+        reply.waited_ms = (time.monotonic() - started) * 1000
+        if reply.grant is not None:
+            self.resyncs += 1
+            self._publish_state(reply.state)
+        return reply
+
     async def scene(self, _: SceneRequest) -> SceneReply:
         def current() -> SceneReply:
             if self.twin.world is None:
@@ -78,4 +120,10 @@ class TwinService(Service):
         return await self._worker.run(current)
 
     def health_detail(self) -> dict[str, str | int | float | bool | None]:
-        return {"episode": self.twin.episode_id or None, "version": self.twin.version}
+        return {
+            "episode": self.twin.episode_id or None,
+            "version": self.twin.version,
+            "resync": self.resync_enabled,
+            "resyncs": self.resyncs,
+            "perception_sources": ",".join(self.observations.sources()) or None,
+        }

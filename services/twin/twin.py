@@ -26,6 +26,7 @@ import numpy as np
 
 from services.twin.config import TwinConfig
 from services.twin.real2sim import Real2SimImporter, same_geometry
+from services.twin.resync import held_grasp, plan_corrections
 from services.twin.sweep import SweepScene
 from shared import tasks, tokens
 from shared.errors import KinematicsError, StaleStateError, TaskError
@@ -35,8 +36,11 @@ from shared.messages import (
     FilterOutcome,
     FilterReply,
     FilterRequest,
+    PerceptionFrame,
     Proposal,
     ResetReply,
+    ResyncReply,
+    ResyncRequest,
     RollbackReply,
     RollbackRequest,
     SceneSpec,
@@ -452,6 +456,64 @@ class DigitalTwin:
             request.reason,
         )
         return RollbackReply(state=self.snapshot())
+
+    def resync(self, request: ResyncRequest, frames: dict[str, list[PerceptionFrame]]) -> ResyncReply:
+        """Re-register bodies from observations (``services.twin.resync``); between steps only.
+
+        Articulated links are left to their joints (a pose observation of a drawer is not re-registered). Moving any
+        body commits a new version with a ``resync`` grant; the state before it can no longer be rolled back to.
+        """
+        self._check_version(request.episode_id, request.version)
+        world = self._world()
+        poses = {n: world.pose(n) for n in world.movable() if world.specs[n].joint is None}
+        plan = plan_corrections(frames, poses, world.attached, self.config)
+        count = sum(len(f) for f in frames.values())
+        if plan.halt:
+            log.warning("episode %s: %s", self.episode_id, plan.halt)
+            return ResyncReply(state=self.snapshot(), halt=plan.halt, frames=count)
+        if not plan.moves:
+            detail = "; ".join(plan.notes) or (
+                "no frames captured since the step" if not count else "every observation agrees with the twin"
+            )
+            return ResyncReply(state=self.snapshot(), frames=count, detail=detail)
+        tcp = world.tcp_matrix()
+        for found, correction in plan.moves:
+            world.set_pose(found.body, found.position, found.orientation)
+            world.set_velocity(found.body, np.zeros(3), np.zeros(3))
+            if correction.held:
+                # It slipped: the hand holds it where it was seen, and the constraint holds it there from now on.
+                world.restore_attachment(found.body, held_grasp(tcp, found), physical=True)
+        world.step(self.config.resync_settle_steps)
+        from_version = self.version
+        self._drop_undo(world)
+        self.version += 1
+        state = self.snapshot()
+        grant = tokens.issue(
+            self._secret,
+            kind="resync",
+            cell=self.cell,
+            episode_id=self.episode_id,
+            scene_id=world.scene_id,
+            from_version=from_version,
+            to_version=self.version,
+            state=state,
+        )
+        log.info(
+            "episode %s: re-registered %s (v%d -> v%d)",
+            self.episode_id,
+            ", ".join(
+                f"{c.body} {c.position_m * 1000:.0f} mm/{c.rotation_deg:.1f} deg" for _, c in plan.moves
+            ),
+            from_version,
+            self.version,
+        )
+        return ResyncReply(
+            state=state,
+            corrections=[c for _, c in plan.moves],
+            grant=grant,
+            frames=count,
+            detail="; ".join(plan.notes),
+        )
 
     def _drop_undo(self, world: World) -> None:
         if self._undo is not None:

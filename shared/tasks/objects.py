@@ -20,7 +20,7 @@ from pydantic import Field, PrivateAttr, model_validator
 from shared.config import PROJECT_ROOT, ConfigModel
 from shared.errors import TaskError
 from shared.geometry import matrix_pose, pose_matrix, quat_from_yaw
-from shared.messages import MAX_PARTS, BodySpec, JointSpec, MeshSpec, PartSpec, Pose
+from shared.messages import MAX_PARTS, BodySpec, JointSpec, MarkerSpec, MeshSpec, PartSpec, Pose
 from shared.sim import assets, ur5e
 from shared.sim.shapes import grip_distance, half_height
 
@@ -67,6 +67,11 @@ class ObjectBase(ConfigModel):
         description="jaw closing direction in the object's frame (deg from its x axis); default: short side",
     )
     yaw_symmetry_deg: float | None = Field(None, gt=0, le=360, description="yaw period of the object's shape")
+    marker: MarkerSpec | None = Field(
+        None,
+        description="an ArUco marker printed on the object (id, size; pose in the object's frame, default: the "
+        "centre of its top face): what the aruco perception source sees",
+    )
 
     @model_validator(mode="after")
     def _ranges(self) -> ObjectBase:
@@ -101,6 +106,7 @@ class ObjectBase(ConfigModel):
                 parts=parts or [],
                 envelope=shape,  # type: ignore[arg-type]
                 grip=self.grip(),
+                marker=self.marker,
             )
         ]
 

@@ -123,6 +123,8 @@ async def _run(args: argparse.Namespace, run_id: str, out: Path) -> dict[str, An
         "started": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
     }
     services = ("twin", "executor", "evaluator", "fusion") + (() if args.no_render else ("render",))
+    if base.resync_enabled:
+        services += ("perception",)  # the observed poses the twin re-registers from
     cells: list[tuple[ProjectConfig, Supervisor | None]] = []
     with EpisodeStore(out / "episodes.sqlite") as store:
         hub = await Bus.connect(ZenohSettings(mode="peer", connect=[], listen=[hub_endpoint]), "bench")

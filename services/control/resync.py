@@ -1,0 +1,56 @@
+"""Between steps: ask the twin to re-register from observed poses, and move the executor's version chain with it.
+
+Control asks after the episode began and after every step that moved the robot (the world changed), before the next
+step plans: never while a filter or a validation runs. The twin answers what it corrected (recorded on the step that
+plans from the corrected state) and a ``resync`` grant; the executor takes the grant and moves its version on, so
+every grant for the old version is void. A correction past the twin's safety bound halts the episode.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from services.config import ProjectConfig
+from shared import keys
+from shared.bus import Bus
+from shared.messages import ResyncRequest, SyncRequest, TwinState
+
+
+@dataclass
+class ResyncOutcome:
+    state: TwinState
+    record: dict[str, Any] = field(default_factory=dict)
+    halt: str = ""
+
+
+async def resync(
+    bus: Bus, config: ProjectConfig, episode_id: str, state: TwinState, after: float
+) -> ResyncOutcome:
+    twin = config.twin
+    reply = await bus.request(
+        keys.TWIN_RESYNC.key(config.cell, twin.instance),
+        keys.TWIN_RESYNC,
+        ResyncRequest(episode_id=episode_id, version=state.version, after=after),
+        timeout=config.control.twin_timeout_s + twin.resync_wait_s,
+    )
+    record: dict[str, Any] = {
+        "corrections": [c.model_dump() for c in reply.corrections],
+        "frames": reply.frames,
+        "waited_ms": round(reply.waited_ms, 1),
+        "detail": reply.detail,
+        "from_version": state.version,
+        "to_version": reply.state.version,
+    }
+    if reply.halt:
+        record["halt"] = reply.halt
+        return ResyncOutcome(state, record, reply.halt)
+    if reply.grant is not None:
+        synced = await bus.request(
+            keys.EXEC_SYNC.key(config.cell, config.executor.instance),
+            keys.EXEC_SYNC,
+            SyncRequest(grant=reply.grant, state=reply.state),
+            timeout=config.control.executor_timeout_s,
+        )
+        record["executor_version"] = synced.version
+    return ResyncOutcome(reply.state, record)

@@ -1,0 +1,102 @@
+"""``[[perception]]``: the perception sources, one service instance each (its ``name`` is the instance)."""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+from pydantic import Field, model_validator
+
+from shared.config import ConfigModel
+from shared.sim import cell
+
+Vec3 = tuple[float, float, float]
+Quat = tuple[float, float, float, float]
+
+
+class Intrinsics(ConfigModel):
+    """The pinhole camera of a calibration (OpenCV's camera matrix and distortion, in pixels)."""
+
+    fx: float = Field(gt=0)
+    fy: float = Field(gt=0)
+    cx: float
+    cy: float
+    distortion: list[float] = Field(
+        default_factory=lambda: [0.0, 0.0, 0.0, 0.0, 0.0],
+        description="OpenCV's k1, k2, p1, p2[, k3[, k4, k5, k6]] as cv2.calibrateCamera returns them",
+    )
+    width: int | None = Field(None, ge=16, description="the image size calibrated (frames must match it)")
+    height: int | None = Field(None, ge=16)
+
+    @model_validator(mode="after")
+    def _distortion(self) -> Intrinsics:
+        if len(self.distortion) not in (4, 5, 8, 12, 14):
+            raise ValueError(f"distortion: OpenCV takes 4, 5, 8, 12 or 14 values, got {len(self.distortion)}")
+        return self
+
+
+class Extrinsic(ConfigModel):
+    """The camera's pose in the robot's Base frame (hand-eye calibration), OpenCV camera axes (z forward, y down)."""
+
+    position: Vec3
+    orientation: Quat = Field(description="quaternion (x, y, z, w) of the camera frame in the Base frame")
+
+    @model_validator(mode="after")
+    def _unit(self) -> Extrinsic:
+        norm = math.sqrt(sum(v * v for v in self.orientation))
+        if not 0.99 < norm < 1.01:
+            raise ValueError(f"orientation: a unit quaternion (x, y, z, w) is needed, its norm is {norm:.3f}")
+        return self
+
+
+class PerceptionConfig(ConfigModel):
+    name: str = Field(pattern=r"^[a-z0-9][a-z0-9_-]*$", description="the source's name: its instance and key")
+    source: Literal["sim", "aruco"] = Field(
+        description="sim: the simulated world's truth with noise; aruco: markers seen by a camera"
+    )
+    rate_hz: float = Field(30.0, gt=0, le=240, description="captures per second")
+    latency_s: float = Field(0.02, ge=0, le=5, description="sim: delay from capture to publication, s")
+    position_noise: float = Field(0.001, ge=0, description="sim: std of the position error per axis, m")
+    rotation_noise_deg: float = Field(0.5, ge=0, description="sim: std of the rotation error, degrees")
+    dropout: float = Field(
+        0.05, ge=0, le=1, description="sim: chance that a visible body is missed in a frame"
+    )
+    camera_position: Vec3 = Field(
+        (0.0, 1.2, 1.55),
+        description="sim: the camera's eye in the world frame; a body whose centre it cannot see is not observed",
+    )
+    confidence: float = Field(0.9, ge=0, le=1, description="sim: the confidence every observation carries")
+    seed: int = Field(0, description="sim: noise seed (mixed with the episode)")
+    # aruco
+    capture: str | int | None = Field(
+        None,
+        description="aruco: what cv2.VideoCapture opens: a device index (0), a file, an image sequence "
+        "(frames/%03d.png) or a stream URL",
+    )
+    dictionary: str = Field("DICT_4X4_50", description="aruco: the cv2.aruco predefined dictionary")
+    intrinsics: Intrinsics | None = Field(None, description="aruco: the camera's calibration")
+    extrinsic: Extrinsic | None = Field(
+        None, description="aruco: the camera's pose in the robot's Base frame"
+    )
+    base_position: Vec3 = Field(cell.ROBOT_BASE, description="the robot's Base frame origin in the world, m")
+    base_yaw_deg: float = Field(
+        math.degrees(cell.ROBOT_BASE_YAW), description="the Base frame's rotation about world z, degrees"
+    )
+    upright: bool = Field(
+        True,
+        description="aruco: markers face up (printed on top faces): of a small marker's two near-equal poses, "
+        "take the one facing up",
+    )
+    min_side_px: float = Field(
+        12.0,
+        gt=0,
+        description="aruco: a marker smaller than this (pixels a side) is reported at low confidence",
+    )
+
+    @model_validator(mode="after")
+    def _aruco(self) -> PerceptionConfig:
+        if self.source == "aruco":
+            missing = [f for f in ("capture", "intrinsics", "extrinsic") if getattr(self, f) is None]
+            if missing:
+                raise ValueError(f"an aruco source needs {', '.join(missing)} (source {self.name!r})")
+        return self

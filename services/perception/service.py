@@ -1,0 +1,135 @@
+"""A perception source as a Zenoh service: captures at its rate, publishes ``ag/<cell>/perception/<name>/poses``.
+
+``sim`` follows the executor's world publications (``ag/<cell>/executor/<instance>/world``) and publishes noisy, partial,
+delayed observations of them; ``aruco`` reads camera frames (``cv2.VideoCapture``) and follows the twin's scene
+(``ag/<cell>/twin/*/state``, the scene queried from the twin on a new one) for the markers to look for. PyBullet
+and OpenCV work runs on one worker thread; the asyncio loop only schedules captures and publications.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+
+from services.config import ProjectConfig
+from services.perception.aruco import ArucoSource
+from services.perception.config import PerceptionConfig
+from services.perception.simsource import SimSource
+from shared import keys
+from shared.bus import Bus
+from shared.errors import AGError, ConfigError
+from shared.messages import PerceptionFrame, SceneSpec, TwinState, WorldState
+from shared.mirror import StateFollower
+from shared.service import SerialWorker, Service
+
+log = logging.getLogger("ag.perception")
+
+
+class PerceptionService(Service):
+    name = "perception"
+
+    def __init__(self, bus: Bus, instance: str, config: ProjectConfig) -> None:
+        super().__init__(bus, instance)
+        entry = next((p for p in config.perception if p.name == instance), None)
+        if entry is None:
+            raise ConfigError(
+                f"no [[perception]] entry named {instance!r} (configured: {[p.name for p in config.perception]})"
+            )
+        self.entry: PerceptionConfig = entry
+        self.executor_instance = config.executor.instance
+        self._worker = SerialWorker(f"perception-{instance}")
+        self.sim = SimSource(entry) if entry.source == "sim" else None
+        self.aruco = ArucoSource(entry) if entry.source == "aruco" else None
+        self._follower: StateFollower | None = None
+        self._loop_task: asyncio.Task[None] | None = None
+        self.published = 0
+        self.last_error = ""
+
+    async def start(self) -> None:
+        if self.sim is not None:
+            self.bus.subscribe(keys.EXEC_WORLD.key(self.cell, self.executor_instance), WorldState, self._on_world)
+        else:
+            self._follower = StateFollower(
+                self.bus, wait_s=0.0, timeout_s=5.0, on_scene=self._on_scene, on_state=self._on_state
+            )
+            self._follower.start()
+        self._loop_task = asyncio.get_running_loop().create_task(self._run())
+
+    async def stop(self) -> None:
+        if self._loop_task is not None:
+            self._loop_task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._loop_task
+        source = self.sim or self.aruco
+        if source is not None:
+            await self._worker.run(source.close)
+        self._worker.shutdown()
+
+    async def _on_world(self, _key: str, truth: WorldState) -> None:
+        if self.sim is not None:
+            self.sim.update(truth)
+
+    async def _on_scene(self, scene: SceneSpec) -> None:
+        if self.aruco is not None:
+            await self._worker.run(self.aruco.set_scene, scene, self.aruco.episode_id)
+
+    async def _on_state(self, state: TwinState) -> None:
+        if self.aruco is not None:
+            self.aruco.episode_id = state.episode_id
+
+    def _capture(self) -> PerceptionFrame | None:
+        """One capture on the worker thread: the sim's view of the world, or one camera frame."""
+        stamp = time.time()
+        if self.sim is not None:
+            return self.sim.capture(stamp)
+        if self.aruco is None or not self.aruco.markers:
+            if self.aruco is not None:
+                self.aruco.read()  # keep the camera's buffer fresh while no scene is known
+            return None
+        image = self.aruco.read()
+        if image is None:
+            return None
+        return self.aruco.observe(image, time.time())
+
+    async def _run(self) -> None:
+        period = 1.0 / self.entry.rate_hz
+        latency = self.entry.latency_s if self.sim is not None else 0.0
+        loop = asyncio.get_running_loop()
+        next_at = loop.time()
+        while True:
+            try:
+                frame = await self._worker.run(self._capture)
+            except AGError as exc:
+                # A camera that cannot be opened or a bad frame: said in health and the log, the service goes on.
+                if exc.message != self.last_error:
+                    log.error("%s", exc.message)
+                self.last_error = exc.message
+                frame = None
+            if frame is not None:
+                loop.call_later(latency, self._publish, frame)
+            next_at += period
+            delay = next_at - loop.time()
+            if delay < 0:
+                next_at = loop.time()  # fell behind (a slow frame): no burst to catch up
+            await asyncio.sleep(max(0.0, delay))
+
+    def _publish(self, frame: PerceptionFrame) -> None:
+        if self.bus.closed:
+            return
+        self.bus.publish(self.key(keys.PERCEPTION_POSES), keys.PERCEPTION_POSES, frame)
+        self.published += 1
+
+    def health_detail(self) -> dict[str, str | int | float | bool | None]:
+        detail: dict[str, str | int | float | bool | None] = {
+            "source": self.entry.source,
+            "rate_hz": self.entry.rate_hz,
+            "published": self.published,
+            "error": self.last_error or None,
+        }
+        if self.sim is not None:
+            detail["hidden"] = ",".join(self.sim.hidden) or None
+        if self.aruco is not None:
+            detail["markers"] = len(self.aruco.markers)
+        return detail

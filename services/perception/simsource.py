@@ -1,0 +1,119 @@
+"""The ``sim`` perception source: the simulated world's true poses as a camera would report them.
+
+The executor's ``sim`` backend publishes its world's truth (``ag/<cell>/executor/<instance>/world``); this source
+looks at it through a modelled camera: only bodies whose centre the camera can see (a ray from the eye, in a
+collision copy of the world's own scene) are observed, each frame misses a visible body with probability
+``dropout``, positions get Gaussian noise per axis and orientations a random rotation of Gaussian angle, and the
+frame is published ``latency_s`` after its capture. While the world moves (a segment running) nothing is captured:
+the twin re-registers from a world at rest only. So the twin never gets the world's truth for free.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+
+import numpy as np
+
+from services.perception.config import PerceptionConfig
+from shared.geometry import quat_from_axis_angle, quat_multiply
+from shared.messages import ObservedPose, PerceptionFrame, Pose, WorldState
+from shared.sim.bullet import pb
+from shared.sim.world import World
+
+
+class SimSource:
+    """Turns the world's latest published truth into noisy, partial observations (one PyBullet client, one thread)."""
+
+    def __init__(self, config: PerceptionConfig) -> None:
+        self.config = config
+        self.truth: WorldState | None = None
+        self._world: World | None = None
+        self._scene_key = ""
+        self._rng = np.random.default_rng(config.seed)
+        self._seq = 0
+        self.hidden: list[str] = []  # bodies the camera could not see in the last capture
+
+    def update(self, truth: WorldState) -> None:
+        """Take a new publication of the world (newer than the last one of the same episode)."""
+        current = self.truth
+        if current is not None and current.episode_id == truth.episode_id and truth.seq <= current.seq:
+            return
+        if current is None or current.episode_id != truth.episode_id:
+            digest = hashlib.sha256(f"{self.config.seed}|{truth.episode_id}".encode()).digest()
+            self._rng = np.random.default_rng(int.from_bytes(digest[:8], "little"))
+        self.truth = truth
+
+    def close(self) -> None:
+        if self._world is not None:
+            self._world.close()
+            self._world = None
+
+    def _geometry(self, truth: WorldState) -> World:
+        """A copy of the world's scene posed as the truth says, for the camera's line of sight."""
+        key = f"{truth.episode_id}|{truth.scene.task}|{truth.scene.seed}"
+        if self._world is None or key != self._scene_key:
+            self.close()
+            self._world = World(truth.scene)
+            self._scene_key = key
+        world = self._world
+        if truth.joints:
+            world.set_joints(np.asarray(truth.joints, dtype=np.float64))
+        for body in truth.bodies:
+            if body.name not in world.ids:
+                continue
+            if world.links[body.name] >= 0:
+                if body.joint is not None:
+                    world.set_joint(body.name, body.joint)
+            else:
+                world.set_pose(body.name, np.array(body.position), np.array(body.orientation))
+        return world
+
+    def visible(self, truth: WorldState) -> set[str]:
+        """Bodies whose centre the camera sees: the first thing a ray from the eye hits is the body itself."""
+        world = self._geometry(truth)
+        names = [b.name for b in truth.bodies if b.name in world.ids]
+        if not names:
+            return set()
+        eye = [float(v) for v in self.config.camera_position]
+        hits = pb.rayTestBatch(
+            [eye] * len(names),
+            [[float(v) for v in b.position] for b in truth.bodies if b.name in world.ids],
+            physicsClientId=world.client,
+        )
+        seen = set()
+        for name, hit in zip(names, hits, strict=True):
+            body_id, link = hit[0], hit[1]
+            if body_id == world.ids[name] and (world.links[name] < 0 or link == world.links[name]):
+                seen.add(name)
+        return seen
+
+    def capture(self, stamp: float) -> PerceptionFrame:
+        """One frame at ``stamp``. With no world at rest to look at (none yet, or a segment running) it is empty and
+        names no episode: it tells the twin the source is alive, and never counts toward a re-registration."""
+        truth = self.truth
+        config, rng = self.config, self._rng
+        self._seq += 1
+        if truth is None or truth.moving:
+            return PerceptionFrame(source=config.name, seq=self._seq, stamp=stamp)
+        seen = self.visible(truth)
+        self.hidden = sorted(b.name for b in truth.bodies if b.name not in seen)
+        poses = []
+        for body in truth.bodies:
+            if body.name not in seen or rng.random() < config.dropout:
+                continue
+            position = np.array(body.position) + rng.normal(0.0, config.position_noise, 3)
+            axis = rng.normal(size=3)
+            angle = math.radians(float(rng.normal(0.0, config.rotation_noise_deg)))
+            turn = quat_from_axis_angle(axis / (np.linalg.norm(axis) or 1.0), angle)
+            orientation = quat_multiply(turn, np.array(body.orientation))
+            poses.append(
+                ObservedPose(
+                    body=body.name,
+                    pose=Pose(position=tuple(position), orientation=tuple(orientation)),
+                    confidence=config.confidence,
+                )
+            )
+        return PerceptionFrame(
+            source=config.name, seq=self._seq, stamp=stamp, episode_id=truth.episode_id, poses=poses
+        )

@@ -1,0 +1,163 @@
+"""Re-registration from observed poses, between steps: the twin's belief about the world follows what is seen.
+
+The paper's "sync" is simulator-state progression only: the twin never looks at the world again, and a divergence
+halts the episode although nothing is wrong but the twin's belief. Here perception sources (``services.perception``)
+publish observed poses; control asks the twin to re-register between steps (never during a filter or a validation:
+the twin's one worker thread runs one operation at a time, and control asks only after a step's execution).
+
+A body moves when an observation of it is confident (``resync_min_confidence``), agrees with itself over the latest
+``resync_window`` observations (each within ``resync_agreement`` / ``resync_agreement_deg`` of their median), and
+disagrees with the twin beyond ``resync_position`` / ``resync_rotation_deg``. A held body is corrected relative to the
+gripper: the grasp transform becomes the observed one (it slipped), so every later rigid transfer (paper Eq. 4) uses
+where the object really is in the hand. A correction past ``resync_max_correction`` / ``resync_max_correction_deg``
+is not applied: the episode halts with the reason (re-registration explains the world, it never hides a fault).
+Any correction bumps the state version and issues a ``resync`` grant: the executor moves its version chain on with
+it, so every grant for the old version is void.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.twin.config import TwinConfig
+from shared.geometry import invert, pose_matrix, quat_angle
+from shared.messages import Correction, PerceptionFrame
+
+KEEP_FRAMES = 64  # per source: a few seconds at a camera's rate, far more than any window
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """A body's pose that a source saw consistently over the window."""
+
+    body: str
+    source: str
+    position: np.ndarray
+    orientation: np.ndarray
+    count: int
+
+
+class ObservationBuffer:
+    """The latest frames of every perception source (filled by the service's subscription, read on the twin's thread).
+
+    Appends and reads of a ``deque`` are atomic in CPython; readers take a copy (``list``) before iterating.
+    """
+
+    def __init__(self, keep: int = KEEP_FRAMES) -> None:
+        self._keep = keep
+        self._frames: dict[str, deque[PerceptionFrame]] = {}
+        self._heard: dict[str, float] = {}  # source -> monotonic time of its last frame
+
+    def add(self, frame: PerceptionFrame) -> None:
+        frames = self._frames.get(frame.source)
+        if frames is None:
+            frames = self._frames.setdefault(frame.source, deque(maxlen=self._keep))
+        frames.append(frame)
+        self._heard[frame.source] = time.monotonic()
+
+    def sources(self, within_s: float = 5.0) -> list[str]:
+        """Sources heard in the last ``within_s`` seconds (a source that stopped is not waited for)."""
+        now = time.monotonic()
+        return sorted(s for s, t in self._heard.items() if now - t <= within_s)
+
+    def since(self, after: float, episode_id: str) -> dict[str, list[PerceptionFrame]]:
+        """Every source's frames of this episode captured after ``after``, oldest first (a frame naming no episode
+        only says its source is alive)."""
+        out: dict[str, list[PerceptionFrame]] = {}
+        for source, frames in list(self._frames.items()):
+            kept = [f for f in list(frames) if f.stamp > after and f.episode_id == episode_id]
+            if kept:
+                out[source] = sorted(kept, key=lambda f: f.stamp)
+        return out
+
+
+def estimate(frames: list[PerceptionFrame], body: str, config: TwinConfig) -> Estimate | str | None:
+    """The body's consistent pose over the window of the latest confident observations.
+
+    None: too few observations (not seen, or hidden); a string: seen, but the observations disagree (why).
+    """
+    observed = [
+        p for f in frames for p in f.poses if p.body == body and p.confidence >= config.resync_min_confidence
+    ]
+    if len(observed) < config.resync_window:
+        return None
+    window = observed[-config.resync_window :]
+    positions = np.array([p.pose.position for p in window], dtype=np.float64)
+    median = np.median(positions, axis=0)
+    spread = float(np.linalg.norm(positions - median, axis=1).max())
+    if spread > config.resync_agreement:
+        return f"{body}: observations {spread * 1000:.0f} mm apart"
+    quats = np.array([p.pose.orientation for p in window], dtype=np.float64)
+    quats /= np.linalg.norm(quats, axis=1, keepdims=True)
+    # q and -q are one rotation: align every sign with the first before averaging.
+    quats *= np.where(quats @ quats[0] < 0, -1.0, 1.0)[:, None]
+    mean = quats.mean(axis=0)
+    mean /= np.linalg.norm(mean)
+    turn = max(math.degrees(quat_angle(q, mean)) for q in quats)
+    if turn > config.resync_agreement_deg:
+        return f"{body}: observations {turn:.1f} deg apart"
+    return Estimate(body, frames[-1].source, median, mean, len(window))
+
+
+@dataclass
+class Plan:
+    """What a re-registration would do: the corrections, or why it halts instead, and what was left alone."""
+
+    moves: list[tuple[Estimate, Correction]]
+    halt: str
+    notes: list[str]
+
+
+def plan_corrections(
+    frames: dict[str, list[PerceptionFrame]],
+    poses: dict[str, tuple[np.ndarray, np.ndarray]],
+    held: str | None,
+    config: TwinConfig,
+) -> Plan:
+    """Compare each body's consistent observation (first source by name that has one) with the twin's pose."""
+    moves: list[tuple[Estimate, Correction]] = []
+    halts: list[str] = []
+    notes: list[str] = []
+    for name, (position, orientation) in poses.items():
+        found: Estimate | None = None
+        for source in sorted(frames):
+            result = estimate(frames[source], name, config)
+            if isinstance(result, str):
+                notes.append(f"{source}: {result}")
+            elif result is not None:
+                found = result
+                break
+        if found is None:
+            continue
+        moved = float(np.linalg.norm(found.position - position))
+        turned = math.degrees(quat_angle(found.orientation, orientation))
+        if moved <= config.resync_position and turned <= config.resync_rotation_deg:
+            continue
+        if moved > config.resync_max_correction or turned > config.resync_max_correction_deg:
+            halts.append(
+                f"{name} seen by {found.source} {moved * 1000:.0f} mm / {turned:.0f} deg from the twin, over the "
+                f"safety bound (twin.resync_max_correction = {config.resync_max_correction * 1000:.0f} mm, "
+                f"twin.resync_max_correction_deg = {config.resync_max_correction_deg:.0f})"
+            )
+            continue
+        correction = Correction(
+            body=name,
+            source=found.source,
+            position_m=moved,
+            rotation_deg=turned,
+            held=name == held,
+            observations=found.count,
+        )
+        moves.append((found, correction))
+    halt = ("re-registration refused: " + "; ".join(halts)) if halts else ""
+    return Plan(moves=[] if halt else moves, halt=halt, notes=notes)
+
+
+def held_grasp(tcp: np.ndarray, found: Estimate) -> np.ndarray:
+    """The held body's new pose in the TCP frame: where the hand really holds it."""
+    return invert(tcp) @ pose_matrix(found.position, found.orientation)

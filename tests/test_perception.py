@@ -1,0 +1,101 @@
+"""The perception sources' own parts: the aruco source recovers a known pose from a rendered camera frame read
+through ``cv2.VideoCapture``; the sim source does not see what its camera cannot see; bad config names the field."""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from services.cli.bench.aruco import MarkedWorld, source_for, with_markers
+from services.config import load_project_config
+from services.executor.backends import SimWorldBackend
+from services.executor.config import SimWorldConfig
+from services.perception.config import PerceptionConfig
+from services.perception.simsource import SimSource
+from shared import tasks
+from shared.cameras import Camera, ViewSpec
+from shared.config import PROJECT_ROOT
+from shared.errors import ConfigError
+from shared.geometry import matrix_to_quat, pose_matrix, quat_angle, quat_from_yaw
+from shared.messages import WorldState
+
+
+def test_the_aruco_source_recovers_a_known_pose_from_a_rendered_image(tmp_path: Path):
+    scene = with_markers(tasks.load_task("sponge_stacking").reset(3))
+    marked = MarkedWorld(scene, tmp_path)
+    try:
+        truth = marked.body_pose("blue_sponge")
+        eye = truth[:3, 3] + np.array([0.15, 0.35, 0.45])  # a camera 0.6 m away, looking down at 50 degrees
+        camera = Camera(
+            ViewSpec(id=1, name="lab", eye=tuple(eye), target=tuple(truth[:3, 3]), fov_deg=45), 640, 480
+        )
+        image, _ = marked.render(camera, supersample=3)
+        cv2.imwrite(str(tmp_path / "frame_000.png"), image)
+        base = pose_matrix((0.0, -0.34, 0.7), quat_from_yaw(-math.pi / 2))
+        source = source_for(camera, base)
+        source.config = source.config.model_copy(update={"capture": str(tmp_path / "frame_%03d.png")})
+        source.set_scene(scene, "ep")
+        frame = source.read()  # the file, as a camera: cv2.VideoCapture on an image sequence
+        assert frame is not None and frame.shape == (480, 640, 3)
+        observed = {p.body: p for p in source.observe(frame, time.time()).poses}
+        assert "blue_sponge" in observed
+        seen = observed["blue_sponge"]
+        assert seen.confidence >= 0.9
+        error_mm = float(np.linalg.norm(np.array(seen.pose.position) - truth[:3, 3])) * 1000
+        error_deg = math.degrees(quat_angle(seen.pose.orientation, matrix_to_quat(truth[:3, :3])))
+        assert error_mm < 5.0 and error_deg < 2.0, (error_mm, error_deg)
+        source.close()
+    finally:
+        marked.close()
+
+
+def test_the_sim_source_sees_only_what_its_camera_can_see():
+    scene = tasks.load_task("sponge_stacking").reset(0)
+    backend = SimWorldBackend(SimWorldConfig())
+    try:
+        start = backend.begin(scene)
+        truth = WorldState(
+            episode_id="ep",
+            seq=1,
+            stamp=time.time(),
+            scene=backend.scene,
+            joints=[float(q) for q in start.joints],
+            tcp=start.tcp,
+            bodies=start.bodies,
+        )
+        seen = SimSource(PerceptionConfig(name="sim", source="sim", dropout=0.0))
+        seen.update(truth)
+        assert {p.body for p in seen.capture(time.time()).poses} == {"yellow_sponge", "blue_sponge"}
+        # A camera under the table sees neither sponge; a moving world is not looked at.
+        under = SimSource(
+            PerceptionConfig(name="sim", source="sim", dropout=0.0, camera_position=(0.0, 0.0, 0.2))
+        )
+        under.update(truth)
+        frame = under.capture(time.time())
+        assert frame.poses == [] and under.hidden == ["blue_sponge", "yellow_sponge"]
+        seen.update(truth.model_copy(update={"seq": 2, "moving": True}))
+        assert seen.capture(time.time()).episode_id == ""  # alive, but nothing to re-register from
+        seen.close()
+        under.close()
+    finally:
+        backend.close()
+
+
+@pytest.mark.parametrize(
+    ("override", "field"),
+    [
+        pytest.param(
+            'perception=[{name="cam", source="aruco"}]', "capture, intrinsics, extrinsic", id="aruco"
+        ),
+        pytest.param('perception=[{name="sim", source="sim", rate_hz=0}]', "rate_hz", id="rate"),
+        pytest.param("twin.resync_window=0", "resync_window", id="window"),
+    ],
+)
+def test_bad_perception_config_names_the_field(override, field):
+    with pytest.raises(ConfigError, match=field):
+        load_project_config(PROJECT_ROOT / "configs" / "default.toml", [override])

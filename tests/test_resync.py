@@ -1,0 +1,229 @@
+"""Re-registration from observed poses (issue 18), with real services on real Zenoh sessions.
+
+The twin moves a body when a confident, self-consistent observation disagrees with it, bumps its version and the
+executor, told by a ``resync`` grant, refuses every grant for the old version; a held body that slipped is corrected
+in the gripper's frame; a correction past the safety bound halts instead. The ``sim`` perception source looks at the
+executor's simulated world (the seam is the world's publication, no import); the test publishing frames itself on
+``ag/<cell>/perception/<source>/poses`` is a perception source as any other peer.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services.executor.service import ExecutorService
+from services.perception.service import PerceptionService
+from services.twin.config import TwinConfig
+from services.twin.service import TwinService
+from shared import keys
+from shared.bus import Bus
+from shared.errors import RemoteError
+from shared.geometry import invert, matrix_pose, pose_matrix, quat_angle, quat_from_axis_angle
+from shared.messages import (
+    BeginRequest,
+    ExecuteRequest,
+    FilterRequest,
+    ObservedPose,
+    PerceptionFrame,
+    Pose,
+    Proposal,
+    ResetRequest,
+    ResyncRequest,
+    RollbackRequest,
+    SyncRequest,
+    ValidateRequest,
+)
+from tests.conftest import eventually, make_config, twin_after
+
+TIMEOUT = 30.0
+NOISY = ("executor.sim.position_noise=0.01", "executor.sim.yaw_noise_deg=5")
+
+
+async def ask(bus: Bus, endpoint, request):
+    return await bus.request(endpoint.key("c0", "main"), endpoint, request, TIMEOUT)
+
+
+async def validated(bus: Bus, twin: TwinService, offset: tuple[float, float, float]):
+    tcp = np.array(twin.twin.snapshot().tcp.position)
+    filtered = await ask(
+        bus,
+        keys.TWIN_FILTER,
+        FilterRequest(
+            episode_id="ep1",
+            version=twin.twin.version,
+            stage=0,
+            proposals=[Proposal(id=1, target=tuple(tcp + np.array(offset)))],
+        ),
+    )
+    segment = filtered.outcomes[0].segment
+    return await ask(
+        bus, keys.TWIN_VALIDATE, ValidateRequest(episode_id="ep1", version=twin.twin.version, segment=segment)
+    )
+
+
+async def test_the_sim_source_re_registers_the_twin_and_the_old_grant_is_refused(
+    start_service, client_bus, tmp_path: Path, endpoint: str
+):
+    project = make_config(tmp_path, endpoint, *NOISY)
+    twin = await start_service(TwinService, "main", project)
+    executor = await start_service(ExecutorService, "main", project)
+    await start_service(PerceptionService, "sim", project)
+    reset = await ask(
+        client_bus, keys.TWIN_RESET, ResetRequest(episode_id="ep1", task="sponge_stacking", seed=0)
+    )
+    await ask(client_bus, keys.EXEC_BEGIN, BeginRequest(grant=reset.grant, scene=reset.scene, backend="sim"))
+    world = executor.backend.world
+
+    def gap() -> float:  # the twin's worst body against the world's truth
+        return max(
+            float(np.linalg.norm(twin.twin.world.pose(n)[0] - world.pose(n)[0])) for n in world.movable()
+        )
+
+    before = gap()
+    assert before > 0.01  # the world's reality gap (10 mm of noise per axis)
+    # A segment the twin validated at this version, that the robot did not run (the twin goes back, as control does
+    # when the executor refuses one): a grant for the old version.
+    old = await validated(client_bus, twin, (0.0, 0.0, 0.04))
+    assert old.ok
+    await ask(
+        client_bus,
+        keys.TWIN_ROLLBACK,
+        RollbackRequest(episode_id="ep1", from_version=old.state.version, to_version=reset.state.version),
+    )
+    # Only frames captured from now on count: the world is at rest since the begin.
+    reply = await ask(
+        client_bus,
+        keys.TWIN_RESYNC,
+        ResyncRequest(episode_id="ep1", version=reset.state.version, after=time.time()),
+    )
+    assert reply.grant is not None and reply.corrections, reply.detail
+    assert reply.state.version == reset.state.version + 1 == twin.twin.version
+    assert {c.source for c in reply.corrections} == {"sim"}
+    assert all(c.position_m > 0.005 or c.rotation_deg > 3 for c in reply.corrections)
+    assert gap() < 0.006 < before  # now within the source's noise (1 mm) and the threshold (5 mm)
+    synced = await ask(client_bus, keys.EXEC_SYNC, SyncRequest(grant=reply.grant, state=reply.state))
+    assert synced.version == reply.state.version == executor.version
+    with pytest.raises(RemoteError) as refused:
+        await ask(client_bus, keys.EXEC_EXECUTE, ExecuteRequest(validated=old.validated, predicted=old.state))
+    assert refused.value.code == "bad_token" and "stale" in refused.value.remote_message
+    with pytest.raises(RemoteError) as replayed:  # the resync grant itself is used up
+        await ask(client_bus, keys.EXEC_SYNC, SyncRequest(grant=reply.grant, state=reply.state))
+    assert replayed.value.code == "bad_token"
+    fresh = await validated(client_bus, twin, (0.0, 0.0, 0.04))  # planned from the re-registered state
+    assert fresh.ok and fresh.validated.from_version == reply.state.version
+    moved = await ask(
+        client_bus, keys.EXEC_EXECUTE, ExecuteRequest(validated=fresh.validated, predicted=fresh.state)
+    )
+    assert moved.ok, moved.reason
+
+
+def frames(source: str, body: str, pose: np.ndarray, count: int = 3, confidence: float = 0.9):
+    position, orientation = matrix_pose(pose)
+    now = time.time()
+    observed = ObservedPose(
+        body=body, pose=Pose(position=tuple(position), orientation=tuple(orientation)), confidence=confidence
+    )
+    return {
+        source: [
+            PerceptionFrame(
+                source=source, seq=k, stamp=now + 0.01 * k, episode_id="ep", poses=[observed.model_copy()]
+            )
+            for k in range(count)
+        ]
+    }
+
+
+def test_a_held_object_that_slipped_is_corrected_in_the_gripper_frame():
+    twin = twin_after("sponge_stacking", 0, 1)  # the yellow sponge is held
+    try:
+        held = twin.world.attached
+        assert held == "yellow_sponge"
+        tcp = twin.world.tcp_matrix()
+        # It slipped 15 mm along the jaw's closing direction and turned 8 degrees about the tool axis.
+        slipped = twin.world.grasp_in_tcp @ pose_matrix(
+            (0.0, 0.015, 0.0), quat_from_axis_angle((0, 0, 1), 0.14)
+        )
+        seen = tcp @ slipped
+        request = ResyncRequest(episode_id="ep", version=twin.version, after=0.0)
+        reply = twin.resync(request, frames("cam", held, seen))
+        (correction,) = reply.corrections
+        assert correction.held and correction.body == held and 0.012 < correction.position_m < 0.018
+        assert reply.state.grasp is not None
+        grasp = pose_matrix(reply.state.grasp.position, reply.state.grasp.orientation)
+        assert np.linalg.norm(grasp[:3, 3] - slipped[:3, 3]) < 0.002
+        assert math.degrees(quat_angle(matrix_pose(grasp)[1], matrix_pose(slipped)[1])) < 1.0
+        # Carried on, it rides where the hand really holds it (the constraint holds the new grasp).
+        start = np.array(reply.state.tcp.position)
+        segment = twin.interpolate(
+            Proposal(id=1, target=tuple(start + [0.0, 0.0, 0.05])),
+            start,
+            np.array(reply.state.tcp.orientation),
+            None,
+        )
+        lifted = twin.validate(ValidateRequest(episode_id="ep", version=twin.version, segment=segment))
+        assert lifted.ok, lifted.reason
+        relative = invert(twin.world.tcp_matrix()) @ pose_matrix(*twin.world.pose(held))
+        assert np.linalg.norm(relative[:3, 3] - slipped[:3, 3]) < 0.003
+    finally:
+        twin.close()
+
+
+@pytest.mark.parametrize(
+    ("offset", "expected"),
+    [
+        pytest.param((0.2, 0.0, 0.0), "safety bound", id="past-the-safety-bound-halts"),
+        pytest.param((0.003, 0.0, 0.0), "", id="within-the-threshold-moves-nothing"),
+    ],
+)
+def test_a_correction_past_the_safety_bound_halts_and_a_small_one_is_left(offset, expected):
+    twin = twin_after("sponge_stacking", 0, 0)
+    try:
+        version = twin.version
+        pose = pose_matrix(*twin.world.pose("blue_sponge"))
+        pose[:3, 3] += offset
+        request = ResyncRequest(episode_id="ep", version=version, after=0.0)
+        reply = twin.resync(request, frames("cam", "blue_sponge", pose))
+        assert expected in reply.halt and bool(reply.halt) == bool(expected)
+        assert reply.grant is None and not reply.corrections and twin.version == version
+        assert np.allclose(twin.world.pose("blue_sponge")[0], pose[:3, 3] - np.array(offset), atol=1e-6)
+    finally:
+        twin.close()
+
+
+def test_observations_that_disagree_or_are_unsure_are_not_used():
+    twin = twin_after("sponge_stacking", 0, 0)
+    try:
+        pose = pose_matrix(*twin.world.pose("blue_sponge"))
+        pose[:3, 3] += (0.03, 0.0, 0.0)
+        jumpy = frames("cam", "blue_sponge", pose)
+        jump = Pose(position=tuple(pose[:3, 3] + (0.0, 0.02, 0.0)), orientation=matrix_pose(pose)[1])
+        jumpy["cam"][1].poses = [jumpy["cam"][1].poses[0].model_copy(update={"pose": jump})]
+        request = ResyncRequest(episode_id="ep", version=twin.version, after=0.0)
+        reply = twin.resync(request, jumpy)
+        assert not reply.corrections and "apart" in reply.detail
+        unsure = twin.resync(request, frames("cam", "blue_sponge", pose, confidence=0.2))
+        assert not unsure.corrections
+        few = twin.resync(request, frames("cam", "blue_sponge", pose, count=TwinConfig().resync_window - 1))
+        assert not few.corrections
+        sure = twin.resync(request, frames("cam", "blue_sponge", pose))
+        assert [c.body for c in sure.corrections] == ["blue_sponge"]
+    finally:
+        twin.close()
+
+
+async def test_frames_from_any_perception_peer_reach_the_twin(
+    start_service, client_bus, tmp_path: Path, endpoint: str
+):
+    """A frame published by any peer on a perception key reaches the twin; its health names the source."""
+    twin = await start_service(TwinService, "main", make_config(tmp_path, endpoint))
+    client_bus.publish(
+        keys.PERCEPTION_POSES.key("c0", "cam"),
+        keys.PERCEPTION_POSES,
+        PerceptionFrame(source="cam", seq=1, stamp=time.time()),
+    )
+    await eventually(lambda: twin.observations.sources(), "the twin hearing the cam source")
