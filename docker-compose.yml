@@ -1,4 +1,4 @@
-# AntiGrounding in docker compose: a Zenoh router and the six services, each in its own container.
+# AntiGrounding in docker compose: a Zenoh router and the seven services, each in its own container.
 #
 #   export AG_TOKEN_SECRET=$(python -c 'import secrets; print(secrets.token_urlsafe(32))')
 #   export AG_API_TOKEN=$(python -c 'import secrets; print(secrets.token_urlsafe(24))')
@@ -116,6 +116,12 @@ services:
     <<: *service
     command: ["python", "-m", "services.fusion", "--config", "/app/configs/compose.toml"]
 
+  perception-sim:
+    <<: *service
+    # One per [[perception]] entry: --instance is the entry's name (services/perception/README.md). An aruco source
+    # on a USB camera also needs the device: `devices: ["/dev/video0:/dev/video0"]`.
+    command: ["python", "-m", "services.perception", "--config", "/app/configs/compose.toml", "--instance", "sim"]
+
   control:
     <<: *service
     command: ["python", "-m", "services.control", "--config", "/app/configs/compose.toml"]
@@ -214,6 +220,14 @@ services:
       - ./configs:/app/configs:ro
       - ${AG_CERTS_DIR:-./deploy/certs}/fusion:/certs:ro
 
+  perception-sim-secure:
+    <<: *secure-service
+    command:
+      ["python", "-m", "services.perception", "--config", "/app/configs/compose-secure.toml", "--instance", "sim"]
+    volumes:
+      - ./configs:/app/configs:ro
+      - ${AG_CERTS_DIR:-./deploy/certs}/perception:/certs:ro
+
   control-secure:
     <<: *secure-service
     command: ["python", "-m", "services.control", "--config", "/app/configs/compose-secure.toml"]
@@ -234,6 +248,7 @@ services:
       - render-secure
       - evaluator-oracle-secure
       - fusion-secure
+      - perception-sim-secure
     healthcheck:
       test:
         - CMD

@@ -11,7 +11,7 @@
 #   DIR/<name>/service.crt, service.key   the identity of <name>
 #   DIR/<name>/sans                       the SANs it was issued with (to notice a change on the next run)
 #
-# <name> is zenoh-router, twin, render, evaluator, fusion, executor, control. The certificate's common name (CN) is
+# <name> is zenoh-router, twin, render, evaluator, fusion, executor, control, perception. The certificate's common name (CN) is
 # that name: it is what the router's access-control policy (deploy/zenoh/router-secure.json5, cert_common_names)
 # matches, so a service's permissions follow the certificate it holds. Render replicas share the render identity,
 # evaluator workers the evaluator identity. Subject alternative names: the compose hostnames (DNS:zenoh,
@@ -71,7 +71,7 @@ if [[ -n "$EXTRA_ROUTER_SANS" ]] && ! [[ "$EXTRA_ROUTER_SANS" =~ ^((DNS|IP):[A-Z
     exit 2
 fi
 
-SERVICES=(twin render evaluator fusion executor control)
+SERVICES=(twin render evaluator fusion executor control perception)
 
 umask 077
 mkdir -p "$DIR"

@@ -1,6 +1,6 @@
 """The architecture as checks that fail when it erodes: three layers, independent services, same-shaped folders.
 
-The layers are a contract in ``pyproject.toml`` (``[tool.importlinter]``): the tools (``services.cli``) above the six
+The layers are a contract in ``pyproject.toml`` (``[tool.importlinter]``): the tools (``services.cli``) above the seven
 services, the services above ``shared``; a service imports no other service except a published client
 (``services.render.farm`` for fusion), and ``shared`` imports no service. import-linter reads the real import graph.
 """
@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-SERVICES = ("twin", "render", "evaluator", "fusion", "executor", "control")
+SERVICES = ("twin", "render", "evaluator", "fusion", "executor", "control", "perception")
 MAX_LINES = 800
 
 

@@ -23,6 +23,7 @@ SERVICES = [
     ("fusion", "main"),
     ("executor", "main"),
     ("control", "main"),
+    ("perception", "sim"),
 ]
 
 

@@ -56,7 +56,7 @@ MAKE_CERTS = REPO / "deploy" / "make-certs.sh"
 ROUTER_CONFIG = REPO / "deploy" / "zenoh" / "router-secure.json5"
 CLIENT_CONFIG = REPO / "deploy" / "zenoh" / "secure" / "client.json5"
 SECURE_TOML = REPO / "configs" / "compose-secure.toml"
-IDENTITIES = ("zenoh-router", "twin", "render", "evaluator", "fusion", "executor", "control")
+IDENTITIES = ("zenoh-router", "twin", "render", "evaluator", "fusion", "executor", "control", "perception")
 SERVICES = IDENTITIES[1:]
 TIMEOUT = 20.0
 # A denied query is not an error to its sender: it gets no reply (measured: the get ends at once, with none).
@@ -354,7 +354,7 @@ def test_the_compose_secure_profile_mounts_each_service_its_own_identity_only() 
     assert "./deploy/certs/zenoh-router:/certs:ro" in router["volumes"]
     assert router["networks"] == {"secure": {"aliases": ["zenoh"]}}
 
-    identity_of = {"evaluator-oracle-secure": "evaluator"}
+    identity_of = {"evaluator-oracle-secure": "evaluator", "perception-sim-secure": "perception"}
     for name, service in secure.items():
         if name == "zenoh-secure":
             continue
