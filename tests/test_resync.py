@@ -227,3 +227,22 @@ async def test_frames_from_any_perception_peer_reach_the_twin(
         PerceptionFrame(source="cam", seq=1, stamp=time.time()),
     )
     await eventually(lambda: twin.observations.sources(), "the twin hearing the cam source")
+
+
+def test_a_round_body_turned_about_its_axis_is_neither_corrected_nor_a_fault():
+    """A tape ring looks the same at every yaw: 50 degrees about its axis is no disagreement (past the 45 degree
+    bound it would otherwise halt); moved as well, it is corrected by the move alone."""
+    twin = twin_after("tape_stacking", 0, 0)
+    try:
+        pose = pose_matrix(*twin.world.pose("red_tape")) @ pose_matrix(
+            (0, 0, 0), quat_from_axis_angle((0, 0, 1), 0.87)
+        )
+        request = ResyncRequest(episode_id="ep", version=twin.version, after=0.0)
+        turned = twin.resync(request, frames("cam", "red_tape", pose))
+        assert not turned.halt and not turned.corrections, turned
+        pose[:3, 3] += (0.02, 0.0, 0.0)
+        moved = twin.resync(request, frames("cam", "red_tape", pose))
+        (correction,) = moved.corrections
+        assert 0.018 < correction.position_m < 0.022 and correction.rotation_deg < 0.5
+    finally:
+        twin.close()

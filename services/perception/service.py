@@ -49,7 +49,9 @@ class PerceptionService(Service):
 
     async def start(self) -> None:
         if self.sim is not None:
-            self.bus.subscribe(keys.EXEC_WORLD.key(self.cell, self.executor_instance), WorldState, self._on_world)
+            self.bus.subscribe(
+                keys.EXEC_WORLD.key(self.cell, self.executor_instance), WorldState, self._on_world
+            )
         else:
             self._follower = StateFollower(
                 self.bus, wait_s=0.0, timeout_s=5.0, on_scene=self._on_scene, on_state=self._on_state

@@ -16,10 +16,24 @@ import math
 import numpy as np
 
 from services.perception.config import PerceptionConfig
-from shared.geometry import quat_from_axis_angle, quat_multiply
-from shared.messages import ObservedPose, PerceptionFrame, Pose, WorldState
+from shared.geometry import quat_from_axis_angle, quat_multiply, quat_to_matrix
+from shared.messages import BodySpec, ObservedPose, PerceptionFrame, Pose, WorldState
 from shared.sim.bullet import pb
+from shared.sim.shapes import envelope_shape, half_height
 from shared.sim.world import World
+
+
+def sample_points(spec: BodySpec, position: np.ndarray, orientation: np.ndarray) -> list[np.ndarray]:
+    """World points a camera looks at to see a body: its centre, and five points just under its top face."""
+    shape = envelope_shape(spec)
+    top = 0.9 * half_height(spec)
+    if shape in ("box", "mesh"):
+        hx, hy = 0.75 * spec.size[0] / 2, 0.75 * spec.size[1] / 2
+    else:
+        hx = hy = 0.75 * spec.size[0] * (0.7 if shape == "sphere" else 1.0)
+    local = [(0, 0, 0), (0, 0, top), (hx, 0, top), (-hx, 0, top), (0, hy, top), (0, -hy, top)]
+    rotation = quat_to_matrix(orientation)
+    return [position + rotation @ np.array(p, dtype=np.float64) for p in local]
 
 
 class SimSource:
@@ -70,17 +84,23 @@ class SimSource:
         return world
 
     def visible(self, truth: WorldState) -> set[str]:
-        """Bodies whose centre the camera sees: the first thing a ray from the eye hits is the body itself."""
+        """Bodies the camera sees: a ray from the eye to one of a few points just under the body's top (its centre
+        and four around it) hits the body before anything else. A ring's centre is its hole: the points around it
+        lie on the ring."""
         world = self._geometry(truth)
-        names = [b.name for b in truth.bodies if b.name in world.ids]
+        names, targets = [], []
+        for body in truth.bodies:
+            if body.name not in world.ids:
+                continue
+            for point in sample_points(
+                world.specs[body.name], np.array(body.position), np.array(body.orientation)
+            ):
+                names.append(body.name)
+                targets.append([float(v) for v in point])
         if not names:
             return set()
         eye = [float(v) for v in self.config.camera_position]
-        hits = pb.rayTestBatch(
-            [eye] * len(names),
-            [[float(v) for v in b.position] for b in truth.bodies if b.name in world.ids],
-            physicsClientId=world.client,
-        )
+        hits = pb.rayTestBatch([eye] * len(targets), targets, physicsClientId=world.client)
         seen = set()
         for name, hit in zip(names, hits, strict=True):
             body_id, link = hit[0], hit[1]

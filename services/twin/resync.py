@@ -25,7 +25,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.twin.config import TwinConfig
-from shared.geometry import invert, pose_matrix, quat_angle
+from shared.geometry import (
+    invert,
+    pose_matrix,
+    quat_angle,
+    quat_from_axis_angle,
+    quat_from_yaw,
+    quat_multiply,
+    quat_to_matrix,
+)
 from shared.messages import Correction, PerceptionFrame
 
 KEEP_FRAMES = 64  # per source: a few seconds at a camera's rate, far more than any window
@@ -104,6 +112,23 @@ def estimate(frames: list[PerceptionFrame], body: str, config: TwinConfig) -> Es
     return Estimate(body, frames[-1].source, median, mean, len(window))
 
 
+def nearest_equivalent(seen: np.ndarray, belief: np.ndarray, period: float | None) -> np.ndarray:
+    """The orientation that looks like ``seen`` and is nearest ``belief``, for a body whose shape repeats every
+    ``period`` of yaw about its own z axis (None: round, every yaw). A tape ring turned 50 degrees about its axis is
+    the same ring: such a turn is neither a correction nor, past the bound, a fault."""
+    if period is None:
+        # Only the axis is seen: tilt the belief's axis onto the seen one, keep its yaw.
+        have, want = quat_to_matrix(belief)[:, 2], quat_to_matrix(seen)[:, 2]
+        axis = np.cross(have, want)
+        sine, cosine = float(np.linalg.norm(axis)), float(np.clip(have @ want, -1.0, 1.0))
+        if sine < 1e-9:
+            return np.asarray(belief, dtype=np.float64) if cosine > 0 else np.asarray(seen, dtype=np.float64)
+        return quat_multiply(quat_from_axis_angle(axis / sine, math.atan2(sine, cosine)), belief)
+    count = max(1, round(2 * math.pi / period))
+    candidates = [quat_multiply(seen, quat_from_yaw(k * period)) for k in range(count)]
+    return min(candidates, key=lambda q: quat_angle(q, belief))
+
+
 @dataclass
 class Plan:
     """What a re-registration would do: the corrections, or why it halts instead, and what was left alone."""
@@ -118,8 +143,10 @@ def plan_corrections(
     poses: dict[str, tuple[np.ndarray, np.ndarray]],
     held: str | None,
     config: TwinConfig,
+    periods: dict[str, float | None] | None = None,
 ) -> Plan:
-    """Compare each body's consistent observation (first source by name that has one) with the twin's pose."""
+    """Compare each body's consistent observation (first source by name that has one) with the twin's pose, up to
+    the body's yaw symmetry (``periods``: name -> yaw period, None for round bodies; absent: no symmetry)."""
     moves: list[tuple[Estimate, Correction]] = []
     halts: list[str] = []
     notes: list[str] = []
@@ -134,6 +161,9 @@ def plan_corrections(
                 break
         if found is None:
             continue
+        if periods is not None and name in periods:
+            turned_to = nearest_equivalent(found.orientation, orientation, periods[name])
+            found = Estimate(found.body, found.source, found.position, turned_to, found.count)
         moved = float(np.linalg.norm(found.position - position))
         turned = math.degrees(quat_angle(found.orientation, orientation))
         if moved <= config.resync_position and turned <= config.resync_rotation_deg:

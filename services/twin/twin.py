@@ -54,6 +54,7 @@ from shared.sim.bodies import ROBOT, Contact
 from shared.sim.bullet import pb
 from shared.sim.shapes import half_height
 from shared.sim.world import World
+from shared.tasks.poses import yaw_period
 
 log = logging.getLogger("ag.twin")
 
@@ -466,7 +467,9 @@ class DigitalTwin:
         self._check_version(request.episode_id, request.version)
         world = self._world()
         poses = {n: world.pose(n) for n in world.movable() if world.specs[n].joint is None}
-        plan = plan_corrections(frames, poses, world.attached, self.config)
+        task = self._task_scene()[0]
+        periods = {n: yaw_period(task, world.specs[n]) for n in poses}
+        plan = plan_corrections(frames, poses, world.attached, self.config, periods)
         count = sum(len(f) for f in frames.values())
         if plan.halt:
             log.warning("episode %s: %s", self.episode_id, plan.halt)
