@@ -165,33 +165,49 @@ class MarkedWorld:
         ids = np.asarray(mask, dtype=np.int64).reshape(camera.height, camera.width)
         return np.ascontiguousarray(image), np.where(ids >= 0, ids & ((1 << 24) - 1), -1)
 
-    def faces(self, camera: Camera, body: BodySpec, mask: np.ndarray, max_angle: float) -> bool:
-        """The marker faces the camera: turned less than ``max_angle`` from the line of sight, fully in the frame,
-        at least 90 % of its black square's area unoccluded."""
+    def faces(self, camera: Camera, body: BodySpec, mask: np.ndarray, max_angle: float) -> float | None:
+        """The side (pixels) of a marker that faces the camera: turned less than ``max_angle`` from the line of
+        sight, fully in the frame, at least 90 % of its black square's area unoccluded; None for any other."""
         marker = body.marker
         if marker is None:
-            return False
+            return None
         pose = self.body_pose(body.name) @ marker_in_body(body, marker)
         eye = np.asarray(camera.spec.eye)
         sight = eye - pose[:3, 3]
         if math.degrees(math.acos(float(pose[:3, 2] @ sight / np.linalg.norm(sight)))) > max_angle:
-            return False
+            return None
         h = marker.size / 2
         corners = (pose @ np.array([[-h, h, 0, 1], [h, h, 0, 1], [h, -h, 0, 1], [-h, -h, 0, 1]]).T).T[:, :3]
         pixels, depth = camera.project(corners)
         if (depth <= 0).any() or (pixels < 0).any() or (pixels[:, 0] >= camera.width).any():
-            return False
+            return None
         if (pixels[:, 1] >= camera.height).any():
-            return False
+            return None
         area = 0.5 * abs(float(np.cross(pixels[2] - pixels[0], pixels[3] - pixels[1])))
         inner = area  # the black square, as projected
         visible = (
             float((mask == self.quads[marker.id]).sum()) * (MARKER_PX / (MARKER_PX + 2 * BORDER_PX)) ** 2
         )
-        return visible >= 0.9 * inner
+        if visible < 0.9 * inner:
+            return None
+        return float(np.linalg.norm(np.roll(pixels, 1, axis=0) - pixels, axis=1).mean())
 
     def close(self) -> None:
         self.world.close()
+
+
+LARGE_PX = 30.0
+
+
+def _large(sides: list[float], position: list[float], rotation: list[float]) -> dict[str, Any]:
+    keep = np.asarray(sides) >= LARGE_PX
+    if not keep.any():
+        return {"large_markers": 0}
+    return {
+        "large_markers": int(keep.sum()),
+        "large_position_error_mm_p95": round(float(np.percentile(np.asarray(position)[keep], 95)), 2),
+        "large_rotation_error_deg_p95": round(float(np.percentile(np.asarray(rotation)[keep], 95)), 2),
+    }
 
 
 def measure(
@@ -204,6 +220,7 @@ def measure(
     supersample: int = 3,
 ) -> dict[str, Any]:
     facing = detected = confident = 0
+    sides: list[float] = []
     position_errors: list[float] = []
     rotation_errors: list[float] = []
     base = pose_matrix((0.0, -0.34, 0.7), quat_from_yaw(-math.pi / 2))
@@ -220,13 +237,15 @@ def measure(
                         source.set_scene(scene)
                         seen = {p.body: p for p in source.observe(image, 0.0).poses}
                         for body in scene.bodies:
-                            if not marked.faces(camera, body, mask, max_angle):
+                            side = marked.faces(camera, body, mask, max_angle)
+                            if side is None:
                                 continue
                             facing += 1
                             observed = seen.get(body.name)
                             if observed is None:
                                 continue
                             detected += 1
+                            sides.append(side)
                             confident += observed.confidence >= 0.5
                             truth = marked.body_pose(body.name)
                             position_errors.append(
@@ -250,6 +269,9 @@ def measure(
         "position_error_mm_median": round(float(np.median(position_errors)), 2) if position_errors else None,
         "rotation_error_deg_median": round(float(np.median(rotation_errors)), 2) if rotation_errors else None,
         "confident_rate": round(confident / facing, 4) if facing else None,
+        # The same errors for the markers at least LARGE_PX pixels a side (closer, or printed larger).
+        **_large(sides, position_errors, rotation_errors),
+        "marker_side_px_median": round(float(np.median(sides)), 1) if sides else None,
         "facing": facing,
         "detected": detected,
         "renders": len(task_names) * seeds * len(views),
