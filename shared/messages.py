@@ -724,6 +724,16 @@ class ObservedPose(Message):
     pose: Pose
     confidence: float = Field(ge=0, le=1)
 
+    @model_validator(mode="after")
+    def _finite(self) -> ObservedPose:
+        # A NaN would pass every threshold comparison as False and be written into the twin's world.
+        values = np.array([*self.pose.position, *self.pose.orientation], dtype=np.float64)
+        if not np.isfinite(values).all():
+            raise ValueError("pose: position and orientation must be finite numbers")
+        if not np.linalg.norm(values[3:]) > 1e-6:
+            raise ValueError("pose.orientation: a zero quaternion is no rotation")
+        return self
+
 
 class PerceptionFrame(Message):
     """One capture of a perception source: the bodies it saw (a body not listed was not seen), at capture time."""

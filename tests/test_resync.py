@@ -216,17 +216,26 @@ def test_observations_that_disagree_or_are_unsure_are_not_used():
         twin.close()
 
 
-async def test_frames_from_any_perception_peer_reach_the_twin(
+async def test_frames_from_any_perception_peer_reach_the_twin_and_bad_ones_are_dropped(
     start_service, client_bus, tmp_path: Path, endpoint: str
 ):
-    """A frame published by any peer on a perception key reaches the twin; its health names the source."""
+    """A frame published by any peer on a perception key reaches the twin; garbage and a NaN pose are dropped (the
+    twin goes on answering), never written into its world."""
     twin = await start_service(TwinService, "main", make_config(tmp_path, endpoint))
-    client_bus.publish(
-        keys.PERCEPTION_POSES.key("c0", "cam"),
-        keys.PERCEPTION_POSES,
-        PerceptionFrame(source="cam", seq=1, stamp=time.time()),
+    key = keys.PERCEPTION_POSES.key("c0", "cam")
+    client_bus.session.put(key, b"\x93not msgpack")
+    nan = ObservedPose.model_construct(
+        body="blue_sponge", pose=Pose(position=(math.nan, 0.0, 0.7)), confidence=1.0
     )
+    client_bus.publish_raw(
+        key,
+        PerceptionFrame.model_construct(source="bad", seq=1, stamp=time.time(), episode_id="", poses=[nan]),
+    )
+    client_bus.publish(key, keys.PERCEPTION_POSES, PerceptionFrame(source="cam", seq=2, stamp=time.time()))
     await eventually(lambda: twin.observations.sources(), "the twin hearing the cam source")
+    assert twin.observations.sources() == ["cam"]  # the NaN frame never got in
+    with pytest.raises(ValueError, match="finite"):
+        ObservedPose(body="b", pose=Pose(position=(math.nan, 0.0, 0.0)), confidence=1.0)
 
 
 def test_a_round_body_turned_about_its_axis_is_neither_corrected_nor_a_fault():
