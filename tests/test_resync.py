@@ -9,6 +9,7 @@ executor's simulated world (the seam is the world's publication, no import); the
 
 from __future__ import annotations
 
+import asyncio
 import math
 import time
 from pathlib import Path
@@ -255,3 +256,35 @@ def test_a_round_body_turned_about_its_axis_is_neither_corrected_nor_a_fault():
         assert 0.018 < correction.position_m < 0.022 and correction.rotation_deg < 0.5
     finally:
         twin.close()
+
+
+async def test_a_source_that_sees_nothing_is_not_waited_for(
+    start_service, client_bus, tmp_path: Path, endpoint: str
+):
+    """A sim source on a dry run sees no world: its empty frames end the twin's wait at once, not after
+    ``resync_wait_s`` (here 5 s) at every step."""
+    await start_service(TwinService, "main", make_config(tmp_path, endpoint, "twin.resync_wait_s=5"))
+    reset = await ask(
+        client_bus, keys.TWIN_RESET, ResetRequest(episode_id="ep1", task="sponge_stacking", seed=0)
+    )
+    key = keys.PERCEPTION_POSES.key("c0", "sim")
+    client_bus.publish(key, keys.PERCEPTION_POSES, PerceptionFrame(source="sim", seq=0, stamp=time.time()))
+    after = time.time()
+
+    async def empty_frames() -> None:
+        for seq in range(1, 200):
+            client_bus.publish(
+                key, keys.PERCEPTION_POSES, PerceptionFrame(source="sim", seq=seq, stamp=time.time())
+            )
+            await asyncio.sleep(0.03)
+
+    publisher = asyncio.get_running_loop().create_task(empty_frames())
+    try:
+        reply = await ask(
+            client_bus,
+            keys.TWIN_RESYNC,
+            ResyncRequest(episode_id="ep1", version=reset.state.version, after=after),
+        )
+    finally:
+        publisher.cancel()
+    assert reply.grant is None and not reply.corrections and reply.waited_ms < 2000, reply

@@ -73,6 +73,11 @@ class ObservationBuffer:
         now = time.monotonic()
         return sorted(s for s, t in self._heard.items() if now - t <= within_s)
 
+    def idle(self, source: str, after: float) -> int:
+        """Frames naming no episode captured after ``after``: the source is alive but sees nothing to report
+        (a sim source on a real robot or a dry run, whose world it cannot see)."""
+        return sum(1 for f in list(self._frames.get(source, ())) if f.stamp > after and not f.episode_id)
+
     def since(self, after: float, episode_id: str) -> dict[str, list[PerceptionFrame]]:
         """Every source's frames of this episode captured after ``after``, oldest first (a frame naming no episode
         only says its source is alive)."""

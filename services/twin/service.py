@@ -98,8 +98,12 @@ class TwinService(Service):
         while True:
             heard = self.observations.sources()
             frames = self.observations.since(request.after, request.episode_id)
-            # Every source heard lately has a window of fresh frames (none heard: nothing to wait for).
-            if all(len(frames.get(s, [])) >= window for s in heard):
+            # Every source heard lately has a window of fresh frames of this episode, or says it sees nothing (two
+            # empty frames: one could be a capture just before the world's first publication); none heard: no wait.
+            if all(
+                len(frames.get(s, [])) >= window or self.observations.idle(s, request.after) >= 2
+                for s in heard
+            ):
                 break
             if time.monotonic() >= deadline:
                 break
