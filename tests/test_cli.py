@@ -90,7 +90,9 @@ def test_ag_up_serves_rest_refuses_bad_input_and_stops_every_child(tmp_path):
     children: set[int] = set()
     try:
         children = _children(process.pid)
-        assert len(children) == 7  # twin, executor, 2 render, oracle, fusion, control
+        assert (
+            len(children) == 8
+        )  # twin, executor, the sim perception source, 2 render, oracle, fusion, control
         client = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30)
 
         health = client.get("/health").json()
@@ -102,6 +104,7 @@ def test_ag_up_serves_rest_refuses_bad_input_and_stops_every_child(tmp_path):
             "fusion",
             "executor",
             "control",
+            "perception",
         }
 
         bad = [
