@@ -39,7 +39,7 @@ from shared.messages import (
     SyncRequest,
     ValidateRequest,
 )
-from tests.conftest import eventually, make_config, twin_after
+from tests.conftest import ended, episode_until, eventually, health, make_config, running_system, twin_after
 
 TIMEOUT = 30.0
 NOISY = ("executor.sim.position_noise=0.01", "executor.sim.yaw_noise_deg=5")
@@ -288,3 +288,19 @@ async def test_a_source_that_sees_nothing_is_not_waited_for(
     finally:
         publisher.cancel()
     assert reply.grant is None and not reply.corrections and reply.waited_ms < 2000, reply
+
+
+@pytest.mark.slow
+async def test_an_episode_whose_world_is_off_past_the_safety_bound_halts_before_it_moves(tmp_path: Path):
+    """The whole system under ``ag up``'s supervisor (the sim perception source included): with a safety bound of
+    5 mm and 10 mm of reset noise in the world, the first re-registration refuses, the episode fails saying so, and
+    the robot never moved."""
+    bound = ("twin.resync_max_correction=0.005", *NOISY, "planner.max_steps=5")
+    async with running_system(tmp_path, *bound) as (supervisor, client, _):
+        response = await client.post("/episodes", json={"task": "sponge_stacking", "seed": 0})
+        assert response.status_code == 201, response.text
+        record = await episode_until(client, response.json()["id"], ended, timeout=90)
+        assert record["status"] == "failed" and "safety bound" in record["reason"], record["reason"]
+        assert record["steps"] == 0
+        executor = await health(supervisor.require_hub(), "executor")
+        assert executor.detail["executed"] == 0
