@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import copy
+import functools
 import logging
 import math
 import time
@@ -33,6 +34,7 @@ from services.control.planner import (
 from services.control.policy_loop import PolicyEpisode
 from services.control.progress import InFlight, Outcome, Progress
 from services.control.records import CandidateRecord, EpisodeRecord, StepRecord
+from services.control.resync import resync
 from services.control.store import EpisodeStore
 from shared import keys, tasks
 from shared.bus import Bus
@@ -222,6 +224,10 @@ class EpisodeRunner:
 
     async def _loop(self) -> tuple[str, str]:
         progress = Progress(state=await self.begin())
+        if (
+            self.config.resync_enabled
+        ):  # the world is at rest after the begin: re-register before the first step
+            progress.rest_since = time.time()
         try:
             return await self._steps(progress)
         finally:
@@ -243,6 +249,12 @@ class EpisodeRunner:
             index += 1
             if self._aborted:
                 raise asyncio.CancelledError
+            resynced, progress.resynced = progress.resynced, {}
+            if progress.rest_since is not None:  # the world came to rest: re-register before planning on it
+                synced = await resync(self.bus, self.config, record.id, progress.state, progress.rest_since)
+                progress.rest_since, progress.state, resynced = None, synced.state, synced.record
+                if synced.halt:
+                    return await self._settled(("failed", synced.halt))
             uniform = record.variant == "vgtg"
             plan = schedule(planner, 0 if uniform else progress.stage_step)
             if progress.trust < plan.radius and not uniform:
@@ -261,6 +273,7 @@ class EpisodeRunner:
                 theta_deg=math.degrees(plan.theta),
                 version=progress.state.version,
                 state=progress.state.model_dump(mode="json"),
+                resync=resynced,
             )
             self.event("step_started", index, stage=progress.stage, version=progress.state.version)
             started = time.perf_counter()
@@ -271,26 +284,39 @@ class EpisodeRunner:
                     progress,
                     plan,
                     None if uniform else progress.prior,
-                    ahead.executed if ahead is not None else None,
+                    functools.partial(self._settle, ahead) if ahead is not None else None,
                 )
             except AGError:
                 # Planned ahead on a state the robot never reached (the twin went back to where it is): the
                 # error is this step's premise failing, not the episode's.
-                if ahead is None or await ahead.executed():
+                if ahead is None or await self._settle(ahead):
                     raise
                 outcome = Outcome("discarded")
             step.timings_ms["total_ms"] = (time.perf_counter() - started) * 1000
             if ahead is not None:  # at most one step ahead: the previous step settles before this one goes on
-                executed = await ahead.executed()
+                proceed = await self._settle(ahead)
                 self._in_flight = None
                 self._finish(ahead.step)
-                if not executed:
+                synced = ahead.resynced
+                if synced is not None and proceed:
+                    step.resync = synced.record  # the check this step validated after
+                if not proceed:
+                    if synced is None:
+                        why = f"which the robot did not reach ({ahead.step.outcome})"
+                    else:
+                        why = f"which re-registration corrected ({synced.halt or synced.record.get('corrections')})"
                     step.outcome = (
-                        f"discarded: planned ahead on step {ahead.step.index}'s validated state, which the robot "
-                        f"did not reach ({ahead.step.outcome})"
+                        f"discarded: planned ahead on step {ahead.step.index}'s validated state, {why}"
                     )
                     self._add(step, final=True)
                     self.event("discarded", index, previous=ahead.step.index)
+                    if (
+                        synced is not None
+                    ):  # the robot did what was validated; the twin's belief of the world moved
+                        if synced.halt:
+                            return "failed", synced.halt
+                        progress.state, progress.resynced = synced.state, synced.record
+                        continue
                     # Back to the bookkeeping before the previous step's expected outcome, and on with its real one.
                     progress = ahead.before
                     ended = await self._advance(progress, ahead.step, ahead.task.result(), ahead.plan)
@@ -310,6 +336,18 @@ class EpisodeRunner:
                 return await self._settled(ended)
         stage_name = self.task.stages[progress.stage].name
         return await self._settled(("failed", f"step limit of {max_steps} reached in stage {stage_name}"))
+
+    async def _settle(self, ahead: InFlight) -> bool:
+        """Wait for the step the robot is executing; whether the step planned on its validated state may go on: the
+        robot reached that state and re-registration (``[twin] resync``) found nothing in the world to correct."""
+        if ahead.settled is None:
+            proceed = await ahead.executed()
+            moved = ahead.task.result() if proceed else None
+            if moved is not None and moved.state is not None and self.config.resync_enabled:
+                ahead.resynced = await resync(self.bus, self.config, self.record.id, moved.state, time.time())
+                proceed = not ahead.resynced.halt and ahead.resynced.state.version == moved.state.version
+            ahead.settled = proceed
+        return ahead.settled
 
     async def _settled(self, ended: tuple[str, str]) -> tuple[str, str]:
         """The episode's end, after the robot finished a step still executing (a halt there is the end's cause)."""
@@ -398,6 +436,10 @@ class EpisodeRunner:
         progress.prior = outcome.prior
         if outcome.state is not None:
             progress.state = outcome.state
+        if outcome.kind == "moved" and outcome.pending is None and self.config.resync_enabled:
+            progress.rest_since = (
+                time.time()
+            )  # serially the robot is at rest now (planned ahead: ``_settle``)
         if outcome.complete:
             return self._judge(step.index, step)
         if outcome.transition:

@@ -6,9 +6,11 @@ from __future__ import annotations
 import asyncio
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 from services.control.planner import DirectionalPrior, Schedule
 from services.control.records import StepRecord
+from services.control.resync import ResyncOutcome
 from shared.messages import TwinState
 
 
@@ -40,6 +42,10 @@ class Progress:
     view_prior: list[tuple[int, float]] = field(default_factory=list)
     outage_since: float | None = None
     outage_steps: int = 0
+    # [twin] resync: when the world last came to rest (re-register from what was seen since before the next step),
+    # and the record of a re-registration for the next step to carry
+    rest_since: float | None = None
+    resynced: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass
@@ -50,6 +56,8 @@ class InFlight:
     task: asyncio.Task[Outcome]
     before: Progress  # the bookkeeping before this step's expected outcome was applied
     plan: Schedule
+    settled: bool | None = None  # once known: whether the step planned on this one's state may go on
+    resynced: ResyncOutcome | None = None  # the re-registration after it executed ([twin] resync)
 
     async def executed(self) -> bool:
         """Wait for the robot; whether it reached the state the step was validated to."""

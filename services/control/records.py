@@ -56,6 +56,8 @@ class StepRecord(BaseModel):
     # A policy:<name> episode: the query that gave the chunk, the action (as sent and as a TCP target), the gripper.
     policy: dict[str, Any] = Field(default_factory=dict)
     outcome: str = ""  # what this step led to, in words
+    # Re-registration before this step planned ([twin] resync): which bodies moved, by how much, from which source.
+    resync: dict[str, Any] = Field(default_factory=dict)
     # Stored images of the step: view id (as text) or "layout" -> content-addressed file name in the store.
     images: dict[str, str] = Field(default_factory=dict)
 
