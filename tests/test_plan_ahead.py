@@ -36,7 +36,9 @@ async def _events(client: httpx.AsyncClient, episode: str) -> list[tuple[str, in
 
 
 def _decisions(record: dict) -> list[tuple[int | None, str]]:
-    return [(s["chosen"], s["outcome"]) for s in record["steps"]]
+    """Every step's choice and outcome; a step planned ahead and discarded (re-registration corrected the state it
+    was planned on) is not a decision."""
+    return [(s["chosen"], s["outcome"]) for s in record["steps"] if not s["outcome"].startswith("discarded")]
 
 
 async def test_plan_ahead_overlaps_execution_and_decides_as_the_serial_loop(tmp_path):
@@ -64,8 +66,9 @@ async def test_plan_ahead_overlaps_execution_and_decides_as_the_serial_loop(tmp_
 
 
 async def test_a_halted_step_discards_the_step_planned_on_its_state(tmp_path):
-    # Any object drifting 0.1 mm from the twin's prediction halts: the first executed segment does.
-    halting = "executor.divergence_objects=0.0001"
+    # A TCP 0.01 mm off the twin's prediction halts (re-registration explains objects, never the robot itself): the
+    # first executed segment does.
+    halting = "executor.divergence_tcp=0.00001"
     async with running_system(tmp_path, *REALTIME, halting) as (supervisor, client, _):
         record = await run_episode(client, EPISODE, timeout=240)
         executor = await _executor(supervisor)

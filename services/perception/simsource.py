@@ -3,8 +3,9 @@
 The executor's ``sim`` backend publishes its world's truth (``ag/<cell>/executor/<instance>/world``); this source
 looks at it through a modelled camera: only bodies whose centre the camera can see (a ray from the eye, in a
 collision copy of the world's own scene) are observed, each frame misses a visible body with probability
-``dropout``, positions get Gaussian noise per axis and orientations a random rotation of Gaussian angle, and the
-frame is published ``latency_s`` after its capture. While the world moves (a segment running) nothing is captured:
+``dropout``, positions get Gaussian noise per axis and orientations a random rotation of Gaussian angle (drawn once
+per world state and body, seeded: a still camera looking at a still world makes the same error in every frame),
+and the frame is published ``latency_s`` after its capture. While the world moves (a segment running) nothing is captured:
 the twin re-registers from a world at rest only. So the twin never gets the world's truth for free.
 """
 
@@ -108,6 +109,14 @@ class SimSource:
                 seen.add(name)
         return seen
 
+    def _error_rng(self, truth: WorldState, body: str) -> np.random.Generator:
+        # The episode's task and reset seed, not its id: the same seeded episode sees the same errors in every run.
+        scene = truth.scene
+        digest = hashlib.sha256(
+            f"{self.config.seed}|{scene.task}|{scene.seed}|{truth.seq}|{body}".encode()
+        ).digest()
+        return np.random.default_rng(int.from_bytes(digest[:8], "little"))
+
     def capture(self, stamp: float) -> PerceptionFrame:
         """One frame at ``stamp``. With no world at rest to look at (none yet, or a segment running) it is empty and
         names no episode: it tells the twin the source is alive, and never counts toward a re-registration."""
@@ -122,9 +131,13 @@ class SimSource:
         for body in truth.bodies:
             if body.name not in seen or rng.random() < config.dropout:
                 continue
-            position = np.array(body.position) + rng.normal(0.0, config.position_noise, 3)
-            axis = rng.normal(size=3)
-            angle = math.radians(float(rng.normal(0.0, config.rotation_noise_deg)))
+            # The error is drawn once per world state and body: frames of a still world from a still camera agree
+            # (its error is calibration and lighting, not flicker), so a seeded episode re-registers the same way
+            # however many frames arrive before the twin asks, and a seeded benchmark repeats itself.
+            error = self._error_rng(truth, body.name)
+            position = np.array(body.position) + error.normal(0.0, config.position_noise, 3)
+            axis = error.normal(size=3)
+            angle = math.radians(float(error.normal(0.0, config.rotation_noise_deg)))
             turn = quat_from_axis_angle(axis / (np.linalg.norm(axis) or 1.0), angle)
             orientation = quat_multiply(turn, np.array(body.orientation))
             poses.append(
