@@ -132,11 +132,43 @@ def apply_overrides(data: dict[str, Any], overrides: list[str], source: str) -> 
     return data
 
 
+EXTENDS_KEY = "extends"
+
+
+def merge_tables(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """``over`` laid on ``base``: tables merge key by key, everything else (values, arrays of tables) replaces."""
+    merged = dict(base)
+    for key, value in over.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = merge_tables(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
+
+
+def read_config(path: Path, _seen: tuple[Path, ...] = ()) -> dict[str, Any]:
+    """A config file, with ``extends = "other.toml"`` (relative to the file) laid over the file it names.
+
+    A preset (``configs/paper.toml``, ``configs/study.toml``) states only what it changes, so it cannot drift from
+    the defaults it shares. Arrays of tables (``[[evaluators]]``) are replaced as a whole, never merged.
+    """
+    data = read_toml(path)
+    parent = data.pop(EXTENDS_KEY, None)
+    if parent is None:
+        return data
+    if not isinstance(parent, str) or not parent:
+        raise ConfigError(f"{path}: {EXTENDS_KEY}: a file name is required (got {parent!r})")
+    base_path = (path.parent / parent).resolve()
+    if base_path in _seen or base_path == path.resolve():
+        raise ConfigError(f"{path}: {EXTENDS_KEY}: {parent!r} extends itself (a cycle)")
+    return merge_tables(read_config(base_path, (*_seen, path.resolve())), data)
+
+
 def load(
     model: type[T], explicit: str | os.PathLike[str] | None = None, overrides: list[str] | None = None
 ) -> tuple[T, Path]:
     path = resolve_config_path(explicit)
-    data = apply_overrides(read_toml(path), overrides or [], str(path))
+    data = apply_overrides(read_config(path), overrides or [], str(path))
     return validate(model, data, str(path)), path
 
 

@@ -281,3 +281,42 @@ def test_replay_with_three_disagreeing_evaluators_reproduces_every_decision(two_
         assert replay["decisions"] >= 1 and replay["differing"] == 0, replay
         sigmas += [value for row in replay["steps"] for value in row["sigma"].values()]
     assert sigmas and min(sigmas) > 0  # the evaluators disagreed: Eq. 7's penalty was part of every decision
+
+
+def _run_folder(folder, run: str, setup: str | None, statuses: list[str], config: str) -> None:
+    """A run folder as ag bench tasks leaves it: a store with the run's episodes and a results.json naming it."""
+    folder.mkdir(parents=True, exist_ok=True)
+    with EpisodeStore(folder / "episodes.sqlite") as store:
+        for k, status in enumerate(statuses):
+            store.save_episode(
+                _record(status, "step limit" if status == "failed" else "", run=run, setup=setup).model_copy(
+                    update={"id": f"{run}-{k}", "seed": k}
+                )
+            )
+    (folder / "results.json").write_text(json.dumps({"run": {"run": run, "config": config, "setup": setup}}))
+
+
+def test_compare_reports_each_named_run_only_its_own_episodes_side_by_side(tmp_path):
+    from services.cli.bench import compare
+
+    _run_folder(
+        tmp_path / "a", "run-a", "default", ["succeeded", "succeeded", "failed"], "configs/default.toml"
+    )
+    _run_folder(tmp_path / "b", "run-b", "paper", ["failed", "failed", "succeeded"], "configs/paper.toml")
+    # A second run in b's store that nobody named: it must not be counted.
+    with EpisodeStore(tmp_path / "b" / "episodes.sqlite") as store:
+        store.save_episode(
+            _record("succeeded", "", run="run-x", setup="paper").model_copy(update={"id": "x"})
+        )
+    out = tmp_path / "cmp"
+    assert compare.main([str(tmp_path / "a"), f"run-b@{tmp_path / 'b'}", "--out", str(out), "--json"]) == 0
+    document = json.loads((out / "results.json").read_text())
+    rows = {row["setup"]: (row["successes"], row["episodes"]) for row in document["results"]}
+    assert rows == {"default": (2, 3), "paper": (1, 3)}
+    markdown = (out / "report.md").read_text()
+    assert "| AntiGrounding (full (default)) | 2/3 |" in markdown
+    assert "| AntiGrounding (full (paper)) | 1/3 |" in markdown
+    assert "| full (paper) | 1/3 [" in markdown and "| full (default) | 2/3 [" in markdown
+    # A folder without a run, or a run the store does not hold, is an error naming it.
+    assert compare.main([str(tmp_path / "nothing"), "--out", str(out)]) == 2
+    assert compare.main([f"run-zzz@{tmp_path / 'b'}", "--out", str(out)]) == 2

@@ -5,10 +5,12 @@ from __future__ import annotations
 
 import itertools
 import math
+import tomllib
 
 import numpy as np
 import pytest
 
+from services.config import load_project_config
 from services.control.config import PlannerConfig
 from services.control.planner import (
     LIFT_MARGIN,
@@ -20,6 +22,8 @@ from services.control.planner import (
 )
 from services.twin.twin import DigitalTwin
 from shared import tasks
+from shared.config import PROJECT_ROOT
+from shared.errors import ConfigError
 from shared.messages import FilterRequest
 from shared.sim import cell
 from tests.conftest import twin_after
@@ -182,3 +186,63 @@ def test_a_carried_body_with_a_lift_limit_gets_proposals_inside_its_band():
         assert not any("lifted" in r or "table" in r for r in _filtered(twin, 1, proposals))
     finally:
         twin.close()
+
+
+def _departures() -> dict[str, tuple[str, str]]:
+    """The README's "Departures from the paper's method" table: option -> (default, paper's setting) as written."""
+    text = (PROJECT_ROOT / "services" / "control" / "README.md").read_text()
+    section = text[text.index("### Departures from the paper's method") :]
+    section = section[: section.index("\n\n", section.index("| option |"))]
+    rows = {}
+    for line in section.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) >= 3 and cells[0].startswith("`"):
+            rows[cells[0].strip("`")] = (cells[1], cells[2])
+    return rows
+
+
+def _literal(text: str) -> object:
+    """The value a table cell starts with (``0 (never hold)`` -> 0, ```uniform``` -> "uniform")."""
+    word = text.split(" (")[0].strip().strip("`")
+    return tomllib.loads(f"v = {word if word[:1].isdigit() or word in ('true', 'false') else repr(word)}")[
+        "v"
+    ]
+
+
+def test_every_departure_is_an_option_whose_paper_setting_is_the_paper_preset():
+    rows = _departures()
+    assert {"exploration", "lengths", "prior", "barren_reset", "n_min", "constrained_proposals",
+            "hold_alignment", "hold_shrink", "hold_widen", "transition_gate", "rejection_penalty"} <= set(rows)  # fmt: skip
+    default, _ = load_project_config(PROJECT_ROOT / "configs" / "default.toml")
+    paper, _ = load_project_config(PROJECT_ROOT / "configs" / "paper.toml")
+    for option, (project, literal) in rows.items():
+        assert option in PlannerConfig.model_fields, option
+        assert getattr(default.planner, option) == _literal(project), option
+        if literal.startswith("—"):  # no paper counterpart (how long a held step may repeat)
+            continue
+        assert getattr(paper.planner, option) == _literal(literal), option
+        assert getattr(paper.planner, option) != getattr(default.planner, option), option
+    # The preset changes nothing but the departures: every other key is the default's.
+    assert paper.model_dump(exclude={"planner"}) == default.model_dump(exclude={"planner"})
+    changed = {k for k, v in paper.planner.model_dump().items() if v != getattr(default.planner, k)}
+    assert changed == {k for k, (_, literal) in rows.items() if not literal.startswith("—")}
+
+
+def test_a_preset_extends_its_base_table_by_table_and_a_cycle_is_an_error(tmp_path):
+    base = tmp_path / "base.toml"
+    base.write_text(
+        'cell = "b"\n[planner]\nn0 = 6\nn_min = 5\n[[evaluators]]\nname = "oracle"\nprovider = "oracle"\n'
+    )
+    preset = tmp_path / "preset.toml"
+    preset.write_text('extends = "base.toml"\n[planner]\nn_min = 3\n')
+    config, _ = load_project_config(preset, ["planner.exploration=0.0"])
+    assert (config.cell, config.planner.n0, config.planner.n_min, config.planner.exploration) == (
+        "b",
+        6,
+        3,
+        0.0,
+    )
+    assert [e.name for e in config.evaluators] == ["oracle"]
+    base.write_text('extends = "preset.toml"\n')
+    with pytest.raises(ConfigError, match="cycle"):
+        load_project_config(preset)

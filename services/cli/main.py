@@ -2,7 +2,7 @@
 
     ag up | demo | tasks                        run the system, one episode, the task list
     ag check-tasks | replay | refine | export | real2sim | home
-    ag bench tasks | render | latency | filter | rtde | api | legibility
+    ag bench tasks | compare | render | latency | filter | rtde | api | legibility
 
 Every command is a module of ``services.cli`` with ``main(argv, prog) -> int``, its own ``--help``, ``--config`` /
 ``$AG_CONFIG`` and ``--set``, and the exit codes of ``services.cli.common`` (0 ok, 1 failed, 2 bad input, 130
@@ -44,6 +44,10 @@ BENCHES = {
         "the RTDE driver's 125 Hz loop under CPU load, against the fake controller",
     ),
     "api": ("services.cli.bench.api", "the REST API under dashboard-like load while an episode runs"),
+    "compare": (
+        "services.cli.bench.compare",
+        "one report of several ag bench tasks runs side by side (a preset beside the defaults)",
+    ),
 }
 
 

@@ -46,17 +46,27 @@ def evaluator_label(record: EpisodeRecord) -> str:
     return "+".join(record.evaluators)
 
 
+def setup_label(record: EpisodeRecord) -> str:
+    """The configuration the episode ran under (``ag bench tasks --label``); episodes from before labels: "-"."""
+    return record.setup or "-"
+
+
 @dataclass(frozen=True)
 class Cell:
     evaluators: str
     variant: str
     task: str
+    setup: str = "-"
+
+    @classmethod
+    def of(cls, record: EpisodeRecord) -> Cell:
+        return cls(evaluator_label(record), record.variant, record.task, setup_label(record))
 
 
 def tally(records: list[EpisodeRecord]) -> dict[Cell, tuple[int, int]]:
     counts: dict[Cell, list[int]] = defaultdict(lambda: [0, 0])
     for record in records:
-        cell = Cell(evaluator_label(record), record.variant, record.task)
+        cell = Cell.of(record)
         counts[cell][0] += record.status == "succeeded"
         counts[cell][1] += 1
     return {cell: (s, n) for cell, (s, n) in counts.items()}
@@ -120,10 +130,10 @@ def results(records: list[EpisodeRecord]) -> list[dict[str, Any]]:
     successes_of: dict[Cell, list[EpisodeRecord]] = defaultdict(list)
     for record in records:
         if record.status == "succeeded":
-            successes_of[Cell(evaluator_label(record), record.variant, record.task)].append(record)
+            successes_of[Cell.of(record)].append(record)
     rows = []
     for cell, (successes, episodes) in sorted(
-        tally(records).items(), key=lambda kv: (kv[0].evaluators, kv[0].variant, kv[0].task)
+        tally(records).items(), key=lambda kv: (kv[0].setup, kv[0].evaluators, kv[0].variant, kv[0].task)
     ):
         low, high = wilson(successes, episodes)
         won = successes_of[cell]
@@ -132,6 +142,7 @@ def results(records: list[EpisodeRecord]) -> list[dict[str, Any]]:
                 "task": cell.task,
                 "variant": cell.variant,
                 "evaluators": cell.evaluators,
+                "setup": cell.setup,
                 "successes": successes,
                 "episodes": episodes,
                 "wilson95": [round(low, 4), round(high, 4)],
@@ -151,6 +162,12 @@ def markdown(records: list[EpisodeRecord], link: str = "", run: dict[str, Any] |
     tasks = sorted({c.task for c in counts})
     variants = [v for v in VARIANTS if any(c.variant == v for c in counts)]
     configs = sorted({c.evaluators for c in counts})
+    setups = sorted({c.setup for c in counts})
+    several = len(setups) > 1  # a comparison of presets (ag bench compare): every row names its setup
+
+    def name(setup: str, variant: str) -> str:
+        return f"{variant} ({setup})" if several else variant
+
     lines = [
         "# AntiGrounding simulation study",
         "",
@@ -174,35 +191,46 @@ def markdown(records: list[EpisodeRecord], link: str = "", run: dict[str, Any] |
     ]  # fmt: skip
     for config in configs:
         main = "full" if "full" in variants else variants[0]
-        row = [counts.get(Cell(config, main, t), (0, 0)) for t in tasks]
-        total = (sum(s for s, _ in row), sum(n for _, n in row))
         lines += [
             f"## Table I shape — {main}, evaluators {config} (successes / episodes per task)",
             "",
             "| Method | " + " | ".join(tasks) + " | Overall (%) |",
             "|---|" + "---|" * len(tasks) + "---|",
-            f"| AntiGrounding ({main}) | " + " | ".join(f"{s}/{n}" for s, n in row) + f" | {_pct(*total)} |",
-            "",
         ]
+        for setup in setups:
+            row = [counts.get(Cell(config, main, t, setup), (0, 0)) for t in tasks]
+            total = (sum(s for s, _ in row), sum(n for _, n in row))
+            if not total[1]:
+                continue
+            low, high = wilson(*total)
+            lines.append(
+                f"| AntiGrounding ({name(setup, main)}) | "
+                + " | ".join(f"{s}/{n}" for s, n in row)
+                + f" | {_pct(*total)} [{100 * low:.0f}–{100 * high:.0f}%] |"
+            )
+        lines.append("")
         lines += [
             f"## Table II shape — variants × tasks, evaluators {config} (successes / episodes, Wilson 95 % interval)",
             "",
             "| Variant | " + " | ".join(tasks) + " | Overall |",
             "|---|" + "---|" * len(tasks) + "---|",
         ]
-        for variant in variants:
-            cells, ks, ns = [], 0, 0
-            for task in tasks:
-                s, n = counts.get(Cell(config, variant, task), (0, 0))
-                ks, ns = ks + s, ns + n
-                low, high = wilson(s, n)
-                cells.append(f"{s}/{n} [{100 * low:.0f}–{100 * high:.0f}%]" if n else "–")
-            low, high = wilson(ks, ns)
-            lines.append(
-                f"| {variant} | "
-                + " | ".join(cells)
-                + f" | {ks}/{ns} ({_pct(ks, ns)}%) [{100 * low:.0f}–{100 * high:.0f}%] |"
-            )
+        for setup in setups:
+            for variant in variants:
+                cells, ks, ns = [], 0, 0
+                for task in tasks:
+                    s, n = counts.get(Cell(config, variant, task, setup), (0, 0))
+                    ks, ns = ks + s, ns + n
+                    low, high = wilson(s, n)
+                    cells.append(f"{s}/{n} [{100 * low:.0f}–{100 * high:.0f}%]" if n else "–")
+                if not ns:
+                    continue
+                low, high = wilson(ks, ns)
+                lines.append(
+                    f"| {name(setup, variant)} | "
+                    + " | ".join(cells)
+                    + f" | {ks}/{ns} ({_pct(ks, ns)}%) [{100 * low:.0f}–{100 * high:.0f}%] |"
+                )
         lines.append("")
     if len(configs) > 1:
         lines += [
@@ -225,7 +253,7 @@ def markdown(records: list[EpisodeRecord], link: str = "", run: dict[str, Any] |
             "|---|---|---|---|---|---|",
         ]
         lines += [
-            f"| {r['evaluators']} | {r['variant']} | {r['task']} | {r['successes']}/{r['episodes']} | "
+            f"| {r['evaluators']} | {name(r['setup'], r['variant'])} | {r['task']} | {r['successes']}/{r['episodes']} | "
             f"{r['steps_per_success_median']} | {r['vlm_calls_per_success_median']} |"
             for r in rows
         ]
@@ -248,7 +276,9 @@ def markdown(records: list[EpisodeRecord], link: str = "", run: dict[str, Any] |
                 else f"{record.id} step {step}"
             )
             examples[category].append(
-                f"[{record.task} seed {record.seed} {record.variant}]({target})" if link else target
+                f"[{record.task} seed {record.seed} {name(setup_label(record), record.variant)}]({target})"
+                if link
+                else target
             )
         lines += [
             "## Failure categories (share of failed episodes)",
@@ -297,13 +327,14 @@ def plots(records: list[EpisodeRecord], out: Path) -> list[Path]:
     written = []
     counts = tally(records)
     tasks = sorted({c.task for c in counts})
-    keys = sorted({(c.evaluators, c.variant) for c in counts})
+    keys = sorted({(c.setup, c.evaluators, c.variant) for c in counts})
     figure, axis = plt.subplots(figsize=(max(6, 1.2 * len(tasks) * max(1, len(keys)) / 2), 4))
     width = 0.8 / max(1, len(keys))
-    for k, (config, variant) in enumerate(keys):
-        rates = [counts.get(Cell(config, variant, t), (0, 0)) for t in tasks]
+    for k, (setup, config, variant) in enumerate(keys):
+        rates = [counts.get(Cell(config, variant, t, setup), (0, 0)) for t in tasks]
         values = [s / n if n else 0 for s, n in rates]
-        axis.bar(np.arange(len(tasks)) + k * width, values, width, label=f"{variant} ({config})")
+        shown = f"{variant} ({config})" if setup == "-" else f"{variant} ({setup}, {config})"
+        axis.bar(np.arange(len(tasks)) + k * width, values, width, label=shown)
     axis.set_xticks(np.arange(len(tasks)) + width * (len(keys) - 1) / 2, tasks, rotation=20, ha="right")
     axis.set_ylim(0, 1)
     axis.set_ylabel("success rate (simulation)")

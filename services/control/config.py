@@ -98,6 +98,18 @@ class PlannerConfig(ConfigModel):
         description="project's: after held steps the cap half-angle is multiplied by this per held step (up to "
         "theta0): the last cone held no direction that advanced the stage; 1: θ follows only the schedule (the paper)",
     )
+    transition_gate: bool = Field(
+        True,
+        description="project's: a stage transition signalled together with a grasp (or a release) that did not "
+        "happen in validation is ignored, the stage goes on; false: the paper's text, the signal takes effect "
+        "after the segment and its gripper action whatever the gripper caught",
+    )
+    rejection_penalty: bool = Field(
+        True,
+        description="project's: after a rejected validation the next prior counts the rejected candidate as the "
+        "step's worst (one point below the lowest score), so guidance turns away from the path the gate refused; "
+        "false: the paper's text, every feasible candidate's S_j weights its direction as scored",
+    )
     max_holds: int = Field(
         3, ge=1, description="consecutive held steps after which the best candidate proceeds anyway"
     )

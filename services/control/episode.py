@@ -479,8 +479,12 @@ class EpisodeRunner:
         if not validation.ok or validation.validated is None:
             step.outcome = f"validation rejected T{chosen.id}: {validation.reason}"
             # Planning resumes from the pre-validation state; guidance keeps the scores but avoids the rejected path.
+            penalty = (
+                self.config.planner.rejection_penalty
+            )  # off: the paper's prior from the scores as they were
             penalised = [
-                scores.get(s.id, 0.0) if s.id != chosen.id else min(scores.values()) - 1.0 for s in segments
+                scores.get(s.id, 0.0) if s.id != chosen.id or not penalty else min(scores.values()) - 1.0
+                for s in segments
             ]
             retry_prior = DirectionalPrior.from_scores(
                 origin, [s.waypoints[-1] for s in segments], penalised, rule
@@ -514,9 +518,10 @@ class EpisodeRunner:
 
         signals = decision.signals
         transition = signals.stage_transition
-        if transition and signals.gripper == "close" and validation.grasped is None:
+        gate = self.config.planner.transition_gate  # off: the paper's text, the signal always takes effect
+        if gate and transition and signals.gripper == "close" and validation.grasped is None:
             transition = False  # the evaluators expected a grasp that did not happen: stay in the stage
-        if transition and signals.gripper == "open" and validation.released is None:
+        if gate and transition and signals.gripper == "open" and validation.released is None:
             transition = False
         step.outcome = f"executed T{chosen.id}" + (
             f", gripper {signals.gripper}" if signals.gripper != "none" else ""

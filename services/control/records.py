@@ -136,6 +136,9 @@ class EpisodeRecord(BaseModel):
     status: EpisodeStatus
     reason: str = ""
     run: str | None = None  # the benchmark run that started it (``ag bench tasks``); None from the REST API
+    # The configuration a benchmark ran it under (``ag bench tasks --label``, default the config file's stem:
+    # "default", "paper", "study"), so that a report of several runs shows each preset's row beside the others.
+    setup: str | None = None
     # Who judged the outcome (README, "Outcomes"): "world" where the backend observes the task (the simulated
     # world), "twin" where only the twin's simulation does (dry run, the real robot), "operator" after a verdict.
     judged_by: JudgedBy | None = None
@@ -175,6 +178,7 @@ class EpisodeOverview(BaseModel):
     finished_at: float | None = None
     stage: int = 0
     run: str | None = None
+    setup: str | None = None
     vlm_calls: int = 0
     tokens: int = 0
     cost_usd: float = 0.0

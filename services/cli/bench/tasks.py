@@ -1,7 +1,7 @@
 """``ag bench tasks``: seeded episodes over tasks, variants and evaluator configurations, and the report.
 
     ag bench tasks --tasks all --variants full,svt,mvecw,vgtg,rcrm,pivot --episodes 10 --seed 0 \\
-        [--evaluators oracle,a,a+b] [--workers 2] [--join CELL,...] [--no-render] [--json] [--out DIR]
+        [--evaluators oracle,a,a+b] [--workers 2] [--join CELL,...] [--no-render] [--json] [--out DIR] [--label NAME]
 
 Every run has a run id (``<UTC time>-<random>``) and, by default, a folder of its own, ``var/bench/<run id>``
 (``var/bench/latest`` points at the newest); with ``--out DIR`` several runs may share a store, and each report
@@ -118,6 +118,7 @@ async def _run(args: argparse.Namespace, run_id: str, out: Path) -> dict[str, An
         "run": run_id,
         "command": "ag bench tasks " + shlex.join(args.argv),
         "config": str(path),
+        "setup": args.label or path.stem,
         "episodes": len(jobs),
         "machine": f"{os.cpu_count()} cores",
         "started": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
@@ -152,7 +153,10 @@ async def _run(args: argparse.Namespace, run_id: str, out: Path) -> dict[str, An
                 queue.put_nowait(job)
             progress = Progress(len(jobs))
             await asyncio.gather(
-                *(_worker(config, queue, store, progress, args.backend, run_id) for config, _ in cells)
+                *(
+                    _worker(config, queue, store, progress, args.backend, run_id, described["setup"])
+                    for config, _ in cells
+                )
             )
             print(file=sys.stderr)
         finally:
@@ -176,6 +180,7 @@ async def _worker(
     progress: Progress,
     backend: str,
     run_id: str,
+    setup: str,
 ) -> None:
     bus = await Bus.connect(config.zenoh.model_copy(update={"listen": ["tcp/127.0.0.1:0"]}), config.cell)
     try:
@@ -194,6 +199,7 @@ async def _worker(
                 status="pending",
                 created_at=time.time(),
                 run=run_id,
+                setup=setup,
             )
             store.save_episode(record)
             runner = EpisodeRunner(bus, config, store, record, store.save_event)
@@ -245,6 +251,11 @@ def main(argv: list[str], prog: str = "ag bench tasks") -> int:
     parser.add_argument("--no-render", action="store_true", help="oracle studies only: no views are rendered")
     parser.add_argument(
         "--out", help="folder for the store, report.md, results.json and plots (default: var/bench/<run id>)"
+    )
+    parser.add_argument(
+        "--label",
+        help="the configuration's name in reports (default: the config file's stem, e.g. paper, study); "
+        "ag bench compare shows runs side by side by it",
     )
     parser.add_argument("--json", action="store_true", help='print {"results": [...], ...} as JSON on stdout')
     args = parser.parse_args(argv)
