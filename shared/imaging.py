@@ -18,10 +18,10 @@ PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1]
 def set_of_marks(scene: SceneSpec) -> list[tuple[int, str, str]]:
     """Set-of-Mark numbering of a scene: (number, body name, label) for every movable (task-relevant) body.
 
-    The render farm draws these numbers; prompts use the same list to say which object each number is.
+    The render farm draws these numbers; prompts name the same list (``TaskContext.marks``, from
+    ``SceneSpec.marks``) so that a number means an object to the model.
     """
-    movable = [b for b in scene.bodies if b.mass > 0]
-    return [(k, b.name, b.label or b.name) for k, b in enumerate(movable, start=1)]
+    return scene.marks()
 
 
 def encode_png(rgb: np.ndarray) -> bytes:

@@ -254,6 +254,12 @@ class SceneSpec(Message):
     def movable(self) -> list[BodySpec]:
         return [b for b in self.bodies if b.mass > 0]
 
+    def marks(self) -> list[tuple[int, str, str]]:
+        """Set-of-Mark numbering: (number, body name, label) for every movable (task-relevant) body, from 1.
+
+        The one numbering: the render farm draws it, prompts name it (``TaskContext.marks``)."""
+        return [(k, b.name, b.label or b.name) for k, b in enumerate(self.movable, start=1)]
+
 
 class BodyState(Message):
     name: str
@@ -326,20 +332,72 @@ class ResetRequest(Message):
     seed: int
 
 
+# The orientation relationship of an orientation-sensitive stage (paper §III-C, Fig. 4): the evaluator judges it
+# from the object axes drawn in the views, the twin converts it into the held object's target W_R_O* and, by the
+# rigid transfer of Eq. 4, into the end-effector's W_R_E*. ``align``: a horizontal axis of the held object points
+# the way a horizontal axis of the stage's reference body points (a turn about the vertical); ``tilt``: the held
+# object's z axis tilted from upright toward the reference (a cup over a bowl).
+RelationKind = Literal["align", "tilt"]
+RELATION_KINDS: tuple[str, ...] = get_args(RelationKind)
+Axis = Literal["+x", "-x", "+y", "-y"]
+AXES: tuple[str, ...] = get_args(Axis)
+AXIS_ANGLE_DEG = {
+    "+x": 0.0,
+    "+y": 90.0,
+    "-x": 180.0,
+    "-y": 270.0,
+}  # each axis's angle about its body's z axis
+
+
+class OrientationRelation(Message):
+    """One judged orientation relationship, in the answer's small vocabulary (see ``RelationKind``).
+
+    ``align``: ``object_axis`` of the held object is to point the way ``target_axis`` of the reference body
+    points (both horizontal axes of the bodies' own frames, as the drawn triads show them). ``tilt``: the held
+    object's z axis is to be tilted ``tilt_deg`` from upright toward the reference body.
+    """
+
+    kind: RelationKind
+    object_axis: Axis | None = None
+    target_axis: Axis | None = None
+    tilt_deg: float | None = Field(None, ge=0, le=180)
+
+    @model_validator(mode="after")
+    def _complete(self) -> OrientationRelation:
+        if self.kind == "align" and (
+            self.object_axis is None or self.target_axis is None or self.tilt_deg is not None
+        ):
+            raise ValueError("an align relation names object_axis and target_axis, and no tilt_deg")
+        if self.kind == "tilt" and (
+            self.tilt_deg is None or self.object_axis is not None or self.target_axis is not None
+        ):
+            raise ValueError("a tilt relation gives tilt_deg, and no axes")
+        return self
+
+    @property
+    def yaw_offset_deg(self) -> float:
+        """align: the held object's yaw relative to the reference's, in [0, 360): what the relation means."""
+        if self.object_axis is None or self.target_axis is None:
+            raise MessageError("only an align relation has a yaw offset")
+        return (AXIS_ANGLE_DEG[self.target_axis] - AXIS_ANGLE_DEG[self.object_axis]) % 360.0
+
+    def describe(self) -> str:
+        if self.kind == "tilt":
+            return f"tilt {self.tilt_deg:g} deg toward the reference"
+        return f"object {self.object_axis} along reference {self.target_axis}"
+
+
 class FilterRequest(Message):
     episode_id: str
     version: int
     stage: int = Field(ge=0)
     proposals: list[Proposal] = Field(min_length=1, max_length=64)
-    # Apply the stage's orientation target (rigid transfer, paper Eq. 4); False is ablation AG-RCRM.
-    orientation: bool = True
-
-
-class AxisGoal(Message):
-    """The orientation a body should reach in an orientation-sensitive stage (W_R_O*, drawn as a target triad)."""
-
-    body: str
-    orientation: Quat
+    # The orientation-sensitive rigid transfer of a held object (paper Eq. 4): on, the stage's judged ``relation``
+    # becomes the end-effector's orientation target; off is ablation AG-RCRM, the end-effector keeps its current
+    # orientation while it carries. The grasp's alignment convention applies either way.
+    rigid_transfer: bool = True
+    # The relation the evaluators judged for this stage (the last decision's), None before they judged one.
+    relation: OrientationRelation | None = None
 
 
 class FilterOutcome(Message):
@@ -352,8 +410,9 @@ class FilterOutcome(Message):
 class FilterReply(Message):
     version: int
     outcomes: list[FilterOutcome]
-    orientation_target: Quat | None = None  # the TCP's target (W_R_E*, Eq. 4) every segment SLERPs to
-    axis_goal: AxisGoal | None = None  # the object orientation behind it, for the renders
+    orientation_target: Quat | None = (
+        None  # the TCP's target (W_R_E*, Eq. 4, or a grasp's alignment) every segment SLERPs to
+    )
     elapsed_ms: float
 
 
@@ -422,8 +481,9 @@ class RenderRequest(Message):
     width: int = Field(default=640, ge=32, le=4096)
     height: int = Field(default=480, ge=32, le=4096)
     marks: bool = False  # Set-of-Mark labels on task-relevant objects
-    axes: list[str] = Field(default_factory=list)  # bodies whose RGB axis triads are drawn
-    axis_goals: list[AxisGoal] = Field(default_factory=list)  # target orientations drawn beside them
+    # Bodies whose RGB axis triads are drawn. Only the bodies' own axes: a target orientation is never drawn (it
+    # would hand the evaluator the relation it is asked to judge).
+    axes: list[str] = Field(default_factory=list)
 
 
 class ViewImage(Message):
@@ -446,12 +506,25 @@ class StageInfo(Message):
     count: int
     name: str
     description: str
+    # The orientation relationship this stage asks the evaluator to judge (None: the stage needs none), between
+    # the held object and the stage's reference body, by their labels.
+    relation: RelationKind | None = None
+    object_label: str = ""
+    reference_label: str = ""
+
+
+class Mark(Message):
+    """One Set-of-Mark number drawn in the views and the object it marks."""
+
+    number: int = Field(ge=1)
+    label: str
 
 
 class TaskContext(Message):
     task: str
     instruction: str
     stage: StageInfo
+    marks: list[Mark] = Field(default_factory=list)  # the Set-of-Mark numbers drawn (empty: none drawn)
 
 
 class AssessRequest(Message):
@@ -494,6 +567,8 @@ class ViewAssessment(Message):
     clarity: float = Field(default=0.0, ge=0, le=10)  # q_v
     scores: list[CandidateScores] = Field(default_factory=list)
     picks: list[int] = Field(default_factory=list)  # PIVOT-style prompt: best ids, best first
+    # The stage's orientation relationship as judged in this view (orientation-sensitive stages only).
+    relation: OrientationRelation | None = None
 
 
 class Signals(Message):
@@ -538,9 +613,8 @@ class DecideRequest(Message):
     evaluators: list[str] = Field(min_length=1)
     # Last step's active views (empty: the configured start).
     active_views: list[int] = Field(default_factory=list)
-    # Bodies whose axis triads the renders show (orientation-sensitive stages), and their target orientations.
+    # Bodies whose axis triads the renders show (orientation-sensitive stages): their own axes only.
     axes: list[str] = Field(default_factory=list)
-    axis_goals: list[AxisGoal] = Field(default_factory=list)
     # Last step's view ranks s_v: the order in which the lazy policy tries unused views.
     view_prior: list[tuple[int, float]] = Field(default_factory=list)
     seed: int = 0
@@ -586,6 +660,9 @@ class DecideReply(Message):
     active_views: list[int]
     replacements: list[tuple[int, int]] = Field(default_factory=list)  # (replaced, by)
     signals: Signals
+    # The stage's orientation relationship, fused over the active views' answers (α-weighted), None when the
+    # stage asks none or no valid answer gave one.
+    relation: OrientationRelation | None = None
     evaluators: list[EvaluatorOutcome]
     assessments: list[AssessReply] = Field(default_factory=list)
     images: list[ViewImage] = Field(

@@ -13,9 +13,9 @@ from services.cli.bench import filter as filter_bench
 from services.twin.config import TwinConfig
 from services.twin.twin import DigitalTwin
 from shared import tasks, tokens
-from shared.errors import StaleStateError, TokenError
-from shared.geometry import quat_angle, quat_from_yaw, quat_multiply
-from shared.messages import FilterRequest, Proposal, Segment, ValidateRequest
+from shared.errors import MessageError, StaleStateError, TokenError
+from shared.geometry import quat_angle, quat_from_yaw, quat_multiply, rigid_transfer, wrap_angle, yaw_of
+from shared.messages import FilterRequest, OrientationRelation, Proposal, Segment, ValidateRequest
 from shared.sim import cell, ur5e
 
 SECRET = b"k" * 32
@@ -50,12 +50,10 @@ def twin():
     t.close()
 
 
-def _filter(twin: DigitalTwin, *targets, stage: int = 0, orientation: bool = True):
+def _filter(twin: DigitalTwin, *targets, stage: int = 0, **fields):
     proposals = [Proposal(id=i + 1, target=tuple(t)) for i, t in enumerate(targets)]
     return twin.filter(
-        FilterRequest(
-            episode_id="ep", version=twin.version, stage=stage, proposals=proposals, orientation=orientation
-        )
+        FilterRequest(episode_id="ep", version=twin.version, stage=stage, proposals=proposals, **fields)
     )
 
 
@@ -89,7 +87,7 @@ def test_reset_is_deterministic_by_seed_and_the_task_is_not_done_at_reset():
 def test_a_segment_into_the_table_keeps_the_prefix_before_the_first_violation(twin):
     start = np.array(twin.snapshot().tcp.position)
     target = np.array([start[0], start[1], 0.60])
-    outcome = _filter(twin, target, orientation=False).outcomes[0]
+    outcome = _filter(twin, target, stage=1).outcomes[0]
     full = twin.interpolate(
         Proposal(id=1, target=tuple(target)), start, np.array(twin.snapshot().tcp.orientation), None
     )
@@ -223,7 +221,9 @@ def test_the_scripted_solution_achieves_the_task_in_the_twin(twin):
         (goal.tcp_position + [0, 0, 0.06], "none"),
         (goal.tcp_position, "open"),
     ):
-        outcome = _filter(twin, target, stage=1).outcomes[0]
+        # The relation the evaluators would judge (here the truth): the twin turns it into the TCP's target.
+        relation = tasks.true_relation(twin.task, 1, twin.scene, twin.snapshot())
+        outcome = _filter(twin, target, stage=1, relation=relation).outcomes[0]
         assert outcome.status == "ok", outcome.reason
         reply = twin.validate(
             ValidateRequest(episode_id="ep", version=twin.version, segment=outcome.segment, gripper=gripper)
@@ -243,7 +243,7 @@ def test_a_segment_that_hits_the_table_at_waypoint_17_keeps_waypoints_0_to_16(tw
     start = np.array(
         [0.0, -0.05, limit + 16 * 0.01 + 0.005]
     )  # waypoint 16 is 5 mm above it, waypoint 17 5 mm below
-    outcome = _filter(twin, start, orientation=False).outcomes[0]
+    outcome = _filter(twin, start, stage=1).outcomes[0]
     reply = twin.validate(
         ValidateRequest(episode_id="ep", version=twin.version, segment=outcome.segment, gripper="none")
     )
@@ -251,7 +251,7 @@ def test_a_segment_that_hits_the_table_at_waypoint_17_keeps_waypoints_0_to_16(tw
     here = np.array(twin.snapshot().tcp.position)
     np.testing.assert_allclose(here, start, atol=1e-3)
     target = here + [0.0, 0.0, -0.25]  # 26 waypoints straight down at 1 cm
-    outcome = _filter(twin, target, orientation=False).outcomes[0]
+    outcome = _filter(twin, target, stage=1).outcomes[0]
     full = twin.interpolate(
         Proposal(id=1, target=tuple(target)), here, np.array(twin.snapshot().tcp.orientation), None
     )
@@ -266,3 +266,57 @@ def test_the_filter_benchmark_reports_its_median(capsys):
     result = json.loads(capsys.readouterr().out)
     assert result["filter_ms"] > 0 and result["candidates"] == 8 and result["waypoints_per_candidate"] == 20
     assert result["validate_ms"] is None or result["validate_ms"] > 0
+
+
+def test_rcrm_keeps_the_grasp_alignment_and_drops_only_the_held_objects_rigid_transfer(twin):
+    """AG-RCRM (``rigid_transfer=False``): the jaw still turns across the object to grasp it (the grasp convention);
+    only the Eq. 4 transfer of a judged relation to the held object is off: the TCP keeps its orientation."""
+    here = np.array(twin.snapshot().tcp.position)
+    aligned = _filter(twin, here + [0, 0, -0.02], stage=0).orientation_target
+    without = _filter(twin, here + [0, 0, -0.02], stage=0, rigid_transfer=False).orientation_target
+    assert aligned is not None and without == aligned  # the grasp's alignment, with or without the transfer
+    assert quat_angle(np.array(aligned), np.array(twin.snapshot().tcp.orientation)) > np.radians(5)
+    _grasp(twin)
+    state = twin.snapshot()
+    here = np.array(state.tcp.position)
+    relation = OrientationRelation(kind="align", object_axis="+x", target_axis="+y")
+    turned = _filter(twin, here + [0, 0, 0.05], stage=1, relation=relation)
+    kept = _filter(twin, here + [0, 0, 0.05], stage=1, relation=relation, rigid_transfer=False)
+    assert turned.orientation_target is not None and kept.orientation_target is None
+    np.testing.assert_allclose(kept.outcomes[0].segment.orientations, [state.tcp.orientation] * len(
+        kept.outcomes[0].segment.orientations), atol=1e-9)  # fmt: skip
+    # With the transfer, the target is Eq. 4 of the object orientation the relation means.
+    goal = tasks.object_orientation(relation, twin.task, 1, twin.scene, state)
+    expected = rigid_transfer(goal, np.array(state.grasp.orientation))
+    assert quat_angle(np.array(turned.orientation_target), expected) < 1e-9
+    assert quat_angle(expected, np.array(state.tcp.orientation)) > np.radians(30)  # it does turn
+
+
+@pytest.mark.parametrize(
+    ("object_axis", "target_axis", "offset"),
+    [("+x", "+x", 0), ("+x", "+y", 90), ("-y", "+x", 90), ("+y", "-x", 90), ("-x", "+x", 180)],
+)
+def test_an_align_relation_turns_the_held_object_to_it_through_the_eq4_target(
+    twin, object_axis, target_axis, offset
+):
+    """The evaluator's answer (object axis along reference axis) becomes W_R_O*, Eq. 4 makes it W_R_E*, and after
+    the validated segments the held sponge's yaw relative to the reference is what the relation means."""
+    _grasp(twin)
+    relation = OrientationRelation(kind="align", object_axis=object_axis, target_axis=target_axis)
+    assert relation.yaw_offset_deg == offset
+    for _ in range(2):  # a turn larger than one segment may make takes two
+        here = np.array(twin.snapshot().tcp.position)
+        outcome = _filter(twin, here + [0, 0, 0.03], stage=1, relation=relation).outcomes[0]
+        assert outcome.status == "ok", outcome.reason
+        reply = twin.validate(ValidateRequest(episode_id="ep", version=twin.version, segment=outcome.segment))
+        assert reply.ok, reply.reason
+    held = yaw_of(twin.world.pose("yellow_sponge")[1])
+    reference = yaw_of(twin.world.pose("blue_sponge")[1])
+    assert abs(np.degrees(wrap_angle(held - reference - np.radians(offset)))) < 1.5
+
+
+def test_a_relation_of_the_wrong_kind_for_the_stage_is_refused(twin):
+    _grasp(twin)
+    here = np.array(twin.snapshot().tcp.position)
+    with pytest.raises(MessageError, match="asks for align relation"):
+        _filter(twin, here + [0, 0, 0.03], stage=1, relation=OrientationRelation(kind="tilt", tilt_deg=90))

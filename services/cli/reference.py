@@ -2,7 +2,8 @@
 
 A reference solution drives a ``DigitalTwin`` only through its public operations, exactly as the control loop does:
 ``filter`` a single proposal (a translational TCP target; the twin interpolates it and applies the stage's
-orientation target), ``validate`` the whole segment it kept with a gripper command, repeat. The targets come from the
+orientation target: a grasp's alignment, or the held object's relation, which the script states as the task file's
+truth, ``shared.tasks.true_relation``, where the loop has the evaluators judge it), ``validate`` the whole segment it kept with a gripper command, repeat. The targets come from the
 stage goals (``shared.tasks.stage_goal``) plus a generic approach: rise to a height that clears the scene, travel
 above the goal, descend, act. Navigation follows the route's via points one at a time; pulling draws the handle along
 its joint; pouring tilts in place. Nothing teleports and nothing bypasses the filter or the gate: a script step the
@@ -18,7 +19,14 @@ import numpy as np
 from services.twin.twin import DigitalTwin
 from shared import tasks
 from shared.errors import StateError
-from shared.messages import FilterRequest, Gripper, Proposal, ValidateReply, ValidateRequest
+from shared.messages import (
+    FilterRequest,
+    Gripper,
+    OrientationRelation,
+    Proposal,
+    ValidateReply,
+    ValidateRequest,
+)
 from shared.sim import cell, ur5e
 from shared.sim.shapes import half_height
 
@@ -70,6 +78,7 @@ class ReferenceSolver:
                 version=self.twin.version,
                 stage=stage,
                 proposals=[Proposal(id=1, target=tuple(float(v) for v in target))],
+                relation=self.relation(stage),
             )
         )
         outcome = reply.outcomes[0]
@@ -88,6 +97,11 @@ class ReferenceSolver:
         if not validated.ok:
             raise ScriptFailure(f"stage {stage}: validation rejected: {validated.reason}")
         return validated
+
+    def relation(self, stage: int) -> OrientationRelation | None:
+        """The stage's orientation relation as it truly is now (the script's privilege; the loop's evaluators judge
+        it from the views)."""
+        return tasks.true_relation(self.task, stage, self.scene, self.twin.snapshot())
 
     def travel(self, stage: int, target: np.ndarray, gripper: Gripper = "none") -> ValidateReply:
         """``move``, or on failure the same via its midpoint (two shorter segments)."""

@@ -35,7 +35,6 @@ from shared.errors import AGError
 from shared.messages import (
     LAYOUT_VIEW,
     AbortRequest,
-    AxisGoal,
     BeginRequest,
     DecideReply,
     DecideRequest,
@@ -44,6 +43,7 @@ from shared.messages import (
     FilterReply,
     FilterRequest,
     JudgedBy,
+    OrientationRelation,
     Proposal,
     ResetRequest,
     SceneSpec,
@@ -91,7 +91,9 @@ class EpisodeRunner:
         self._on_step = on_step
         self._seq = 0
         self._aborted: str | None = None
-        self._axis_goal: AxisGoal | None = None  # the last filter's object orientation target
+        # The orientation relation the evaluators last judged, and for which stage: the next filter of that stage
+        # turns it into the TCP's orientation target (paper §III-C; a stage transition makes it stale).
+        self._relation: tuple[int, OrientationRelation] | None = None
         self._scene: SceneSpec | None = None  # the twin's scene of this episode, from its reset
         self._holds = 0  # consecutive held steps (``[planner] hold_alignment``)
         cell = config.cell
@@ -301,6 +303,8 @@ class EpisodeRunner:
     async def _filter(self, step: StepRecord, state: TwinState, proposals: list[Proposal]) -> list[Segment]:
         """Ask the twin to filter ``proposals``; record every candidate with its reason; return the feasible set."""
         record = self.record
+        relation = self._relation[1] if self._relation and self._relation[0] == step.stage else None
+        step.relation = None if relation is None else relation.model_dump()
         t = time.perf_counter()
         filtered: FilterReply = await self.bus.request(
             self.twin_key(keys.TWIN_FILTER),
@@ -310,7 +314,8 @@ class EpisodeRunner:
                 version=state.version,
                 stage=step.stage,
                 proposals=proposals,
-                orientation=record.variant != "rcrm",
+                rigid_transfer=record.variant != "rcrm",  # AG-RCRM: no Eq. 4 transfer of the held object
+                relation=relation,
             ),
             timeout=self.config.control.twin_timeout_s,
         )
@@ -318,7 +323,6 @@ class EpisodeRunner:
             step.timings_ms.get("filter_ms", 0.0) + (time.perf_counter() - t) * 1000
         )
         step.orientation_target = filtered.orientation_target
-        self._axis_goal = filtered.axis_goal
         targets = {p.id: p.target for p in proposals}
         segments: list[Segment] = []
         step.candidates = []
@@ -360,14 +364,13 @@ class EpisodeRunner:
                 step=step.index,
                 version=state.version,
                 variant=record.variant,
-                task=self.task.context(step.stage).model_copy(update={"instruction": record.instruction}),
+                task=self.task.context(step.stage, self._scene).model_copy(
+                    update={"instruction": record.instruction}
+                ),
                 segments=segments,
                 evaluators=record.evaluators,
                 active_views=active_views,
                 axes=axes,
-                axis_goals=[self._axis_goal]
-                if self._axis_goal is not None and self._axis_goal.body in axes
-                else [],
                 view_prior=view_prior,
                 seed=record.seed,
             ),
@@ -377,6 +380,8 @@ class EpisodeRunner:
             step.timings_ms.get("decide_ms", 0.0) + (time.perf_counter() - t) * 1000
         )
         self._record_decision(step, decision)
+        if decision.relation is not None:
+            self._relation = (step.stage, decision.relation)
         self.event(
             "scores",
             step.index,
@@ -577,6 +582,8 @@ class EpisodeRunner:
         step.evaluators = [e.model_dump() for e in decision.evaluators]
         step.assessments = [a.model_dump(mode="json") for a in decision.assessments]
         step.signals = decision.signals.model_dump()
+        if decision.relation is not None:
+            step.signals["relation"] = decision.relation.model_dump()
         step.vlm_calls = sum(e.calls for e in decision.evaluators)
         step.speculation, step.rounds = decision.speculation, decision.rounds
         step.speculative_calls = decision.speculative_calls

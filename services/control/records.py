@@ -43,6 +43,9 @@ class StepRecord(BaseModel):
         default_factory=list
     )  # every evaluator's parsed (and raw) answer
     signals: dict[str, Any] = Field(default_factory=dict)
+    # The orientation relation applied in this step's filter (the evaluators' judgement of an earlier step of the
+    # stage), and the TCP target the twin converted it into (Eq. 4) or a grasp's alignment.
+    relation: dict[str, Any] | None = None
     orientation_target: tuple[float, float, float, float] | None = None
     validation: dict[str, Any] = Field(default_factory=dict)
     execution: dict[str, Any] = Field(default_factory=dict)

@@ -104,9 +104,9 @@ class PromptTemplates(ConfigModel):
     """Which versioned template file (``<dir>/<version>.toml``) answers each prompt kind."""
 
     dir: str = Field("configs/prompts", description="template directory (relative to the project root)")
-    structured: str = Field("structured-v1", pattern=NAME_PATTERN, description="four-criterion assessment")
-    holistic: str = Field("holistic-v1", pattern=NAME_PATTERN, description="single holistic score (AG-SVT)")
-    pivot: str = Field("pivot-v1", pattern=NAME_PATTERN, description="PIVOT-style selection of the best ids")
+    structured: str = Field("structured-v2", pattern=NAME_PATTERN, description="four-criterion assessment")
+    holistic: str = Field("holistic-v2", pattern=NAME_PATTERN, description="single holistic score (AG-SVT)")
+    pivot: str = Field("pivot-v2", pattern=NAME_PATTERN, description="PIVOT-style selection of the best ids")
 
 
 class OpenAIEvaluatorConfig(ConfigModel):

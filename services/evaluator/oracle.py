@@ -500,6 +500,13 @@ class Oracle:
         self, request: AssessRequest, task: tasks.TaskSpec, scene: SceneSpec, state: TwinState
     ) -> AssessReply:
         truth, goal = self.true_scores(task, scene, state, request.task.stage.index, request.segments)
+        # The stage's orientation relationship, when the question asks for it: what the task file says is right
+        # (privileged), as seen in each view.
+        relation = (
+            tasks.true_relation(task, request.task.stage.index, scene, state)
+            if request.task.stage.relation is not None
+            else None
+        )
         ids = [s.id for s in request.segments]
         answers = []
         perceived_total = {cid: np.zeros(4) for cid in ids}
@@ -541,6 +548,7 @@ class Oracle:
                     clarity=float(np.clip(round(answered_clarity, 1), 0.0, 10.0)),
                     scores=scores,
                     picks=picks,
+                    relation=relation,
                 )
             )
         best = max(ids, key=lambda c: float(DEFAULT_WEIGHTS @ perceived_total[c]))

@@ -4,8 +4,10 @@ The chain (``docs/vlm-apis.md``): strip code fences and prose, ``json.loads``, e
 ``{``, else a repair pass (trailing commas, single quotes, Python literals, comments, bare keys and words, raw
 newlines in strings) and, for an answer cut off mid-object, closing what is open at the last complete value. Then
 every asked view is checked on its own: every drawn id present exactly once and no other, every criterion a number
-in 1-10, view clarity in 0-10, picks among the drawn ids; the global signals (gripper enum, two booleans) are
-checked once. Numbers written as strings ("7", "7/10"), ids written as labels ("T3") and a few spellings are
+in 1-10, view clarity in 0-10, picks among the drawn ids, and, for an orientation-sensitive stage, the view's
+orientation relation in its vocabulary (two axes among +x, -x, +y, -y, or a tilt of 0-180 degrees); the global
+signals (gripper enum, two booleans) are checked once. A view whose relation is missing or outside the vocabulary is
+an invalid view, like one with a bad score. Numbers written as strings ("7", "7/10"), ids written as labels ("T3") and a few spellings are
 accepted; values out of range are errors, never clipped. Nothing here raises on model output: every problem
 becomes an error message written to be sent back to the model in the one re-ask.
 """
@@ -18,9 +20,9 @@ import re
 from dataclasses import dataclass, field
 from typing import Any
 
-from services.evaluator.prompts import ANSWER_KEYS, GRIPPER, Expectation
+from services.evaluator.prompts import ANSWER_KEYS, GRIPPER, TILT_RANGE, Expectation
 from shared import palette
-from shared.messages import CRITERIA, CandidateScores, Signals, ViewAssessment
+from shared.messages import AXES, CRITERIA, CandidateScores, OrientationRelation, Signals, ViewAssessment
 
 _FENCE = re.compile(r"```[ \t]*(?:json|JSON|json5|javascript)?[ \t]*\r?\n?(.*?)(?:```|$)", re.S)
 _NUMBER = re.compile(r"^\s*([-+]?\d+(?:\.\d+)?)\s*(?:/\s*10(?:\.0+)?)?\s*$")
@@ -43,6 +45,10 @@ _ALIASES = {
     ),
 }
 _CLARITY_KEYS = ("view_clarity", "clarity", "q", "q_view", "view_usefulness", "usefulness")
+_RELATION_KEYS = ("orientation", "relation", "orientation_relation")
+_TILT_KEYS = ("tilt_deg", "tilt", "angle_deg", "angle", "tilt_degrees")
+_AXIS = re.compile(r"^\s*([+\-\u2212]?)\s*([xy])\s*(?:[-_ ]?axis)?\s*$", re.I)
+_DEGREES = re.compile(r"\s*(?:°|deg(?:rees?)?)\s*$", re.I)
 _CANDIDATE_KEYS = ("candidates", "scores", "trajectories")
 _SCORE_KEYS = ("score", "overall", "holistic", "holistic_score")
 _GRIPPER_WORDS = {
@@ -343,17 +349,71 @@ def _check_view(
         errors.append(f"{where}: view_clarity must be a number from 0 to 10, got {raw_clarity!r}")
     elif not 0 <= clarity <= 10:
         errors.append(f"{where}: view_clarity is {raw_clarity}, expected 0 to 10")
+    relation = None
+    if expect.relation is not None:
+        relation, relation_errors = _check_relation(entry, where, expect.relation)
+        errors += relation_errors
     if expect.prompt == "pivot":
         picks, pick_errors = _check_picks(entry, where, expect)
         errors += pick_errors
         if errors:
             return None, errors
-        return ViewAssessment(view=view, valid=True, clarity=float(clarity), picks=picks), []
+        return ViewAssessment(
+            view=view, valid=True, clarity=float(clarity), picks=picks, relation=relation
+        ), []
     scores, score_errors = _check_candidates(entry, where, expect)
     errors += score_errors
     if errors:
         return None, errors
-    return ViewAssessment(view=view, valid=True, clarity=float(clarity), scores=scores), []
+    return ViewAssessment(view=view, valid=True, clarity=float(clarity), scores=scores, relation=relation), []
+
+
+def _axis(value: Any) -> str | None:
+    """``"+x"``, ``"x"``, ``"-Y"``, ``"x axis"``, a Unicode minus: one of ``AXES``; None otherwise."""
+    if not isinstance(value, str):
+        return None
+    match = _AXIS.match(value)
+    if not match:
+        return None
+    sign = "-" if match.group(1) in ("-", "\u2212") else "+"
+    axis = f"{sign}{match.group(2).lower()}"
+    return axis if axis in AXES else None
+
+
+def _check_relation(
+    entry: dict[str, Any], where: str, kind: str
+) -> tuple[OrientationRelation | None, list[str]]:
+    found, raw = _lookup(entry, _RELATION_KEYS)
+    listed = ", ".join(f'"{a}"' for a in AXES)
+    if not found:
+        return None, [f"{where}: orientation is missing (this stage asks for its orientation relation)"]
+    if not isinstance(raw, dict):
+        return None, [f"{where}: orientation must be an object, got {raw!r}"]
+    if kind == "align":
+        axes: dict[str, str] = {}
+        errors: list[str] = []
+        for name in ("object_axis", "target_axis"):
+            present, value = _lookup(raw, (name, name.replace("_axis", "")))
+            axis = _axis(value) if present else None
+            if not present:
+                errors.append(f"{where}: orientation.{name} is missing (one of {listed})")
+            elif axis is None:
+                errors.append(f"{where}: orientation.{name} must be one of {listed}, got {value!r}")
+            else:
+                axes[name] = axis
+        if errors:
+            return None, errors
+        return OrientationRelation(kind="align", **axes), []  # type: ignore[arg-type]
+    present, value = _lookup(raw, _TILT_KEYS)
+    degrees = _number(_DEGREES.sub("", value) if isinstance(value, str) else value)
+    low, high = TILT_RANGE
+    if not present:
+        return None, [f"{where}: orientation.tilt_deg is missing (degrees from {low} to {high})"]
+    if degrees is None:
+        return None, [f"{where}: orientation.tilt_deg must be a number of degrees, got {value!r}"]
+    if not low <= degrees <= high:
+        return None, [f"{where}: orientation.tilt_deg is {value}, expected {low} to {high}"]
+    return OrientationRelation(kind="tilt", tilt_deg=degrees), []
 
 
 def _check_picks(entry: dict[str, Any], where: str, expect: Expectation) -> tuple[list[int], list[str]]:

@@ -8,7 +8,9 @@ name, so changed wording means a new file and every reply records the version it
 Placeholders (``string.Template``: ``$name``): ``$instruction``, ``$task``, ``$stage_number``, ``$stage_count``,
 ``$stage_name``, ``$stage_description``, ``$candidates`` (one ``T<id>: <colour>`` line per candidate), ``$ids``,
 ``$count``, ``$max_picks``, ``$view`` (``view`` shape), ``$views`` and ``$view_count`` (``assess`` shape),
-``$format`` (the answer's JSON form, generated here), ``$errors`` (``reask`` only).
+``$marks`` (which object each Set-of-Mark number marks, one ``<number>: <object>`` line each; a sentence saying so
+when none are drawn), ``$relation`` (the orientation question of an orientation-sensitive stage, with its
+vocabulary; empty otherwise), ``$format`` (the answer's JSON form, generated here), ``$errors`` (``reask`` only).
 
 The schema is built here, not in the file: it depends on the request's views and candidate ids (enums), and strict
 structured output needs every property required, ``additionalProperties: false`` and per-candidate scores as an
@@ -26,7 +28,7 @@ from typing import Any, Literal, get_args
 from shared import palette
 from shared.config import read_toml
 from shared.errors import ConfigError
-from shared.messages import CRITERIA, AssessRequest, Gripper, PromptKind
+from shared.messages import AXES, CRITERIA, AssessRequest, Gripper, PromptKind, RelationKind
 
 SHAPES = ("view", "assess")
 # The JSON key the model answers each criterion with (the wording a model reads best), in the paper's order.
@@ -52,7 +54,10 @@ PLACEHOLDERS = {
     "view_count",
     "format",
     "errors",
+    "marks",
+    "relation",
 }
+TILT_RANGE = (0, 180)  # degrees from upright a tilt relation may name
 
 
 @dataclass(frozen=True)
@@ -74,6 +79,7 @@ class Expectation:
     kind: Literal["view", "assess"]
     views: tuple[int, ...]
     ids: tuple[int, ...]
+    relation: RelationKind | None = None  # the orientation relation every view entry must give (None: none)
 
     @property
     def max_picks(self) -> int:
@@ -142,10 +148,22 @@ def load_template(directory: Path, version: str, prompt: PromptKind) -> Template
 
 
 # --------------------------------------------------------------------------------------- answer form
-def _view_example(prompt: PromptKind, view: int, ids: tuple[int, ...], max_picks: int) -> str:
+def _relation_example(relation: RelationKind | None) -> str:
+    if relation == "align":
+        axes = " | ".join(f'"{a}"' for a in AXES)
+        return f', "orientation": {{"object_axis": {axes}, "target_axis": {axes}}}'
+    if relation == "tilt":
+        return f', "orientation": {{"tilt_deg": <number {TILT_RANGE[0]}-{TILT_RANGE[1]}>}}'
+    return ""
+
+
+def _view_example(
+    prompt: PromptKind, view: int, ids: tuple[int, ...], max_picks: int, relation: RelationKind | None = None
+) -> str:
+    extra = _relation_example(relation)
     if prompt == "pivot":
         return (
-            f'    {{"view": {view}, "view_clarity": <number 0-10>, '
+            f'    {{"view": {view}, "view_clarity": <number 0-10>{extra}, '
             f'"picks": [<up to {max_picks} candidate ids, best first>]}}'
         )
     if prompt == "holistic":
@@ -154,13 +172,13 @@ def _view_example(prompt: PromptKind, view: int, ids: tuple[int, ...], max_picks
         fields = ", ".join(f'"{c}": <integer 1-10>' for c in ANSWER_KEYS.values())
         rows = [f'        {{"id": {i}, {fields}}}' for i in ids]
     body = ",\n".join(rows)
-    return f'    {{"view": {view}, "view_clarity": <number 0-10>, "candidates": [\n{body}\n    ]}}'
+    return f'    {{"view": {view}, "view_clarity": <number 0-10>{extra}, "candidates": [\n{body}\n    ]}}'
 
 
 def answer_format(expectation: Expectation) -> str:
     """The JSON form spelled out for this request's views and ids (what a server without a schema relies on)."""
     entries = ",\n".join(
-        _view_example(expectation.prompt, v, expectation.ids, expectation.max_picks)
+        _view_example(expectation.prompt, v, expectation.ids, expectation.max_picks, expectation.relation)
         for v in expectation.views
     )
     return (
@@ -198,6 +216,11 @@ def answer_schema(expectation: Expectation, bounds: bool = True) -> dict[str, An
         "view": {"type": "integer", "enum": list(expectation.views)},
         "view_clarity": number("number", 0, 10),
     }
+    if expectation.relation == "align":
+        axis = {"type": "string", "enum": list(AXES)}
+        view_fields["orientation"] = _object({"object_axis": axis, "target_axis": axis})
+    elif expectation.relation == "tilt":
+        view_fields["orientation"] = _object({"tilt_deg": number("number", *TILT_RANGE)})
     if expectation.prompt == "pivot":
         view_fields["picks"] = array(candidate_id, 1, expectation.max_picks)
     else:
@@ -220,10 +243,44 @@ def schema_name(expectation: Expectation) -> str:
 
 
 # -------------------------------------------------------------------------------------------- render
+def marks_text(request: AssessRequest) -> str:
+    """Which object each Set-of-Mark number drawn in the views marks, so that a number means something."""
+    if not request.task.marks:
+        return "No object numbers are drawn."
+    lines = "\n".join(f"- {m.number}: {m.label}" for m in request.task.marks)
+    return f"The white numbers drawn on objects mark them (number: object):\n{lines}"
+
+
+def relation_text(request: AssessRequest) -> str:
+    """The orientation question of an orientation-sensitive stage and its vocabulary; empty for other stages."""
+    stage = request.task.stage
+    held, reference = stage.object_label or "the held object", stage.reference_label or "the reference"
+    if stage.relation == "align":
+        return (
+            f"This stage is orientation-sensitive. The arrows drawn on the {held} and on the {reference} are their "
+            "own axes (red x, green y, blue z; -x and -y point opposite the red and green arrows). In each view, "
+            f"judge which horizontal axis of the {held} must point the same way as which horizontal axis of the "
+            f'{reference} for the stage to succeed, and give it as "orientation": '
+            '{"object_axis": one of "+x", "-x", "+y", "-y", "target_axis": one of "+x", "-x", "+y", "-y"}. '
+            f"The planner turns the {held} to that relation while it moves."
+        )
+    if stage.relation == "tilt":
+        return (
+            f"This stage is orientation-sensitive. The arrows drawn on the {held} and on the {reference} are their "
+            "own axes (red x, green y, blue z). In each view, judge how far the "
+            f"{held}'s z axis must be tilted from upright toward the {reference} for the stage to succeed, and give "
+            f'it as "orientation": {{"tilt_deg": <degrees from {TILT_RANGE[0]} to {TILT_RANGE[1]}>}}. The planner '
+            f"tilts the {held} to that angle while it moves."
+        )
+    return ""
+
+
 def render(template: Template, request: AssessRequest, bounds: bool = True) -> RenderedPrompt:
     ids = tuple(s.id for s in request.segments)
-    expectation = Expectation(prompt=request.prompt, kind=request.kind, views=tuple(request.views), ids=ids)
     stage = request.task.stage
+    expectation = Expectation(
+        prompt=request.prompt, kind=request.kind, views=tuple(request.views), ids=ids, relation=stage.relation
+    )
     context = {
         "instruction": request.task.instruction,
         "task": request.task.task,
@@ -239,6 +296,8 @@ def render(template: Template, request: AssessRequest, bounds: bool = True) -> R
         "views": ", ".join(f"View {v}" for v in request.views),
         "view_count": str(len(request.views)),
         "format": answer_format(expectation),
+        "marks": marks_text(request),
+        "relation": relation_text(request),
     }
     # A one-view layout (AG-MVECW, the PIVOT-style baseline) is that view with a banner and legend: the single-view
     # wording fits it, "1 views side by side" does not.

@@ -335,6 +335,7 @@ class Decider:
                 CandidateScore(id=i, score=s, criteria=fused.criteria.get(i)) for i, s in fused.scores.items()
             ],
             signals=fused.signals,
+            relation=fused.relation,
             reason=fused.reason,
             views=views,
             active_views=active,

@@ -15,7 +15,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from services.fusion import equations as eq
-from shared.messages import AssessReply, PromptKind, Signals, ViewAssessment
+from shared.messages import (
+    AXIS_ANGLE_DEG,
+    AssessReply,
+    OrientationRelation,
+    PromptKind,
+    Signals,
+    ViewAssessment,
+)
 
 NO_VALID_VIEW = "no valid view in its assessment"
 
@@ -41,6 +48,47 @@ def score_matrix(reply: AssessReply, view: int, ids: list[int], prompt: PromptKi
     return None
 
 
+def fuse_relation(
+    answers: list[tuple[ViewAssessment, float]],
+) -> OrientationRelation | None:
+    """The orientation relation of the step from the views' answers, each with its weight (α_v / M).
+
+    The relation's meaning is what is voted on, not its wording: an align relation means a yaw offset of the object
+    relative to the reference (``+x`` along ``+y`` and ``-y`` along ``+x`` are the same), so the offset with the
+    most weight wins; tilts are averaged by their weighted median. A kind the views disagree on is decided by
+    weight too. None when no answer gave a relation.
+    """
+    align: dict[float, float] = {}
+    tilts: list[tuple[float, float]] = []
+    for answer, weight in answers:
+        relation = answer.relation
+        if relation is None or weight <= 0:
+            continue
+        if relation.kind == "align":
+            offset = relation.yaw_offset_deg
+            align[offset] = align.get(offset, 0.0) + weight
+        else:
+            tilts.append((float(relation.tilt_deg or 0.0), weight))
+    tilt_weight = sum(w for _, w in tilts)
+    if not align and not tilts:
+        return None
+    if sum(align.values()) >= tilt_weight and align:
+        offset = max(sorted(align), key=lambda o: align[o])  # ties: the smallest offset, deterministically
+        return OrientationRelation(kind="align", object_axis="+x", target_axis=axis_named(offset))  # type: ignore[arg-type]
+    tilts.sort()
+    half, running = tilt_weight / 2, 0.0
+    for angle, weight in tilts:
+        running += weight
+        if running >= half:
+            return OrientationRelation(kind="tilt", tilt_deg=angle)
+    return OrientationRelation(kind="tilt", tilt_deg=tilts[-1][0])
+
+
+def axis_named(angle_deg: float) -> str:
+    """The axis at ``angle_deg`` (a multiple of 90) about a body's z axis."""
+    return next(axis for axis, angle in AXIS_ANGLE_DEG.items() if angle == round(angle_deg) % 360)
+
+
 def vote(signals: list[Signals | None]) -> Signals:
     """Majority of the evaluators' global signals; a tie keeps the gripper still and the stage as it is."""
     present = [s for s in signals if s is not None]
@@ -64,6 +112,7 @@ class Fusion:
     scores: dict[int, float]
     signals: Signals
     reason: str = ""  # why nothing was chosen
+    relation: OrientationRelation | None = None  # the stage's orientation relation, fused (``fuse_relation``)
     invalid: dict[str, str] = field(default_factory=dict)  # evaluators fusion left out, and why
     clarity: dict[int, float] = field(default_factory=dict)  # q_v, averaged over the valid evaluators
     sigma: dict[int, float] = field(default_factory=dict)  # σ_v (Eq. 7)
@@ -109,6 +158,17 @@ def fuse(
             invalid=invalid,
         )
     signals = vote([answers[name].signals for name in valid])
+
+    def judged(alpha: dict[int, float]) -> OrientationRelation | None:
+        # Each valid view answer's relation counts with its view's fusion weight, shared by the evaluators.
+        weighted = [
+            (answer, alpha.get(answer.view, 1.0) / len(valid))
+            for name in valid
+            for answer in answers[name].views
+            if answer.view in active and valid_answer(answer, id_set, prompt)
+        ]
+        return fuse_relation(weighted)
+
     if prompt == "pivot":
         points: Counter[int] = Counter()
         for name in valid:
@@ -116,7 +176,9 @@ def fuse(
                 for rank, cid in enumerate(answer.picks):
                     points[cid] += len(answer.picks) - rank
         chosen = max(ids, key=lambda c: (points[c], -c))
-        return Fusion(chosen, {i: float(points[i]) for i in ids}, signals, invalid=invalid)
+        return Fusion(
+            chosen, {i: float(points[i]) for i in ids}, signals, invalid=invalid, relation=judged({})
+        )
 
     per_view: dict[int, np.ndarray] = {}
     clarity: dict[int, float] = {}
@@ -141,6 +203,7 @@ def fuse(
         scores={i: float(s) for i, s in zip(ids, scores, strict=True)},
         signals=signals,
         invalid=invalid,
+        relation=judged(alpha),
         clarity=clarity,
         sigma=sigma,
         alpha=alpha,

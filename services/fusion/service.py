@@ -38,6 +38,9 @@ class FusionService(Service):
             raise MessageError(
                 f"DecideRequest.evaluators: not configured: {unknown} (configured: {sorted(self.evaluator_timeouts)})"
             )
+        if request.task.marks and not (self.config.render and self.render_config.marks):
+            # The prompt names only the Set-of-Mark numbers the views show: none are drawn here.
+            request = request.model_copy(update={"task": request.task.model_copy(update={"marks": []})})
         reply = await self.decider.decide(request)
         self.decisions += 1
         return reply
@@ -53,7 +56,6 @@ class FusionService(Service):
             height=self.render_config.height,
             marks=self.render_config.marks,
             axes=request.axes,
-            axis_goals=request.axis_goals,
         )
         return await self.farm.render(template, views)
 

@@ -23,7 +23,7 @@ from shared.cameras import Camera, ViewSpec
 from shared.errors import StateError
 from shared.geometry import quat_to_matrix
 from shared.imaging import encode_png, set_of_marks
-from shared.messages import AxisGoal, SceneSpec, Segment, TwinState
+from shared.messages import SceneSpec, Segment, TwinState
 from shared.sim import cell
 from shared.sim.bullet import pb
 from shared.sim.world import World
@@ -154,9 +154,8 @@ class SceneMirror:
         segments: list[Segment],
         marks: bool,
         axes: list[str],
-        axis_goals: list[AxisGoal] | None = None,
     ) -> bytes:
-        return encode_png(self.draw(spec, width, height, segments, marks, axes, axis_goals).image)
+        return encode_png(self.draw(spec, width, height, segments, marks, axes).image)
 
     def draw(
         self,
@@ -166,7 +165,6 @@ class SceneMirror:
         segments: list[Segment],
         marks: bool,
         axes: list[str],
-        axis_goals: list[AxisGoal] | None = None,
         segmentation: bool = False,
     ) -> View:
         """One view with its overlays, and what was drawn where (``segmentation``: also the body-id mask)."""
@@ -193,15 +191,12 @@ class SceneMirror:
         if self.static is not None:
             image, buffer, segments_mask = composite(self.static.draw(camera), image, buffer, segments_mask)
         depth = camera.depth_from_buffer(buffer)  # float32: sub-millimetre at these distances
+        # The bodies' own axes, from which the evaluator judges the stage's orientation relationship; never a target
+        # orientation (that would hand it the answer it is asked for).
         for name in axes:
             position, orientation = world.pose(name) if name in world.ids else (None, None)
             if position is not None:
-                self._draw_triad(image, camera, position, orientation, 0.07, 2, solid=True)
-        for goal in axis_goals or []:
-            if goal.body in world.ids:
-                # The target orientation, drawn at the body, thinner and dashed: the evaluator compares the two.
-                position, _ = world.pose(goal.body)
-                self._draw_triad(image, camera, position, np.array(goal.orientation), 0.09, 1, solid=False)
+                self._draw_triad(image, camera, position, orientation, 0.07, 2)
         drawn = overlay.Drawn(camera)
         paths, ink = overlay.draw_paths(image, camera, depth, segments)
         tcp = overlay.draw_tcp(image, camera, np.array(self.state.tcp.position))
@@ -220,9 +215,8 @@ class SceneMirror:
         orientation: np.ndarray,
         length: float,
         thickness: int,
-        solid: bool,
     ) -> None:
-        """An RGB x/y/z axis triad at ``position``: solid for the body's axes, dashed for its target orientation."""
+        """An RGB x/y/z axis triad of a body at ``position`` (arrows: red x, green y, blue z)."""
         rotation = quat_to_matrix(orientation)
         ends = np.vstack([position, position + length * rotation.T])
         pixels, distances = camera.project(ends)
@@ -231,20 +225,7 @@ class SceneMirror:
         origin = pixels[0]
         for k, rgb in enumerate(((230, 30, 30), (30, 200, 30), (30, 60, 230))):
             tip = pixels[k + 1]
-            if solid:
-                cv2.arrowedLine(
-                    image, (round(origin[0]), round(origin[1])), (round(tip[0]), round(tip[1])), rgb, thickness,
-                    cv2.LINE_AA, tipLength=0.2,
-                )  # fmt: skip
-                continue
-            for part in range(0, 10, 2):  # five dashes
-                a = origin + (tip - origin) * (part / 10)
-                b = origin + (tip - origin) * ((part + 1) / 10)
-                cv2.line(
-                    image,
-                    (round(a[0]), round(a[1])),
-                    (round(b[0]), round(b[1])),
-                    rgb,
-                    thickness + 1,
-                    cv2.LINE_AA,
-                )
+            cv2.arrowedLine(
+                image, (round(origin[0]), round(origin[1])), (round(tip[0]), round(tip[1])), rgb, thickness,
+                cv2.LINE_AA, tipLength=0.2,
+            )  # fmt: skip

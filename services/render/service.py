@@ -74,7 +74,6 @@ class RenderService(Service):
                         request.segments,
                         request.marks,
                         request.axes,
-                        request.axis_goals,
                     ),
                     width=request.width,
                     height=request.height,

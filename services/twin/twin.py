@@ -28,10 +28,17 @@ from services.twin.config import TwinConfig
 from services.twin.real2sim import Real2SimImporter, same_geometry
 from services.twin.sweep import SweepScene
 from shared import tasks, tokens
-from shared.errors import KinematicsError, StaleStateError, TaskError
-from shared.geometry import interpolate_segment, invert, pose_matrix, quat_angle, quats_to_matrices, slerp
+from shared.errors import KinematicsError, MessageError, StaleStateError, TaskError
+from shared.geometry import (
+    interpolate_segment,
+    invert,
+    pose_matrix,
+    quat_angle,
+    quats_to_matrices,
+    rigid_transfer,
+    slerp,
+)
 from shared.messages import (
-    AxisGoal,
     FilterOutcome,
     FilterReply,
     FilterRequest,
@@ -208,7 +215,7 @@ class DigitalTwin:
         self._check_version(request.episode_id, request.version)
         world, sweeper = self._world(), self._sweeper()
         goal = self.stage_goal(request.stage)
-        orientation_target = goal.tcp_orientation if request.orientation else None
+        orientation_target = self.orientation_target(request)
         start_position, start_orientation = world.tcp()
         sweeper.sync(world)
         outcomes = [
@@ -221,11 +228,37 @@ class DigitalTwin:
             orientation_target=None
             if orientation_target is None
             else tuple(float(x) for x in orientation_target),
-            axis_goal=None
-            if orientation_target is None or goal.object_orientation is None or goal.held is None
-            else AxisGoal(body=goal.held, orientation=tuple(float(x) for x in goal.object_orientation)),
             elapsed_ms=(time.perf_counter() - started) * 1000,
         )
+
+    def orientation_target(self, request: FilterRequest) -> np.ndarray | None:
+        """The TCP orientation every segment of this step SLERPs to, or None: it keeps its orientation.
+
+        A grasp stage's alignment (the jaw across the object) is the grasp convention, from the object's geometry,
+        whatever the variant. While the stage's object is held, the relation the evaluators judged becomes the
+        object's target W_R_O* (``tasks.object_orientation``) and, by rigid transfer (paper Eq. 4,
+        W_R_E* = W_R_O* · O_R_E with the grasp's fixed O_R_E), the TCP's; without ``rigid_transfer`` (AG-RCRM) or
+        before the evaluators judged a relation, the TCP keeps its orientation while it carries.
+        """
+        task, scene = self._task_scene()
+        if request.stage >= len(task.stages):
+            raise TaskError(f"task {task.name} has {len(task.stages)} stages, not stage {request.stage}")
+        stage = task.stages[request.stage]
+        state = self.snapshot()
+        if stage.kind == "grasp":
+            return self.stage_goal(request.stage).tcp_orientation
+        relation = request.relation
+        if relation is None or not request.rigid_transfer:
+            return None
+        if stage.relation != relation.kind:
+            raise MessageError(
+                f"FilterRequest.relation: stage {stage.name} asks for "
+                f"{stage.relation or 'no'} relation, got {relation.kind!r}"
+            )
+        if state.attached != stage.object or state.grasp is None:
+            return None  # nothing held to turn: the relation waits for the grasp
+        target = tasks.object_orientation(relation, task, request.stage, scene, state)
+        return rigid_transfer(target, np.array(state.grasp.orientation))
 
     def interpolate(
         self,

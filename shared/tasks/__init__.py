@@ -9,10 +9,18 @@ documented in ``configs/tasks/README.md``.
     objects   the objects and their geometry          stages   the semantic stages
     success   predicates, each judging itself         spec     TaskSpec and its seeded reset
     loading   reading and caching task files          goals    where a stage wants the TCP, from the state
-    poses     pose look-up, yaw symmetry, joints
+    poses     pose look-up, yaw symmetry, joints     relations the orientation relationship: meaning, truth
 """
 
-from shared.tasks.goals import StageGoal, grasp_axis, grasp_orientation, route_progress, stage_goal, tilted
+from shared.tasks.goals import (
+    StageGoal,
+    grasp_axis,
+    grasp_orientation,
+    route_heading,
+    route_progress,
+    stage_goal,
+    tilted,
+)
 from shared.tasks.loading import load_task, load_task_file, task_names
 from shared.tasks.objects import (
     GRASP_REACH,
@@ -33,6 +41,7 @@ from shared.tasks.poses import (
     joint_position,
     state_poses,
 )
+from shared.tasks.relations import object_orientation, true_relation
 from shared.tasks.spec import TaskSpec, home_joints
 from shared.tasks.stages import StageKind, StageSpec
 from shared.tasks.success import Observed, succeeded, succeeded_in_state
@@ -62,6 +71,8 @@ __all__ = [
     "joint_position",
     "load_task",
     "load_task_file",
+    "object_orientation",
+    "route_heading",
     "route_progress",
     "stage_goal",
     "state_poses",
@@ -69,4 +80,5 @@ __all__ = [
     "succeeded_in_state",
     "task_names",
     "tilted",
+    "true_relation",
 ]

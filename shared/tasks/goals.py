@@ -226,7 +226,14 @@ def _object_goal(
             orientation = quat_from_yaw(nearest_equivalent_yaw(desired, yaw_of(obj_orientation), period))
         return goal, orientation, "open"
     if stage.kind == "navigate":
-        return _route_goal(stage, scene, state, spec, obj_position)
+        goal, _, gripper = _route_goal(stage, scene, state, spec, obj_position)
+        orientation = None
+        if stage.orientation == "along_route":
+            # The object's x axis (turned by yaw_offset_deg) along the corridor it is travelling.
+            heading = route_heading(stage, scene, state, obj_position)
+            desired = heading + math.radians(stage.yaw_offset_deg)
+            orientation = quat_from_yaw(nearest_equivalent_yaw(desired, yaw_of(obj_orientation), period))
+        return goal, orientation, gripper
     # carry and pour: beside the destination, short of its centre along the way the object came
     towards = ref_position[:2] - obj_position[:2]
     distance = float(np.linalg.norm(towards))
@@ -275,6 +282,17 @@ def _route_goal(
     index = route_progress(points, obj_position[:2], stage.release_tolerance)
     last = index == len(points) - 1
     return np.array([*points[index], _route_height(stage, spec)]), None, "open" if last else "none"
+
+
+def route_heading(stage: StageSpec, scene: SceneSpec, state: TwinState, obj_position: np.ndarray) -> float:
+    """World yaw of the route leg the object is on: from the last via point passed to the one it heads for."""
+    points = _route_points(stage, scene, state)
+    index = route_progress(points, obj_position[:2], stage.release_tolerance)
+    start = points[index - 1] if index > 0 else obj_position[:2]
+    leg = points[index] - start
+    if float(np.linalg.norm(leg)) < 1e-6:
+        leg = points[index] - obj_position[:2]
+    return math.atan2(float(leg[1]), float(leg[0]))
 
 
 def _route_end(stage: StageSpec, scene: SceneSpec, state: TwinState, spec: BodySpec) -> np.ndarray:

@@ -11,7 +11,7 @@ from pydantic import Field, model_validator
 from shared.config import ConfigModel
 from shared.errors import KinematicsError, TaskError
 from shared.geometry import matrix_pose, pose_matrix, quat_from_yaw, yaw_of
-from shared.messages import BodySpec, ParticleSpec, Pose, SceneSpec, StageInfo, TaskContext
+from shared.messages import BodySpec, Mark, ParticleSpec, Pose, SceneSpec, StageInfo, TaskContext
 from shared.sim import cell, ur5e
 from shared.sim.shapes import envelope_shape, footprint_radius, half_height
 from shared.tasks.objects import BoardObject, CupObject, DrawerObject, ObjectBase, ObjectSpec, ParticlesSpec
@@ -186,14 +186,33 @@ class TaskSpec(ConfigModel):
             positions=positions,
         )
 
-    def context(self, stage_index: int) -> TaskContext:
+    def label(self, name: str) -> str:
+        """What prompts call a body: its label (a drawer's link its own), else its name."""
+        for o in self.objects:
+            if o.name == name:
+                return o.label
+            if isinstance(o, DrawerObject) and o.drawer_name == name:
+                return o.drawer_label
+        return name
+
+    def context(self, stage_index: int, scene: SceneSpec | None = None) -> TaskContext:
+        """What the evaluator is told about the stage: its words, the orientation relation it asks to judge (and
+        between which bodies), and, given the scene, which object each Set-of-Mark number marks."""
         stage = self.stages[stage_index]
+        relation = stage.relation
         return TaskContext(
             task=self.name,
             instruction=self.instruction,
             stage=StageInfo(
-                index=stage_index, count=len(self.stages), name=stage.name, description=stage.description
+                index=stage_index,
+                count=len(self.stages),
+                name=stage.name,
+                description=stage.description,
+                relation=relation,
+                object_label=self.label(stage.object) if relation else "",
+                reference_label=self.label(stage.target or "") if relation and stage.target else "",
             ),
+            marks=[] if scene is None else [Mark(number=n, label=label) for n, _, label in scene.marks()],
         )
 
 

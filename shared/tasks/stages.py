@@ -32,10 +32,19 @@ class StageSpec(ConfigModel):
     )
     support: str | None = Field(None, description="place: what the object rests on (default: the target)")
     slot: str | None = Field(None, description="place_into a board: the slot's name")
-    orientation: Literal["none", "grasp_align", "match_yaw", "tilt"] = "none"
+    # The stage's orientation: grasp_align, the jaw across the object (the grasp convention, applied by the twin);
+    # the held object's relationship to the target, judged by the evaluator and turned into the TCP's target by
+    # rigid transfer (Eq. 4): match_yaw (the object at ``yaw_offset_deg`` to the target's yaw), along_route
+    # (navigate: the object's x axis along the corridor it travels), tilt (pour: tipped toward the target).
+    # The file's values are ground truth for the oracle and the success judge, never an input to the loop.
+    orientation: Literal["none", "grasp_align", "match_yaw", "along_route", "tilt"] = "none"
     approach_height: float = Field(0.04, ge=0, description="stay this high above the goal until close to it")
     offset: tuple[float, float] = Field((0.0, 0.0), description="place: position in the target's frame")
-    yaw_offset_deg: float = Field(0.0, description="match_yaw: object yaw relative to the target's")
+    yaw_offset_deg: float = Field(
+        0.0,
+        description="match_yaw: object yaw relative to the target's; along_route: relative to the travel direction "
+        "(a multiple of 90: the relation is answered in terms of the bodies' axes)",
+    )
     clearance: float = Field(PLACE_CLEARANCE, ge=0, description="release this far above the support / rim")
     release_tolerance: float = Field(0.015, gt=0, description="release when the object is this close (xy)")
     distance: float | None = Field(None, gt=0, description="pull: the joint position to reach, metres")
@@ -64,7 +73,26 @@ class StageSpec(ConfigModel):
             raise ValueError("orientation 'tilt' belongs to pour stages")
         if self.kind == "pour" and self.orientation != "tilt":
             raise ValueError("a pour stage needs orientation = 'tilt'")
+        if self.orientation == "along_route" and self.kind != "navigate":
+            raise ValueError("orientation 'along_route' belongs to navigate stages")
+        if self.orientation == "match_yaw" and self.kind not in ("place", "place_into"):
+            raise ValueError("orientation 'match_yaw' belongs to place and place_into stages")
+        if self.orientation == "grasp_align" and self.kind != "grasp":
+            raise ValueError("orientation 'grasp_align' belongs to grasp stages")
+        if self.yaw_offset_deg % 90.0 != 0.0:
+            raise ValueError(
+                "yaw_offset_deg must be a multiple of 90 (an align relation pairs the bodies' axes)"
+            )
         return self
+
+    @property
+    def relation(self) -> Literal["align", "tilt"] | None:
+        """The orientation relationship the evaluator judges in this stage (None: none is asked)."""
+        if self.orientation in ("match_yaw", "along_route"):
+            return "align"
+        if self.orientation == "tilt":
+            return "tilt"
+        return None
 
     def required_target(self) -> str:
         """The stage's target (validation requires one for every kind that uses it)."""
