@@ -12,6 +12,7 @@ import pytest
 from services.cli.bench.latency import serialized
 from services.fusion.config import FusionConfig
 from services.fusion.decider import Decider
+from services.fusion.fuse import fuse
 from shared.errors import RequestTimeout
 from shared.imaging import encode_png
 from shared.messages import (
@@ -19,6 +20,7 @@ from shared.messages import (
     AssessRequest,
     CandidateScores,
     DecideRequest,
+    OrientationRelation,
     Segment,
     Signals,
     StageInfo,
@@ -208,3 +210,51 @@ async def test_a_speculative_hit_and_a_miss_decide_as_the_two_round_protocol(ran
         assert reply.rounds == 2 and reply.speculative_calls == 2  # one speculative question per evaluator
         assert {c[2] for c in asked} == {(1, 4, 7), tuple(reply.active_views)}
         assert len(speculating.calls) == len(protocol.calls) + 2
+
+
+def _relation_reply(name: str, per_view: dict[int, tuple[float, OrientationRelation | None]]) -> AssessReply:
+    return AssessReply(
+        evaluator=name, provider="scripted", kind="assess", latency_ms=0.0, template_version="test",
+        signals=Signals(),
+        views=[
+            ViewAssessment(view=v, valid=True, clarity=q, scores=scores({1: 5, 2: 6}), relation=r)
+            for v, (q, r) in per_view.items()
+        ],
+    )  # fmt: skip
+
+
+def _align(object_axis: str, target_axis: str) -> OrientationRelation:
+    return OrientationRelation(kind="align", object_axis=object_axis, target_axis=target_axis)
+
+
+def test_the_relation_is_the_alpha_weighted_vote_of_its_meaning_over_the_active_views():
+    weights = np.array([0.25, 0.35, 0.2, 0.2])
+    # Views 1 and 4 say a quarter turn in two wordings (object +x along +y; object -y along +x), view 7 says none;
+    # with view 7 clear and 1 and 4 murky, the quarter turn still has more weight (2 x 3 against 4).
+    answers = {
+        "a": _relation_reply("a", {1: (3.0, _align("+x", "+y")), 4: (3.0, _align("-y", "+x")), 7: (4.0, _align("+x", "+x"))}),
+    }  # fmt: skip
+    fused = fuse(
+        [1, 2], [1, 4, 7], answers, asked=["a"], weights=weights, lambda_c=0.5, prompt="structured", quorum=1
+    )
+    assert fused.relation is not None and fused.relation.yaw_offset_deg == 90
+    # A clearer view 7 outweighs them.
+    answers["a"].views[2].clarity = 9.0
+    fused = fuse(
+        [1, 2], [1, 4, 7], answers, asked=["a"], weights=weights, lambda_c=0.5, prompt="structured", quorum=1
+    )
+    assert fused.relation.yaw_offset_deg == 0
+    # An inactive view's answer never counts; tilts fuse by their weighted median.
+    tilts = {
+        "a": _relation_reply("a", {v: (5.0, OrientationRelation(kind="tilt", tilt_deg=t)) for v, t in ((1, 100), (4, 110), (7, 170), (2, 10))}),
+    }  # fmt: skip
+    fused = fuse(
+        [1, 2], [1, 4, 7], tilts, asked=["a"], weights=weights, lambda_c=0.5, prompt="structured", quorum=1
+    )
+    assert fused.relation.kind == "tilt" and fused.relation.tilt_deg == 110
+    # No relation in any answer: none is passed on.
+    plain = {"a": _relation_reply("a", {1: (5.0, None), 4: (5.0, None), 7: (5.0, None)})}
+    fused = fuse(
+        [1, 2], [1, 4, 7], plain, asked=["a"], weights=weights, lambda_c=0.5, prompt="structured", quorum=1
+    )
+    assert fused.relation is None

@@ -355,3 +355,67 @@ def test_pivot_picks_are_drawn_ids_best_first_and_at_most_three(picks, valid, re
         )
     else:
         assert any(reason in e for e in parsed.view_errors[1]), parsed.view_errors
+
+
+ALIGN = Expectation(prompt="structured", kind="assess", views=(1, 4), ids=(1, 2), relation="align")
+TILT = Expectation(prompt="holistic", kind="assess", views=(2,), ids=(1, 2), relation="tilt")
+
+
+def _oriented(relations: list[object], expect: Expectation) -> str:
+    data = answer(views=expect.views, ids=expect.ids)
+    for view, relation in zip(data["views"], relations, strict=True):
+        if expect.prompt == "holistic":
+            view["candidates"] = [{"id": c["id"], "score": 6} for c in view["candidates"]]
+        if relation is not None:
+            view["orientation"] = relation
+    return json.dumps(data)
+
+
+def test_an_orientation_stage_answer_carries_the_relation_in_every_view():
+    text = _oriented(
+        [{"object_axis": "+x", "target_axis": "-y"}, {"object_axis": "Y", "target": "\u2212x axis"}], ALIGN
+    )
+    parsed = parsing.parse_answer(text, ALIGN)
+    assert parsed.ok, parsed.errors
+    first, second = parsed.views[1].relation, parsed.views[4].relation
+    assert (first.kind, first.object_axis, first.target_axis, first.yaw_offset_deg) == (
+        "align",
+        "+x",
+        "-y",
+        270,
+    )
+    assert (second.object_axis, second.target_axis, second.yaw_offset_deg) == ("+y", "-x", 90)
+    tilt = parsing.parse_answer(_oriented([{"tilt_deg": "108°"}], TILT), TILT)
+    assert tilt.ok, tilt.errors
+    assert tilt.views[2].relation.kind == "tilt" and tilt.views[2].relation.tilt_deg == 108
+
+
+@pytest.mark.parametrize(
+    ("relations", "expect", "message"),
+    [
+        pytest.param([None, {"object_axis": "+x", "target_axis": "+y"}], ALIGN, "view 1: orientation is missing",
+                     id="missing"),
+        pytest.param([{"object_axis": "+z", "target_axis": "+y"}, {"object_axis": "+x", "target_axis": "+y"}], ALIGN,
+                     "view 1: orientation.object_axis must be one of", id="not-in-vocabulary"),
+        pytest.param([{"object_axis": "+x"}, {"object_axis": "+x", "target_axis": "+y"}], ALIGN,
+                     "view 1: orientation.target_axis is missing", id="half-a-relation"),
+        pytest.param(["turn it left", {"object_axis": "+x", "target_axis": "+y"}], ALIGN,
+                     "view 1: orientation must be an object", id="prose"),
+        pytest.param([{"tilt_deg": 270}], TILT, "view 2: orientation.tilt_deg is 270, expected 0 to 180",
+                     id="tilt-out-of-range"),
+        pytest.param([{"tilt_deg": "a lot"}], TILT, "orientation.tilt_deg must be a number", id="tilt-not-a-number"),
+    ],
+)  # fmt: skip
+def test_an_invalid_relation_makes_its_view_invalid_with_an_error_for_the_reask(relations, expect, message):
+    parsed = parsing.parse_answer(_oriented(relations, expect), expect)
+    assert not parsed.ok
+    bad = expect.views[0]
+    assert bad not in parsed.views and any(message in e for e in parsed.view_errors[bad]), parsed.errors
+    for other in expect.views[1:]:
+        assert other in parsed.views  # the other view is still usable
+
+
+def test_a_relation_in_a_stage_that_asks_none_is_ignored():
+    text = _oriented([{"object_axis": "+x", "target_axis": "+y"}, None, None], ASSESS)
+    parsed = parsing.parse_answer(text, ASSESS)
+    assert parsed.ok and all(v.relation is None for v in parsed.views.values())

@@ -10,14 +10,17 @@ import time
 import tomllib
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from services.config import ProjectConfig
 from services.evaluator import prompts, retry
 from services.evaluator.cache import ResponseCache, cache_key
 from services.evaluator.config import OpenAIEvaluatorConfig, PriceTable
+from shared import tasks
 from shared.config import PROJECT_ROOT, read_toml, validate
 from shared.errors import ConfigError
+from shared.messages import AssessRequest, Segment
 
 PROMPTS = PROJECT_ROOT / "configs" / "prompts"
 
@@ -261,3 +264,41 @@ def test_the_example_evaluators_in_the_default_config_are_valid():
         e.provider
         for e in validate(ProjectConfig, read_toml(PROJECT_ROOT / "configs" / "default.toml"), "d").evaluators
     ] == ["oracle"]
+
+
+def _question(task_name: str, stage: int, kind: str = "structured") -> AssessRequest:
+    task = tasks.load_task(task_name)
+    scene = task.reset(0)
+    segment = Segment(id=3, waypoints=np.zeros((2, 3)), orientations=np.tile([0, 0, 0, 1.0], (2, 1)))
+    return AssessRequest(
+        episode_id="e", step=0, version=1, kind="assess", prompt=kind, task=task.context(stage, scene),
+        segments=[segment], views=[1, 4],
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("kind", ["structured", "holistic", "pivot"])
+def test_the_prompt_names_every_set_of_mark_number_and_asks_an_orientation_stage_for_its_relation(kind):
+    template = prompts.load_template(PROMPTS, f"{kind}-v2", kind)
+    # waste_sorting's bins, tissue pack and toothpaste are numbered 1-4 in the views: the prompt says which is which.
+    plain = prompts.render(template, _question("waste_sorting", 0, kind))
+    for number, _, label in tasks.load_task("waste_sorting").reset(0).marks():
+        assert f"- {number}: {label}" in plain.user
+    assert "orientation" not in json.dumps(plain.schema) and "orientation-sensitive" not in plain.user
+    # sponge_stacking's place stage is orientation-sensitive: every view entry must carry the relation.
+    oriented = prompts.render(template, _question("sponge_stacking", 1, kind))
+    assert (
+        "yellow sponge" in oriented.user
+        and "blue sponge" in oriented.user
+        and '"object_axis"' in oriented.user
+    )
+    view = oriented.schema["properties"]["views"]["items"]
+    assert "orientation" in view["required"]
+    assert view["properties"]["orientation"]["properties"]["object_axis"]["enum"] == ["+x", "-x", "+y", "-y"]
+    tilted = prompts.render(template, _question("water_pouring", 2, kind))
+    pour = tilted.schema["properties"]["views"]["items"]["properties"]["orientation"]
+    assert pour["required"] == ["tilt_deg"] and pour["properties"]["tilt_deg"]["maximum"] == 180
+    assert '"tilt_deg"' in tilted.user and "steel bowl" in tilted.user
+    # Without marks drawn the prompt says no numbers are drawn, rather than naming some.
+    bare = _question("waste_sorting", 0, kind)
+    bare = bare.model_copy(update={"task": bare.task.model_copy(update={"marks": []})})
+    assert "No object numbers are drawn." in prompts.render(template, bare).user

@@ -23,6 +23,7 @@ from shared.messages import (
     HealthRequest,
     Pose,
     Proposal,
+    RenderRequest,
     ResetRequest,
     SceneSpec,
     Segment,
@@ -229,3 +230,54 @@ async def test_a_frozen_worker_costs_a_retry_on_another_worker_not_the_step(tmp_
         if frozen is not None:
             frozen.process.send_signal(signal.SIGCONT)
         await supervisor.stop()
+
+
+def test_no_image_carries_the_goal_orientation():
+    """Two tasks that differ only in the orientation their place stage truly needs (the yellow sponge square to the
+    blue one, or turned a quarter): the loop's requests carry no goal, the twin's segments (before any relation is
+    judged) are the same, and every view is the same image, bodies' axes drawn. The answer is the evaluator's to
+    judge, not the renderer's to show."""
+    from services.cli.reference import ReferenceSolver
+    from services.twin.config import TwinConfig
+    from services.twin.twin import DigitalTwin
+
+    # What a render request can carry: no field for a target orientation.
+    assert set(RenderRequest.model_fields) == {"episode_id", "version", "views", "segments", "width", "height", "marks", "axes"}  # fmt: skip
+    assert not {name for name in DecideRequest.model_fields if "goal" in name or "target" in name}
+    base = tasks.load_task("sponge_stacking")
+    stages = [s.model_copy() for s in base.stages]
+    stages[1] = stages[1].model_copy(update={"yaw_offset_deg": 90.0})
+    turned = base.model_copy(update={"stages": stages})
+    images, truths, orientations = [], [], []
+    for task in (base, turned):
+        twin = DigitalTwin(TwinConfig(), "c0", b"k" * 32)
+        try:
+            scene = task.reset(3)
+            twin.start("ep", task, scene)
+            ReferenceSolver(twin)._grasp(0, task.stages[0])
+            state = twin.snapshot()
+            truths.append(tasks.true_relation(task, 1, scene, state))
+            here = np.array(state.tcp.position)
+            proposals = [
+                Proposal(id=k, target=tuple(here + [0.04 * k - 0.06, 0.03, 0.05])) for k in (1, 2, 3)
+            ]
+            reply = twin.filter(
+                FilterRequest(episode_id="ep", version=twin.version, stage=1, proposals=proposals)
+            )
+            segments = [o.segment for o in reply.outcomes if o.segment is not None]
+            orientations.append(np.concatenate([s.orientations for s in segments]))
+            mirror = SceneMirror("tiny")
+            try:
+                mirror.load(scene)
+                mirror.apply(state)
+                axes = [task.stages[1].object, task.stages[1].required_target()]
+                images.append(
+                    [mirror.render(VIEWS[v], W, H, segments, marks=True, axes=axes) for v in sorted(VIEWS)]
+                )
+            finally:
+                mirror.close()
+        finally:
+            twin.close()
+    assert truths[0] != truths[1]  # what is right differs ...
+    np.testing.assert_array_equal(*orientations)  # ... the segments do not turn toward it ...
+    assert images[0] == images[1]  # ... and what the evaluator sees does not
