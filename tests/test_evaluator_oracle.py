@@ -1,14 +1,15 @@
 """The oracle evaluator (privileged simulator state, not a VLM): deterministic for a seed, perception noise that
-grows as a view's geometric clarity falls (endpoint separation, occlusion of the target) and more for the holistic
-prompt, and the injected latency."""
+follows each view's geometry per criterion (occlusion of the target, the path out of frame, end-on or hidden,
+neighbours confused), the same whatever the prompt or variant asks, and the injected latency."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from services.evaluator.config import OracleEvaluatorConfig
-from services.evaluator.oracle import DEFAULT_WEIGHTS, Oracle, target_occlusion
+from services.evaluator.config import OracleEvaluatorConfig, PerceptionModel
+from services.evaluator.oracle import DEFAULT_WEIGHTS, Oracle
+from services.evaluator.perception import FACTORS, spreads, target_occlusion
 from services.evaluator.service import EvaluatorService
 from services.twin.service import TwinService
 from shared import keys, tasks
@@ -70,23 +71,17 @@ def request(state, views, seed=0, prompt="structured", segments=None) -> AssessR
     )
 
 
-def residual_std(o: Oracle, scene, state, view: int, prompt: str = "structured", samples: int = 60) -> float:
+def residual_std(o: Oracle, scene, state, view: int, samples: int = 60) -> float:
     """Spread of perceived minus true scores over many request seeds (entries far from the 1/10 clip only)."""
     segments = fan(state)
     truth, _ = o.true_scores(TASK, scene, state, 0, segments)
     residuals: list[float] = []
     for seed in range(samples):
-        reply = o.assess(request(state, [view], seed, prompt, segments), TASK, scene, state)
+        reply = o.assess(request(state, [view], seed, segments=segments), TASK, scene, state)
         for score in reply.views[0].scores:
             true = truth[score.id]
-            if prompt == "holistic":
-                true = np.full(4, float(DEFAULT_WEIGHTS @ true))
             keep = (true > 3.0) & (true < 8.0)
-            residuals.extend(
-                (score.as_vector() - true)[keep][:1]
-                if prompt == "holistic"
-                else (score.as_vector() - true)[keep]
-            )
+            residuals.extend((score.as_vector() - true)[keep])
     assert len(residuals) > 100
     return float(np.std(residuals))
 
@@ -150,38 +145,106 @@ def test_the_arm_itself_occludes_the_target_below_the_gripper(world):
     assert target_occlusion(np.array(views[SIDE_VIEW].eye), scene, hovering, "yellow_sponge") == 0.0
 
 
-def test_perception_noise_falls_as_view_clarity_rises(world):
+def test_perception_noise_follows_each_views_geometry(world):
     scene, state = world
     o = oracle(noise=1.0)
     goal = tasks.stage_goal(TASK, 0, scene, state)
     segments = fan(state)
-    clarity = {v: o.clarity(v, segments, goal, scene, state) for v in o.views}
-    clearest, murkiest = max(clarity, key=clarity.get), min(clarity, key=clarity.get)
-    assert clarity[clearest] - clarity[murkiest] > 1.0
+    spread = {
+        v: float(spreads(o.config, o.geometry(v, segments, goal, scene, state)).mean()) for v in o.views
+    }
+    clearest, murkiest = min(spread, key=spread.get), max(spread, key=spread.get)
+    assert spread[murkiest] > 1.2 * spread[clearest]
     clear_std = residual_std(o, scene, state, clearest)
     murky_std = residual_std(o, scene, state, murkiest)
     assert murky_std > 1.1 * clear_std
     for view, std in ((clearest, clear_std), (murkiest, murky_std)):  # and it is the documented spread
-        assert std == pytest.approx(o.spread(clarity[view], "structured"), rel=0.15)
+        assert std == pytest.approx(spread[view], rel=0.2)
 
 
-def test_the_same_view_is_noisier_once_its_target_is_occluded(world):
+def test_an_occluded_target_raises_target_hidden_and_the_alignment_noise_most(world):
     scene, state = world
     o = oracle(noise=1.0)
-    open_std = residual_std(o, scene, state, TOP_VIEW)
-    hidden_std = residual_std(o, with_wall(scene, state, TOP_VIEW), state, TOP_VIEW)
-    assert hidden_std > 1.15 * open_std
+    goal = tasks.stage_goal(TASK, 0, scene, state)
+    walled = with_wall(scene, state, TOP_VIEW)
+    open_view = o.geometry(TOP_VIEW, fan(state), goal, scene, state)
+    hidden_view = o.geometry(TOP_VIEW, fan(state), goal, walled, state)
+    assert open_view.target_hidden == 0.0 and hidden_view.target_hidden == 1.0
+    growth = spreads(o.config, hidden_view).mean(axis=0) - spreads(o.config, open_view).mean(axis=0)
+    # Task alignment is judged by where the target is: its noise grows the most (by its sensitivity).
+    assert int(np.argmax(growth)) == 1
+    # At least by its sensitivity to the hidden target (the plate may hide parts of the paths too).
+    assert growth[1] >= o.config.perception.alignment.target_hidden * o.config.noise - 1e-9
 
 
-def test_the_holistic_prompt_is_noisier_than_the_structured_one(world):
+def test_a_path_seen_end_on_is_foreshortened_and_its_efficiency_noisier(world):
     scene, state = world
     o = oracle(noise=1.0)
-    assert o.spread(5.0, "holistic") == pytest.approx(1.5 * o.spread(5.0, "structured"))
-    structured = residual_std(o, scene, state, TOP_VIEW)
-    holistic = residual_std(o, scene, state, TOP_VIEW, prompt="holistic", samples=150)
-    assert holistic > 1.25 * structured
-    reply = o.assess(request(state, [TOP_VIEW], prompt="holistic"), TASK, scene, state)
-    assert all(len(set(s.as_vector())) == 1 for s in reply.views[0].scores)
+    goal = tasks.stage_goal(TASK, 0, scene, state)
+    eye = np.array(load_views()[TOP_VIEW].eye)
+    here = np.array(state.tcp.position)
+    toward = here + 0.12 * (eye - here) / np.linalg.norm(eye - here)
+    sideways = here + np.array([0.12, 0.0, 0.0])
+    segments = [
+        Segment(
+            id=i + 1, waypoints=np.linspace(here, end, 6), orientations=np.tile(state.tcp.orientation, (6, 1))
+        )
+        for i, end in enumerate((toward, sideways))
+    ]
+    geometry = o.geometry(TOP_VIEW, segments, goal, scene, state)
+    assert geometry.foreshortening[0] > 0.9 and geometry.foreshortening[1] < 0.2
+    sigma = spreads(o.config, geometry)
+    assert sigma[0, 2] > sigma[1, 2] + 1.5  # efficiency: sensitivity 2 per unit of foreshortening
+
+
+def test_neighbours_that_project_onto_each_other_are_partly_seen_as_each_other(world):
+    scene, state = world
+    here = np.array(state.tcp.position)
+    far = here + np.array([0.0, 0.0, -0.12])
+    near = far + np.array([0.002, 0.0, 0.0])
+    other = here + np.array([0.15, 0.0, -0.05])
+    segments = [
+        Segment(
+            id=i + 1, waypoints=np.linspace(here, end, 6), orientations=np.tile(state.tcp.orientation, (6, 1))
+        )
+        for i, end in enumerate((far, near, other))
+    ]
+    quiet = PerceptionModel().model_copy(update={"confusion_px": 12.0})
+    o = Oracle(
+        OracleEvaluatorConfig(name="o", provider="oracle", noise=1e-6, perception=quiet),
+        load_views(),
+        320,
+        240,
+    )
+    goal = tasks.stage_goal(TASK, 0, scene, state)
+    truth, _ = o.true_scores(TASK, scene, state, 0, segments)
+    reply = o.assess(request(state, [TOP_VIEW], segments=segments), TASK, scene, state)
+    seen = {s.id: s.as_vector() for s in reply.views[0].scores}
+    geometry = o.geometry(TOP_VIEW, segments, goal, scene, state)
+    assert geometry.separation_px[0] < 3.0 and geometry.separation_px[2] > 30.0
+    mixed = 0.5 * np.exp(-geometry.separation_px[0] / 12.0)
+    expected = (1 - mixed) * truth[1] + mixed * truth[2]
+    assert np.allclose(seen[1], np.clip(np.round(expected, 1), 1, 10), atol=0.11)
+    assert np.allclose(
+        seen[3], np.clip(np.round(truth[3], 1), 1, 10), atol=0.11
+    )  # the lone one is seen as it is
+
+
+def test_no_perception_parameter_depends_on_the_variant_or_the_prompt(world):
+    scene, state = world
+    names = {"full", "svt", "mvecw", "vgtg", "rcrm", "pivot", "holistic", "structured"}
+    fields = set(OracleEvaluatorConfig.model_fields) | set(PerceptionModel.model_fields)
+    assert not any(name in field for field in fields for name in names)
+    assert "holistic_factor" not in OracleEvaluatorConfig.model_fields
+    assert FACTORS == ("target_hidden", "out_of_frame", "foreshortening", "hidden_path")
+    # The same question in the holistic and the structured form sees the same: the holistic score is the
+    # weighted sum of the criteria the structured answer reports, draw for draw.
+    o = oracle(noise=1.0)
+    structured = o.assess(request(state, [TOP_VIEW]), TASK, scene, state)
+    holistic = o.assess(request(state, [TOP_VIEW], prompt="holistic"), TASK, scene, state)
+    for s, h in zip(structured.views[0].scores, holistic.views[0].scores, strict=True):
+        assert len(set(h.as_vector())) == 1
+        assert h.safety == pytest.approx(float(np.clip(DEFAULT_WEIGHTS @ s.as_vector(), 1, 10)), abs=0.2)
 
 
 async def test_the_injected_latency_delays_every_answer(

@@ -29,6 +29,69 @@ NAME_PATTERN = r"^[a-z0-9][a-z0-9_-]*$"
 ENV_PATTERN = r"^[A-Za-z_][A-Za-z0-9_]*$"
 
 
+class CriterionPerception(ConfigModel):
+    """How much one criterion's noise grows per unit of each geometric factor of a view (each factor is 0..1)."""
+
+    target_hidden: float = Field(
+        ge=0, le=10, description="the stage target out of frame or occluded by other bodies or the arm"
+    )
+    out_of_frame: float = Field(ge=0, le=10, description="the candidate's endpoint outside the image")
+    foreshortening: float = Field(
+        ge=0, le=10, description="the candidate's path seen end-on (1 - projected / true length)"
+    )
+    hidden_path: float = Field(
+        ge=0, le=10, description="the share of the candidate's path behind bodies or the arm"
+    )
+
+
+class PerceptionModel(ConfigModel):
+    """The oracle's model of seeing (``services/evaluator/perception.py``): every parameter is about a view's
+    geometry; none names a variant or a prompt. Only active with ``noise > 0`` (the relation errors too)."""
+
+    # Clearance is judged from the path and what is near it; task alignment from where the target is; efficiency
+    # from the path's true length and direction (lost end-on); plausibility from the gripper's end pose.
+    safety: CriterionPerception = Field(
+        default_factory=lambda: CriterionPerception(
+            target_hidden=0.5, out_of_frame=1.0, foreshortening=0.5, hidden_path=2.0
+        )
+    )
+    alignment: CriterionPerception = Field(
+        default_factory=lambda: CriterionPerception(
+            target_hidden=2.0, out_of_frame=1.0, foreshortening=1.0, hidden_path=0.5
+        )
+    )
+    efficiency: CriterionPerception = Field(
+        default_factory=lambda: CriterionPerception(
+            target_hidden=0.5, out_of_frame=1.0, foreshortening=2.0, hidden_path=0.5
+        )
+    )
+    plausibility: CriterionPerception = Field(
+        default_factory=lambda: CriterionPerception(
+            target_hidden=0.5, out_of_frame=1.5, foreshortening=0.5, hidden_path=1.0
+        )
+    )
+    confusion_px: float = Field(
+        12.0,
+        ge=0,
+        le=200,
+        description="candidates whose endpoints project this close (pixels) are partly seen as each other: "
+        "scores mix by 0.5 exp(-gap / confusion_px); 0: never",
+    )
+    relation_error: float = Field(
+        0.5,
+        ge=0,
+        le=1,
+        description="probability that an align relation is read a quarter turn off in a view that shows the "
+        "axes edge-on (scaled by 1 - their visibility)",
+    )
+    tilt_error_deg: float = Field(
+        30.0,
+        ge=0,
+        le=90,
+        description="noise (degrees) of a tilt relation read in a view that shows it edge-on",
+    )
+
+
 class OracleEvaluatorConfig(ConfigModel):
     """The embedded oracle: scores from privileged twin state, answering in the VLM response schema. Not a VLM."""
 
@@ -38,8 +101,9 @@ class OracleEvaluatorConfig(ConfigModel):
     noise: float = Field(
         0.0, ge=0, le=5, description="perception noise (score points) of a perfectly clear view"
     )
-    holistic_factor: float = Field(
-        1.5, ge=1, le=5, description="noise multiplier for the holistic single-score prompt (AG-SVT)"
+    perception: PerceptionModel = Field(
+        default_factory=lambda: PerceptionModel(),
+        description="how each view's geometry scales the noise of each criterion (services/evaluator/perception.py)",
     )
     latency_s: float = Field(
         0.0, ge=0, le=120, description="injected latency per call, to emulate a slow VLM"

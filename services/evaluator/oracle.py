@@ -17,9 +17,12 @@ response schema a VLM answers in (``AssessReply``), so fusion cannot tell the di
 - view clarity q: projected separation of the candidates' endpoints, how many are in frame, foreshortening of the
   paths, whether the goal is in frame.
 
-A seeded perception model adds Gaussian noise whose spread grows as a view's clarity falls (and is larger for the
-holistic prompt), so that view selection and multi-view fusion matter as they do with a real VLM. The signals
-(gripper, stage transition, completion) are judged for the candidate the oracle itself scores best.
+A seeded perception model (``services.evaluator.perception``) makes what each view answers follow what that view
+shows: per candidate and criterion, noise that grows with the target's occlusion, the endpoint out of frame, the
+path's foreshortening and its hidden share; neighbours that project onto each other are confused; the orientation
+relation is misread where the view shows the relevant axes edge-on. No parameter of it depends on the variant or the
+prompt. The signals (gripper, stage transition, completion) are judged for the candidate the oracle itself
+perceives best.
 """
 
 from __future__ import annotations
@@ -43,10 +46,17 @@ from services.evaluator.costmap import (
     scene_clearance,
     scene_cost,
 )
+from services.evaluator.perception import (
+    ViewGeometry,
+    perceive_relation,
+    perceive_scores,
+    relation_axes,
+    view_geometry,
+)
 from services.evaluator.signals import RELEASE_BELOW, predict_signals
 from shared import tasks
 from shared.cameras import Camera, ViewSpec
-from shared.geometry import densify, path_length, quat_to_matrix
+from shared.geometry import densify, path_length
 from shared.messages import (
     PAPER_WEIGHTS,
     AssessReply,
@@ -60,14 +70,10 @@ from shared.messages import (
     ViewAssessment,
 )
 from shared.sim import cell, ur5e
-from shared.sim.shapes import half_height, signed_distance
+from shared.sim.shapes import signed_distance
 
 TEMPLATE_VERSION = "oracle-v3"  # v3: cost to go around obstacles, tool clearance, pad contact
 DEFAULT_WEIGHTS = np.array(PAPER_WEIGHTS)  # the oracle weighs its own best candidate as the paper does
-NOISE_GROWTH = 2.0  # a view of clarity 0 perceives with (1 + NOISE_GROWTH) times the noise of a perfect one
-RAY_STEP = 0.01  # metres between occlusion samples along a line of sight
-ARM_RADIUS = 0.045  # the UR5e links as capsules between DH frame origins
-GRIPPER_RADIUS = 0.035
 TOOL_MARGIN = 0.005  # metres the pads and a held body are grown by for safety: the world differs by a few mm
 PLACE_BAND_ABOVE = (
     0.01  # metres above a placement's goal within which only the horizontal offset is left to go
@@ -79,7 +85,7 @@ SIDEWAYS_SCALE = 0.02  # metres of such travel that bring the tool-clearance fac
 
 @dataclass(frozen=True)
 class ViewClarity:
-    """The geometry of one view for this step, each part in 0..1 (1 = best)."""
+    """The geometry of one view for this step, summarised, each part in 0..1 (1 = best)."""
 
     separation: float  # median projected gap between neighbouring candidate endpoints, / 40 px
     in_frame: float  # share of endpoints inside the image
@@ -87,94 +93,24 @@ class ViewClarity:
     goal_in_frame: float  # 1 when the stage goal projects inside the image
     occlusion: float  # share of the stage target's sample points hidden behind bodies or the arm
 
+    @classmethod
+    def of(cls, geometry: ViewGeometry) -> ViewClarity:
+        measured = geometry.foreshortening[geometry.measured]
+        return cls(
+            separation=float(np.clip(np.median(geometry.separation_px) / 40.0, 0.0, 1.0)),
+            in_frame=float(1.0 - np.mean(geometry.out_of_frame)),
+            foreshortening=float(np.clip(np.median(1.0 - measured), 0.0, 1.0)) if len(measured) else 0.5,
+            goal_in_frame=geometry.goal_in_frame,
+            occlusion=geometry.occlusion,
+        )
+
     @property
     def q(self) -> float:
-        """View clarity q on 0..10: what the oracle answers, and what its perception noise follows."""
+        """View clarity q on 0..10: what the oracle answers for the view (fusion's α_v follows it)."""
         visible = self.goal_in_frame * (1.0 - self.occlusion)
         return 10.0 * (
             0.4 * self.separation + 0.2 * self.in_frame + 0.2 * self.foreshortening + 0.2 * visible
         )
-
-
-def _distances(
-    body: BodySpec, position: np.ndarray, orientation: np.ndarray, points: np.ndarray
-) -> np.ndarray:
-    """``shared.sim.shapes.signed_distance`` for many points at once (negative inside)."""
-    local = (points - position) @ quat_to_matrix(orientation)
-    if body.shape == "box":
-        q = np.abs(local) - np.asarray(body.size) / 2
-        outside = np.linalg.norm(np.maximum(q, 0.0), axis=1)
-        return outside + np.minimum(q.max(axis=1), 0.0)
-    if body.shape == "cylinder":
-        radius, height = body.size
-        dr = np.hypot(local[:, 0], local[:, 1]) - radius
-        dz = np.abs(local[:, 2]) - height / 2
-        return np.hypot(np.maximum(dr, 0.0), np.maximum(dz, 0.0)) + np.minimum(np.maximum(dr, dz), 0.0)
-    return np.linalg.norm(local, axis=1) - body.size[0]
-
-
-def _capsule_distances(a: np.ndarray, b: np.ndarray, points: np.ndarray) -> np.ndarray:
-    ab = b - a
-    t = np.clip(((points - a) @ ab) / max(float(ab @ ab), 1e-12), 0.0, 1.0)
-    return np.linalg.norm(points - (a + t[:, None] * ab), axis=1)
-
-
-def arm_capsules(joints: list[float]) -> list[tuple[np.ndarray, np.ndarray, float]]:
-    """The arm as capsules (start, end, radius) between consecutive DH frame origins, and the gripper."""
-    kin = ur5e.UR5eKinematics(cell.ROBOT_BASE, cell.ROBOT_BASE_YAW)
-    frame = kin.world_base.copy()
-    origins = [frame[:3, 3].copy()]
-    for i in range(6):
-        frame = frame @ ur5e.dh_transform(ur5e.DH_A[i], ur5e.DH_D[i], ur5e.DH_ALPHA[i], float(joints[i]))
-        origins.append(frame[:3, 3].copy())
-    tcp = (frame @ ur5e.FLANGE_TO_TCP)[:3, 3]
-    capsules = [(origins[i], origins[i + 1], ARM_RADIUS) for i in range(len(origins) - 1)]
-    capsules.append((origins[-1], tcp, GRIPPER_RADIUS))
-    return capsules
-
-
-def _target_points(body: BodySpec, position: np.ndarray, orientation: np.ndarray) -> np.ndarray:
-    """The target's top face: its centre and four points toward its rim (what a camera above must see)."""
-    top = half_height(body)
-    if body.shape == "box":
-        hx, hy = 0.35 * body.size[0], 0.35 * body.size[1]
-    else:
-        hx = hy = 0.35 * body.size[0]
-    local = np.array([[0, 0, top], [hx, hy, top], [-hx, hy, top], [hx, -hy, top], [-hx, -hy, top]])
-    return position + local @ quat_to_matrix(orientation).T
-
-
-def target_occlusion(eye: np.ndarray, scene: SceneSpec, state: TwinState, target: str) -> float:
-    """Share of the target's sample points whose line of sight from ``eye`` passes through another body or the
-    arm (a geometric stand-in for what the renderer's depth test would hide)."""
-    poses = {b.name: (np.array(b.position), np.array(b.orientation)) for b in state.bodies}
-    spec = next((b for b in scene.bodies if b.name == target), None)
-    if spec is None:
-        return 0.0
-    position, orientation = poses.get(target, (np.array(spec.pose.position), np.array(spec.pose.orientation)))
-    points = _target_points(spec, position, orientation)
-    capsules = arm_capsules(state.joints)
-    hidden = 0
-    for point in points:
-        length = float(np.linalg.norm(point - eye))
-        count = max(2, int(length / RAY_STEP))
-        # Stop short of the target so that its own surface and what touches it do not count.
-        t = np.linspace(0.0, max(0.0, 1.0 - 0.015 / max(length, 1e-6)), count)
-        samples = eye + t[:, None] * (point - eye)
-        blocked = False
-        for body in scene.bodies:
-            if body.name == target:
-                continue
-            where, turn = poses.get(
-                body.name, (np.array(body.pose.position), np.array(body.pose.orientation))
-            )
-            if np.any(_distances(body, where, turn, samples) < 0.0):
-                blocked = True
-                break
-        if not blocked:
-            blocked = any(np.any(_capsule_distances(a, b, samples) < r) for a, b, r in capsules)
-        hidden += blocked
-    return hidden / len(points)
 
 
 def funnel_penalty(point: np.ndarray, goal: np.ndarray, approach_height: float) -> float:
@@ -279,6 +215,7 @@ class Oracle:
         # assessment): the true scores do not depend on the view, so they are computed once per step.
         self._truth: OrderedDict[bytes, tuple[dict[int, np.ndarray], tasks.StageGoal]] = OrderedDict()
         self._truth_lock = threading.Lock()
+        self._geometry: OrderedDict[bytes, ViewGeometry] = OrderedDict()
 
     # -------------------------------------------------------------------------------------- true scores
     def true_scores(
@@ -419,6 +356,54 @@ class Oracle:
         return 1.0 + 9.0 * factor
 
     # ------------------------------------------------------------------------------------------ clarity
+    def geometry(
+        self,
+        view: int,
+        segments: list[Segment],
+        goal: tasks.StageGoal,
+        scene: SceneSpec | None = None,
+        state: TwinState | None = None,
+        task: tasks.TaskSpec | None = None,
+        stage: int | None = None,
+    ) -> ViewGeometry:
+        """How ``view`` shows this step (``services.evaluator.perception``), computed once per step and view: the
+        ranking round and the assessment ask the same view about the same candidates."""
+        digest = hashlib.sha256(f"{view}|{goal.target}|{stage}|{task.name if task else ''}".encode())
+        digest.update(np.ascontiguousarray(goal.tcp_position, dtype=np.float64).tobytes())
+        if state is not None:
+            digest.update(f"{state.scene_id}|{state.version}".encode())
+        if scene is not None:  # the same state seen in an edited scene (tests add bodies) is another view
+            digest.update("|".join(f"{b.name}{b.pose.position}" for b in scene.bodies).encode())
+            digest.update(np.ascontiguousarray(state.joints, dtype=np.float64).tobytes())
+        for segment in segments:
+            digest.update(segment.id.to_bytes(4, "little"))
+            digest.update(np.ascontiguousarray(segment.waypoints).tobytes())
+        key = digest.digest()
+        with self._truth_lock:
+            cached = self._geometry.get(key)
+        if cached is not None:
+            return cached
+        axes = (
+            relation_axes(task, stage, scene, state)
+            if task is not None and stage is not None and scene is not None and state is not None
+            else None
+        )
+        computed = view_geometry(
+            Camera(self.views[view], self.width, self.height),
+            segments,
+            goal.tcp_position,
+            goal.target,
+            scene,
+            state,
+            axes,
+            held=state.attached if state is not None else None,
+        )
+        with self._truth_lock:
+            self._geometry[key] = computed
+            while len(self._geometry) > 64:
+                self._geometry.popitem(last=False)
+        return computed
+
     def view_clarity(
         self,
         view: int,
@@ -427,48 +412,8 @@ class Oracle:
         scene: SceneSpec | None = None,
         state: TwinState | None = None,
     ) -> ViewClarity:
-        """How well ``view`` shows this step: the geometry behind q and behind the perception noise."""
-        spec = self.views[view]
-        camera = Camera(spec, self.width, self.height)
-        ends = np.array([s.waypoints[-1] for s in segments])
-        pixels, depth = camera.project(ends)
-        inside = (
-            (depth > 0.05)
-            & (pixels[:, 0] >= 0)
-            & (pixels[:, 0] < self.width)
-            & (pixels[:, 1] >= 0)
-            & (pixels[:, 1] < self.height)
-        )
-        in_frame = float(np.mean(inside))
-        if len(ends) > 1:
-            gaps = np.linalg.norm(pixels[:, None, :] - pixels[None, :, :], axis=2)
-            np.fill_diagonal(gaps, np.inf)
-            separation = float(np.clip(np.median(gaps.min(axis=1)) / 40.0, 0.0, 1.0))
-        else:
-            separation = 1.0
-        ratios = []
-        for segment in segments:
-            length = path_length(segment.waypoints)
-            if length < 1e-3:
-                continue
-            projected, z = camera.project(segment.waypoints[[0, -1]])
-            if np.any(z <= 0.05):
-                ratios.append(0.0)
-                continue
-            focal = self.height / (2 * math.tan(math.radians(spec.fov_deg) / 2))
-            ratios.append(
-                float(np.linalg.norm(projected[1] - projected[0]) / (focal * length / float(np.mean(z))))
-            )
-        foreshortening = float(np.clip(np.median(ratios), 0.0, 1.0)) if ratios else 0.5
-        goal_pixels, goal_depth = camera.project(goal.tcp_position[None, :])
-        u, v = goal_pixels[0]
-        goal_in_frame = 1.0 if goal_depth[0] > 0.05 and 0 <= u < self.width and 0 <= v < self.height else 0.0
-        occlusion = (
-            target_occlusion(np.array(spec.eye), scene, state, goal.target)
-            if scene is not None and state is not None
-            else 0.0
-        )
-        return ViewClarity(separation, in_frame, foreshortening, goal_in_frame, occlusion)
+        """How well ``view`` shows this step, summarised into the parts of q."""
+        return ViewClarity.of(self.geometry(view, segments, goal, scene, state))
 
     def clarity(
         self,
@@ -480,64 +425,54 @@ class Oracle:
     ) -> float:
         return self.view_clarity(view, segments, goal, scene, state).q
 
-    def spread(self, clarity: float, prompt: str) -> float:
-        """Standard deviation (score points) of the perceived scores in a view of this clarity."""
-        spread = self.config.noise * (1.0 + NOISE_GROWTH * (1.0 - clarity / 10.0))
-        return spread * self.config.holistic_factor if prompt == "holistic" else spread
-
     # ---------------------------------------------------------------------------------------- answering
     def _rng(self, request: AssessRequest, view: int) -> np.random.Generator:
         # Seeded by what the question is, not by the episode's random id: the same task, seed and step draw the
-        # same perception noise in every run, so benchmarks and replays are reproducible (and variants of one seed
-        # share their noise draws, which makes their comparison fairer).
+        # same perception noise in every run, so benchmarks and replays are reproducible. The prompt is not part
+        # of it: variants of one seed that ask the same view at the same step share their draws (common random
+        # numbers), so what differs between them is what they do with the answers, not the luck of the draw.
         text = (
             f"{self.config.seed}|{request.task.task}|{request.seed}|{request.step}|{request.task.stage.index}|"
-            f"{view}|{request.kind}|{request.prompt}"
+            f"{view}|{request.kind}"
         )
         return np.random.default_rng(int.from_bytes(hashlib.sha256(text.encode()).digest()[:8], "little"))
 
     def assess(
         self, request: AssessRequest, task: tasks.TaskSpec, scene: SceneSpec, state: TwinState
     ) -> AssessReply:
-        truth, goal = self.true_scores(task, scene, state, request.task.stage.index, request.segments)
+        stage = request.task.stage.index
+        truth, goal = self.true_scores(task, scene, state, stage, request.segments)
         # The stage's orientation relationship, when the question asks for it: what the task file says is right
-        # (privileged), as seen in each view.
+        # (privileged), as each view's drawn axes show it.
         relation = (
-            tasks.true_relation(task, request.task.stage.index, scene, state)
+            tasks.true_relation(task, stage, scene, state)
             if request.task.stage.relation is not None
             else None
         )
         ids = [s.id for s in request.segments]
+        true = np.array([truth[cid] for cid in ids])
+        perceived_total = np.zeros((len(ids), 4))
         answers = []
-        perceived_total = {cid: np.zeros(4) for cid in ids}
         for view in request.views:
             rng = self._rng(request, view)
-            clarity = self.clarity(view, request.segments, goal, scene, state)
-            spread = self.spread(clarity, request.prompt)
-            scores = []
-            for cid in ids:
-                noisy = truth[cid] + rng.normal(0.0, spread, 4) if spread > 0 else truth[cid].copy()
-                if request.prompt == "holistic":
-                    holistic = float(DEFAULT_WEIGHTS @ truth[cid]) + (
-                        rng.normal(0.0, spread) if spread > 0 else 0.0
-                    )
-                    noisy = np.full(4, holistic)
-                noisy = np.clip(np.round(noisy, 1), 1.0, 10.0)
-                perceived_total[cid] += noisy
-                scores.append(
-                    CandidateScores(
-                        id=cid,
-                        safety=noisy[0],
-                        alignment=noisy[1],
-                        efficiency=noisy[2],
-                        plausibility=noisy[3],
-                    )
-                )
-            answered_clarity = clarity + (
-                rng.normal(0.0, 0.5 * self.config.noise) if self.config.noise > 0 else 0.0
+            geometry = self.geometry(view, request.segments, goal, scene, state, task, stage)
+            seen = perceive_scores(true, geometry, self.config, rng)
+            if request.prompt == "holistic":
+                # One score for the whole candidate: the criteria as this view lets them be seen, weighed as the
+                # paper weighs them. The holistic answer is no noisier than the structured one; what it loses is
+                # the breakdown the loop uses afterwards.
+                seen = np.repeat((seen @ DEFAULT_WEIGHTS)[:, None], 4, axis=1)
+            seen = np.clip(np.round(seen, 1), 1.0, 10.0)
+            perceived_total += seen
+            clarity = ViewClarity.of(geometry).q
+            answered_clarity = clarity + rng.normal(0.0, 0.5 * self.config.noise)
+            seen_relation = (
+                perceive_relation(relation, geometry.axes_visible, self.config, rng)
+                if relation is not None and self.config.noise > 0
+                else relation
             )
             picks = (
-                sorted(ids, key=lambda c: -float(DEFAULT_WEIGHTS @ perceived_total[c]))[:3]
+                [ids[i] for i in np.argsort(-(perceived_total @ DEFAULT_WEIGHTS), kind="stable")[:3]]
                 if request.prompt == "pivot"
                 else []
             )
@@ -546,17 +481,26 @@ class Oracle:
                     view=view,
                     valid=True,
                     clarity=float(np.clip(round(answered_clarity, 1), 0.0, 10.0)),
-                    scores=scores,
+                    scores=[
+                        CandidateScores(
+                            id=cid,
+                            safety=float(row[0]),
+                            alignment=float(row[1]),
+                            efficiency=float(row[2]),
+                            plausibility=float(row[3]),
+                        )
+                        for cid, row in zip(ids, seen, strict=True)
+                    ],
                     picks=picks,
-                    relation=relation,
+                    relation=seen_relation,
                 )
             )
-        best = max(ids, key=lambda c: float(DEFAULT_WEIGHTS @ perceived_total[c]))
+        best = ids[int(np.argmax(perceived_total @ DEFAULT_WEIGHTS))]
         signals = self.signals(
             task,
             scene,
             state,
-            request.task.stage.index,
+            stage,
             goal,
             next(s for s in request.segments if s.id == best),
         )

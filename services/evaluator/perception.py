@@ -1,0 +1,321 @@
+"""How the oracle evaluator perceives a view: a model of seeing, from each view's geometry, per criterion.
+
+The oracle knows the true scores (privileged state); what it answers for a view is what that view lets it see. Every
+effect below follows from the view's geometry, computed here for each candidate of the step, and none from the
+variant or the prompt being asked (``tests/test_evaluator_oracle.py`` holds the model to that):
+
+- the stage target hidden (``target_hidden``): outside the frame, or its top face occluded by other bodies or the
+  arm (the share of its sample points whose line of sight is blocked);
+- the candidate's endpoint out of frame (``out_of_frame``);
+- foreshortening of the candidate's path (``foreshortening``): 1 - projected / true length, 0 seen side-on,
+  1 end-on (a motion toward the camera cannot be judged for its length or its direction);
+- the candidate's path hidden (``hidden_path``): the share of its sample points behind bodies or the arm (where
+  the render draws a thin dashed line);
+- confusion of neighbours (``confusion_px``): a candidate whose endpoint projects within a few pixels of another's
+  is perceived partly as that one (the scores mix by ``0.5 exp(-gap / confusion_px)``).
+
+A criterion's noise is ``noise * (1 + sum_f g_kf * factor_f)`` with its own sensitivities ``g_k``
+(``CriterionPerception``): clearance (safety) needs the path and what is near it in sight, task alignment the
+target, efficiency the path's true length and direction, plausibility the gripper's end pose. The orientation
+relationship is perceived from the bodies' drawn axes: an align answer is a quarter turn off with probability
+``relation_error * (1 - visibility)``, a tilt answer carries ``tilt_error_deg * (1 - visibility)`` of noise, where
+visibility is how face-on the view shows the axes that relation is about (1 from above for a turn about the
+vertical, 0 when an axis points at the camera).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.evaluator.config import OracleEvaluatorConfig
+from shared.cameras import Camera
+from shared.geometry import path_length, quat_to_matrix
+from shared.messages import (
+    AXIS_ANGLE_DEG,
+    CRITERIA,
+    BodySpec,
+    OrientationRelation,
+    SceneSpec,
+    Segment,
+    TwinState,
+)
+from shared.sim import cell, ur5e
+from shared.sim.shapes import envelope_shape, half_height
+from shared.tasks import TaskSpec, body_pose
+
+RAY_STEP = 0.01  # metres between occlusion samples along a line of sight
+ARM_RADIUS = 0.045  # the UR5e links as capsules between DH frame origins
+GRIPPER_RADIUS = 0.035
+AXIS_LENGTH = 0.07  # metres: the drawn axis triads' arrows (the renderer's length)
+PATH_SAMPLES = (0.25, 0.5, 0.75, 1.0)  # where along a candidate's path its visibility is sampled
+FACTORS = ("target_hidden", "out_of_frame", "foreshortening", "hidden_path")
+
+
+def distances(
+    body: BodySpec, position: np.ndarray, orientation: np.ndarray, points: np.ndarray
+) -> np.ndarray:
+    """Signed distance of many points to a body's solid envelope (negative inside): boxes, cylinders, spheres; a
+    compound or mesh as the envelope its ``size`` describes."""
+    local = (points - position) @ quat_to_matrix(orientation)
+    shape = envelope_shape(body)
+    if shape == "box":
+        q = np.abs(local) - np.asarray(body.size[:3]) / 2
+        outside = np.linalg.norm(np.maximum(q, 0.0), axis=1)
+        return outside + np.minimum(q.max(axis=1), 0.0)
+    if shape == "cylinder":
+        radius, height = body.size[:2]
+        dr = np.hypot(local[:, 0], local[:, 1]) - radius
+        dz = np.abs(local[:, 2]) - height / 2
+        return np.hypot(np.maximum(dr, 0.0), np.maximum(dz, 0.0)) + np.minimum(np.maximum(dr, dz), 0.0)
+    return np.linalg.norm(local, axis=1) - body.size[0]
+
+
+def _capsule_distances(a: np.ndarray, b: np.ndarray, points: np.ndarray) -> np.ndarray:
+    ab = b - a
+    t = np.clip(((points - a) @ ab) / max(float(ab @ ab), 1e-12), 0.0, 1.0)
+    return np.linalg.norm(points - (a + t[:, None] * ab), axis=1)
+
+
+def arm_capsules(joints: list[float]) -> list[tuple[np.ndarray, np.ndarray, float]]:
+    """The arm as capsules (start, end, radius) between consecutive DH frame origins, and the gripper."""
+    kin = ur5e.UR5eKinematics(cell.ROBOT_BASE, cell.ROBOT_BASE_YAW)
+    frame = kin.world_base.copy()
+    origins = [frame[:3, 3].copy()]
+    for i in range(6):
+        frame = frame @ ur5e.dh_transform(ur5e.DH_A[i], ur5e.DH_D[i], ur5e.DH_ALPHA[i], float(joints[i]))
+        origins.append(frame[:3, 3].copy())
+    tcp = (frame @ ur5e.FLANGE_TO_TCP)[:3, 3]
+    capsules = [(origins[i], origins[i + 1], ARM_RADIUS) for i in range(len(origins) - 1)]
+    capsules.append((origins[-1], tcp, GRIPPER_RADIUS))
+    return capsules
+
+
+def hidden(
+    eye: np.ndarray, points: np.ndarray, scene: SceneSpec, state: TwinState, exclude: set[str]
+) -> np.ndarray:
+    """Per point, whether its line of sight from ``eye`` passes through a body (other than ``exclude``) or the arm.
+
+    Each ray stops 1.5 cm short of its point, so that the surface the point lies on and what touches it do not
+    count: a geometric stand-in for the renderer's depth test.
+    """
+    if len(points) == 0:
+        return np.zeros(0, dtype=bool)
+    poses = {b.name: (np.array(b.position), np.array(b.orientation)) for b in state.bodies}
+    lengths = np.linalg.norm(points - eye, axis=1)
+    count = max(2, int(float(lengths.max()) / RAY_STEP))
+    stop = np.maximum(0.0, 1.0 - 0.015 / np.maximum(lengths, 1e-6))
+    t = np.linspace(0.0, 1.0, count)[None, :] * stop[:, None]  # (rays, samples)
+    samples = eye + t[:, :, None] * (points - eye)[:, None, :]
+    flat = samples.reshape(-1, 3)
+    blocked = np.zeros(len(flat), dtype=bool)
+    for body in scene.bodies:
+        if body.name in exclude:
+            continue
+        where, turn = poses.get(body.name, (np.array(body.pose.position), np.array(body.pose.orientation)))
+        blocked |= distances(body, where, turn, flat) < 0.0
+    for a, b, radius in arm_capsules(state.joints):
+        blocked |= _capsule_distances(a, b, flat) < radius
+    return blocked.reshape(samples.shape[:2]).any(axis=1)
+
+
+def _target_points(body: BodySpec, position: np.ndarray, orientation: np.ndarray) -> np.ndarray:
+    """The target's top face: its centre and four points toward its rim (what a camera above must see)."""
+    top = half_height(body)
+    if envelope_shape(body) == "box":
+        hx, hy = 0.35 * body.size[0], 0.35 * body.size[1]
+    else:
+        hx = hy = 0.35 * body.size[0]
+    local = np.array([[0, 0, top], [hx, hy, top], [-hx, hy, top], [hx, -hy, top], [-hx, -hy, top]])
+    return position + local @ quat_to_matrix(orientation).T
+
+
+def target_occlusion(eye: np.ndarray, scene: SceneSpec, state: TwinState, target: str) -> float:
+    """Share of the target's top-face sample points whose line of sight from ``eye`` passes through another body
+    or the arm."""
+    spec = next((b for b in scene.bodies if b.name == target), None)
+    if spec is None:
+        return 0.0
+    poses = {b.name: (np.array(b.position), np.array(b.orientation)) for b in state.bodies}
+    position, orientation = poses.get(target, (np.array(spec.pose.position), np.array(spec.pose.orientation)))
+    return float(np.mean(hidden(eye, _target_points(spec, position, orientation), scene, state, {target})))
+
+
+def foreshortened(camera: Camera, start: np.ndarray, end: np.ndarray) -> float:
+    """Projected over true length of the segment start-end (1: seen side-on; 0: end-on or behind the camera)."""
+    length = float(np.linalg.norm(end - start))
+    if length < 1e-6:
+        return 1.0
+    pixels, depth = camera.project(np.array([start, end]))
+    if np.any(depth <= 0.05):
+        return 0.0
+    focal = camera.height / (2 * math.tan(math.radians(camera.spec.fov_deg) / 2))
+    expected = focal * length / float(np.mean(depth))
+    return float(np.clip(np.linalg.norm(pixels[1] - pixels[0]) / expected, 0.0, 1.0))
+
+
+@dataclass(frozen=True)
+class ViewGeometry:
+    """How one view shows one step: per candidate (arrays in the segments' order) and for the stage's target."""
+
+    separation_px: np.ndarray  # projected gap from each endpoint to its nearest neighbour's (inf when alone)
+    nearest: np.ndarray  # index of that neighbour (itself when alone)
+    out_of_frame: np.ndarray  # 1 where the endpoint is outside the image or behind the camera
+    foreshortening: np.ndarray  # 1 - projected / true path length (0 for a path too short to tell)
+    measured: np.ndarray  # where the path is long enough for its foreshortening to mean something
+    hidden_path: np.ndarray  # share of the path's sample points behind something
+    target_hidden: float  # 1 - (goal in frame) * (1 - occlusion of the stage target)
+    occlusion: float  # the stage target's occluded share alone
+    goal_in_frame: float  # 1 when the stage goal projects inside the image
+    axes_visible: float  # how face-on the view shows the axes the stage's relation is about (1 without one)
+
+    def factors(self) -> np.ndarray:
+        """(n, 4): each candidate's factors in ``FACTORS`` order."""
+        n = len(self.out_of_frame)
+        return np.column_stack(
+            [np.full(n, self.target_hidden), self.out_of_frame, self.foreshortening, self.hidden_path]
+        )
+
+
+def view_geometry(
+    camera: Camera,
+    segments: list[Segment],
+    goal_position: np.ndarray,
+    target: str,
+    scene: SceneSpec | None,
+    state: TwinState | None,
+    relation_axes: list[tuple[np.ndarray, np.ndarray]] | None = None,
+    held: str | None = None,
+) -> ViewGeometry:
+    """The geometry of ``camera``'s view of this step. ``relation_axes``: (origin, unit direction) of every axis
+    the stage's orientation relation is judged from."""
+    ends = np.array([s.waypoints[-1] for s in segments])
+    pixels, depth = camera.project(ends)
+    inside = (
+        (depth > 0.05)
+        & (pixels[:, 0] >= 0)
+        & (pixels[:, 0] < camera.width)
+        & (pixels[:, 1] >= 0)
+        & (pixels[:, 1] < camera.height)
+    )
+    if len(ends) > 1:
+        gaps = np.linalg.norm(pixels[:, None, :] - pixels[None, :, :], axis=2)
+        np.fill_diagonal(gaps, np.inf)
+        separation, nearest = gaps.min(axis=1), gaps.argmin(axis=1)
+    else:
+        separation, nearest = np.full(len(ends), np.inf), np.zeros(len(ends), dtype=int)
+    measured = np.array([path_length(s.waypoints) >= 1e-3 for s in segments], dtype=bool)
+    shortening = np.array(
+        [
+            1.0 - foreshortened(camera, s.waypoints[0], s.waypoints[-1]) if long else 0.0
+            for s, long in zip(segments, measured, strict=True)
+        ]
+    )
+    goal_pixels, goal_depth = camera.project(np.asarray(goal_position)[None, :])
+    u, v = goal_pixels[0]
+    goal_in = 1.0 if goal_depth[0] > 0.05 and 0 <= u < camera.width and 0 <= v < camera.height else 0.0
+    occlusion, path_hidden = 0.0, np.zeros(len(segments))
+    if scene is not None and state is not None:
+        eye = np.asarray(camera.spec.eye, dtype=np.float64)
+        occlusion = target_occlusion(eye, scene, state, target)
+        points = np.array(
+            [
+                s.waypoints[min(len(s.waypoints) - 1, round(f * (len(s.waypoints) - 1)))]
+                for s in segments
+                for f in PATH_SAMPLES
+            ]
+        )
+        # What the candidates carry moves with them, and a grasp's path ends inside its target: neither hides it.
+        exclude = {target} | ({held} if held else set())
+        path_hidden = (
+            hidden(eye, points, scene, state, exclude).reshape(len(segments), len(PATH_SAMPLES)).mean(axis=1)
+        )
+    visible = 1.0
+    for origin, direction in relation_axes or []:
+        visible = min(visible, foreshortened(camera, origin, origin + AXIS_LENGTH * direction))
+    return ViewGeometry(
+        separation_px=separation,
+        nearest=nearest,
+        out_of_frame=(~inside).astype(float),
+        foreshortening=shortening,
+        measured=measured,
+        hidden_path=path_hidden,
+        target_hidden=1.0 - goal_in * (1.0 - occlusion),
+        occlusion=occlusion,
+        goal_in_frame=goal_in,
+        axes_visible=visible,
+    )
+
+
+def relation_axes(
+    task: TaskSpec, stage: int, scene: SceneSpec, state: TwinState
+) -> list[tuple[np.ndarray, np.ndarray]] | None:
+    """The axes a view must show face-on for the stage's relation to be read (None when it asks none).
+
+    align (a turn about the vertical): the held object's and the reference's horizontal x and y axes; tilt (tipping
+    toward the reference): the object's upright axis and the horizontal direction to the reference, the plane the
+    tilt happens in.
+    """
+    spec = task.stages[stage]
+    if spec.relation is None or spec.target is None:
+        return None
+    position, orientation = body_pose(scene, state, spec.object)
+    ref_position, ref_orientation = body_pose(scene, state, spec.target)
+    if spec.relation == "tilt":
+        toward = np.array([*(ref_position[:2] - position[:2]), 0.0])
+        norm = float(np.linalg.norm(toward))
+        toward = toward / norm if norm > 1e-6 else np.array([1.0, 0.0, 0.0])
+        return [(position, np.array([0.0, 0.0, 1.0])), (position, toward)]
+    axes = []
+    for origin, turn in ((position, orientation), (ref_position, ref_orientation)):
+        frame = quat_to_matrix(turn)
+        axes.extend((origin, frame[:, k]) for k in (0, 1))
+    return axes
+
+
+def sensitivities(config: OracleEvaluatorConfig) -> np.ndarray:
+    """(4 criteria, 4 factors): each criterion's noise growth per unit of each factor."""
+    model = config.perception
+    return np.array([[getattr(getattr(model, criterion), f) for f in FACTORS] for criterion in CRITERIA])
+
+
+def spreads(config: OracleEvaluatorConfig, geometry: ViewGeometry) -> np.ndarray:
+    """(n, 4): the noise (score points) of each candidate's perceived criteria in this view."""
+    return config.noise * (1.0 + geometry.factors() @ sensitivities(config).T)
+
+
+def perceive_scores(
+    truth: np.ndarray, geometry: ViewGeometry, config: OracleEvaluatorConfig, rng: np.random.Generator
+) -> np.ndarray:
+    """(n, 4) perceived criteria (unrounded, within 1-10) of the candidates whose true scores are ``truth``."""
+    seen = truth.astype(np.float64).copy()
+    scale = config.perception.confusion_px
+    if scale > 0 and len(truth) > 1 and config.noise > 0:  # noise 0: the oracle sees the truth exactly
+        # A candidate whose endpoint lies on another's in the image is seen partly as that one.
+        mix = 0.5 * np.exp(-geometry.separation_px / scale)
+        seen = (1.0 - mix)[:, None] * truth + mix[:, None] * truth[geometry.nearest]
+    sigma = spreads(config, geometry)
+    noise = (
+        rng.normal(0.0, 1.0, seen.shape) * sigma
+    )  # drawn always: the stream does not depend on the noise level
+    return np.clip(seen + noise, 1.0, 10.0)
+
+
+def perceive_relation(
+    truth: OrientationRelation, visibility: float, config: OracleEvaluatorConfig, rng: np.random.Generator
+) -> OrientationRelation:
+    """The relation as a view of this ``visibility`` of the relevant axes shows it."""
+    model = config.perception
+    draw, sign, error = rng.uniform(), rng.choice((-1.0, 1.0)), rng.normal()
+    blur = 1.0 - float(np.clip(visibility, 0.0, 1.0))
+    if truth.kind == "tilt":
+        angle = float(truth.tilt_deg or 0.0) + error * model.tilt_error_deg * blur
+        return OrientationRelation(kind="tilt", tilt_deg=round(float(np.clip(angle, 0.0, 180.0))))
+    if draw < model.relation_error * blur and truth.target_axis is not None:
+        # A quarter turn off: the axis seen edge-on is mistaken for its neighbour.
+        angle = (AXIS_ANGLE_DEG[truth.target_axis] + 90.0 * sign) % 360.0
+        axis = next(a for a, value in AXIS_ANGLE_DEG.items() if value == angle)
+        return OrientationRelation(kind="align", object_axis=truth.object_axis, target_axis=axis)  # type: ignore[arg-type]
+    return truth
