@@ -246,3 +246,12 @@ def test_a_preset_extends_its_base_table_by_table_and_a_cycle_is_an_error(tmp_pa
     base.write_text('extends = "preset.toml"\n')
     with pytest.raises(ConfigError, match="cycle"):
         load_project_config(preset)
+
+
+def test_the_study_preset_turns_on_the_perception_noise_and_changes_nothing_else():
+    default, _ = load_project_config(PROJECT_ROOT / "configs" / "default.toml")
+    study, _ = load_project_config(PROJECT_ROOT / "configs" / "study.toml")
+    assert study.model_dump(exclude={"evaluators"}) == default.model_dump(exclude={"evaluators"})
+    (oracle,) = study.evaluators
+    assert oracle.provider == "oracle" and oracle.noise > 0
+    assert oracle.model_dump(exclude={"noise"}) == default.evaluators[0].model_dump(exclude={"noise"})
