@@ -9,6 +9,7 @@ import pytest
 
 from services.cli.reference import ReferenceSolver
 from services.evaluator.config import OracleEvaluatorConfig
+from services.evaluator.costmap import scene_cost
 from services.evaluator.oracle import Oracle, approach_potential, stage_progress
 from services.twin.twin import DigitalTwin
 from shared.cameras import load_views
@@ -136,3 +137,22 @@ def test_a_grasp_is_approached_from_above_the_gap_between_the_fingers():
         assert progress(above) < progress(pad_on_top)
     finally:
         twin.close()
+
+
+def test_a_stage_that_turns_the_held_body_measures_the_way_through_a_gap_only_the_turned_body_fits(maze):
+    # The turtle is held across the corridor it starts in; the maze's exit (70 mm) takes it only turned along the
+    # maze's rows (45 mm across, 94 mm along with the pads). The stage turns it (an align relation), so the cost to
+    # go runs through the exit; for the tool as it points now there is no way out at all.
+    state = maze.snapshot()
+    goal = maze.stage_goal(1)
+    task, scene = maze.task, maze.scene
+    here = np.array(state.tcp.position)
+    lifted = float(state.body("turtle").position[2]) - goal.rest_height
+    ceiling = float(here[2]) + goal.max_lift - lifted  # kept low: not over the walls
+    turned = scene_cost(scene, state, goal.final_tcp, "turtle", ceiling, turnable=True)
+    as_held = scene_cost(scene, state, goal.final_tcp, "turtle", ceiling)
+    assert turned.cost(here) < 1.0 < as_held.cost(here)  # UNREACHABLE adds a metre where no free path exists
+    assert task.stages[1].relation == "align"
+    assert stage_progress(task, 1, scene, state, goal)(here) == pytest.approx(
+        turned.cost(here), rel=0.05, abs=0.02
+    )

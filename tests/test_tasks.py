@@ -387,3 +387,51 @@ def test_a_mirror_applying_a_state_shows_the_drawer_and_the_water_where_the_twin
             )
         finally:
             mirror.close()
+
+
+class _WithoutRigidTransfer(ReferenceSolver):
+    """The reference solution as AG-RCRM runs it: no relation reaches the twin, so nothing held is turned (the
+    grasp's alignment stays, it is the twin's own convention)."""
+
+    def relation(self, stage: int) -> None:
+        return None
+
+
+@pytest.mark.parametrize(
+    ("name", "seed", "failure"),
+    [
+        pytest.param("maze_navigation", 3, "collision:maze", id="maze-turtle-stuck-at-the-narrow-passage"),
+        pytest.param("waste_sorting", 3, "toothpaste", id="waste-tube-across-the-narrow-bin"),
+    ],
+)
+def test_the_held_objects_orientation_decides_the_task(twin, name, seed, failure):
+    # With its relation the reference solution succeeds (test_the_reference_solution_achieves_the_task); the same
+    # script without it fails where the orientation matters, and nowhere else.
+    twin.reset("rcrm", name, seed)
+    solver = _WithoutRigidTransfer(twin)
+    try:
+        solver.run()
+        ok, detail = twin.task_outcome()
+    except Exception as error:  # the script's own failure: a move the filter or the gate refused
+        ok, detail = False, str(error)
+    assert not ok and failure in detail, detail
+    assert twin.world.attached is None or name == "maze_navigation"
+
+
+def test_a_tube_lying_across_the_bins_opening_is_not_inside_it():
+    task = tasks.load_task("waste_sorting")
+    scene = task.reset(0)
+    bin_pose = next(b.pose for b in scene.bodies if b.name == "general_bin")
+    bin_yaw = math.atan2(*reversed(quat_to_matrix(np.array(bin_pose.orientation))[:2, 0]))
+    inside = np.array(bin_pose.position) + np.array([0.0, 0.0, -0.03])  # near the floor, at the centre
+
+    def judged(yaw: float) -> tuple[bool, str]:
+        poses = {b.name: (np.array(b.pose.position), np.array(b.pose.orientation)) for b in scene.bodies}
+        poses["toothpaste"] = (inside, quat_from_yaw(bin_yaw + yaw))
+        poses["tissue_pack"] = (np.array(bin_pose.position), np.array(bin_pose.orientation))  # out of the way
+        result = tasks.succeeded(task, scene, poses, None)
+        return result[0], result[1].split("; ")[-1]
+
+    along, across = judged(0.0), judged(math.radians(90))
+    assert "toothpaste inside general_bin" in along[1], along
+    assert across == (False, "toothpaste inside but not fitting general_bin"), across

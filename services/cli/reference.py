@@ -5,7 +5,8 @@ A reference solution drives a ``DigitalTwin`` only through its public operations
 orientation target: a grasp's alignment, or the held object's relation, which the script states as the task file's
 truth, ``shared.tasks.true_relation``, where the loop has the evaluators judge it), ``validate`` the whole segment it kept with a gripper command, repeat. The targets come from the
 stage goals (``shared.tasks.stage_goal``) plus a generic approach: rise to a height that clears the scene, travel
-above the goal, descend, act. Navigation follows the route's via points one at a time; pulling draws the handle along
+above the goal, descend, act. Navigation follows the route's via points one at a time, turning in place at each
+where the stage asks the held object along the corridor; pulling draws the handle along
 its joint; pouring tilts in place. Nothing teleports and nothing bypasses the filter or the gate: a script step the
 filter cuts short or the gate rejects fails the run (after a few detours: a higher pass, a split move).
 """
@@ -183,6 +184,10 @@ class ReferenceSolver:
             self.move(index, self.tcp() + np.array([0.0, 0.0, lift]))
         for _ in range(len(stage.route) + 2):
             goal = self.twin.stage_goal(index)
+            if stage.relation is not None:
+                # Turn to the new leg where the corridors meet (a move of nothing), not on the way into the next
+                # corridor: a narrow passage takes the turtle only once it is turned.
+                self.move(index, self.tcp())
             reply = self.travel(index, goal.tcp_position, goal.gripper)
             if reply.released == stage.object:
                 return

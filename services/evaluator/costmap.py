@@ -390,6 +390,28 @@ class ToolClearance:
         return points[:, 2] - self.floors[name][i, j]
 
 
+def turned_freely(tool: list[Prism], axis: np.ndarray, sides: int = 16) -> list[Prism]:
+    """The part of the tool that stays where it is whatever the tool's yaw about the vertical through ``axis``: per
+    prism the disc about the axis inside its footprint (a polygon of ``sides``), none for a prism off the axis (the
+    finger pads). A stage that turns what the tool holds (an align relation) passes a gap its width fits, whichever
+    way the tool points now."""
+    out = []
+    for piece in tool:
+        polygon = piece.polygon
+        edges = np.roll(polygon, -1, axis=0) - polygon
+        normals = np.stack([edges[:, 1], -edges[:, 0]], axis=1)
+        normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+        # Counter-clockwise polygon: the outward normal is (dy, -dx); the axis is inside when every edge is ahead.
+        depth = ((polygon - axis[:2]) * normals).sum(axis=1)
+        radius = float(depth.min())
+        if radius <= 0:
+            continue
+        angles = np.linspace(0.0, 2 * math.pi, sides, endpoint=False)
+        disc = axis[:2] + radius * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+        out.append(Prism(disc, piece.bottom, piece.top))
+    return out
+
+
 def scene_cost(
     scene: SceneSpec,
     state: TwinState,
@@ -398,8 +420,11 @@ def scene_cost(
     ceiling: float | None,
     box_min: tuple[float, float] = (-0.50, -0.28),
     box_max: tuple[float, float] = (0.50, 0.28),
+    turnable: bool = False,
 ) -> CostToGo:
-    """The cost to go for ``state``'s tool (and ``held`` body at its current pose) among every other body."""
+    """The cost to go for ``state``'s tool (and ``held`` body at its current pose) among every other body.
+
+    ``turnable``: the stage turns the held body about the vertical as it goes (``turned_freely``)."""
     poses = {b.name: (np.array(b.position), np.array(b.orientation)) for b in state.bodies}
     obstacles: list[Prism] = []
     tool = tool_prisms(state)
@@ -413,6 +438,8 @@ def scene_cost(
             tool.append(held_prism(body, position, orientation))
         else:
             obstacles.extend(body_prisms(body, position, orientation))
+    if turnable:
+        tool = turned_freely(tool, np.array(state.tcp.position))
     return CostToGo(
         obstacles, tool, np.array(state.tcp.position), np.asarray(goal), ceiling, box_min, box_max
     )

@@ -175,7 +175,10 @@ def stage_progress(
     if goal.max_lift is not None and goal.rest_height is not None and held is not None and held == goal.held:
         lifted = float(state.body(held).position[2]) - goal.rest_height
         ceiling = float(state.tcp.position[2]) + goal.max_lift - lifted
-    cost = scene_cost(scene, state, goal.final_tcp, held, ceiling)
+    # A stage whose relation turns the held body about the vertical (a turtle turned along the corridor) is measured
+    # for the tool as it can be turned, not as it points now: a gap only the turned body fits is still the way.
+    turnable = spec.relation == "align" and held == spec.object
+    cost = scene_cost(scene, state, goal.final_tcp, held, ceiling, turnable=turnable)
     return Progress(goal.final_tcp, goal.approach_height, cost, band)
 
 

@@ -228,6 +228,9 @@ def _object_goal(
     if stage.kind == "navigate":
         goal, _, gripper = _route_goal(stage, scene, state, spec, obj_position)
         orientation = None
+        if stage.orientation == "match_yaw":  # one heading in the route's frame, all the way
+            desired = yaw_of(ref_orientation) + math.radians(stage.yaw_offset_deg)
+            orientation = quat_from_yaw(nearest_equivalent_yaw(desired, yaw_of(obj_orientation), period))
         if stage.orientation == "along_route":
             # The object's x axis (turned by yaw_offset_deg) along the corridor it is travelling.
             heading = route_heading(stage, scene, state, obj_position)

@@ -34,7 +34,8 @@ class StageSpec(ConfigModel):
     slot: str | None = Field(None, description="place_into a board: the slot's name")
     # The stage's orientation: grasp_align, the jaw across the object (the grasp convention, applied by the twin);
     # the held object's relationship to the target, judged by the evaluator and turned into the TCP's target by
-    # rigid transfer (Eq. 4): match_yaw (the object at ``yaw_offset_deg`` to the target's yaw), along_route
+    # rigid transfer (Eq. 4): match_yaw (the object at ``yaw_offset_deg`` to the target's yaw; navigate: all the
+    # way, the target being the route's frame), along_route
     # (navigate: the object's x axis along the corridor it travels), tilt (pour: tipped toward the target).
     # The file's values are ground truth for the oracle and the success judge, never an input to the loop.
     orientation: Literal["none", "grasp_align", "match_yaw", "along_route", "tilt"] = "none"
@@ -75,8 +76,8 @@ class StageSpec(ConfigModel):
             raise ValueError("a pour stage needs orientation = 'tilt'")
         if self.orientation == "along_route" and self.kind != "navigate":
             raise ValueError("orientation 'along_route' belongs to navigate stages")
-        if self.orientation == "match_yaw" and self.kind not in ("place", "place_into"):
-            raise ValueError("orientation 'match_yaw' belongs to place and place_into stages")
+        if self.orientation == "match_yaw" and self.kind not in ("place", "place_into", "navigate"):
+            raise ValueError("orientation 'match_yaw' belongs to place, place_into and navigate stages")
         if self.orientation == "grasp_align" and self.kind != "grasp":
             raise ValueError("orientation 'grasp_align' belongs to grasp stages")
         if self.yaw_offset_deg % 90.0 != 0.0:

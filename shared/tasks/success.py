@@ -18,7 +18,7 @@ from shared.config import ConfigModel
 from shared.geometry import quat_to_matrix, wrap_angle, yaw_of
 from shared.messages import BodySpec, SceneSpec, TwinState
 from shared.sim import cell
-from shared.sim.shapes import half_height
+from shared.sim.shapes import envelope_shape, half_height
 from shared.tasks.objects import BoardObject, ObjectBase, Range, below_rim, inside_envelope
 from shared.tasks.poses import Poses, body_spec, joint_from_pose, nearest_equivalent_yaw, pose_in, yaw_period
 
@@ -118,17 +118,38 @@ class Stacked(_Predicate):
 
 
 class Inside(_Predicate):
-    """``object`` lies inside ``container`` (a bin or a bowl): within its walls, below its rim."""
+    """``object`` lies inside ``container`` (a bin or a bowl): within its walls, below its rim. With ``fit``, its
+    whole footprint does: every corner of its envelope's bottom face, so an object longer than the opening is
+    wide is in only when it was turned to fit (one that lies across the rim, or tipped in on end, is not)."""
 
     kind: Literal["inside"]
     object: str
     container: str
+    fit: bool = Field(
+        False, description="the object's whole footprint, not only its centre, inside the walls"
+    )
 
     def judge(self, world: Observed) -> tuple[bool, str]:
         inside = world.holds(self.container, world.local(self.object, self.container))
-        ok = inside and world.attached != self.object
-        where = "inside" if inside else "not inside"
+        fits = not self.fit or all(world.holds(self.container, corner) for corner in self._corners(world))
+        ok = inside and fits and world.attached != self.object
+        where = ("inside" if fits else "inside but not fitting") if inside else "not inside"
         return ok, f"{self.object} {where} {self.container}" + world.held(self.object)
+
+    def _corners(self, world: Observed) -> list[np.ndarray]:
+        """The corners of the object's footprint (its envelope's bottom face, 5 mm up) in the container's frame."""
+        spec = world.spec(self.object)
+        position, orientation = world.pose(self.object)
+        f_position, f_orientation = world.pose(self.container)
+        shape, size = envelope_shape(spec), spec.size
+        hx, hy = (size[0] / 2, size[1] / 2) if shape == "box" else (size[0], size[0])
+        bottom = -half_height(spec) + 0.005
+        rotation, frame = quat_to_matrix(orientation), quat_to_matrix(f_orientation)
+        return [
+            frame.T @ (position + rotation @ np.array([sx * hx, sy * hy, bottom]) - f_position)
+            for sx in (-1, 1)
+            for sy in (-1, 1)
+        ]
 
 
 class InSlot(_Predicate):
