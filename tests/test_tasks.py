@@ -402,6 +402,7 @@ class _WithoutRigidTransfer(ReferenceSolver):
     [
         pytest.param("maze_navigation", 3, "collision:maze", id="maze-turtle-stuck-at-the-narrow-passage"),
         pytest.param("waste_sorting", 3, "toothpaste", id="waste-tube-across-the-narrow-bin"),
+        pytest.param("tape_stacking", 3, "collision:holder", id="tape-pads-on-the-holders-posts"),
     ],
 )
 def test_the_held_objects_orientation_decides_the_task(twin, name, seed, failure):
@@ -415,7 +416,7 @@ def test_the_held_objects_orientation_decides_the_task(twin, name, seed, failure
     except Exception as error:  # the script's own failure: a move the filter or the gate refused
         ok, detail = False, str(error)
     assert not ok and failure in detail, detail
-    assert twin.world.attached is None or name == "maze_navigation"
+    assert twin.world.attached is None or name in ("maze_navigation", "tape_stacking")
 
 
 def test_a_tube_lying_across_the_bins_opening_is_not_inside_it():

@@ -194,7 +194,9 @@ class RingObject(ObjectBase):
         return "envelope"
 
     def symmetry(self) -> float | None:
-        return None  # round (the polygon's corners do not matter to anyone)
+        # Round (the polygon's corners do not matter to anyone), unless the task gives it a period: a roll whose
+        # jaw's axis matters (tape_stacking's holder) has the jaw's half turn.
+        return math.radians(self.yaw_symmetry_deg) if self.yaw_symmetry_deg else None
 
 
 class CupObject(ObjectBase):
