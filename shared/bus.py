@@ -351,7 +351,13 @@ class Bus:
         return self._presence
 
     async def request_while_alive(
-        self, key: str, endpoint: Endpoint[Req, Rep], message: Req, timeout: float, service: str, instance: str
+        self,
+        key: str,
+        endpoint: Endpoint[Req, Rep],
+        message: Req,
+        timeout: float,
+        service: str,
+        instance: str,
     ) -> Rep:
         """``request``, given up as ``NoResponder`` as soon as the serving instance's liveliness token goes (it died
         mid-request: its reply will never come) instead of at the deadline."""
@@ -361,7 +367,9 @@ class Bus:
             await asyncio.wait({ask, gone}, return_when=asyncio.FIRST_COMPLETED)
             if not ask.done():
                 ask.cancel()
-                raise NoResponder(f"{key}: {service}/{instance} went away during the request (liveliness token gone)")
+                raise NoResponder(
+                    f"{key}: {service}/{instance} went away during the request (liveliness token gone)"
+                )
             return ask.result()
         finally:
             gone.cancel()

@@ -17,8 +17,23 @@ from pydantic import AfterValidator, Field, field_validator, model_validator
 from shared.codec import Message, NDArray, shaped
 from shared.errors import MessageError
 
-Vec3 = tuple[float, float, float]
-Quat = tuple[float, float, float, float]
+# The scene model (shared/scene.py), re-exported: the wire messages carry it, and its users import it from here.
+from shared.scene import MAX_PARTS as MAX_PARTS
+from shared.scene import SIZE_COUNT as SIZE_COUNT
+from shared.scene import BodySpec as BodySpec
+from shared.scene import BodyState as BodyState
+from shared.scene import JointSpec as JointSpec
+from shared.scene import MarkerSpec as MarkerSpec
+from shared.scene import MeshSpec as MeshSpec
+from shared.scene import ParticleSpec as ParticleSpec
+from shared.scene import PartSpec as PartSpec
+from shared.scene import Pose as Pose
+from shared.scene import Quat as Quat
+from shared.scene import SceneSpec as SceneSpec
+from shared.scene import Shape as Shape
+from shared.scene import TwinState as TwinState
+from shared.scene import Vec3 as Vec3
+
 Gripper = Literal["open", "close", "none"]
 # The method (full) and its ablations (paper Table II), and the PIVOT-style baseline (DESIGN.md §5).
 MethodVariant = Literal["full", "svt", "mvecw", "vgtg", "rcrm", "pivot"]
@@ -93,241 +108,6 @@ class HealthReply(Message):
     detail: dict[str, str | int | float | bool | None] = Field(default_factory=dict)
 
 
-class Pose(Message):
-    position: Vec3
-    orientation: Quat = (0.0, 0.0, 0.0, 1.0)
-
-
-# ---------------------------------------------------------------------------------------------------- scene
-Shape = Literal["box", "cylinder", "sphere"]
-SIZE_COUNT = {"box": 3, "cylinder": 2, "sphere": 1}
-MAX_PARTS = 16  # PyBullet builds at most 16 primitives into one compound shape (more crash the client)
-
-
-def _positive_sizes(value: list[float]) -> list[float]:
-    if not value or any(not (v > 0) for v in value):
-        raise ValueError("every size component must be > 0")
-    return value
-
-
-def _check_size(shape: str, size: list[float]) -> None:
-    if len(size) != SIZE_COUNT[shape]:
-        raise ValueError(f"a {shape} needs {SIZE_COUNT[shape]} size values, got {len(size)}")
-
-
-class PartSpec(Message):
-    """One primitive of a compound body, posed in the body's frame."""
-
-    shape: Shape
-    size: list[float]  # as BodySpec.size for the same shape
-    pose: Pose = Field(default_factory=lambda: Pose(position=(0.0, 0.0, 0.0)))
-    color: tuple[float, float, float, float] | None = None  # None: the body's colour
-    grip: bool = True  # whether a closing jaw catches this part (a drawer's handle, not its walls)
-    # "visual": drawn only (a smooth outline over a coarser collision polygon); "collision": collides only
-    role: Literal["both", "visual", "collision"] = "both"
-
-    _positive = field_validator("size")(_positive_sizes)
-
-    @model_validator(mode="after")
-    def _size_matches_shape(self) -> PartSpec:
-        _check_size(self.shape, self.size)
-        return self
-
-
-class MeshSpec(Message):
-    """A triangle mesh in the body's frame (metres), carried inline so that every host can rebuild the body."""
-
-    vertices: NDArray  # (n, 3)
-    faces: NDArray  # (m, 3) vertex indices
-    source: str = ""  # where it came from (a file name), for people
-
-    @field_validator("vertices")
-    @classmethod
-    def _vertices(cls, value: np.ndarray) -> np.ndarray:
-        array = shaped(value, 3, "vertices")
-        if len(array) < 4:
-            raise ValueError("a mesh needs at least 4 vertices")
-        return array
-
-    @field_validator("faces")
-    @classmethod
-    def _faces(cls, value: np.ndarray) -> np.ndarray:
-        if value.ndim != 2 or value.shape[1] != 3 or len(value) < 4:
-            raise ValueError(f"faces: expected shape (m >= 4, 3), got {value.shape}")
-        if value.dtype.kind == "f" and not np.array_equal(value, np.round(value)):
-            raise ValueError("faces: vertex indices must be integers")
-        return value.astype(np.int64, copy=False)
-
-    @model_validator(mode="after")
-    def _indices_in_range(self) -> MeshSpec:
-        if int(self.faces.min()) < 0 or int(self.faces.max()) >= len(self.vertices):
-            raise ValueError(f"faces: vertex index out of range 0..{len(self.vertices) - 1}")
-        return self
-
-
-class JointSpec(Message):
-    """An articulated body is a link of its ``parent`` body (a drawer of its cabinet), moving on one joint."""
-
-    parent: str
-    kind: Literal["prismatic"] = "prismatic"
-    axis: Vec3 = (1.0, 0.0, 0.0)  # unit, in the parent's frame
-    origin: Pose  # the link frame in the parent's frame at joint position 0
-    lower: float = 0.0
-    upper: float
-    position: float = 0.0  # the initial joint position
-    friction: float = Field(1.0, ge=0, description="force (N) that resists sliding")
-
-    @model_validator(mode="after")
-    def _range(self) -> JointSpec:
-        if not self.lower < self.upper:
-            raise ValueError("joint lower must be < upper")
-        if not self.lower <= self.position <= self.upper:
-            raise ValueError("joint position must lie within lower..upper")
-        if not np.linalg.norm(self.axis) > 1e-9:
-            raise ValueError("joint axis must not be zero")
-        return self
-
-
-class MarkerSpec(Message):
-    """A square fiducial (ArUco) fixed on a body: its id, its black square's side and its pose in the body frame.
-
-    The marker frame is OpenCV's: origin at the square's centre, z out of the printed face, x to the right, y up as
-    the marker is printed (``cv2.aruco.generateImageMarker``). The default pose is the centre of a body's top face.
-    """
-
-    id: int = Field(ge=0, le=999)
-    size: float = Field(gt=0.005, le=0.5, description="side of the black square, metres")
-    pose: Pose | None = None  # None: centred on the top face, facing up
-
-
-class BodySpec(Message):
-    """One rigid body of a scene, enough for any service to rebuild it (twin, render mirrors, oracle, sim world).
-
-    ``compound`` bodies are a union of primitive ``parts`` (rings, cups, bins, a slotted board, a maze, a drawer);
-    their ``size`` is the solid ``envelope`` around the parts (box extents, or cylinder radius and height), which
-    stacking heights, footprints and, for ``grip == "envelope"``, the grasp rule use. ``mesh`` bodies carry their
-    triangles inline; their ``size`` is the mesh's bounding box, centred on the body frame. A body with a ``joint``
-    is a link of another body (a drawer in its cabinet); its ``pose`` is then derived from the joint position.
-    """
-
-    name: str
-    shape: Literal["box", "cylinder", "sphere", "compound", "mesh"]
-    # box: full extents (x, y, z); cylinder: (radius, height); sphere: (radius,); compound: the envelope's size;
-    # mesh: bounding-box extents
-    size: list[float]
-    color: tuple[float, float, float, float] = (0.6, 0.6, 0.6, 1.0)
-    mass: float = 0.0  # 0 = static fixture
-    friction: float = 0.8
-    pose: Pose
-    graspable: bool = False
-    label: str = ""  # human name used in prompts and Set-of-Mark labels
-    parts: list[PartSpec] = Field(default_factory=list)
-    envelope: Shape = "box"  # compound: the solid shape ``size`` describes
-    grip: Literal["shape", "envelope"] = (
-        "shape"  # what a closing jaw catches: the parts, or the solid envelope
-    )
-    mesh: MeshSpec | None = None
-    joint: JointSpec | None = None
-    com: Vec3 | None = None  # centre of mass in the body frame (default: the frame origin)
-    inertia: Vec3 | None = (
-        None  # principal moments about the centre of mass, kg m^2 (default: from the shape)
-    )
-    marker: MarkerSpec | None = None  # a fiducial printed on it, for the aruco perception source
-
-    _positive = field_validator("size")(_positive_sizes)
-
-    @model_validator(mode="after")
-    def _size_matches_shape(self) -> BodySpec:
-        if self.shape == "compound":
-            _check_size(self.envelope, self.size)
-            if not self.parts:
-                raise ValueError("a compound body needs at least one part")
-            for role in ("visual", "collision"):
-                count = sum(
-                    1 for p in self.parts if p.role != ("collision" if role == "visual" else "visual")
-                )
-                if count > MAX_PARTS:
-                    raise ValueError(f"parts: {count} {role} parts, at most {MAX_PARTS}")
-                if count == 0:
-                    raise ValueError(f"parts: a compound needs at least one {role} part")
-        elif self.shape == "mesh":
-            _check_size("box", self.size)
-            if self.mesh is None:
-                raise ValueError("a mesh body needs its mesh")
-        else:
-            _check_size(self.shape, self.size)
-        if self.joint is not None and self.mass <= 0:
-            raise ValueError("an articulated link needs a mass > 0")
-        return self
-
-    def mesh_spec(self) -> MeshSpec:
-        """The triangles of a ``mesh`` body (validation guarantees them)."""
-        if self.mesh is None:
-            raise MessageError(f"body {self.name!r} is a {self.shape}, not a mesh with triangles")
-        return self.mesh
-
-    def joint_spec(self) -> JointSpec:
-        """The joint of an articulated link."""
-        if self.joint is None:
-            raise MessageError(f"body {self.name!r} is not an articulated link (it has no joint)")
-        return self.joint
-
-
-class ParticleSpec(Message):
-    """Small spheres standing in for a liquid (water pouring): they collide with the scene but not the robot."""
-
-    name: str
-    label: str = ""
-    radius: float = Field(gt=0)
-    mass: float = Field(gt=0)
-    friction: float = 0.1
-    color: tuple[float, float, float, float] = (0.3, 0.55, 0.95, 1.0)
-    positions: list[Vec3] = Field(min_length=1)
-
-
-class SceneSpec(Message):
-    task: str
-    seed: int
-    bodies: list[BodySpec]
-    robot_joints: list[float]  # initial joint state (6)
-    particles: ParticleSpec | None = None
-
-    @property
-    def movable(self) -> list[BodySpec]:
-        return [b for b in self.bodies if b.mass > 0]
-
-
-class BodyState(Message):
-    name: str
-    position: Vec3
-    orientation: Quat
-    joint: float | None = None  # articulated links: the joint position (the pose follows from it)
-
-
-class TwinState(Message):
-    """A committed planning state, published on every change and mirrored by render workers and the oracle."""
-
-    episode_id: str
-    scene_id: str
-    version: int
-    joints: list[float]
-    tcp: Pose
-    gripper_closed: bool
-    opening: float = 0.085  # jaw opening in metres (what the mirrors draw)
-    attached: str | None = None
-    grasp: Pose | None = (
-        None  # object pose in the TCP frame while attached: the O_T_E of paper Eq. 4, inverted
-    )
-    bodies: list[BodyState]
-    particles: list[Vec3] = Field(default_factory=list)  # liquid particle centres (water pouring)
-
-    def body(self, name: str) -> BodyState:
-        for body in self.bodies:
-            if body.name == name:
-                return body
-        raise KeyError(name)
-
-
 # --------------------------------------------------------------------------------------------------- twin
 class Proposal(Message):
     """A sampled candidate: a translational target for the TCP; the twin interpolates the segment.
@@ -374,20 +154,72 @@ class ResetRequest(Message):
     seed: int
 
 
+# The orientation relationship of an orientation-sensitive stage (paper §III-C, Fig. 4): the evaluator judges it
+# from the object axes drawn in the views, the twin converts it into the held object's target W_R_O* and, by the
+# rigid transfer of Eq. 4, into the end-effector's W_R_E*. ``align``: a horizontal axis of the held object points
+# the way a horizontal axis of the stage's reference body points (a turn about the vertical); ``tilt``: the held
+# object's z axis tilted from upright toward the reference (a cup over a bowl).
+RelationKind = Literal["align", "tilt"]
+RELATION_KINDS: tuple[str, ...] = get_args(RelationKind)
+Axis = Literal["+x", "-x", "+y", "-y"]
+AXES: tuple[str, ...] = get_args(Axis)
+AXIS_ANGLE_DEG = {
+    "+x": 0.0,
+    "+y": 90.0,
+    "-x": 180.0,
+    "-y": 270.0,
+}  # each axis's angle about its body's z axis
+
+
+class OrientationRelation(Message):
+    """One judged orientation relationship, in the answer's small vocabulary (see ``RelationKind``).
+
+    ``align``: ``object_axis`` of the held object is to point the way ``target_axis`` of the reference body
+    points (both horizontal axes of the bodies' own frames, as the drawn triads show them). ``tilt``: the held
+    object's z axis is to be tilted ``tilt_deg`` from upright toward the reference body.
+    """
+
+    kind: RelationKind
+    object_axis: Axis | None = None
+    target_axis: Axis | None = None
+    tilt_deg: float | None = Field(None, ge=0, le=180)
+
+    @model_validator(mode="after")
+    def _complete(self) -> OrientationRelation:
+        if self.kind == "align" and (
+            self.object_axis is None or self.target_axis is None or self.tilt_deg is not None
+        ):
+            raise ValueError("an align relation names object_axis and target_axis, and no tilt_deg")
+        if self.kind == "tilt" and (
+            self.tilt_deg is None or self.object_axis is not None or self.target_axis is not None
+        ):
+            raise ValueError("a tilt relation gives tilt_deg, and no axes")
+        return self
+
+    @property
+    def yaw_offset_deg(self) -> float:
+        """align: the held object's yaw relative to the reference's, in [0, 360): what the relation means."""
+        if self.object_axis is None or self.target_axis is None:
+            raise MessageError("only an align relation has a yaw offset")
+        return (AXIS_ANGLE_DEG[self.target_axis] - AXIS_ANGLE_DEG[self.object_axis]) % 360.0
+
+    def describe(self) -> str:
+        if self.kind == "tilt":
+            return f"tilt {self.tilt_deg:g} deg toward the reference"
+        return f"object {self.object_axis} along reference {self.target_axis}"
+
+
 class FilterRequest(Message):
     episode_id: str
     version: int
     stage: int = Field(ge=0)
     proposals: list[Proposal] = Field(min_length=1, max_length=64)
-    # Apply the stage's orientation target (rigid transfer, paper Eq. 4); False is ablation AG-RCRM.
-    orientation: bool = True
-
-
-class AxisGoal(Message):
-    """The orientation a body should reach in an orientation-sensitive stage (W_R_O*, drawn as a target triad)."""
-
-    body: str
-    orientation: Quat
+    # The orientation-sensitive rigid transfer of a held object (paper Eq. 4): on, the stage's judged ``relation``
+    # becomes the end-effector's orientation target; off is ablation AG-RCRM, the end-effector keeps its current
+    # orientation while it carries. The grasp's alignment convention applies either way.
+    rigid_transfer: bool = True
+    # The relation the evaluators judged for this stage (the last decision's), None before they judged one.
+    relation: OrientationRelation | None = None
 
 
 class FilterOutcome(Message):
@@ -400,8 +232,9 @@ class FilterOutcome(Message):
 class FilterReply(Message):
     version: int
     outcomes: list[FilterOutcome]
-    orientation_target: Quat | None = None  # the TCP's target (W_R_E*, Eq. 4) every segment SLERPs to
-    axis_goal: AxisGoal | None = None  # the object orientation behind it, for the renders
+    orientation_target: Quat | None = (
+        None  # the TCP's target (W_R_E*, Eq. 4, or a grasp's alignment) every segment SLERPs to
+    )
     elapsed_ms: float
 
 
@@ -485,8 +318,9 @@ class RenderRequest(Message):
     width: int = Field(default=640, ge=32, le=4096)
     height: int = Field(default=480, ge=32, le=4096)
     marks: bool = False  # Set-of-Mark labels on task-relevant objects
-    axes: list[str] = Field(default_factory=list)  # bodies whose RGB axis triads are drawn
-    axis_goals: list[AxisGoal] = Field(default_factory=list)  # target orientations drawn beside them
+    # Bodies whose RGB axis triads are drawn. Only the bodies' own axes: a target orientation is never drawn (it
+    # would hand the evaluator the relation it is asked to judge).
+    axes: list[str] = Field(default_factory=list)
 
 
 class ViewImage(Message):
@@ -509,12 +343,25 @@ class StageInfo(Message):
     count: int
     name: str
     description: str
+    # The orientation relationship this stage asks the evaluator to judge (None: the stage needs none), between
+    # the held object and the stage's reference body, by their labels.
+    relation: RelationKind | None = None
+    object_label: str = ""
+    reference_label: str = ""
+
+
+class Mark(Message):
+    """One Set-of-Mark number drawn in the views and the object it marks."""
+
+    number: int = Field(ge=1)
+    label: str
 
 
 class TaskContext(Message):
     task: str
     instruction: str
     stage: StageInfo
+    marks: list[Mark] = Field(default_factory=list)  # the Set-of-Mark numbers drawn (empty: none drawn)
 
 
 class AssessRequest(Message):
@@ -557,6 +404,8 @@ class ViewAssessment(Message):
     clarity: float = Field(default=0.0, ge=0, le=10)  # q_v
     scores: list[CandidateScores] = Field(default_factory=list)
     picks: list[int] = Field(default_factory=list)  # PIVOT-style prompt: best ids, best first
+    # The stage's orientation relationship as judged in this view (orientation-sensitive stages only).
+    relation: OrientationRelation | None = None
 
 
 class Signals(Message):
@@ -601,9 +450,8 @@ class DecideRequest(Message):
     evaluators: list[str] = Field(min_length=1)
     # Last step's active views (empty: the configured start).
     active_views: list[int] = Field(default_factory=list)
-    # Bodies whose axis triads the renders show (orientation-sensitive stages), and their target orientations.
+    # Bodies whose axis triads the renders show (orientation-sensitive stages): their own axes only.
     axes: list[str] = Field(default_factory=list)
-    axis_goals: list[AxisGoal] = Field(default_factory=list)
     # Last step's view ranks s_v: the order in which the lazy policy tries unused views.
     view_prior: list[tuple[int, float]] = Field(default_factory=list)
     seed: int = 0
@@ -650,6 +498,9 @@ class DecideReply(Message):
     active_views: list[int]
     replacements: list[tuple[int, int]] = Field(default_factory=list)  # (replaced, by)
     signals: Signals
+    # The stage's orientation relationship, fused over the active views' answers (α-weighted), None when the
+    # stage asks none or no valid answer gave one.
+    relation: OrientationRelation | None = None
     evaluators: list[EvaluatorOutcome]
     assessments: list[AssessReply] = Field(default_factory=list)
     images: list[ViewImage] = Field(

@@ -2,9 +2,11 @@
 
 A reference solution drives a ``DigitalTwin`` only through its public operations, exactly as the control loop does:
 ``filter`` a single proposal (a translational TCP target; the twin interpolates it and applies the stage's
-orientation target), ``validate`` the whole segment it kept with a gripper command, repeat. The targets come from the
+orientation target: a grasp's alignment, or the held object's relation, which the script states as the task file's
+truth, ``shared.tasks.true_relation``, where the loop has the evaluators judge it), ``validate`` the whole segment it kept with a gripper command, repeat. The targets come from the
 stage goals (``shared.tasks.stage_goal``) plus a generic approach: rise to a height that clears the scene, travel
-above the goal, descend, act. Navigation follows the route's via points one at a time; pulling draws the handle along
+above the goal, descend, act. Navigation follows the route's via points one at a time, turning in place at each
+where the stage asks the held object along the corridor; pulling draws the handle along
 its joint; pouring tilts in place. Nothing teleports and nothing bypasses the filter or the gate: a script step the
 filter cuts short or the gate rejects fails the run (after a few detours: a higher pass, a split move).
 """
@@ -18,7 +20,14 @@ import numpy as np
 from services.twin.twin import DigitalTwin
 from shared import tasks
 from shared.errors import StateError
-from shared.messages import FilterRequest, Gripper, Proposal, ValidateReply, ValidateRequest
+from shared.messages import (
+    FilterRequest,
+    Gripper,
+    OrientationRelation,
+    Proposal,
+    ValidateReply,
+    ValidateRequest,
+)
 from shared.sim import cell, ur5e
 from shared.sim.shapes import half_height
 
@@ -70,6 +79,7 @@ class ReferenceSolver:
                 version=self.twin.version,
                 stage=stage,
                 proposals=[Proposal(id=1, target=tuple(float(v) for v in target))],
+                relation=self.relation(stage),
             )
         )
         outcome = reply.outcomes[0]
@@ -88,6 +98,11 @@ class ReferenceSolver:
         if not validated.ok:
             raise ScriptFailure(f"stage {stage}: validation rejected: {validated.reason}")
         return validated
+
+    def relation(self, stage: int) -> OrientationRelation | None:
+        """The stage's orientation relation as it truly is now (the script's privilege; the loop's evaluators judge
+        it from the views)."""
+        return tasks.true_relation(self.task, stage, self.scene, self.twin.snapshot())
 
     def travel(self, stage: int, target: np.ndarray, gripper: Gripper = "none") -> ValidateReply:
         """``move``, or on failure the same via its midpoint (two shorter segments)."""
@@ -169,6 +184,10 @@ class ReferenceSolver:
             self.move(index, self.tcp() + np.array([0.0, 0.0, lift]))
         for _ in range(len(stage.route) + 2):
             goal = self.twin.stage_goal(index)
+            if stage.relation is not None:
+                # Turn to the new leg where the corridors meet (a move of nothing), not on the way into the next
+                # corridor: a narrow passage takes the turtle only once it is turned.
+                self.move(index, self.tcp())
             reply = self.travel(index, goal.tcp_position, goal.gripper)
             if reply.released == stage.object:
                 return

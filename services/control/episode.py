@@ -42,7 +42,6 @@ from shared.errors import AGError, NoResponder, RequestTimeout
 from shared.messages import (
     LAYOUT_VIEW,
     AbortRequest,
-    AxisGoal,
     BeginRequest,
     DecideReply,
     DecideRequest,
@@ -50,6 +49,7 @@ from shared.messages import (
     FilterReply,
     FilterRequest,
     JudgedBy,
+    OrientationRelation,
     Proposal,
     ResetRequest,
     SceneSpec,
@@ -90,7 +90,9 @@ class EpisodeRunner:
         self._on_step = on_step
         self._seq = 0
         self._aborted: str | None = None
-        self._axis_goal: AxisGoal | None = None  # the last filter's object orientation target
+        # The orientation relation the evaluators last judged, and for which stage: the next filter of that stage
+        # turns it into the TCP's orientation target (paper §III-C; a stage transition makes it stale).
+        self._relation: tuple[int, OrientationRelation] | None = None
         self._scene: SceneSpec | None = None  # the twin's scene of this episode, from its reset
         self._in_flight: InFlight | None = None  # plan-ahead: the step the robot is executing
         cell = config.cell
@@ -456,9 +458,12 @@ class EpisodeRunner:
     ) -> list[Segment]:
         """Ask the twin to filter ``proposals``; record every candidate with its reason; return the feasible set.
 
-        The stage's orientation target applies except in AG-RCRM and for a policy, whose actions carry their own.
+        The held object's rigid transfer (Eq. 4) applies except in AG-RCRM; a policy's actions carry their own
+        orientation, which the twin takes over the stage's target.
         """
         record = self.record
+        relation = self._relation[1] if self._relation and self._relation[0] == step.stage else None
+        step.relation = None if relation is None else relation.model_dump()
         t = time.perf_counter()
         filtered: FilterReply = await self.bus.request(
             self.twin_key(keys.TWIN_FILTER),
@@ -468,7 +473,8 @@ class EpisodeRunner:
                 version=state.version,
                 stage=step.stage,
                 proposals=proposals,
-                orientation=record.variant != "rcrm" and policy_name(record.variant) is None,
+                rigid_transfer=record.variant != "rcrm",  # AG-RCRM: no Eq. 4 transfer of the held object
+                relation=relation,
             ),
             timeout=self.config.control.twin_timeout_s,
         )
@@ -476,7 +482,6 @@ class EpisodeRunner:
             step.timings_ms.get("filter_ms", 0.0) + (time.perf_counter() - t) * 1000
         )
         step.orientation_target = filtered.orientation_target
-        self._axis_goal = filtered.axis_goal
         targets = {p.id: p.target for p in proposals}
         segments: list[Segment] = []
         step.candidates = []
@@ -519,14 +524,13 @@ class EpisodeRunner:
                     step=step.index,
                     version=state.version,
                     variant=record.variant,
-                    task=self.task.context(step.stage).model_copy(update={"instruction": record.instruction}),
+                    task=self.task.context(step.stage, self._scene).model_copy(
+                        update={"instruction": record.instruction}
+                    ),
                     segments=segments,
                     evaluators=record.evaluators,
                     active_views=active_views,
                     axes=axes,
-                    axis_goals=[self._axis_goal]
-                    if self._axis_goal is not None and self._axis_goal.body in axes
-                    else [],
                     view_prior=view_prior,
                     seed=record.seed,
                 ),
@@ -541,6 +545,8 @@ class EpisodeRunner:
             step.timings_ms.get("decide_ms", 0.0) + (time.perf_counter() - t) * 1000
         )
         self._record_decision(step, decision)
+        if decision.relation is not None:
+            self._relation = (step.stage, decision.relation)
         self.event(
             "scores",
             step.index,
@@ -661,8 +667,12 @@ class EpisodeRunner:
         if not validation.ok or validation.validated is None:
             step.outcome = f"validation rejected T{chosen.id}: {validation.reason}"
             # Planning resumes from the pre-validation state; guidance keeps the scores but avoids the rejected path.
+            penalty = (
+                self.config.planner.rejection_penalty
+            )  # off: the paper's prior from the scores as they were
             penalised = [
-                scores.get(s.id, 0.0) if s.id != chosen.id else min(scores.values()) - 1.0 for s in segments
+                scores.get(s.id, 0.0) if s.id != chosen.id or not penalty else min(scores.values()) - 1.0
+                for s in segments
             ]
             retry_prior = DirectionalPrior.from_scores(
                 origin, [s.waypoints[-1] for s in segments], penalised, rule
@@ -715,16 +725,16 @@ class EpisodeRunner:
             step.outcome += f" (released {validation.released})"
         return self._moved(chosen, validation, decision, next_prior)
 
-    @staticmethod
     def _moved(
-        chosen: Segment, validation: ValidateReply, decision: DecideReply, next_prior: DirectionalPrior
+        self, chosen: Segment, validation: ValidateReply, decision: DecideReply, next_prior: DirectionalPrior
     ) -> Outcome:
         """Where a step leads once the robot reached its validated state."""
         signals = decision.signals
         transition = signals.stage_transition
-        if transition and signals.gripper == "close" and validation.grasped is None:
+        gate = self.config.planner.transition_gate  # off: the paper's text, the signal always takes effect
+        if gate and transition and signals.gripper == "close" and validation.grasped is None:
             transition = False  # the evaluators expected a grasp that did not happen: stay in the stage
-        if transition and signals.gripper == "open" and validation.released is None:
+        if gate and transition and signals.gripper == "open" and validation.released is None:
             transition = False
         return Outcome(
             "moved",
@@ -773,6 +783,8 @@ class EpisodeRunner:
         step.evaluators = [e.model_dump() for e in decision.evaluators]
         step.assessments = [a.model_dump(mode="json") for a in decision.assessments]
         step.signals = decision.signals.model_dump()
+        if decision.relation is not None:
+            step.signals["relation"] = decision.relation.model_dump()
         step.vlm_calls = sum(e.calls for e in decision.evaluators)
         step.speculation, step.rounds = decision.speculation, decision.rounds
         step.speculative_calls = decision.speculative_calls

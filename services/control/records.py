@@ -43,6 +43,9 @@ class StepRecord(BaseModel):
         default_factory=list
     )  # every evaluator's parsed (and raw) answer
     signals: dict[str, Any] = Field(default_factory=dict)
+    # The orientation relation applied in this step's filter (the evaluators' judgement of an earlier step of the
+    # stage), and the TCP target the twin converted it into (Eq. 4) or a grasp's alignment.
+    relation: dict[str, Any] | None = None
     orientation_target: tuple[float, float, float, float] | None = None
     validation: dict[str, Any] = Field(default_factory=dict)
     execution: dict[str, Any] = Field(default_factory=dict)
@@ -140,6 +143,9 @@ class EpisodeRecord(BaseModel):
     status: EpisodeStatus
     reason: str = ""
     run: str | None = None  # the benchmark run that started it (``ag bench tasks``); None from the REST API
+    # The configuration a benchmark ran it under (``ag bench tasks --label``, default the config file's stem:
+    # "default", "paper", "study"), so that a report of several runs shows each preset's row beside the others.
+    setup: str | None = None
     # Who judged the outcome (README, "Outcomes"): "world" where the backend observes the task (the simulated
     # world), "twin" where only the twin's simulation does (dry run, the real robot), "operator" after a verdict.
     judged_by: JudgedBy | None = None
@@ -179,6 +185,7 @@ class EpisodeOverview(BaseModel):
     finished_at: float | None = None
     stage: int = 0
     run: str | None = None
+    setup: str | None = None
     vlm_calls: int = 0
     tokens: int = 0
     cost_usd: float = 0.0
