@@ -626,7 +626,6 @@ def test_a_proposal_with_its_own_orientation_ends_there_instead_of_at_the_stages
                     Proposal(id=1, target=tuple(here + [0.0, 0.0, -0.02]), orientation=tuple(turned)),
                     Proposal(id=2, target=tuple(here + [0.0, 0.0, -0.02])),
                 ],
-                orientation=False,
             )
         )
     finally:
@@ -634,7 +633,11 @@ def test_a_proposal_with_its_own_orientation_ends_there_instead_of_at_the_stages
     own, kept = (o.segment for o in reply.outcomes)
     assert own is not None and kept is not None
     assert quat_angle(own.orientations[-1], turned) < 1e-6
-    assert quat_angle(kept.orientations[-1], reset.state.tcp.orientation) < 1e-6
+    # The one without its own orientation turns toward the stage's target (the grasp alignment), not to the policy's.
+    target = np.array(reply.orientation_target)
+    start = np.array(reset.state.tcp.orientation)
+    assert quat_angle(kept.orientations[-1], target) < quat_angle(start, target)
+    assert quat_angle(kept.orientations[-1], turned) > 1e-3
 
 
 @pytest.mark.parametrize(
