@@ -240,18 +240,19 @@ async def test_frames_from_any_perception_peer_reach_the_twin_and_bad_ones_are_d
 
 
 def test_a_round_body_turned_about_its_axis_is_neither_corrected_nor_a_fault():
-    """A tape ring looks the same at every yaw: 50 degrees about its axis is no disagreement (past the 45 degree
-    bound it would otherwise halt); moved as well, it is corrected by the move alone."""
-    twin = twin_after("tape_stacking", 0, 0)
+    """A round bowl looks the same at every yaw: 50 degrees about its axis is no disagreement (past the 45 degree
+    bound it would otherwise halt); moved as well, it is corrected by the move alone. (A tape roll is not round
+    here: the jaw closes along its x axis, a 180 degree symmetry.)"""
+    twin = twin_after("water_pouring", 0, 0)
     try:
-        pose = pose_matrix(*twin.world.pose("red_tape")) @ pose_matrix(
+        pose = pose_matrix(*twin.world.pose("steel_bowl")) @ pose_matrix(
             (0, 0, 0), quat_from_axis_angle((0, 0, 1), 0.87)
         )
         request = ResyncRequest(episode_id="ep", version=twin.version, after=0.0)
-        turned = twin.resync(request, frames("cam", "red_tape", pose))
+        turned = twin.resync(request, frames("cam", "steel_bowl", pose))
         assert not turned.halt and not turned.corrections, turned
         pose[:3, 3] += (0.02, 0.0, 0.0)
-        moved = twin.resync(request, frames("cam", "red_tape", pose))
+        moved = twin.resync(request, frames("cam", "steel_bowl", pose))
         (correction,) = moved.corrections
         assert 0.018 < correction.position_m < 0.022 and correction.rotation_deg < 0.5
     finally:
