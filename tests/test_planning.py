@@ -59,8 +59,12 @@ async def test_every_variant_runs_an_episode_with_its_own_behaviour(system):
     assert [s["count"] for s in records["full"]["steps"][:3]] == [
         schedule(planner, t).count for t in range(3)
     ]
-    # rcrm: no orientation-sensitive rigid transfer
-    assert all(s["orientation_target"] is None for s in records["rcrm"]["steps"])
+    # rcrm: no orientation-sensitive rigid transfer of a held object, the grasp's alignment stays: the jaw is aligned
+    # in the grasp stage as in full, and no step that carries the sponge turns the TCP toward an object orientation
+    rcrm = records["rcrm"]["steps"]
+    assert rcrm[0]["orientation_target"] == full["orientation_target"]
+    carried = [s for s in rcrm if s["stage_name"] != "grasp"]
+    assert all(s["orientation_target"] is None for s in carried), [s["orientation_target"] for s in carried]
     # pivot: pick, refit, resample for the configured iterations on the canonical view
     for step in records["pivot"]["steps"]:
         if step["chosen"] is not None:

@@ -161,15 +161,16 @@ def results(records: list[EpisodeRecord]) -> list[dict[str, Any]]:
     return rows
 
 
-def method_label(variant: str) -> str:
+def method_label(variant: str, shown: str | None = None) -> str:
     """A Table I row's name: the method, the PIVOT-style baseline, or a VLA policy (its actions through the twin's
-    filter and gate, the same as the method's)."""
+    filter and gate, the same as the method's); ``shown``: how the variant is written (with its setup)."""
+    shown = shown or variant
     name = policy_name(variant)
     if name is not None:
-        return f"VLA policy {name} ({variant})"
+        return f"VLA policy {name} ({shown})"
     if variant == "pivot":
-        return "PIVOT-style (pivot)"
-    return f"AntiGrounding ({variant})"
+        return f"PIVOT-style ({shown})"
+    return f"AntiGrounding ({shown})"
 
 
 def _pct(successes: int, episodes: int) -> str:
@@ -227,7 +228,7 @@ def markdown(records: list[EpisodeRecord], link: str = "", run: dict[str, Any] |
                 if not total[1]:
                     continue
                 low, high = wilson(*total)
-                label = method_label(variant) + (f" — {setup}" if several else "")
+                label = method_label(variant, name(setup, variant))
                 lines.append(
                     f"| {label} | " + " | ".join(f"{s}/{n}" if n else "–" for s, n in row)
                     + f" | {_pct(*total)} [{100 * low:.0f}–{100 * high:.0f}%] |"
