@@ -59,8 +59,16 @@ async def test_every_variant_runs_an_episode_with_its_own_behaviour(system):
     assert [s["count"] for s in records["full"]["steps"][:3]] == [
         schedule(planner, t).count for t in range(3)
     ]
-    # rcrm: no orientation-sensitive rigid transfer
-    assert all(s["orientation_target"] is None for s in records["rcrm"]["steps"])
+    # rcrm: no orientation-sensitive rigid transfer of a held object, but the grasp's alignment stays (the twin's
+    # tests hold the held-object half: tests/test_twin.py)
+    assert records["rcrm"]["steps"][0]["stage_name"] == "grasp"
+    assert records["rcrm"]["steps"][0]["orientation_target"] is not None
+    relation_stages = {"place"}  # sponge_stacking's match_yaw stage
+    assert all(
+        s["orientation_target"] is None
+        for s in records["rcrm"]["steps"]
+        if s["stage_name"] in relation_stages
+    )
     # pivot: pick, refit, resample for the configured iterations on the canonical view
     for step in records["pivot"]["steps"]:
         if step["chosen"] is not None:
