@@ -574,7 +574,7 @@ async def test_a_stop_the_driver_does_not_act_on_faults_the_executor_until_a_per
     finally:
         if driver.poll() is None:
             os.kill(driver.pid, signal.SIGCONT)
-    assert not stopped.stopped and "still running 1.0 s after the stop" in stopped.faulted
+    assert not stopped.stopped and "still running 1 s after the stop" in stopped.faulted
     assert driver.wait(timeout=10) == -signal.SIGKILL  # the link to the robot was cut
     with pytest.raises(RemoteError):
         await running  # the segment ended with the driver
