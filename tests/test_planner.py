@@ -222,8 +222,13 @@ def test_every_departure_is_an_option_whose_paper_setting_is_the_paper_preset():
             continue
         assert getattr(paper.planner, option) == _literal(literal), option
         assert getattr(paper.planner, option) != getattr(default.planner, option), option
-    # The preset changes nothing but the departures: every other key is the default's.
-    assert paper.model_dump(exclude={"planner"}) == default.model_dump(exclude={"planner"})
+    # The preset changes nothing but the departures: every other key is the default's, except the paper's serial,
+    # never re-registering loop (plan-ahead and re-registration are outside [planner]).
+    assert (paper.twin.resync, paper.control.plan_ahead) == (False, False)
+    assert default.resync_enabled and default.control.plan_ahead
+    others = paper.model_dump(exclude={"planner"})
+    others["twin"]["resync"], others["control"]["plan_ahead"] = default.twin.resync, default.control.plan_ahead
+    assert others == default.model_dump(exclude={"planner"})
     changed = {k for k, v in paper.planner.model_dump().items() if v != getattr(default.planner, k)}
     assert changed == {k for k, (_, literal) in rows.items() if not literal.startswith("—")}
 
