@@ -227,7 +227,10 @@ def test_every_departure_is_an_option_whose_paper_setting_is_the_paper_preset():
     assert (paper.twin.resync, paper.control.plan_ahead) == (False, False)
     assert default.resync_enabled and default.control.plan_ahead
     others = paper.model_dump(exclude={"planner"})
-    others["twin"]["resync"], others["control"]["plan_ahead"] = default.twin.resync, default.control.plan_ahead
+    others["twin"]["resync"], others["control"]["plan_ahead"] = (
+        default.twin.resync,
+        default.control.plan_ahead,
+    )
     assert others == default.model_dump(exclude={"planner"})
     changed = {k for k, v in paper.planner.model_dump().items() if v != getattr(default.planner, k)}
     assert changed == {k for k, (_, literal) in rows.items() if not literal.startswith("—")}
