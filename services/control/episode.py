@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from services.config import ProjectConfig
-from services.control.execution import execute
+from services.control.execution import execute, validate
 from services.control.planner import (
     DirectionalPrior,
     MotionConstraint,
@@ -56,7 +56,6 @@ from shared.messages import (
     Segment,
     TwinState,
     ValidateReply,
-    ValidateRequest,
     policy_name,
 )
 
@@ -647,37 +646,13 @@ class EpisodeRunner:
             if not executed:
                 return Outcome("discarded")
 
-        t = time.perf_counter()
-        validation: ValidateReply = await self.bus.request(
-            self.twin_key(keys.TWIN_VALIDATE),
-            keys.TWIN_VALIDATE,
-            ValidateRequest(
-                episode_id=record.id, version=state.version, segment=chosen, gripper=decision.signals.gripper
-            ),
-            timeout=self.config.control.twin_timeout_s,
-        )
-        step.timings_ms["validate_ms"] = (time.perf_counter() - t) * 1000
-        step.validation = {
-            "ok": validation.ok,
-            "reason": validation.reason,
-            "grasped": validation.grasped,
-            "released": validation.released,
-            "task_success": validation.task_success,
-        }
+        validation = await validate(self, step, state, chosen, decision.signals.gripper)
         if not validation.ok or validation.validated is None:
             step.outcome = f"validation rejected T{chosen.id}: {validation.reason}"
-            # Planning resumes from the pre-validation state; guidance keeps the scores but avoids the rejected path.
-            penalty = (
-                self.config.planner.rejection_penalty
-            )  # off: the paper's prior from the scores as they were
-            penalised = [
-                scores.get(s.id, 0.0) if s.id != chosen.id or not penalty else min(scores.values()) - 1.0
-                for s in segments
-            ]
-            retry_prior = DirectionalPrior.from_scores(
-                origin, [s.waypoints[-1] for s in segments], penalised, rule
-            )
-            return Outcome("rejected", prior=retry_prior)
+            # Planning resumes from the pre-validation state; guidance keeps the scores but avoids the rejected path
+            # (``[planner] rejection_penalty``; off: the paper's prior from the scores as they were).
+            penalise = self.config.planner.rejection_penalty
+            return Outcome("rejected", prior=self._retry_prior(origin, segments, scores, chosen, penalise))
 
         # Committed before the robot moves: a crash after this line never loses a step that moved the robot.
         step.outcome = f"validated T{chosen.id}, executing"
@@ -705,14 +680,10 @@ class EpisodeRunner:
     ) -> Outcome:
         """The executor runs exactly the validated segment; what the robot did decides the step's outcome."""
         executed = await execute(self, step, state, validation, f"T{chosen.id}")
-        if executed == "refused":  # nothing moved: plan again from where the robot is
-            penalised = [
-                scores.get(s.id, 0.0) if s.id != chosen.id else min(scores.values()) - 1.0 for s in segments
-            ]
-            retry_prior = DirectionalPrior.from_scores(
-                origin, [s.waypoints[-1] for s in segments], penalised, self.config.planner.prior
-            )
-            return Outcome("rejected", prior=retry_prior)
+        if (
+            executed == "refused"
+        ):  # nothing moved: plan again from where the robot is, away from the refused path
+            return Outcome("rejected", prior=self._retry_prior(origin, segments, scores, chosen, True))
         if executed == "halted":
             return Outcome("halted")
         signals = decision.signals
@@ -724,6 +695,22 @@ class EpisodeRunner:
         if validation.released:
             step.outcome += f" (released {validation.released})"
         return self._moved(chosen, validation, decision, next_prior)
+
+    def _retry_prior(
+        self,
+        origin: np.ndarray,
+        segments: list[Segment],
+        scores: dict[int, float],
+        rejected: Segment,
+        penalise: bool,
+    ) -> DirectionalPrior:
+        """The guidance after ``rejected`` did not go: the step's scores, with the rejected one's below all others
+        when ``penalise``."""
+        floor = min(scores.values()) - 1.0 if penalise else 0.0
+        penalised = [floor if penalise and s.id == rejected.id else scores.get(s.id, 0.0) for s in segments]
+        return DirectionalPrior.from_scores(
+            origin, [s.waypoints[-1] for s in segments], penalised, self.config.planner.prior
+        )
 
     def _moved(
         self, chosen: Segment, validation: ValidateReply, decision: DecideReply, next_prior: DirectionalPrior

@@ -1,4 +1,4 @@
-"""Executing a validated segment, for both loops (the planner's and a VLA policy's), and undoing a refused one.
+"""Validating and executing a segment, for both loops (the planner's and a VLA policy's), and undoing a refused one.
 
 The executor runs exactly the waypoints and gripper command the twin's grant names. When it refuses a segment before
 anything moved (``MotionRefused``: the workspace box, a limit, the robot's own checks) the twin, which committed the
@@ -14,12 +14,42 @@ from typing import TYPE_CHECKING, Literal
 from services.control.records import StepRecord
 from shared import keys
 from shared.errors import AGError, MotionRefused, RemoteError, StateError
-from shared.messages import ExecuteRequest, RollbackRequest, TwinState, ValidateReply
+from shared.messages import (
+    ExecuteRequest,
+    Gripper,
+    RollbackRequest,
+    Segment,
+    TwinState,
+    ValidateReply,
+    ValidateRequest,
+)
 
 if TYPE_CHECKING:
     from services.control.episode import EpisodeRunner
 
 log = logging.getLogger("ag.control")
+
+
+async def validate(
+    runner: EpisodeRunner, step: StepRecord, state: TwinState, segment: Segment, gripper: Gripper
+) -> ValidateReply:
+    """The twin validates ``segment`` from ``state`` with physics; the step records how long and what it found."""
+    t = time.perf_counter()
+    validation: ValidateReply = await runner.bus.request(
+        runner.twin_key(keys.TWIN_VALIDATE),
+        keys.TWIN_VALIDATE,
+        ValidateRequest(episode_id=runner.record.id, version=state.version, segment=segment, gripper=gripper),
+        timeout=runner.config.control.twin_timeout_s,
+    )
+    step.timings_ms["validate_ms"] = (time.perf_counter() - t) * 1000
+    step.validation = {
+        "ok": validation.ok,
+        "reason": validation.reason,
+        "grasped": validation.grasped,
+        "released": validation.released,
+        "task_success": validation.task_success,
+    }
+    return validation
 
 
 async def execute(

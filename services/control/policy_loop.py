@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 
 from services.control.config import PolicyConfig
-from services.control.execution import execute
+from services.control.execution import execute, validate
 from services.control.policy_clients import PolicyClient, policy_client
 from services.control.records import StepRecord
 from shared import keys
@@ -44,7 +44,7 @@ from shared.geometry import (
     quat_to_matrix,
 )
 from shared.imaging import decode_png
-from shared.messages import Gripper, Proposal, RenderRequest, TwinState, ValidateReply, ValidateRequest
+from shared.messages import Gripper, Proposal, RenderRequest, TwinState, ValidateReply
 from shared.sim import cell, ur5e
 
 if TYPE_CHECKING:
@@ -278,23 +278,7 @@ class PolicyEpisode:
             )
             return _Result("refused")
         step.chosen = 1
-        t = time.perf_counter()
-        validation: ValidateReply = await runner.bus.request(
-            runner.twin_key(keys.TWIN_VALIDATE),
-            keys.TWIN_VALIDATE,
-            ValidateRequest(
-                episode_id=runner.record.id, version=state.version, segment=segment, gripper=target.gripper
-            ),
-            timeout=runner.config.control.twin_timeout_s,
-        )
-        step.timings_ms["validate_ms"] = (time.perf_counter() - t) * 1000
-        step.validation = {
-            "ok": validation.ok,
-            "reason": validation.reason,
-            "grasped": validation.grasped,
-            "released": validation.released,
-            "task_success": validation.task_success,
-        }
+        validation = await validate(runner, step, state, segment, target.gripper)
         if not validation.ok or validation.validated is None:
             self.chunk = None
             step.outcome = f"validation rejected {label} of policy {spec.name}: {validation.reason}"
