@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import Field, field_validator, model_validator
 
@@ -22,6 +22,15 @@ from shared import config as config_io
 from shared.config import ConfigModel, ZenohSettings
 from shared.errors import ConfigError
 from shared.tokens import SecuritySettings
+
+
+def _unique_names(entries: list[Any], what: str) -> list[Any]:
+    """A list of named config entries whose names are unique, or the repeated names."""
+    names = [entry.name for entry in entries]
+    duplicates = sorted({n for n in names if names.count(n) > 1})
+    if duplicates:
+        raise ValueError(f"{what} names must be unique, repeated: {duplicates}")
+    return entries
 
 
 class ProjectConfig(ConfigModel):
@@ -44,21 +53,13 @@ class ProjectConfig(ConfigModel):
 
     @field_validator("evaluators")
     @classmethod
-    def _unique_names(cls, value: list[EvaluatorConfig]) -> list[EvaluatorConfig]:
-        names = [e.name for e in value]
-        duplicates = sorted({n for n in names if names.count(n) > 1})
-        if duplicates:
-            raise ValueError(f"evaluator names must be unique, repeated: {duplicates}")
-        return value
+    def _unique_evaluators(cls, value: list[EvaluatorConfig]) -> list[EvaluatorConfig]:
+        return _unique_names(value, "evaluator")
 
     @field_validator("policies")
     @classmethod
     def _unique_policies(cls, value: list[PolicyConfig]) -> list[PolicyConfig]:
-        names = [p.name for p in value]
-        duplicates = sorted({n for n in names if names.count(n) > 1})
-        if duplicates:
-            raise ValueError(f"policy names must be unique, repeated: {duplicates}")
-        return value
+        return _unique_names(value, "policy")
 
     @model_validator(mode="after")
     def _quorum(self) -> ProjectConfig:
@@ -71,11 +72,7 @@ class ProjectConfig(ConfigModel):
     @field_validator("perception")
     @classmethod
     def _unique_sources(cls, value: list[PerceptionConfig]) -> list[PerceptionConfig]:
-        names = [p.name for p in value]
-        duplicates = sorted({n for n in names if names.count(n) > 1})
-        if duplicates:
-            raise ValueError(f"perception source names must be unique, repeated: {duplicates}")
-        return value
+        return _unique_names(value, "perception source")
 
     @property
     def resync_enabled(self) -> bool:
