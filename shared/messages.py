@@ -549,6 +549,9 @@ class ExecuteReply(Message):
     task_success: bool | None = None  # judged in the world (sim backend); None where it cannot be judged
     task_detail: str = ""  # why the world's success predicate holds or not
     elapsed_ms: float
+    # ``ok`` false, the episode not halted: a validated grasp closed on nothing ([executor] missed_grasp = "retry");
+    # the robot is where the twin predicted, the twin must let go of the body it believes held.
+    missed_grasp: bool = False
 
 
 class AbortRequest(Message):
@@ -639,6 +642,9 @@ class ResyncRequest(Message):
     episode_id: str
     version: int
     after: float  # unix time: only frames captured later count
+    # The gripper reports holding nothing where the twin believes it holds a body (a missed grasp): the twin lets
+    # go of it first. Honoured with re-registration off too (then nothing else is corrected).
+    gripper_empty: bool = False
 
 
 class Correction(Message):

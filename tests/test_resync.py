@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from services.cli.reference import ReferenceSolver
 from services.executor.service import ExecutorService
 from services.perception.service import PerceptionService
 from services.twin.config import TwinConfig
@@ -305,3 +306,80 @@ async def test_an_episode_whose_world_is_off_past_the_safety_bound_halts_before_
         assert record["steps"] == 0
         executor = await health(supervisor.require_hub(), "executor")
         assert executor.detail["executed"] == 0
+
+
+def test_a_missed_grasp_lets_go_of_the_body_where_it_is_seen_or_halts_unseen():
+    """The gripper closed on nothing where the twin believed it holds the sponge: the twin lets go, keeps the jaw
+    closed (as the robot's is) and places the sponge where it is seen, however close that is to its belief; with
+    nothing seeing it the twin cannot tell where it is and the episode halts."""
+    twin = twin_after("sponge_stacking", 0, 1)  # the yellow sponge is held
+    try:
+        held = twin.world.attached
+        assert held == "yellow_sponge"
+        version = twin.version
+        unseen = twin.resync(
+            ResyncRequest(episode_id="ep", version=version, after=0.0, gripper_empty=True), {}
+        )
+        assert "missed" in unseen.halt and "not seen" in unseen.halt and unseen.grant is None
+        assert twin.world.attached == held and twin.version == version  # nothing changed
+        # Seen 2 mm from the twin's belief: below resync_position, moved all the same (it is no longer held).
+        seen = pose_matrix(*twin.world.pose(held))
+        seen[:3, 3] += (0.002, 0.0, 0.0)
+        request = ResyncRequest(episode_id="ep", version=version, after=0.0, gripper_empty=True)
+        reply = twin.resync(request, frames("cam", held, seen))
+        assert not reply.halt and reply.grant is not None and reply.state.version == version + 1
+        (correction,) = reply.corrections
+        assert correction.body == held and not correction.held
+        assert reply.state.attached is None and reply.state.grasp is None and reply.state.gripper_closed
+    finally:
+        twin.close()
+
+
+@pytest.mark.parametrize("policy", ["retry", "halt"])
+async def test_a_grasp_that_closes_on_nothing_is_retried_not_a_fault(
+    policy: str, start_service, client_bus, tmp_path: Path, endpoint: str
+):
+    """The twin validates a grasp of the yellow sponge, which in the world lies 8 cm away (pushed, say): the jaw
+    closes on nothing. With ``[executor] missed_grasp = "retry"`` the executor answers so without halting; the twin,
+    told the gripper is empty, lets go and re-registers the sponge where the sim source sees it, and the executor
+    takes the next grant. With ``"halt"`` the episode stops as on any divergence."""
+    project = make_config(tmp_path, endpoint, f'executor.missed_grasp="{policy}"')
+    twin = await start_service(TwinService, "main", project)
+    executor = await start_service(ExecutorService, "main", project)
+    await start_service(PerceptionService, "sim", project)
+    reset = await ask(
+        client_bus, keys.TWIN_RESET, ResetRequest(episode_id="ep1", task="sponge_stacking", seed=0)
+    )
+    await ask(client_bus, keys.EXEC_BEGIN, BeginRequest(grant=reset.grant, scene=reset.scene, backend="sim"))
+    world = executor.backend.world
+    position, orientation = world.pose("yellow_sponge")
+    world.set_pose("yellow_sponge", position + np.array([0.0, 0.08, 0.0]), orientation)
+    solver = ReferenceSolver(twin.twin)
+    solver._grasp(0, twin.twin.task.stages[0])  # validated segment by segment in the twin, as it believes
+    for grant in solver.replies:
+        reply = await ask(
+            client_bus, keys.EXEC_EXECUTE, ExecuteRequest(validated=grant.validated, predicted=grant.state)
+        )
+    assert not reply.ok and "closed on nothing" in reply.reason
+    assert reply.missed_grasp == (policy == "retry")
+    assert bool(executor.halted) == (policy == "halt")
+    if policy == "halt":
+        return
+    assert executor.version == twin.twin.version  # the robot is where the twin predicted
+    synced = await ask(
+        client_bus,
+        keys.TWIN_RESYNC,
+        ResyncRequest(episode_id="ep1", version=twin.twin.version, after=time.time(), gripper_empty=True),
+    )
+    assert not synced.halt and synced.grant is not None, synced
+    assert synced.state.attached is None and synced.state.gripper_closed
+    seen = np.array(next(b.position for b in synced.state.bodies if b.name == "yellow_sponge"))
+    assert np.linalg.norm(seen - world.pose("yellow_sponge")[0]) < 0.005  # where the world has it
+    moved_on = await ask(client_bus, keys.EXEC_SYNC, SyncRequest(grant=synced.grant, state=synced.state))
+    assert moved_on.version == synced.state.version == executor.version
+    up = await validated(client_bus, twin, (0.0, 0.0, 0.03))  # the episode goes on from there
+    assert up.ok, up.reason
+    lifted = await ask(
+        client_bus, keys.EXEC_EXECUTE, ExecuteRequest(validated=up.validated, predicted=up.state)
+    )
+    assert lifted.ok, lifted.reason

@@ -61,6 +61,7 @@ class ReferenceSolver:
         self.scene = twin.scene
         self.moves = 0
         self.log: list[str] = []
+        self.replies: list[ValidateReply] = []  # every validation, in order: the grants a robot would execute
 
     # ----------------------------------------------------------------------------------------- primitives
     def tcp(self) -> np.ndarray:
@@ -94,6 +95,7 @@ class ReferenceSolver:
             )
         )
         self.moves += 1
+        self.replies.append(validated)
         self.log.append(f"stage {stage} -> {np.round(target, 3).tolist()} {gripper}: {validated.reason}")
         if not validated.ok:
             raise ScriptFailure(f"stage {stage}: validation rejected: {validated.reason}")

@@ -681,11 +681,13 @@ class EpisodeRunner:
         """The executor runs exactly the validated segment; what the robot did decides the step's outcome."""
         executed = await execute(self, step, state, validation, f"T{chosen.id}")
         if (
-            executed == "refused"
-        ):  # nothing moved: plan again from where the robot is, away from the refused path
+            executed.kind == "refused"
+        ):  # nothing moved: plan again from where the robot is, away from that path
             return Outcome("rejected", prior=self._retry_prior(origin, segments, scores, chosen, True))
-        if executed == "halted":
+        if executed.kind == "halted":
             return Outcome("halted")
+        if executed.kind == "missed":  # the stage goes on from the re-registered state, no transition
+            return Outcome("missed", state=executed.state, prior=next_prior)
         signals = decision.signals
         step.outcome = f"executed T{chosen.id}" + (
             f", gripper {signals.gripper}" if signals.gripper != "none" else ""

@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal
 
 from services.control.records import StepRecord
+from services.control.resync import resync
 from shared import keys
 from shared.errors import AGError, MotionRefused, RemoteError, StateError
 from shared.messages import (
@@ -52,14 +54,24 @@ async def validate(
     return validation
 
 
+@dataclass(frozen=True)
+class Executed:
+    """What the robot did with a validated segment.
+
+    ``moved``: it reached the validated state; ``refused``: the executor refused it before anything moved and the twin
+    is back at the state planned from; ``halted``: the executor stopped the episode; ``missed``: the grasp closed on
+    nothing (``[executor] missed_grasp = "retry"``), the twin let go of the body and re-registered it: ``state``.
+    """
+
+    kind: Literal["moved", "refused", "halted", "missed"]
+    state: TwinState | None = None
+
+
 async def execute(
     runner: EpisodeRunner, step: StepRecord, state: TwinState, validation: ValidateReply, label: str
-) -> Literal["moved", "refused", "halted"]:
-    """The executor runs exactly the validated segment (the step was saved as executing before).
-
-    ``refused``: the executor refused it before anything moved and the twin is back at ``state``; ``halted``: the
-    executor stopped the episode; any other executor error propagates, the twin restored first.
-    """
+) -> Executed:
+    """The executor runs exactly the validated segment (the step was saved as executing before); any executor
+    error but a refusal propagates, the twin restored first."""
     if validation.validated is None:
         raise StateError(f"step {step.index}: {label} has no validation grant to execute")
     t = time.perf_counter()
@@ -84,7 +96,7 @@ async def execute(
             step.outcome = (
                 f"executor refused {label}: {exc.remote_message}; the twin is back at v{state.version}"
             )
-            return "refused"
+            return Executed("refused")
         raise
     step.timings_ms["execute_ms"] = (time.perf_counter() - t) * 1000
     step.execution = {
@@ -97,10 +109,23 @@ async def execute(
         "task_detail": executed.task_detail,
     }
     runner.event("executed", step.index, ok=executed.ok, divergence_tcp_m=executed.divergence.tcp_m)
+    if executed.missed_grasp:
+        # The robot is where the twin predicted, its jaw closed on nothing: the twin lets go of the body and places
+        # it where perception sees it (or, unseen, the episode halts), and the stage plans again from there.
+        synced = await resync(
+            runner.bus, runner.config, runner.record.id, validation.state, time.time(), gripper_empty=True
+        )
+        step.execution["missed_grasp"] = True
+        step.execution["let_go"] = synced.record
+        if synced.halt:
+            step.outcome = f"executor: {executed.reason}; {synced.halt}"
+            return Executed("halted")
+        step.outcome = f"executed {label}: {executed.reason}; the twin let go of it and re-registered"
+        return Executed("missed", state=synced.state)
     if not executed.ok:
         step.outcome = f"executor stopped the episode: {executed.reason}"
-        return "halted"
-    return "moved"
+        return Executed("halted")
+    return Executed("moved")
 
 
 async def roll_back(

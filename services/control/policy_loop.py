@@ -141,7 +141,7 @@ def _nest(observation: dict[str, Any], key: str, value: Any) -> None:
 
 @dataclass
 class _Result:
-    kind: Literal["moved", "refused", "failed", "halted"]
+    kind: Literal["moved", "refused", "failed", "halted", "missed"]
     state: TwinState | None = None
     validation: ValidateReply | None = None
 
@@ -188,6 +188,9 @@ class PolicyEpisode:
                 runner.step_done(step)
                 if result.kind == "halted":
                     return "failed", step.outcome
+                if result.kind == "missed" and result.state is not None:  # the robot moved; no stage advance
+                    failures, state = 0, result.state
+                    continue
                 if result.kind != "moved" or result.state is None or result.validation is None:
                     failures += 1
                     if failures >= spec.max_failures:
@@ -287,11 +290,14 @@ class PolicyEpisode:
         step.outcome = f"validated {label}, executing"
         runner.store.save_step(runner.record.id, step)
         executed = await execute(runner, step, state, validation, label)
-        if executed == "refused":
+        if executed.kind == "refused":
             self.chunk = None
             return _Result("refused")
-        if executed == "halted":
+        if executed.kind == "halted":
             return _Result("halted")
+        if executed.kind == "missed":  # the twin let go of what the policy's grasp missed; the chunk is void
+            self.chunk = None
+            return _Result("missed", state=executed.state)
         step.outcome = f"executed {label} of policy {spec.name}" + (
             f", gripper {target.gripper}" if target.gripper != "none" else ""
         )

@@ -16,7 +16,7 @@ from shared.messages import TwinState
 
 @dataclass
 class Outcome:
-    kind: str  # barren | outage | held | rejected | moved | halted | discarded
+    kind: str  # barren | outage | held | rejected | moved | missed (a grasp closed on nothing) | halted | discarded
     state: TwinState | None = None
     prior: DirectionalPrior | None = None
     transition: bool = False

@@ -25,13 +25,19 @@ class ResyncOutcome:
 
 
 async def resync(
-    bus: Bus, config: ProjectConfig, episode_id: str, state: TwinState, after: float
+    bus: Bus,
+    config: ProjectConfig,
+    episode_id: str,
+    state: TwinState,
+    after: float,
+    gripper_empty: bool = False,
 ) -> ResyncOutcome:
+    """``gripper_empty``: the grasp missed; the twin lets go of the body it believed held and places it where seen."""
     twin = config.twin
     reply = await bus.request(
         keys.TWIN_RESYNC.key(config.cell, twin.instance),
         keys.TWIN_RESYNC,
-        ResyncRequest(episode_id=episode_id, version=state.version, after=after),
+        ResyncRequest(episode_id=episode_id, version=state.version, after=after, gripper_empty=gripper_empty),
         timeout=config.control.twin_timeout_s + twin.resync_wait_s,
     )
     record: dict[str, Any] = {

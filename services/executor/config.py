@@ -170,6 +170,12 @@ class ExecutorConfig(ConfigModel):
     divergence_objects: float = Field(
         0.05, gt=0, description="object divergence from the twin that stops the episode, m"
     )
+    missed_grasp: Literal["retry", "halt"] = Field(
+        "retry",
+        description="a grasp the twin validated whose jaw closed on nothing, the TCP and every object within the "
+        "divergence limits: retry (the episode goes on: control has the twin let go of the body and re-register, "
+        "and the stage plans again from there) or halt (stop the episode, as any other divergence)",
+    )
     sim: SimWorldConfig = Field(default_factory=SimWorldConfig)
     rtde: RtdeConfig = Field(default_factory=RtdeConfig)
 

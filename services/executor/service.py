@@ -332,7 +332,29 @@ class ExecutorService(Service):
             self.version = grant.to_version
             self.executed += 1
             outcome = await self._worker.run(backend.success)
-        reason = self._diverged(divergence, observation, request.predicted)
+        missed = grant.gripper == "close" and self._missed_grasp(observation, request.predicted)
+        retry = missed and self.config.missed_grasp == "retry"
+        reason = self._diverged(divergence, observation, request.predicted, ignore_missed_grasp=retry)
+        if retry and not reason:
+            # Not a fault of the robot: the object was not where the twin believed (it moved, or the grasp was
+            # marginal). The robot is where the twin predicted; control has the twin let go and plan again.
+            log.warning(
+                "episode %s: the grasp of %s missed (closed on nothing); the episode goes on",
+                self.episode_id,
+                request.predicted.attached,
+            )
+            reply = self._reply(
+                backend,
+                False,
+                f"the grasp missed: the twin expects the gripper to hold {request.predicted.attached}, it closed on "
+                "nothing",
+                observation,
+                divergence,
+                outcome,
+                started,
+            )
+            reply.missed_grasp = True
+            return reply
         if reason:
             self.halted = reason
             log.warning("episode %s halted: %s", self.episode_id, reason)
@@ -367,8 +389,20 @@ class ExecutorService(Service):
             elapsed_ms=(time.perf_counter() - started) * 1000,
         )
 
-    def _diverged(self, divergence: Divergence, observation: Observation, predicted: TwinState) -> str:
-        """Why the world no longer matches the twin's committed prediction, or ""."""
+    @staticmethod
+    def _missed_grasp(observation: Observation, predicted: TwinState) -> bool:
+        """The twin validated a grasp (it predicts a held body) and the jaw closed on nothing."""
+        return observation.holding is False and predicted.attached is not None
+
+    def _diverged(
+        self,
+        divergence: Divergence,
+        observation: Observation,
+        predicted: TwinState,
+        ignore_missed_grasp: bool = False,
+    ) -> str:
+        """Why the world no longer matches the twin's committed prediction, or "" (``ignore_missed_grasp``: a jaw
+        that closed on nothing is not counted, ``[executor] missed_grasp = "retry"``)."""
         reasons = []
         if divergence.tcp_m > self.config.divergence_tcp or divergence.objects_m > self.objects_limit:
             reasons.append(
@@ -377,7 +411,12 @@ class ExecutorService(Service):
             )
         if math.degrees(divergence.tcp_rad) > self.config.divergence_tcp_deg:
             reasons.append(f"TCP orientation {math.degrees(divergence.tcp_rad):.1f} deg")
-        if observation.holding is not None and observation.holding != (predicted.attached is not None):
+        missed = ignore_missed_grasp and self._missed_grasp(observation, predicted)
+        if (
+            observation.holding is not None
+            and observation.holding != (predicted.attached is not None)
+            and not missed
+        ):
             reasons.append(
                 f"the twin expects the gripper to hold {predicted.attached}, it closed on nothing"
                 if predicted.attached is not None

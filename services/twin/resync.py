@@ -149,9 +149,13 @@ def plan_corrections(
     held: str | None,
     config: TwinConfig,
     periods: dict[str, float | None] | None = None,
+    always: frozenset[str] = frozenset(),
 ) -> Plan:
     """Compare each body's consistent observation (first source by name that has one) with the twin's pose, up to
-    the body's yaw symmetry (``periods``: name -> yaw period, None for round bodies; absent: no symmetry)."""
+    the body's yaw symmetry (``periods``: name -> yaw period, None for round bodies; absent: no symmetry).
+
+    A body in ``always`` (one the gripper just let go of, though the twin believed it held) moves to where it was
+    seen however close that is, and not seeing it halts: nothing else tells the twin where it is."""
     moves: list[tuple[Estimate, Correction]] = []
     halts: list[str] = []
     notes: list[str] = []
@@ -165,13 +169,15 @@ def plan_corrections(
                 found = result
                 break
         if found is None:
+            if name in always:
+                halts.append(f"{name} is not seen by any perception source: the twin cannot tell where it is")
             continue
         if periods is not None and name in periods:
             turned_to = nearest_equivalent(found.orientation, orientation, periods[name])
             found = Estimate(found.body, found.source, found.position, turned_to, found.count)
         moved = float(np.linalg.norm(found.position - position))
         turned = math.degrees(quat_angle(found.orientation, orientation))
-        if moved <= config.resync_position and turned <= config.resync_rotation_deg:
+        if moved <= config.resync_position and turned <= config.resync_rotation_deg and name not in always:
             continue
         if moved > config.resync_max_correction or turned > config.resync_max_correction_deg:
             halts.append(

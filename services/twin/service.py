@@ -89,9 +89,12 @@ class TwinService(Service):
     async def resync(self, request: ResyncRequest) -> ResyncReply:
         """Between steps: wait briefly for a window of frames captured after ``request.after``, then re-register."""
         if not self.resync_enabled:
-            raise StateError(
-                "re-registration is off here: set [twin] resync = true (or configure a [[perception]] source)"
-            )
+            if not request.gripper_empty:
+                raise StateError(
+                    "re-registration is off here: set [twin] resync = true (or configure a [[perception]] source)"
+                )
+            # A missed grasp with nothing observed: the twin answers why it cannot place the body (a halt).
+            return await self._worker.run(self.twin.resync, request, {})
         started = time.monotonic()
         window = max(self.config.twin.resync_frames, self.config.twin.resync_window)
         deadline = started + self.config.twin.resync_wait_s

@@ -507,11 +507,20 @@ class DigitalTwin:
         poses = {n: world.pose(n) for n in world.movable() if world.specs[n].joint is None}
         task = self._task_scene()[0]
         periods = {n: yaw_period(task, world.specs[n]) for n in poses}
-        plan = plan_corrections(frames, poses, world.attached, self.config, periods)
+        # A missed grasp: the gripper holds nothing, so the body the twin believed held is wherever it is seen.
+        let_go = world.attached if request.gripper_empty else None
+        held = None if let_go is not None else world.attached
+        always = frozenset([let_go] if let_go is not None else [])
+        plan = plan_corrections(frames, poses, held, self.config, periods, always)
         count = sum(len(f) for f in frames.values())
         if plan.halt:
+            if let_go is not None:
+                plan.halt = f"the grasp of {let_go} missed and re-registration cannot place it: {plan.halt}"
             log.warning("episode %s: %s", self.episode_id, plan.halt)
             return ResyncReply(state=self.snapshot(), halt=plan.halt, frames=count)
+        if let_go is not None:
+            world.detach()
+            world.close_gripper_empty()  # the jaw stays closed on nothing, as the robot's is
         if not plan.moves:
             detail = "; ".join(plan.notes) or (
                 "no frames captured since the step" if not count else "every observation agrees with the twin"
