@@ -14,9 +14,18 @@ from services.twin.config import TwinConfig
 from services.twin.twin import DigitalTwin
 from shared import tasks, tokens
 from shared.errors import MessageError, StaleStateError, TokenError
-from shared.geometry import quat_angle, quat_from_yaw, quat_multiply, rigid_transfer, wrap_angle, yaw_of
+from shared.geometry import (
+    quat_angle,
+    quat_from_yaw,
+    quat_multiply,
+    quat_to_matrix,
+    rigid_transfer,
+    wrap_angle,
+    yaw_of,
+)
 from shared.messages import FilterRequest, OrientationRelation, Proposal, Segment, ValidateRequest
 from shared.sim import cell, ur5e
+from tests.conftest import twin_after
 
 SECRET = b"k" * 32
 
@@ -320,3 +329,43 @@ def test_a_relation_of_the_wrong_kind_for_the_stage_is_refused(twin):
     here = np.array(twin.snapshot().tcp.position)
     with pytest.raises(MessageError, match="asks for align relation"):
         _filter(twin, here + [0, 0, 0.03], stage=1, relation=OrientationRelation(kind="tilt", tilt_deg=90))
+
+
+def test_the_filter_lets_a_motion_keep_or_leave_a_contact_the_state_already_has():
+    """A committed state may end with a finger pressed a little into a neighbour (the physics gate allows
+    physics_margin more than the sweep's slop). The sweep judges what a motion does: sliding along that contact no
+    deeper, or leaving it, is kept; pressing deeper is dropped. (Before, every motion out of such a state was dropped
+    at its first waypoint: an episode stuck beside the tape holder, six steps with nothing feasible.)"""
+    twin = twin_after("sponge_stacking", 0, 0)
+    try:
+        world = twin.world
+        position, orientation = world.tcp()
+        jaw = quat_to_matrix(orientation)[:, 1]
+        _, turned = world.pose("blue_sponge")
+        depth = 0.0
+        for k in range(300):  # slide the blue sponge along the jaw axis until it is 2 mm into a finger
+            beside = position + jaw * (0.15 - 0.0005 * k)
+            beside[2] = position[2] - ur5e.FINGERTIP_BELOW_TCP + 0.01
+            world.set_pose("blue_sponge", beside, turned)
+            pb.performCollisionDetection(physicsClientId=world.client)
+            touching = [
+                c.distance for c in world.current_contacts([world.robot]) if "blue_sponge" in (c.a, c.b)
+            ]
+            depth = -min(touching, default=0.0)
+            if depth > 0.002:
+                break
+        assert TwinConfig().contact_slop < depth < TwinConfig().contact_slop + TwinConfig().physics_margin
+        toward = 1.0 if np.dot(beside - position, jaw) > 0 else -1.0
+        proposals = [
+            Proposal(id=1, target=tuple(position + [0.0, 0.0, 0.03])),  # up, sliding along the sponge's side
+            Proposal(id=2, target=tuple(position + toward * 0.02 * jaw)),  # into the sponge
+            Proposal(id=3, target=tuple(position - toward * 0.02 * jaw)),  # away from it
+        ]
+        reply = twin.filter(
+            FilterRequest(episode_id="ep", version=twin.version, stage=0, proposals=proposals)
+        )
+        status = {o.id: o.reason for o in reply.outcomes}
+        assert status[1] == "ok" and status[3] == "ok", status
+        assert status[2] == "dropped:collision:blue_sponge", status
+    finally:
+        twin.close()

@@ -231,8 +231,15 @@ class DigitalTwin:
         orientation_target = self.orientation_target(request)
         start_position, start_orientation = world.tcp()
         sweeper.sync(world)
+        # Contacts the committed state already has (the physics gate lets a state end up to physics_margin deeper
+        # than the sweep's slop): a sweep that refused them would drop every motion out of that state, moving away
+        # included (observed: all eight candidates "collision:holder" at waypoint 1, six steps in a row, the episode
+        # given up). Leaving a contact, or keeping it no deeper, is never refused; going deeper still is.
+        in_contact = {(c.a, c.b): c.distance for c in sweeper.contacts() if c.distance < 0}
         outcomes = [
-            self._sweep(proposal, world.q, start_position, start_orientation, orientation_target, goal)
+            self._sweep(
+                proposal, world.q, start_position, start_orientation, orientation_target, goal, in_contact
+            )
             for proposal in request.proposals
         ]
         return FilterReply(
@@ -305,6 +312,7 @@ class DigitalTwin:
         start_orientation: np.ndarray,
         orientation_target: np.ndarray | None,
         goal: tasks.StageGoal,
+        started: dict[tuple[str, str], float] | None = None,
     ) -> FilterOutcome:
         world, sweeper = self._world(), self._sweeper()
         if (
@@ -326,7 +334,7 @@ class DigitalTwin:
             held_reason = sweeper.place(
                 world_tcp, self.config.held_slack, math.radians(self.config.held_turn_slack_deg)
             )
-            reason = self.classify(sweeper.contacts(), goal.target, sweeper.held)
+            reason = self.classify(sweeper.contacts(), goal.target, sweeper.held, started=started)
             if reason is None:
                 reason = held_reason
             if reason is None and limit is not None and sweeper.grasp_in_tcp is not None:
