@@ -508,12 +508,14 @@ class DecideReply(Message):
     )  # the active views as rendered, and the layout (view 0)
     timings_ms: dict[str, float] = Field(default_factory=dict)
     reason: str = ""
-    # Speculative assessment ([fusion] speculate): "hit" (the incumbent views stayed: their answer, asked in the
-    # ranking round, is the decision's), "miss" (asked again for the new set), "off". ``rounds``: the evaluator rounds
-    # on the step's critical path; ``speculative_calls``: calls spent on a speculation that missed.
+    # Speculative assessment ([fusion] speculate, speculate_sets): "hit" (the set Eq. 1's replacement kept was one
+    # of those asked in the ranking round: that answer is the decision's), "miss" (asked again for the kept set),
+    # "off". ``rounds``: the evaluator rounds on the step's critical path; ``speculative_calls``: calls spent on
+    # speculated sets whose answer was not used; ``speculated_sets``: the sets asked speculatively.
     speculation: Literal["hit", "miss", "off"] = "off"
     rounds: int = 0
     speculative_calls: int = 0
+    speculated_sets: int = 0
 
 
 # ------------------------------------------------------------------------------------------------ executor

@@ -13,6 +13,7 @@ from services.cli.bench.latency import serialized
 from services.fusion.config import FusionConfig
 from services.fusion.decider import Decider
 from services.fusion.fuse import fuse
+from services.fusion.speculation import likely_sets
 from shared.errors import RequestTimeout
 from shared.imaging import encode_png
 from shared.messages import (
@@ -181,35 +182,83 @@ def _same_decision(one, other) -> None:
     assert [v.model_dump() for v in one.views] == [v.model_dump() for v in other.views]
 
 
+def _answers(ranks: dict[int, float], shift: int) -> dict[int, tuple[dict[int, float], float]]:
+    """Per-view answers that rank view v at about ``ranks[v]`` and prefer a different candidate in each view, with a
+    different clarity each: fusing any other set of views than the protocol's gives another decision."""
+    return {
+        v: ({1: r, 2: max(1, r - 1), 3: min(10, max(1, r + shift))}, 3.0 + v / 2) for v, r in ranks.items()
+    }
+
+
+def _asked_answers(reply) -> list[tuple[str, str, tuple[int, ...]]]:
+    """What the step's recorded answers were about (``ag replay`` asks the recorded assessment again)."""
+    return sorted((a.evaluator, a.kind, tuple(v.view for v in a.views)) for a in reply.assessments)
+
+
+HIT_INCUMBENT = {1: 6, 4: 6, 7: 6, 2: 3, 3: 3, 5: 3, 6: 3, 8: 3}  # replacement keeps [1, 4, 7]
+ONE_SWAP = {1: 6, 4: 2, 7: 6, 2: 9, 3: 3, 5: 3, 6: 3, 8: 3}  # view 2 replaces view 4: [1, 2, 7]
+TWO_SWAPS = {1: 6, 4: 2, 7: 1, 2: 9, 3: 8, 5: 3, 6: 3, 8: 3}  # 2 replaces 7, then 3 replaces 4: [1, 3, 2]
+# Last step's ranks: view 4 the lowest incumbent, view 2 the best unused, so [1, 2, 7] is the likeliest next set.
+PRIOR = [(1, 6.0), (4, 5.0), (7, 6.0), (2, 5.5), (3, 3.0), (5, 3.0), (6, 3.0), (8, 3.0)]
+
+
 @pytest.mark.parametrize(
-    ("ranks", "expected"),
+    ("sets", "ranks", "expected", "rounds"),
     [
-        pytest.param({1: 6, 4: 6, 7: 6, 2: 3, 3: 3, 5: 3, 6: 3, 8: 3}, "hit", id="incumbents-stay"),
-        pytest.param({1: 6, 4: 2, 7: 6, 2: 9, 3: 3, 5: 3, 6: 3, 8: 3}, "miss", id="view-2-replaces-view-4"),
+        pytest.param(1, HIT_INCUMBENT, "hit", 1, id="K1-incumbents-stay"),
+        pytest.param(1, ONE_SWAP, "miss", 2, id="K1-view-2-replaces-view-4"),
+        pytest.param(4, HIT_INCUMBENT, "hit", 1, id="K4-incumbents-stay"),
+        pytest.param(4, ONE_SWAP, "hit", 1, id="K4-the-likeliest-swap-happens"),
+        pytest.param(4, TWO_SWAPS, "miss", 2, id="K4-two-swaps-asked-again"),
     ],
 )
-async def test_a_speculative_hit_and_a_miss_decide_as_the_two_round_protocol(ranks, expected):
-    """With speculation the incumbent views' assessment goes out in the ranking round: a hit uses it (one round),
-    a miss asks the new set again (two rounds, the speculative calls spent); the decision is the protocol's."""
-
-    def answers(shift):
-        return {v: ({1: r, 2: max(1, r - 1), 3: min(10, r + shift)}, 5.0) for v, r in ranks.items()}
-
-    script = {"a": answers(1), "b": answers(-1)}
+async def test_a_speculative_hit_and_a_miss_decide_as_the_two_round_protocol(sets, ranks, expected, rounds):
+    """With speculation the assessment of the incumbent views (and with speculate_sets = K, of the K - 1 likeliest
+    sets one swap away) goes out in the ranking round: a hit uses the kept set's answer (one round), a miss asks the
+    kept set again (two rounds); every speculated set not used is spent. The decision is the protocol's."""
+    script = {"a": _answers(ranks, 1), "b": _answers(ranks, -1)}
+    request = REQUEST.model_copy(update={"view_prior": PRIOR})
     protocol = Scripted(script)
-    two_rounds = await Decider(FusionConfig(speculate=False), VIEWS, render, protocol).decide(REQUEST)
+    two_rounds = await Decider(FusionConfig(speculate=False), VIEWS, render, protocol).decide(request)
     speculating = Scripted(script)
-    reply = await Decider(FusionConfig(speculate=True), VIEWS, render, speculating).decide(REQUEST)
+    config = FusionConfig(speculate=True, speculate_sets=sets)
+    reply = await Decider(config, VIEWS, render, speculating).decide(request)
     _same_decision(reply, two_rounds)
-    assert reply.speculation == expected and two_rounds.speculation == "off" and two_rounds.rounds == 2
-    asked = [c for c in speculating.calls if c[1] == "assess"]
-    if expected == "hit":
-        assert reply.rounds == 1 and reply.speculative_calls == 0 and len(asked) == 2
-        assert len(speculating.calls) == len(protocol.calls)  # not a call more than the protocol
-    else:
-        assert reply.rounds == 2 and reply.speculative_calls == 2  # one speculative question per evaluator
-        assert {c[2] for c in asked} == {(1, 4, 7), tuple(reply.active_views)}
-        assert len(speculating.calls) == len(protocol.calls) + 2
+    assert _asked_answers(reply) == _asked_answers(two_rounds)
+    assert reply.speculation == expected and reply.rounds == rounds and reply.speculated_sets == sets
+    assert two_rounds.speculation == "off" and two_rounds.rounds == 2 and two_rounds.speculated_sets == 0
+    evaluators = len(request.evaluators)
+    spent = (
+        sets - 1 if expected == "hit" else sets
+    ) * evaluators  # one question per evaluator per set not used
+    assert reply.speculative_calls == spent
+    assert len(speculating.calls) == len(protocol.calls) + spent
+    assert sum(e.calls for e in reply.evaluators) == sum(e.calls for e in two_rounds.evaluators) + spent
+    asked = {c[2] for c in speculating.calls if c[1] == "assess"}
+    assert (
+        (1, 4, 7) in asked
+        and tuple(reply.active_views) in asked
+        and len(asked) == sets + (expected == "miss")
+    )
+
+
+def test_the_likeliest_sets_are_the_incumbent_then_one_swap_by_the_previous_ranks():
+    prior = dict(PRIOR)
+    assert likely_sets([1, 4, 7], VIEWS, prior, 1) == [[1, 4, 7]]
+    # 2 for 4 (gap +0.5), then 2 for 1 or 7 (-0.5; the later position first), then 3 for 4 (-2.0)
+    assert likely_sets([1, 4, 7], VIEWS, prior, 5) == [[1, 4, 7], [1, 2, 7], [1, 4, 2], [2, 4, 7], [1, 3, 7]]
+    # Without a prior (an episode's first step) the order is fixed: the last position first, unused views by id.
+    assert likely_sets([1, 4, 7], VIEWS, {}, 3) == [[1, 4, 7], [1, 4, 2], [1, 4, 3]]
+    # No more than the sets one swap away: 3 positions x 5 unused views, and the incumbent.
+    assert len(likely_sets([1, 4, 7], VIEWS, prior, 40)) == 16
+    with pytest.raises(ValueError, match="speculate_sets"):
+        likely_sets([1, 4, 7], VIEWS, prior, 0)
+
+
+def test_several_speculated_sets_need_the_eager_policy():
+    with pytest.raises(ValueError, match="speculate_sets = 2 needs unused_views = 'eager'"):
+        FusionConfig(unused_views="lazy", speculate_sets=2)
+    assert FusionConfig(unused_views="lazy", speculate_sets=1).speculate
 
 
 def _relation_reply(name: str, per_view: dict[int, tuple[float, OrientationRelation | None]]) -> AssessReply:

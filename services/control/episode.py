@@ -774,7 +774,7 @@ class EpisodeRunner:
             step.signals["relation"] = decision.relation.model_dump()
         step.vlm_calls = sum(e.calls for e in decision.evaluators)
         step.speculation, step.rounds = decision.speculation, decision.rounds
-        step.speculative_calls = decision.speculative_calls
+        step.speculative_calls, step.speculated_sets = decision.speculative_calls, decision.speculated_sets
         step.tokens = sum(e.prompt_tokens + e.completion_tokens for e in decision.evaluators)
         for name, value in decision.timings_ms.items():
             step.timings_ms[f"decide.{name}"] = value

@@ -54,7 +54,8 @@ class StepRecord(BaseModel):
     tokens: int = 0
     speculation: str = "off"  # [fusion] speculate: hit (one evaluator round), miss (asked again), off
     rounds: int = 0  # evaluator rounds on the step's critical path
-    speculative_calls: int = 0  # calls spent on a speculation that missed (in vlm_calls too)
+    speculative_calls: int = 0  # calls spent on speculated sets whose answer was not used (in vlm_calls too)
+    speculated_sets: int = 0  # [fusion] speculate_sets: the active-view sets asked speculatively
     pivot: list[dict[str, Any]] = Field(default_factory=list)  # PIVOT-style baseline: each iteration's picks
     # A policy:<name> episode: the query that gave the chunk, the action (as sent and as a TCP target), the gripper.
     policy: dict[str, Any] = Field(default_factory=dict)

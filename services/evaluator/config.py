@@ -106,7 +106,11 @@ class OracleEvaluatorConfig(ConfigModel):
         description="how each view's geometry scales the noise of each criterion (services/evaluator/perception.py)",
     )
     latency_s: float = Field(
-        0.0, ge=0, le=120, description="injected latency per call, to emulate a slow VLM"
+        0.0,
+        ge=0,
+        le=120,
+        description="injected latency per call, to emulate a slow VLM: a call takes this long, the oracle's own "
+        "computation included (longer only when that computation takes longer)",
     )
     timeout_s: float = Field(10.0, gt=0, description="fusion's deadline for one call to this evaluator")
     progress: Literal["cost_to_go", "straight"] = Field(

@@ -22,6 +22,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import os
+import time
 from typing import Protocol
 
 from services.evaluator import parsing, prompts
@@ -79,9 +80,16 @@ class OracleProvider:
     async def assess(self, request: AssessRequest) -> AssessReply:
         scene, state = await self.follower.get(request.version, request.episode_id)
         task = tasks.load_task(scene.task)
-        if self.spec.latency_s > 0:
-            await asyncio.sleep(self.spec.latency_s)
-        reply = await asyncio.to_thread(self.oracle.assess, request, task, scene, state)
+        # The injected latency stands for a VLM's time to answer: the oracle's own computation runs inside it, so
+        # that a call takes latency_s (or the computation's time when that is longer), not latency_s plus the
+        # oracle's CPU time, which a VLM behind an API would not add.
+        started = time.perf_counter()
+        try:
+            reply = await asyncio.to_thread(self.oracle.assess, request, task, scene, state)
+        finally:
+            remaining = self.spec.latency_s - (time.perf_counter() - started)
+            if remaining > 0:
+                await asyncio.sleep(remaining)
         reply.usage = Usage(calls=1)
         return reply
 

@@ -18,6 +18,7 @@ import numpy as np
 from services.fusion import equations as eq
 from services.fusion.config import FusionConfig
 from services.fusion.fuse import fuse, score_matrix
+from services.fusion.speculation import likely_sets
 from shared.errors import AGError
 from shared.imaging import compose_layout, decode_png, encode_png
 from shared.messages import (
@@ -137,48 +138,57 @@ class Decider:
         t = time.perf_counter()
         images = await self._render(request, first) if self.config.render else {}
         timings["render_ms"] = (time.perf_counter() - t) * 1000
+        decoded: dict[int, np.ndarray] = {}  # each view's pixels, decoded once for every layout of the step
 
         rank: dict[int, float] = {}
         swaps: list[tuple[int, int]] = []
         rounds = 0
-        # Speculation: the incumbent views' assessment goes out with the ranking questions. The question is the one
-        # the protocol asks when replacement keeps those views (the same images, ids, views, seed), so its answer
-        # is the protocol's answer; otherwise the new set is asked as before.
-        incumbent = list(active)
-        speculation: asyncio.Task[tuple[dict[str, AssessReply], _Ledger, bytes]] | None = None
+        # Speculation: the assessment of the sets Eq. 1's replacement is likely to keep (the incumbent first) goes
+        # out with the ranking questions. Each is the question the protocol asks when replacement keeps that set
+        # (the same images, ids, views, seed), so the answer for the set it keeps is the protocol's answer; when it
+        # keeps none of them the kept set is asked as before.
+        speculated: dict[tuple[int, ...], asyncio.Task[tuple[dict[str, AssessReply], _Ledger, bytes]]] = {}
         if not single_view and self.config.speculate:
-            speculation = asyncio.create_task(self._assess(request, incumbent, images, ids, prompt))
-        if not single_view:
-            t = time.perf_counter()
-            rank.update(await self._rank(request, first, images, prompt, ledger, id_set))
-            rounds += 1
-            if lazy:
-                prior = dict(request.view_prior)
-                active, swaps, tries = await self._lazy_replace(
-                    request, active, rank, prior, images, prompt, ledger, id_set, timings
+            prior = dict(request.view_prior)
+            count = self.config.speculate_sets if not lazy else 1
+            for views in likely_sets(active, self.views, prior, count):
+                speculated[tuple(views)] = asyncio.create_task(
+                    self._assess(request, views, images, ids, prompt, decoded)
                 )
-                rounds += tries
-            else:
-                active, swaps = eq.replace_views(active, rank, [v for v in self.views if v not in active])
-            active = [v for v in active if v in rank] or active
-            timings["rank_ms"] = (time.perf_counter() - t) * 1000
+        try:
+            if not single_view:
+                t = time.perf_counter()
+                rank.update(await self._rank(request, first, images, prompt, ledger, id_set))
+                rounds += 1
+                if lazy:
+                    prior = dict(request.view_prior)
+                    active, swaps, tries = await self._lazy_replace(
+                        request, active, rank, prior, images, prompt, ledger, id_set, timings
+                    )
+                    rounds += tries
+                else:
+                    active, swaps = eq.replace_views(active, rank, [v for v in self.views if v not in active])
+                active = [v for v in active if v in rank] or active
+                timings["rank_ms"] = (time.perf_counter() - t) * 1000
 
-        t = time.perf_counter()
-        outcome = "off"
-        spent = 0
-        if speculation is not None and active == incumbent:
-            answers, spec_ledger, layout_png = await speculation
-            ledger.merge(spec_ledger)
-            outcome = "hit"
-        else:
-            if speculation is not None:
-                outcome = "miss"
-            answers, round_ledger, layout_png = await self._assess(request, active, images, ids, prompt)
-            rounds += 1
-            ledger.merge(round_ledger)
-            if speculation is not None:
-                spent = ledger.merge((await speculation)[1], spent_only=True)
-        timings["assess_ms"] = (time.perf_counter() - t) * 1000
+            t = time.perf_counter()
+            asked = len(speculated)
+            outcome = "off" if not speculated else "hit" if tuple(active) in speculated else "miss"
+            if outcome == "hit":
+                answers, used, layout_png = await speculated.pop(tuple(active))
+            else:
+                answers, used, layout_png = await self._assess(request, active, images, ids, prompt, decoded)
+                rounds += 1
+            ledger.merge(used)
+            # The other speculative questions went out with the ranking round and end with it: wait for them so that
+            # what they cost (calls, tokens, money) is on the record, their answers and failures not part of the step.
+            spent = 0
+            for task in speculated.values():
+                spent += ledger.merge((await task)[1], spent_only=True)
+            timings["assess_ms"] = (time.perf_counter() - t) * 1000
+        finally:
+            for task in speculated.values():  # a step that failed part-way leaves no question behind
+                task.cancel()
 
         t = time.perf_counter()
         reply = self._fuse(request, ids, active, rank, swaps, answers, ledger, prompt)
@@ -186,6 +196,7 @@ class Decider:
         timings["total_ms"] = (time.perf_counter() - started) * 1000
         reply.timings_ms = timings
         reply.speculation, reply.rounds, reply.speculative_calls = outcome, rounds, spent  # type: ignore[assignment]
+        reply.speculated_sets = asked
         if self.config.render:
             reply.images = [images[v] for v in active] + [
                 ViewImage(view=LAYOUT_VIEW, png=layout_png, width=0, height=0)
@@ -199,13 +210,19 @@ class Decider:
         images: dict[int, ViewImage],
         ids: list[int],
         prompt: PromptKind,
+        decoded: dict[int, np.ndarray],
     ) -> tuple[dict[str, AssessReply], _Ledger, bytes]:
         """The assessment question about ``views`` side by side, to every evaluator: answers, bookkeeping, layout."""
-        layout_png = (
-            encode_png(compose_layout([decode_png(images[v].png) for v in views], views, ids))
-            if self.config.render
-            else b""
-        )
+        layout_png = b""
+        if self.config.render:
+            for v in views:
+                if v not in decoded:
+                    decoded[v] = decode_png(images[v].png)
+            # In a thread (OpenCV lets go of the GIL): with several speculated sets, composing and encoding their
+            # layouts on the event loop would hold back the ranking questions of the same round.
+            layout_png = await asyncio.to_thread(
+                lambda: encode_png(compose_layout([decoded[v] for v in views], views, ids))
+            )
         ledger = _Ledger(request.evaluators)
         question = _question(request, "assess", prompt, views, layout_png)
         return await self._ask_all(request.evaluators, question, ledger), ledger, layout_png

@@ -31,13 +31,15 @@ import numpy as np
 
 from services.cli.common import EXIT_OK, add_config_args, load_config, print_result, run, tool_parser
 from services.cli.supervisor import Supervisor
+from services.config import load_project_config
 from services.control.config import PlannerConfig
 from services.control.planner import ProposalSampler, schedule
+from services.evaluator.config import OracleEvaluatorConfig
 from services.fusion.decider import AskFn, Decider, RenderFn
 from shared import keys, tasks
 from shared.bus import Bus, free_tcp_port
 from shared.config import PROJECT_ROOT
-from shared.errors import AGError
+from shared.errors import AGError, ConfigError
 from shared.messages import (
     AssessReply,
     AssessRequest,
@@ -78,12 +80,54 @@ def _views_file(count: int, tmp: Path) -> Path:
     return path
 
 
+def _inline(value: Any) -> str:
+    """A TOML inline value (tables, arrays, numbers, strings, booleans): the evaluator tables go in as ``--set``."""
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{key} = {_inline(item)}" for key, item in value.items()) + "}"
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_inline(item) for item in value) + "]"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    return repr(value)
+
+
+def oracle_settings(args: argparse.Namespace) -> dict[str, Any]:
+    """What the bench's oracles perceive with: ``--noise`` over the default perception model, or the first oracle
+    evaluator of ``--evaluators-from`` (its noise, perception model and progress measure; not its seed, latency or
+    timeout, which the bench sets)."""
+    if args.evaluators_from is None:
+        return {"noise": 1.0 if args.noise is None else args.noise}
+    if args.noise is not None:
+        raise ConfigError("--noise and --evaluators-from both set the oracles' noise: give one")
+    config, _ = load_project_config(args.evaluators_from)
+    oracle = next((e for e in config.evaluators if isinstance(e, OracleEvaluatorConfig)), None)
+    if oracle is None:
+        raise ConfigError(f"--evaluators-from {args.evaluators_from}: the config has no oracle evaluator")
+    return oracle.model_dump(include={"noise", "perception", "progress"})
+
+
 def _overrides(
-    evaluators: int, latency: float, workers: int, store: Path, views: Path, count: int, noise: float
+    evaluators: int,
+    latency: float,
+    workers: int,
+    store: Path,
+    views: Path,
+    count: int,
+    oracle: dict[str, Any],
 ) -> list[str]:
     tables = ", ".join(
-        f'{{name = "o{k}", provider = "oracle", seed = {k}, noise = {noise}, latency_s = {latency}, '
-        f"timeout_s = {latency * 4 + 10}}}"
+        _inline(
+            {
+                "name": f"o{k}",
+                "provider": "oracle",
+                "seed": k,
+                **oracle,
+                "latency_s": latency,
+                "timeout_s": latency * 4 + 10,
+            }
+        )
         for k in range(1, evaluators + 1)
     )
     return [
@@ -112,7 +156,7 @@ async def _run(args: argparse.Namespace) -> dict[str, Any]:
             Path(tmp) / "episodes.sqlite",
             views_file,
             args.views,
-            args.noise,
+            oracle_settings(args),
         )
         config, path = load_config(args, overrides)
         views = list(range(1, args.views + 1))
@@ -167,6 +211,8 @@ async def _measure(
     two_rounds = fusion_config.model_copy(update={"speculate": False})
     sequential = Decider(two_rounds, views, *serialized(render_one_at_a_time, ask))
     rows = []
+    active_views = views[: fusion_config.active_views]
+    view_prior: list[tuple[int, float]] = []
     for step in range(args.steps):
         proposals = sampler.propose(np.array(state.tcp.position), schedule(PlannerConfig(), 0), None, rng)
         t = time.perf_counter()
@@ -185,7 +231,8 @@ async def _measure(
             task=task.context(0),
             segments=segments,
             evaluators=names,
-            active_views=views[: fusion_config.active_views],
+            active_views=active_views,
+            view_prior=view_prior,
             seed=args.seed,
         )
         t = time.perf_counter()
@@ -196,10 +243,21 @@ async def _measure(
         t = time.perf_counter()
         reference = await sequential.decide(request)
         sequential_s = filter_s + time.perf_counter() - t
-        if reference.chosen != parallel.chosen:
+        same_scores = len(reference.scores) == len(parallel.scores) and all(
+            a.id == b.id and math.isclose(a.score, b.score, rel_tol=1e-9, abs_tol=1e-12)
+            for a, b in zip(reference.scores, parallel.scores, strict=False)
+        )
+        if (reference.chosen, reference.active_views) != (
+            parallel.chosen,
+            parallel.active_views,
+        ) or not same_scores:
             raise AGError(
-                f"step {step}: the sequential reference chose T{reference.chosen}, the pipeline T{parallel.chosen}"
+                f"step {step}: the sequential reference (two rounds) chose T{reference.chosen} with views "
+                f"{reference.active_views}, the pipeline T{parallel.chosen} with {parallel.active_views}"
             )
+        if args.incumbents == "previous":  # as control carries them: the kept views and this step's ranks
+            active_views = parallel.active_views
+            view_prior = [(v.view, v.rank_score) for v in parallel.views if v.rank_score is not None]
         # One render round: the slowest worker renders its share of the views one after another.
         t = time.perf_counter()
         await render_one_at_a_time(request, [views[0]])
@@ -223,11 +281,21 @@ async def _measure(
                 "calls": calls,
                 "rounds": parallel.rounds,
                 "speculation": parallel.speculation,
+                "speculative_calls": parallel.speculative_calls,
+                "speculated_sets": parallel.speculated_sets,
+                "incumbent": list(request.active_views),
+                "active_views": parallel.active_views,
+                "swaps": [list(swap) for swap in parallel.replacements],
+                "ranks": {v.view: round(v.rank_score, 3) for v in parallel.views if v.rank_score is not None},
+                "rank_ms": round(parallel.timings_ms.get("rank_ms", 0.0)),
+                "assess_ms": round(parallel.timings_ms.get("assess_ms", 0.0)),
+                "render_ms": round(parallel.timings_ms.get("render_ms", 0.0)),
             }
         )
         print(
             f"step {step}: parallel {parallel_s:.2f} s, sequential {sequential_s:.2f} s, critical path {critical_s:.2f} s, "
-            f"{calls} VLM calls, {len(segments)} candidates",
+            f"{calls} VLM calls, {len(segments)} candidates, speculation {parallel.speculation} "
+            f"({request.active_views} -> {parallel.active_views})",
             file=sys.stderr,
             flush=True,
         )
@@ -236,12 +304,18 @@ async def _measure(
         for key in ("parallel_s", "sequential_s", "critical_path_s")
     }
     result["calls"] = int(statistics.median(r["calls"] for r in rows))
+    result["calls_mean"] = round(statistics.mean(r["calls"] for r in rows), 2)
+    result["speculative_calls_mean"] = round(statistics.mean(r["speculative_calls"] for r in rows), 2)
     speculated = [r for r in rows if r["speculation"] != "off"]
     result.update(
         rounds=statistics.median(r["rounds"] for r in rows),
         speculation_hit_rate=round(sum(r["speculation"] == "hit" for r in speculated) / len(speculated), 3)
         if speculated
         else None,
+        speculate_sets=fusion_config.speculate_sets if fusion_config.speculate else 0,
+        incumbents=args.incumbents,
+        oracle_noise=config.evaluators[0].noise,
+        same_decisions=True,  # every step checked above: chosen, active views and scores as the two-round protocol
         steps=len(rows),
         evaluators=len(names),
         views=len(views),
@@ -250,6 +324,8 @@ async def _measure(
         parallel_over_critical=round(result["parallel_s"] / result["critical_path_s"], 3),
         speedup_over_sequential=round(result["sequential_s"] / result["parallel_s"], 2),
         machine=f"{os.cpu_count()} cores",
+        loadavg=[round(x, 2) for x in os.getloadavg()],
+        per_step=rows,
     )
     return result
 
@@ -265,8 +341,23 @@ def main(argv: list[str], prog: str = "ag bench latency") -> int:
     parser.add_argument(
         "--noise",
         type=float,
-        default=1.0,
-        help="the oracles' perception noise: views then rank differently, as a VLM's do (0: every view alike)",
+        default=None,
+        help="the oracles' perception noise (default 1.0) over the default perception model: views then rank "
+        "differently, as a VLM's do (0: every view alike)",
+    )
+    parser.add_argument(
+        "--evaluators-from",
+        metavar="FILE",
+        help="take the oracles' noise, perception model and progress measure from the first oracle evaluator of "
+        "this config (e.g. configs/study.toml) instead of --noise",
+    )
+    parser.add_argument(
+        "--incumbents",
+        choices=("previous", "initial"),
+        default="previous",
+        help="each step's incumbent active views: previous (default, as control does: the last step's kept views, "
+        "with its view ranks as view_prior) or initial (every step starts from the initial views, no prior; the "
+        "bench's behaviour before speculate_sets)",
     )
     parser.add_argument("--workers", type=int, default=2, help="render workers")
     parser.add_argument("--steps", type=int, default=3, help="decision steps measured")
