@@ -4,6 +4,7 @@ child it started (no orphans)."""
 
 from __future__ import annotations
 
+import argparse
 import os
 import signal
 import subprocess
@@ -14,6 +15,8 @@ from pathlib import Path
 import httpx
 import pytest
 
+from services.cli.bench.latency import oracle_settings, service_overrides
+from services.config import load_project_config
 from services.control.store import EpisodeStore
 
 from .conftest import free_port, subprocess_env
@@ -210,6 +213,16 @@ def test_orphans_are_impossible_even_if_ag_is_killed(tmp_path):
             id="bench-render-no-config",
         ),
         pytest.param(["bench", "latency", "--task", "nosuch"], "nosuch", id="bench-latency-unknown-task"),
+        pytest.param(
+            ["bench", "latency", "--noise", "0.5", "--evaluators-from", "configs/study.toml"],
+            "--evaluators-from",
+            id="bench-latency-two-noise-sources",
+        ),
+        pytest.param(
+            ["bench", "latency", "--set", "fusion.speculate_sets=2", "--set", 'fusion.unused_views="lazy"'],
+            "speculate_sets",
+            id="bench-latency-speculated-sets-with-lazy",
+        ),
         pytest.param(["export", "nosuch"], "nosuch", id="export-unknown-episode"),
         pytest.param(["replay", "nosuch"], "nosuch", id="replay-unknown-episode"),
         pytest.param(["refine", "--episodes", "nosuch"], "nosuch", id="refine-unknown-episode"),
@@ -242,3 +255,20 @@ def test_every_command_has_help_naming_config_and_set(command):
         [*AG, *command, "--help"], env=subprocess_env(), capture_output=True, text=True, timeout=60
     )
     assert result.returncode == 0 and "--config" in result.stdout and "--set" in result.stdout, result.stdout
+
+
+def test_bench_latency_takes_its_oracles_perception_from_a_config(tmp_path):
+    """``--evaluators-from`` gives the bench's oracles the config's noise and perception model (and nothing else
+    of it): the tables the bench passes to the services load back as the same settings."""
+    study, _ = load_project_config("configs/study.toml")
+    args = argparse.Namespace(evaluators_from="configs/study.toml", noise=None)
+    settings = oracle_settings(args)
+    overrides = service_overrides(3, 1.0, 2, tmp_path / "s.sqlite", Path("configs/views.toml"), 8, settings)
+    config, _ = load_project_config(None, overrides)
+    assert [e.name for e in config.evaluators] == ["o1", "o2", "o3"]
+    for k, oracle in enumerate(config.evaluators, start=1):
+        assert (
+            oracle.noise == study.evaluators[0].noise == 0.5 and oracle.seed == k and oracle.latency_s == 1.0
+        )
+        assert oracle.perception == study.evaluators[0].perception
+    assert oracle_settings(argparse.Namespace(evaluators_from=None, noise=None)) == {"noise": 1.0}

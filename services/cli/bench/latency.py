@@ -108,7 +108,7 @@ def oracle_settings(args: argparse.Namespace) -> dict[str, Any]:
     return oracle.model_dump(include={"noise", "perception", "progress"})
 
 
-def _overrides(
+def service_overrides(
     evaluators: int,
     latency: float,
     workers: int,
@@ -149,7 +149,7 @@ def _overrides(
 async def _run(args: argparse.Namespace) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="ag-bench-") as tmp:
         views_file = _views_file(args.views, Path(tmp))
-        overrides = _overrides(
+        overrides = service_overrides(
             args.evaluators,
             args.vlm_latency,
             args.workers,
@@ -161,7 +161,7 @@ async def _run(args: argparse.Namespace) -> dict[str, Any]:
         config, path = load_config(args, overrides)
         views = list(range(1, args.views + 1))
         fusion_config = config.fusion
-        supervisor = Supervisor(config, path.resolve(), overrides)
+        supervisor = Supervisor(config, path.resolve(), [*overrides, *args.set])  # the services see --set too
         await supervisor.start()
         try:
             await supervisor.wait_ready(120)
