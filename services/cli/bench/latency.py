@@ -10,8 +10,14 @@ speculation). The critical path is the sum of the serial stages the two-round pr
 render round (the slowest worker's share of the views), the two VLM rounds (view ranking, then the assessment of the
 active views) and the fusion arithmetic. With ``[fusion] speculate`` the pipeline asks the incumbent views'
 assessment in the ranking round: ``rounds`` is the median number of evaluator rounds on a step's critical path and
-``speculation_hit_rate`` the share of steps whose incumbent views stayed (one round). The oracles perceive with
-``--noise`` so that views rank differently, as a VLM's do. Medians over the steps are printed.
+``speculation_hit_rate`` the share of steps whose kept views were among those speculated (one round; ``--set
+fusion.speculate_sets=K`` speculates K sets). Every step's decision (chosen candidate, active views, scores) is
+checked against the sequential two-round reference. The oracles perceive with ``--noise`` (default 1.0) over the
+default perception model so that views rank differently, as a VLM's do, or as the first oracle of
+``--evaluators-from FILE`` does (e.g. ``configs/study.toml``). Each step starts from the previous step's kept views
+with its ranks as ``view_prior`` (``--incumbents previous``, the default, as control does; before speculate_sets
+every step started from the initial views, now ``--incumbents initial``). Medians over the steps are printed, and
+with ``--json`` every step's record (``per_step``: speculation, calls, the incumbent and kept views, swaps, ranks).
 """
 
 from __future__ import annotations
