@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any, Literal
+from typing import Literal
 
 from pydantic import Field, field_validator, model_validator
 
@@ -19,18 +19,9 @@ from services.perception.config import PerceptionConfig
 from services.render.config import RenderConfig
 from services.twin.config import TwinConfig
 from shared import config as config_io
-from shared.config import ConfigModel, ZenohSettings
+from shared.config import ConfigModel, ZenohSettings, unique_names
 from shared.errors import ConfigError
 from shared.tokens import SecuritySettings
-
-
-def _unique_names(entries: list[Any], what: str) -> list[Any]:
-    """A list of named config entries whose names are unique, or the repeated names."""
-    names = [entry.name for entry in entries]
-    duplicates = sorted({n for n in names if names.count(n) > 1})
-    if duplicates:
-        raise ValueError(f"{what} names must be unique, repeated: {duplicates}")
-    return entries
 
 
 class ProjectConfig(ConfigModel):
@@ -54,12 +45,12 @@ class ProjectConfig(ConfigModel):
     @field_validator("evaluators")
     @classmethod
     def _unique_evaluators(cls, value: list[EvaluatorConfig]) -> list[EvaluatorConfig]:
-        return _unique_names(value, "evaluator")
+        return unique_names(value, "evaluator")
 
     @field_validator("policies")
     @classmethod
     def _unique_policies(cls, value: list[PolicyConfig]) -> list[PolicyConfig]:
-        return _unique_names(value, "policy")
+        return unique_names(value, "policy")
 
     @model_validator(mode="after")
     def _quorum(self) -> ProjectConfig:
@@ -72,7 +63,7 @@ class ProjectConfig(ConfigModel):
     @field_validator("perception")
     @classmethod
     def _unique_sources(cls, value: list[PerceptionConfig]) -> list[PerceptionConfig]:
-        return _unique_names(value, "perception source")
+        return unique_names(value, "perception source")
 
     @property
     def resync_enabled(self) -> bool:

@@ -32,6 +32,15 @@ class ConfigModel(BaseModel):
 T = TypeVar("T", bound=BaseModel)
 
 
+def unique_names(entries: list[Any], what: str) -> list[Any]:
+    """A list of named config entries whose names are unique, or the repeated names."""
+    names = [entry.name for entry in entries]
+    duplicates = sorted({n for n in names if names.count(n) > 1})
+    if duplicates:
+        raise ValueError(f"{what} names must be unique, repeated: {duplicates}")
+    return entries
+
+
 class ZenohSettings(ConfigModel):
     """How a service joins the Zenoh network.
 

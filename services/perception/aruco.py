@@ -1,21 +1,26 @@
-"""The ``aruco`` perception source: square fiducials on the objects, seen by a calibrated camera (OpenCV's cv2.aruco).
+"""The ``aruco`` perception source: square fiducials on the objects, seen by calibrated cameras (OpenCV's cv2.aruco).
 
-Per frame: ``cv2.aruco.ArucoDetector`` finds the markers (sub-pixel corners), ``cv2.solvePnP`` with
-``SOLVEPNP_IPPE_SQUARE`` gives each marker's pose in the camera frame from its known side, and the object's pose in
+Per frame of each camera: ``cv2.aruco.ArucoDetector`` finds the markers (in the frame enlarged ``upsample`` times,
+so that small ones are found), their corners are refined on the frame's edges, ``cv2.solvePnP`` with
+``SOLVEPNP_IPPE_SQUARE`` gives each marker's poses in the camera frame from its known side, and the object's pose in
 the world follows from the chain ``world <- Base (the robot's) <- camera (extrinsic) <- marker <- object`` (the
-marker's pose on the object is in the task file, ``[[objects]] marker``). A marker smaller than ``min_side_px`` or
-with a reprojection error over a pixel is reported with low confidence: the twin ignores it by default.
+marker's pose on the object is in the task file, ``[[objects]] marker``). A marker that two or more cameras see is
+posed from all their corners at once (``fusion.py``); one that a single camera sees keeps that camera's pose, at
+``single_view_confidence`` when the source has several cameras. A marker smaller than ``min_side_px`` or with a
+reprojection error over a pixel is reported with low confidence: the twin ignores it by default.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from services.perception.config import Extrinsic, Intrinsics, PerceptionConfig
+from services.perception.config import CameraConfig, Extrinsic, Intrinsics, PerceptionConfig
+from services.perception.fusion import View, fuse, marker_points
 from shared.errors import ConfigError
 from shared.geometry import invert, matrix_pose, matrix_to_quat, pose_matrix, quat_from_yaw
 from shared.messages import BodySpec, MarkerSpec, ObservedPose, PerceptionFrame, Pose, SceneSpec
@@ -30,9 +35,13 @@ class Detection:
     """One marker in one image: its id, its pose in the (OpenCV) camera frame, how large and how well it fits."""
 
     id: int
-    camera_marker: np.ndarray  # 4x4
+    camera_marker: (
+        np.ndarray
+    )  # 4x4, the single-view pose (IPPE's solution, the upright prior on its ambiguity)
     side_px: float
     reprojection_px: float
+    corners: np.ndarray  # 4x2, refined (pixels, cv2.aruco's order)
+    candidates: tuple[np.ndarray, ...]  # 4x4 each: IPPE's poses in the camera frame (both, when it gives two)
 
 
 def dictionary(name: str) -> cv2.aruco.Dictionary:
@@ -67,10 +76,16 @@ def camera_in_base(extrinsic: Extrinsic) -> np.ndarray:
 class ArucoDetector:
     """Finds markers in an image and estimates their poses in the camera frame."""
 
-    def __init__(self, dictionary_name: str, intrinsics: Intrinsics) -> None:
+    def __init__(self, dictionary_name: str, intrinsics: Intrinsics, upsample: int = 1) -> None:
         parameters = cv2.aruco.DetectorParameters()
         # The corners are refined here (``_refine``): the pose's accuracy is the corners' accuracy.
         parameters.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
+        # A marker's bits are read from its perspective-corrected image: 8 px per cell (default 4) and the outer 30 %
+        # of each cell ignored (default 13 %) read the blurred cells of a small marker right (measured on frames of
+        # other seeds than the bench's: 109 -> 116 of 131 facing markers found at 1x, 131 with ``upsample`` 2).
+        parameters.perspectiveRemovePixelPerCell = 8
+        parameters.perspectiveRemoveIgnoredMarginPerCell = 0.3
+        self.upsample = upsample
         self.detector = cv2.aruco.ArucoDetector(dictionary(dictionary_name), parameters)
         self.intrinsics = intrinsics
         self.camera_matrix = np.array(
@@ -95,7 +110,16 @@ class ArucoDetector:
                 f"{intrinsics.width}x{intrinsics.height}: recalibrate, or set the capture's resolution"
             )
         grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-        corners, ids, _ = self.detector.detectMarkers(grey)
+        scale = self.upsample
+        if scale > 1:
+            # The frame's information is the same; the detector's contour, threshold and bit sampling steps work in
+            # whole pixels, and on a 2-3 px cell they lose the marker (cv2.aruco has no sub-pixel detection).
+            large = cv2.resize(grey, None, fx=scale, fy=scale, interpolation=cv2.INTER_CUBIC)
+            corners, ids, _ = self.detector.detectMarkers(large)
+            # Back to the frame's pixels (pixel centres at integer coordinates in both).
+            corners = [(quad + 0.5) / scale - 0.5 for quad in corners]
+        else:
+            corners, ids, _ = self.detector.detectMarkers(grey)
         found: list[Detection] = []
         if ids is None:
             return found
@@ -104,11 +128,7 @@ class ArucoDetector:
             if side is None:
                 continue
             quad = self._refine(grey, quad)
-            half = side / 2
-            # cv2.aruco's corner order: top-left, top-right, bottom-right, bottom-left (marker frame: y up).
-            points = np.array(
-                [[-half, half, 0.0], [half, half, 0.0], [half, -half, 0.0], [-half, -half, 0.0]]
-            )
+            points = marker_points(side)
             image_points = quad.reshape(4, 2).astype(np.float64)
             count, rvecs, tvecs, errors = cv2.solvePnPGeneric(
                 points, image_points, self.camera_matrix, self.distortion, flags=cv2.SOLVEPNP_IPPE_SQUARE
@@ -125,11 +145,11 @@ class ArucoDetector:
             rvec, tvec = rvecs[best], tvecs[best]
             projected, _ = cv2.projectPoints(points, rvec, tvec, self.camera_matrix, self.distortion)
             error = float(np.linalg.norm(projected.reshape(4, 2) - image_points, axis=1).max())
-            transform = np.eye(4)
-            transform[:3, :3] = cv2.Rodrigues(rvec)[0]
-            transform[:3, 3] = tvec.ravel()
+            poses = [_matrix(rvecs[i], tvecs[i]) for i in np.argsort(np.ravel(errors))]
             side_px = float(np.linalg.norm(np.roll(image_points, 1, axis=0) - image_points, axis=1).mean())
-            found.append(Detection(int(marker_id), transform, side_px, error))
+            found.append(
+                Detection(int(marker_id), _matrix(rvec, tvec), side_px, error, image_points, tuple(poses))
+            )
         return found
 
     @staticmethod
@@ -193,21 +213,52 @@ class ArucoDetector:
         return refined.reshape(1, 4, 2).astype(np.float32)
 
 
+def _matrix(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
+    transform = np.eye(4)
+    transform[:3, :3] = cv2.Rodrigues(rvec)[0]
+    transform[:3, 3] = np.ravel(tvec)
+    return transform
+
+
+class SourceCamera:
+    """One camera of the source: its detector, its pose in the world and its ``cv2.VideoCapture``."""
+
+    def __init__(self, config: CameraConfig, source: PerceptionConfig) -> None:
+        self.config = config
+        self.detector = ArucoDetector(source.dictionary, config.intrinsics, source.upsample)
+        self.world_camera = base_in_world(source) @ camera_in_base(config.extrinsic)
+        self.capture: cv2.VideoCapture | None = None
+
+    def open(self, source_name: str) -> cv2.VideoCapture:
+        capture = self.capture
+        if capture is None or not capture.isOpened():
+            target = self.config.capture
+            capture = cv2.VideoCapture(target if isinstance(target, int) else str(target))
+            if not capture.isOpened():
+                raise ConfigError(
+                    f"perception source {source_name!r}, camera {self.config.name!r}: "
+                    f"cv2.VideoCapture cannot open {target!r}"
+                )
+            self.capture = capture
+        return capture
+
+    def close(self) -> None:
+        if self.capture is not None:
+            self.capture.release()
+            self.capture = None
+
+
 class ArucoSource:
     """Observed object poses from camera frames: the markers of the scene's bodies, through the calibration."""
 
     def __init__(self, config: PerceptionConfig) -> None:
-        if config.intrinsics is None or config.extrinsic is None:
-            raise ConfigError(
-                f"perception source {config.name!r}: an aruco source needs intrinsics and extrinsic"
-            )
+        if config.source != "aruco":
+            raise ConfigError(f"perception source {config.name!r} is a {config.source} source, not aruco")
         self.config = config
-        self.detector = ArucoDetector(config.dictionary, config.intrinsics)
-        self.world_camera = base_in_world(config) @ camera_in_base(config.extrinsic)
+        self.cameras = [SourceCamera(camera, config) for camera in config.camera_list()]
         self.markers: dict[int, tuple[str, float, np.ndarray]] = {}  # id -> (body, side, marker in body)
         self.episode_id = ""
         self._seq = 0
-        self._capture: cv2.VideoCapture | None = None
 
     def set_scene(self, scene: SceneSpec, episode_id: str = "") -> None:
         """The bodies to look for: every body of the scene that carries a marker."""
@@ -223,22 +274,50 @@ class ArucoSource:
         self.markers = markers
         self.episode_id = episode_id
 
-    def observe(self, image: np.ndarray, stamp: float) -> PerceptionFrame:
-        """The frame's observations: each known marker's body, posed in the world."""
+    def detect(self, images: Sequence[np.ndarray | None]) -> list[list[Detection]]:
+        """Each camera's detections of the scene's markers (one image per camera, None for a camera without one)."""
+        if len(images) != len(self.cameras):
+            raise ValueError(f"{len(images)} images for {len(self.cameras)} cameras")
         sizes = {marker_id: side for marker_id, (_, side, _) in self.markers.items()}
+        found = []
+        for camera, image in zip(self.cameras, images, strict=True):
+            if image is None:
+                found.append([])
+                continue
+            # Markers are printed on top faces (the default): world up, in the camera frame.
+            up = camera.world_camera[:3, :3].T @ np.array([0.0, 0.0, 1.0]) if self.config.upright else None
+            found.append(camera.detector.detect(image, sizes, up))
+        return found
+
+    def observe(self, images: Sequence[np.ndarray | None], stamp: float) -> PerceptionFrame:
+        """The observations in one frame of each camera: each known marker's body, posed in the world."""
+        return self.frame(self.detect(images), stamp)
+
+    def frame(self, detections: Sequence[Sequence[Detection]], stamp: float) -> PerceptionFrame:
+        """The observations from every camera's detections: fused where two or more cameras see a marker."""
+        seen: dict[int, list[tuple[int, Detection]]] = {}
+        for index, found in enumerate(detections):
+            for detection in found:
+                seen.setdefault(detection.id, []).append((index, detection))
         poses = []
-        # Markers are printed on top faces (the default): world up, in the camera frame.
-        up = self.world_camera[:3, :3].T @ np.array([0.0, 0.0, 1.0]) if self.config.upright else None
-        for detection in self.detector.detect(image, sizes, up):
-            body, _, marker_body = self.markers[detection.id]
-            world_body = self.world_camera @ detection.camera_marker @ invert(marker_body)
-            position, orientation = matrix_pose(world_body)
-            confident = detection.side_px >= self.config.min_side_px and detection.reprojection_px <= 1.0
+        several = len(self.cameras) > 1
+        for marker_id, sightings in sorted(seen.items()):
+            body, side, marker_body = self.markers[marker_id]
+            world_marker, confident = self._fused(side, sightings)
+            confidence = 1.0 if confident else LOW_CONFIDENCE
+            if world_marker is None:
+                # One camera (or cameras that disagree): the best-fitting single view's own pose.
+                index, detection = min(sightings, key=lambda s: s[1].reprojection_px)
+                world_marker = self.cameras[index].world_camera @ detection.camera_marker
+                confident = detection.side_px >= self.config.min_side_px and detection.reprojection_px <= 1.0
+                single = self.config.single_view_confidence if several else 1.0
+                confidence = single if confident else min(single, LOW_CONFIDENCE)
+            position, orientation = matrix_pose(world_marker @ invert(marker_body))
             poses.append(
                 ObservedPose(
                     body=body,
                     pose=Pose(position=tuple(position), orientation=tuple(orientation)),
-                    confidence=1.0 if confident else LOW_CONFIDENCE,
+                    confidence=confidence,
                 )
             )
         self._seq += 1
@@ -246,28 +325,53 @@ class ArucoSource:
             source=self.config.name, seq=self._seq, stamp=stamp, episode_id=self.episode_id, poses=poses
         )
 
-    def read(self) -> np.ndarray | None:
-        """The next frame from ``cv2.VideoCapture`` (reopened at its end: a file or image sequence loops)."""
-        capture = self._capture
-        if capture is None or not capture.isOpened():
-            source = self.config.capture
-            capture = cv2.VideoCapture(source if isinstance(source, int) else str(source))
-            if not capture.isOpened():
-                raise ConfigError(
-                    f"perception source {self.config.name!r}: cv2.VideoCapture cannot open {source!r}"
+    def _fused(
+        self, side: float, sightings: Sequence[tuple[int, Detection]]
+    ) -> tuple[np.ndarray | None, bool]:
+        """The joint pose of a marker two or more cameras see, and whether it fits them within a pixel."""
+        if len(sightings) < 2:
+            return None, False
+        views = []
+        starts = []
+        for index, detection in sightings:
+            camera = self.cameras[index]
+            views.append(
+                View(
+                    index,
+                    camera.world_camera,
+                    camera.detector.camera_matrix,
+                    camera.detector.distortion,
+                    detection.corners,
                 )
-            self._capture = capture
-        ok, image = capture.read()
-        if not ok:
-            capture.release()
-            self._capture = None
-            return None
-        return image
+            )
+            starts.extend(camera.world_camera @ pose for pose in detection.candidates)
+        fused = fuse(side, views, starts, self.config.fusion_max_error_px)
+        if fused is None:
+            return None, False
+        return fused.world_marker, fused.rms_px <= 1.0
+
+    def read(self) -> list[np.ndarray | None] | None:
+        """The next frame of every camera (``cv2.VideoCapture``, reopened at its end: a file or sequence loops).
+
+        Every camera grabs first and decodes after, so the frames are as close in time as the cameras allow.
+        None: no camera gave a frame.
+        """
+        captures = [camera.open(self.config.name) for camera in self.cameras]
+        grabbed = [capture.grab() for capture in captures]
+        images: list[np.ndarray | None] = []
+        for camera, capture, ok in zip(self.cameras, captures, grabbed, strict=True):
+            image = None
+            if ok:
+                ok, image = capture.retrieve()
+            if not ok:
+                camera.close()
+                image = None
+            images.append(image)
+        return images if any(image is not None for image in images) else None
 
     def close(self) -> None:
-        if self._capture is not None:
-            self._capture.release()
-            self._capture = None
+        for camera in self.cameras:
+            camera.close()
 
 
 def camera_rotation_quat(rotation: np.ndarray) -> tuple[float, float, float, float]:

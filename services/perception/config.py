@@ -7,7 +7,7 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
-from shared.config import ConfigModel
+from shared.config import ConfigModel, unique_names
 from shared.sim import cell
 
 Vec3 = tuple[float, float, float]
@@ -49,6 +49,18 @@ class Extrinsic(ConfigModel):
         return self
 
 
+class CameraConfig(ConfigModel):
+    """One calibrated camera of an aruco source: what to open, its intrinsics, its pose in the robot's Base frame."""
+
+    name: str = Field(pattern=r"^[a-z0-9][a-z0-9_-]*$", description="the camera's name (in logs and health)")
+    capture: str | int = Field(
+        description="what cv2.VideoCapture opens: a device index (0), a file, an image sequence "
+        "(frames/%03d.png) or a stream URL",
+    )
+    intrinsics: Intrinsics = Field(description="the camera's calibration")
+    extrinsic: Extrinsic = Field(description="the camera's pose in the robot's Base frame")
+
+
 class PerceptionConfig(ConfigModel):
     name: str = Field(pattern=r"^[a-z0-9][a-z0-9_-]*$", description="the source's name: its instance and key")
     source: Literal["sim", "aruco"] = Field(
@@ -78,6 +90,31 @@ class PerceptionConfig(ConfigModel):
     extrinsic: Extrinsic | None = Field(
         None, description="aruco: the camera's pose in the robot's Base frame"
     )
+    cameras: list[CameraConfig] = Field(
+        default_factory=list,
+        description="aruco: several calibrated cameras, instead of capture/intrinsics/extrinsic: a marker that two "
+        "or more see is posed from all their corners at once (services/perception/fusion.py)",
+    )
+    upsample: int = Field(
+        2,
+        ge=1,
+        le=4,
+        description="aruco: markers are searched for in the frame enlarged this many times (bicubic; 1: off): "
+        "the detector's thresholding and bit sampling find markers of 9-15 px a side that it misses at 1x",
+    )
+    single_view_confidence: float = Field(
+        0.4,
+        ge=0,
+        le=1,
+        description="aruco with several cameras: the confidence of a marker only one camera sees (below the "
+        "twin's resync_min_confidence by default: one small marker's depth is centimetres off at 1.5 m)",
+    )
+    fusion_max_error_px: float = Field(
+        2.0,
+        gt=0,
+        description="aruco with several cameras: a camera whose corners miss the joint pose by more than this "
+        "(pixels) is left out of it (a wrong detection, a corner on an occluding edge)",
+    )
     base_position: Vec3 = Field(cell.ROBOT_BASE, description="the robot's Base frame origin in the world, m")
     base_yaw_deg: float = Field(
         math.degrees(cell.ROBOT_BASE_YAW), description="the Base frame's rotation about world z, degrees"
@@ -95,8 +132,32 @@ class PerceptionConfig(ConfigModel):
 
     @model_validator(mode="after")
     def _aruco(self) -> PerceptionConfig:
-        if self.source == "aruco":
-            missing = [f for f in ("capture", "intrinsics", "extrinsic") if getattr(self, f) is None]
-            if missing:
-                raise ValueError(f"an aruco source needs {', '.join(missing)} (source {self.name!r})")
+        if self.source != "aruco":
+            if self.cameras:
+                raise ValueError(f"cameras: only an aruco source takes cameras (source {self.name!r})")
+            return self
+        single = [f for f in ("capture", "intrinsics", "extrinsic") if getattr(self, f) is not None]
+        if self.cameras:
+            if single:
+                raise ValueError(
+                    f"cameras: give either cameras or {', '.join(single)}, not both (source {self.name!r})"
+                )
+            unique_names(self.cameras, f"cameras: source {self.name!r}'s camera")
+            return self
+        missing = [f for f in ("capture", "intrinsics", "extrinsic") if getattr(self, f) is None]
+        if missing:
+            raise ValueError(
+                f"an aruco source needs {', '.join(missing)} (or a cameras list) (source {self.name!r})"
+            )
         return self
+
+    def camera_list(self) -> list[CameraConfig]:
+        """The aruco source's cameras: the ``cameras`` list, or the one camera of capture/intrinsics/extrinsic."""
+        if self.cameras:
+            return list(self.cameras)
+        assert self.capture is not None and self.intrinsics is not None and self.extrinsic is not None
+        return [
+            CameraConfig(
+                name="camera", capture=self.capture, intrinsics=self.intrinsics, extrinsic=self.extrinsic
+            )
+        ]

@@ -82,7 +82,7 @@ class PerceptionService(Service):
             self.aruco.episode_id = state.episode_id
 
     def _capture(self) -> PerceptionFrame | None:
-        """One capture on the worker thread: the sim's view of the world, or one camera frame."""
+        """One capture on the worker thread: the sim's view of the world, or one frame of every camera."""
         stamp = time.time()
         if self.sim is not None:
             return self.sim.capture(stamp)
@@ -90,10 +90,10 @@ class PerceptionService(Service):
             if self.aruco is not None:
                 self.aruco.read()  # keep the camera's buffer fresh while no scene is known
             return None
-        image = self.aruco.read()
-        if image is None:
+        images = self.aruco.read()
+        if images is None:
             return None
-        return self.aruco.observe(image, time.time())
+        return self.aruco.observe(images, time.time())
 
     async def _run(self) -> None:
         period = 1.0 / self.entry.rate_hz
@@ -134,4 +134,5 @@ class PerceptionService(Service):
             detail["hidden"] = ",".join(self.sim.hidden) or None
         if self.aruco is not None:
             detail["markers"] = len(self.aruco.markers)
+            detail["cameras"] = len(self.aruco.cameras)
         return detail

@@ -33,16 +33,18 @@ from services.cli.common import (
     tool_parser,
 )
 from services.perception.aruco import ArucoSource, marker_image, marker_in_body
-from services.perception.config import Extrinsic, Intrinsics, PerceptionConfig
+from services.perception.config import CameraConfig, Extrinsic, Intrinsics, PerceptionConfig
 from shared import tasks
 from shared.cameras import Camera, ViewSpec, load_views
 from shared.config import PROJECT_ROOT
 from shared.geometry import invert, matrix_to_quat, pose_matrix, quat_angle, quat_from_yaw
-from shared.messages import BodySpec, MarkerSpec, SceneSpec
+from shared.messages import BodySpec, MarkerSpec, Pose, SceneSpec
 from shared.sim.bullet import pb
+from shared.sim.shapes import half_height
 from shared.sim.world import World
 
 DICTIONARY = "DICT_4X4_50"
+CARD = 0.0005  # the marker's print above the body's face (m): drawn apart from the face, no z-fighting
 MARKER_PX, BORDER_PX = 240, 40  # texture: the black square and the white quiet zone around it
 GL_TO_CV = np.diag(
     [1.0, -1.0, -1.0, 1.0]
@@ -60,12 +62,18 @@ def marker_side(body: BodySpec) -> float | None:
 
 
 def with_markers(scene: SceneSpec) -> SceneSpec:
-    """The scene with a marker on every movable body that has a top face (ids in body order)."""
+    """The scene with a marker on every movable body that has a top face (ids in body order).
+
+    The marker is printed on a card ``CARD`` thick glued on the face, and its pose says so (as a task file would for
+    a real print): before, the quad was drawn 0.5 mm above the pose the source was given, a 0.3 px bias on every
+    corner at 1.5 m that the fused poses, accurate to a millimetre, showed as 0.9 mm of height.
+    """
     bodies, next_id = [], 0
     for body in scene.bodies:
         side = marker_side(body) if body.mass > 0 and body.joint is None else None
         if side is not None:
-            body = body.model_copy(update={"marker": MarkerSpec(id=next_id, size=side)})
+            on_card = Pose(position=(0.0, 0.0, half_height(body) + CARD), orientation=(0.0, 0.0, 0.0, 1.0))
+            body = body.model_copy(update={"marker": MarkerSpec(id=next_id, size=side, pose=on_card)})
             next_id += 1
         bodies.append(body)
     return scene.model_copy(update={"bodies": bodies})
@@ -84,16 +92,24 @@ def intrinsics_of(camera: Camera) -> Intrinsics:
     )
 
 
-def source_for(camera: Camera, base: np.ndarray) -> ArucoSource:
-    """The aruco source as a calibration of this camera would configure it."""
+def camera_config(camera: Camera, base: np.ndarray, capture: str = "unused") -> CameraConfig:
+    """A camera as its calibration would configure it: intrinsics, and its pose in the robot's Base frame."""
     camera_base = invert(base) @ invert(camera.view) @ GL_TO_CV
     q = matrix_to_quat(camera_base[:3, :3])
+    return CameraConfig(
+        name=camera.spec.name,
+        capture=capture,
+        intrinsics=intrinsics_of(camera),
+        extrinsic=Extrinsic(position=tuple(camera_base[:3, 3]), orientation=tuple(float(v) for v in q)),
+    )
+
+
+def source_for(cameras: list[Camera], base: np.ndarray) -> ArucoSource:
+    """The aruco source of a cell with these calibrated cameras."""
     config = PerceptionConfig(
         name="bench",
         source="aruco",
-        capture="unused",
-        intrinsics=intrinsics_of(camera),
-        extrinsic=Extrinsic(position=tuple(camera_base[:3, 3]), orientation=tuple(float(v) for v in q)),
+        cameras=[camera_config(camera, base) for camera in cameras],
         dictionary=DICTIONARY,
     )
     return ArucoSource(config)
@@ -124,8 +140,7 @@ class MarkedWorld:
                 normals=[[0.0, 0.0, 1.0]] * 4,
                 physicsClientId=client,
             )
-            lift = pose_matrix((0.0, 0.0, 0.0005), (0.0, 0.0, 0.0, 1.0))  # above the face: no z-fighting
-            pose = self.body_pose(body.name) @ marker_in_body(body, marker) @ lift
+            pose = self.body_pose(body.name) @ marker_in_body(body, marker)
             quad = pb.createMultiBody(
                 0,
                 -1,
@@ -202,12 +217,135 @@ LARGE_PX = 30.0
 def _large(sides: list[float], position: list[float], rotation: list[float]) -> dict[str, Any]:
     keep = np.asarray(sides) >= LARGE_PX
     if not keep.any():
-        return {"large_markers": 0}
+        return {"per_view_large_markers": 0}
     return {
-        "large_markers": int(keep.sum()),
-        "large_position_error_mm_p95": round(float(np.percentile(np.asarray(position)[keep], 95)), 2),
-        "large_rotation_error_deg_p95": round(float(np.percentile(np.asarray(rotation)[keep], 95)), 2),
+        "per_view_large_markers": int(keep.sum()),
+        "per_view_large_position_error_mm_p95": round(
+            float(np.percentile(np.asarray(position)[keep], 95)), 2
+        ),
+        "per_view_large_rotation_error_deg_p95": round(
+            float(np.percentile(np.asarray(rotation)[keep], 95)), 2
+        ),
     }
+
+
+def _stats(values: list[float], digits: int = 2) -> tuple[float | None, float | None]:
+    """Median and 95th percentile (None for no values)."""
+    if not values:
+        return None, None
+    return round(float(np.median(values)), digits), round(float(np.percentile(values, 95)), digits)
+
+
+def _errors(pose: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+    """Position (mm) and rotation (degrees) error of a 4x4 pose against the truth."""
+    position = float(np.linalg.norm(pose[:3, 3] - truth[:3, 3])) * 1000
+    rotation = math.degrees(quat_angle(matrix_to_quat(pose[:3, :3]), matrix_to_quat(truth[:3, :3])))
+    return position, rotation
+
+
+class Tally:
+    """What the bench counts: per-view detections of facing markers, and the source's per-object estimates."""
+
+    def __init__(self) -> None:
+        self.facing = self.detected = self.view_confident = 0
+        self.sides: list[float] = []
+        self.view_position: list[float] = []  # each detection's own single-view pose
+        self.view_rotation: list[float] = []
+        self.objects: dict[str, list[float]] = {"multi": [], "single": []}  # cameras that saw it: 2+, 1
+        self.object_position: dict[str, list[float]] = {"multi": [], "single": []}
+        self.object_rotation: dict[str, list[float]] = {"multi": [], "single": []}
+
+    def add_scene(
+        self,
+        marked: MarkedWorld,
+        source: ArucoSource,
+        cameras: list[Camera],
+        images: list[np.ndarray],
+        masks: list[np.ndarray],
+        max_angle: float,
+    ) -> None:
+        scene = marked.scene
+        detections = source.detect(images)
+        for index, camera in enumerate(cameras):
+            found = {d.id: d for d in detections[index]}
+            for body in scene.bodies:
+                side = marked.faces(camera, body, masks[index], max_angle)
+                if side is None or body.marker is None:
+                    continue
+                self.facing += 1
+                detection = found.get(body.marker.id)
+                if detection is None:
+                    continue
+                self.detected += 1
+                self.sides.append(side)
+                self.view_confident += (
+                    detection.side_px >= source.config.min_side_px and detection.reprojection_px <= 1.0
+                )
+                _, _, marker_body = source.markers[detection.id]
+                world_body = (
+                    source.cameras[index].world_camera @ detection.camera_marker @ invert(marker_body)
+                )
+                position, rotation = _errors(world_body, marked.body_pose(body.name))
+                self.view_position.append(position)
+                self.view_rotation.append(rotation)
+        ids = {body.name: body.marker.id for body in scene.bodies if body.marker is not None}
+        for observed in source.frame(detections, 0.0).poses:
+            seen_by = sum(any(d.id == ids[observed.body] for d in found) for found in detections)
+            kind = "multi" if seen_by >= 2 else "single"
+            position, rotation = _errors(
+                pose_matrix(observed.pose.position, observed.pose.orientation),
+                marked.body_pose(observed.body),
+            )
+            self.objects[kind].append(observed.confidence)
+            self.object_position[kind].append(position)
+            self.object_rotation[kind].append(rotation)
+
+    def result(self) -> dict[str, Any]:
+        every_position = self.object_position["multi"] + self.object_position["single"]
+        every_rotation = self.object_rotation["multi"] + self.object_rotation["single"]
+        position, rotation = _stats(every_position), _stats(every_rotation)
+        view_position, view_rotation = _stats(self.view_position), _stats(self.view_rotation)
+        result: dict[str, Any] = {
+            "detected_rate": round(self.detected / self.facing, 4) if self.facing else None,
+            "position_error_mm_p95": position[1],
+            "rotation_error_deg_p95": rotation[1],
+            "position_error_mm_median": position[0],
+            "rotation_error_deg_median": rotation[0],
+            "objects": len(every_position),
+            "objects_confident": sum(c >= 0.5 for kind in self.objects.values() for c in kind),
+        }
+        for kind in ("multi", "single"):
+            kind_position, kind_rotation = (
+                _stats(self.object_position[kind]),
+                _stats(self.object_rotation[kind]),
+            )
+            result[f"{kind}_view_objects"] = len(self.object_position[kind])
+            result[f"{kind}_view_position_error_mm_median_p95"] = list(kind_position)
+            result[f"{kind}_view_rotation_error_deg_median_p95"] = list(kind_rotation)
+        result.update(
+            {
+                "per_view_position_error_mm_median": view_position[0],
+                "per_view_position_error_mm_p95": view_position[1],
+                "per_view_rotation_error_deg_median": view_rotation[0],
+                "per_view_rotation_error_deg_p95": view_rotation[1],
+                "per_view_confident_rate": round(self.view_confident / self.facing, 4)
+                if self.facing
+                else None,
+                # The single-view errors of the markers at least LARGE_PX pixels a side (closer, or printed larger).
+                **_large(self.sides, self.view_position, self.view_rotation),
+                "marker_side_px_median": round(float(np.median(self.sides)), 1) if self.sides else None,
+                "facing": self.facing,
+                "detected": self.detected,
+                "over": {
+                    "detected_rate": "per view: markers facing the camera that its frame's detector found",
+                    "position_error_mm_p95": "per object: the source's one estimate of each body per scene, "
+                    "fused from every camera that found its marker (multi_view), else that camera's own "
+                    "(single_view)",
+                    "per_view_position_error_mm_p95": "per view: each detection's single-view pose, no fusion",
+                },
+            }
+        )
+        return result
 
 
 def measure(
@@ -219,61 +357,27 @@ def measure(
     max_angle: float,
     supersample: int = 3,
 ) -> dict[str, Any]:
-    facing = detected = confident = 0
-    sides: list[float] = []
-    position_errors: list[float] = []
-    rotation_errors: list[float] = []
+    """The views are the cell's cameras, all calibrated and all in the one aruco source."""
+    tally = Tally()
     base = pose_matrix((0.0, -0.34, 0.7), quat_from_yaw(-math.pi / 2))
+    cameras = [Camera(spec.model_copy(update={"framing": "fixed"}), width, height) for spec in views.values()]
     with tempfile.TemporaryDirectory(prefix="ag-aruco-") as tmp:
         for name in task_names:
             for seed in range(seeds):
                 scene = with_markers(tasks.load_task(name).reset(seed))
                 marked = MarkedWorld(scene, Path(tmp))
                 try:
-                    for spec in views.values():
-                        camera = Camera(spec.model_copy(update={"framing": "fixed"}), width, height)
-                        image, mask = marked.render(camera, supersample)
-                        source = source_for(camera, base)
-                        source.set_scene(scene)
-                        seen = {p.body: p for p in source.observe(image, 0.0).poses}
-                        for body in scene.bodies:
-                            side = marked.faces(camera, body, mask, max_angle)
-                            if side is None:
-                                continue
-                            facing += 1
-                            observed = seen.get(body.name)
-                            if observed is None:
-                                continue
-                            detected += 1
-                            sides.append(side)
-                            confident += observed.confidence >= 0.5
-                            truth = marked.body_pose(body.name)
-                            position_errors.append(
-                                float(np.linalg.norm(np.array(observed.pose.position) - truth[:3, 3])) * 1000
-                            )
-                            rotation_errors.append(
-                                math.degrees(
-                                    quat_angle(observed.pose.orientation, matrix_to_quat(truth[:3, :3]))
-                                )
-                            )
+                    frames = [marked.render(camera, supersample) for camera in cameras]
+                    source = source_for(cameras, base)
+                    source.set_scene(scene)
+                    tally.add_scene(
+                        marked, source, cameras, [f[0] for f in frames], [f[1] for f in frames], max_angle
+                    )
                 finally:
                     marked.close()
     return {
-        "detected_rate": round(detected / facing, 4) if facing else None,
-        "position_error_mm_p95": round(float(np.percentile(position_errors, 95)), 2)
-        if position_errors
-        else None,
-        "rotation_error_deg_p95": round(float(np.percentile(rotation_errors, 95)), 2)
-        if rotation_errors
-        else None,
-        "position_error_mm_median": round(float(np.median(position_errors)), 2) if position_errors else None,
-        "rotation_error_deg_median": round(float(np.median(rotation_errors)), 2) if rotation_errors else None,
-        "confident_rate": round(confident / facing, 4) if facing else None,
-        # The same errors for the markers at least LARGE_PX pixels a side (closer, or printed larger).
-        **_large(sides, position_errors, rotation_errors),
-        "marker_side_px_median": round(float(np.median(sides)), 1) if sides else None,
-        "facing": facing,
-        "detected": detected,
+        **tally.result(),
+        "cameras": [spec.name for spec in views.values()],
         "renders": len(task_names) * seeds * len(views),
         "resolution": f"{width}x{height}",
         "supersample": supersample,
@@ -296,6 +400,11 @@ def main(argv: list[str], prog: str) -> int:
         default=3,
         help="render at N x the resolution, averaged down to it (1: off)",
     )
+    parser.add_argument(
+        "--cameras",
+        default="all",
+        help="comma-separated view ids of the views file that are the cell's cameras, or all",
+    )
     parser.add_argument("--json", action="store_true", help="one JSON object on stdout")
     args = parser.parse_args(argv)
     if args.seeds < 1 or args.width < 64 or args.height < 64:
@@ -307,6 +416,14 @@ def main(argv: list[str], prog: str) -> int:
         for name in names:
             tasks.load_task(name)  # an unknown name fails here, with its message
         views = load_views(PROJECT_ROOT / config.render.views_file)
+        if args.cameras != "all":
+            wanted = [int(v) for v in args.cameras.split(",")]
+            unknown = [v for v in wanted if v not in views]
+            if unknown:
+                parser.error(
+                    f"--cameras: no view {unknown[0]} in {config.render.views_file} ({sorted(views)})"
+                )
+            views = {v: views[v] for v in wanted}
         result = measure(names, args.seeds, views, args.width, args.height, args.max_angle, args.supersample)
         result["targets"] = TARGETS
         print_result(result, args.json)
