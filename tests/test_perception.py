@@ -43,9 +43,10 @@ def test_the_aruco_source_recovers_a_known_pose_from_a_rendered_image(tmp_path: 
         image, _ = marked.render(camera, supersample=3)
         cv2.imwrite(str(tmp_path / "frame_000.png"), image)
         source = source_for([camera], BASE)
+        capture = str(tmp_path / "frame_%03d.png")
         source = ArucoSource(
             source.config.model_copy(
-                update={"cameras": [camera_config(camera, BASE, str(tmp_path / "frame_%03d.png"))]}
+                update={"cameras": [camera_config(camera, BASE, capture, supersample=3)]}
             )
         )
         source.set_scene(scene, "ep")
@@ -85,7 +86,7 @@ def test_the_aruco_source_fuses_far_cameras_into_a_pose_within_the_target(tmp_pa
         for i, camera in enumerate(cameras):
             image, _ = marked.render(camera, supersample=3)
             cv2.imwrite(str(tmp_path / f"cam{i}_000.png"), image)
-            configs.append(camera_config(camera, BASE, str(tmp_path / f"cam{i}_%03d.png")))
+            configs.append(camera_config(camera, BASE, str(tmp_path / f"cam{i}_%03d.png"), supersample=3))
         config = source_for(cameras, BASE).config.model_copy(update={"cameras": configs})
         source = ArucoSource(config)
         source.set_scene(scene, "ep")

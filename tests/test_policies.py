@@ -40,6 +40,7 @@ from services.control.service import ControlService
 from services.control.store import EpisodeStore
 from services.executor.config import WorkspaceBox
 from services.executor.service import ExecutorService
+from services.perception.service import PerceptionService
 from services.render.service import RenderService
 from services.twin.config import TwinConfig
 from services.twin.service import TwinService
@@ -358,9 +359,9 @@ async def _episode(client_bus, project: ProjectConfig, store: EpisodeStore, vari
     return await EpisodeRunner(client_bus, project, store, record, store.save_event).run()
 
 
-def _with_policy(tmp_path: Path, endpoint: str, **table: Any) -> ProjectConfig:
+def _with_policy(tmp_path: Path, endpoint: str, *extra: str, **table: Any) -> ProjectConfig:
     inline = ", ".join(f"{k} = {_toml(v)}" for k, v in table.items())
-    return make_config(tmp_path, endpoint, f"policies=[{{{inline}}}]")
+    return make_config(tmp_path, endpoint, f"policies=[{{{inline}}}]", *extra)
 
 
 def _toml(value: Any) -> str:
@@ -427,6 +428,55 @@ async def test_an_openpi_policy_moves_the_robot_only_as_filtered_validated_grant
     assert (
         np.linalg.norm(moved) > 0.03
     )  # four executed actions of 1.5 cm toward the goal (the fifth's state: next)
+
+
+async def test_a_policy_episode_re_registers_the_twin_before_every_chunk_and_never_inside_one(
+    start_service, client_bus, tmp_path, endpoint
+):
+    # The world's reset is 10 mm and 5 degrees off the twin's (a reality gap); the sim perception source sees it.
+    noisy = ("executor.sim.position_noise=0.01", "executor.sim.yaw_noise_deg=5")
+    start = _state()
+    tcp = WORLD_BASE.T @ (np.array(start.tcp.position) - cell.ROBOT_BASE)
+    policy = ScriptedPolicy(
+        tuple(tcp + np.array([0.04, -0.03, -0.02])), step=0.015, horizon=4, state_key="state", openpi=False
+    )
+    server = OpenVLAProtocolServer(policy)
+    await server.start()
+    project = _with_policy(
+        tmp_path,
+        endpoint,
+        *noisy,
+        name="vla",
+        provider="openvla",
+        url=server.url,
+        action="ee_delta",
+        chunk=3,
+        max_actions=5,
+        state={"state": ["tcp", "gripper"]},
+    )
+    assert project.resync_enabled and [p.source for p in project.perception] == ["sim"]
+    twin = await start_service(TwinService, "main", project)
+    await start_service(ExecutorService, "main", project)
+    await start_service(PerceptionService, "sim", project)
+    try:
+        with EpisodeStore(tmp_path / "policy.sqlite") as store:
+            record = await _episode(client_bus, project, store, "policy:vla")
+            kept = store.require(record.id)
+    finally:
+        await server.stop()
+    assert record.reason.startswith("policy vla: step limit of 5 actions"), record.reason
+    assert [s.outcome.startswith("executed action") for s in kept.steps] == [True] * 5 and policy.calls == 2
+    # Chunk 1 (steps 0-2) and chunk 2 (steps 3-4): a re-registration before each, none inside.
+    assert [bool(s.resync) for s in kept.steps] == [True, False, False, True, False]
+    first, second = kept.steps[0].resync, kept.steps[3].resync
+    assert first["corrections"] and {c["source"] for c in first["corrections"]} == {"sim"}
+    assert (
+        first["to_version"] == first["from_version"] + 1 == kept.steps[0].version
+    )  # planned on the correction
+    assert second["from_version"] > kept.steps[2].version  # the state step 2 executed to
+    assert second["frames"] > 0 and kept.steps[3].version == second["to_version"]
+    # The twin now holds the world's poses (within the source's noise and the twin's threshold).
+    assert twin.twin.version >= kept.steps[-1].version
 
 
 async def test_refused_actions_and_unusable_chunks_are_the_policys_failed_steps(

@@ -14,6 +14,11 @@ planned from a state that did not come about, is dropped: the next step asks aga
 chunk with NaN, the wrong shape, a server error or no answer within the deadline fails the step with the reason.
 ``max_failures`` such steps in a row, or ``max_actions`` actions without the task achieved, end the episode.
 
+With ``[twin] resync`` the twin re-registers from observed poses before every new chunk that follows a motion (and
+before the first), as the planner's loop does before every step (``services/control/resync.py``): the chunk is asked
+for from the corrected state, and the step records the correction. Inside a chunk it does not: the chunk's actions
+came from one observation.
+
 A policy signals no stages; the stage (which body the filter allows intended contact with) advances with every grasp
 and release the twin's gate reports. The outcome is judged as for every episode: by the simulated world where it
 can see the task, else by the twin and then a person's verdict.
@@ -33,6 +38,7 @@ from services.control.config import PolicyConfig
 from services.control.execution import execute, validate
 from services.control.policy_clients import PolicyClient, policy_client
 from services.control.records import StepRecord
+from services.control.resync import resync
 from shared import keys
 from shared.errors import AGError, PolicyError
 from shared.geometry import (
@@ -167,9 +173,20 @@ class PolicyEpisode:
         try:
             state = await runner.begin()
             stage, failures = 0, 0
+            # ``[twin] resync``: when the world last came to rest unregistered (the begin, then every executed action).
+            rest_since = time.time() if runner.config.resync_enabled else None
             for index in range(spec.max_actions):
                 if runner.aborted:
                     raise asyncio.CancelledError  # the runner ends an aborted episode and stops the robot
+                resynced: dict[str, Any] = {}
+                if rest_since is not None and self._needs_query():
+                    # Between chunks, as the planner's loop between steps: the next chunk is asked for from the
+                    # re-registered state (its rendered views show where the objects are). Never inside a chunk:
+                    # its actions were planned from one observation, and a correction under them would change it.
+                    synced = await resync(runner.bus, runner.config, record.id, state, rest_since)
+                    rest_since, state, resynced = None, synced.state, synced.record
+                    if synced.halt:
+                        return "failed", synced.halt
                 step = StepRecord(
                     index=index,
                     stage=stage,
@@ -180,6 +197,7 @@ class PolicyEpisode:
                     theta_deg=0.0,
                     version=state.version,
                     state=state.model_dump(mode="json"),
+                    resync=resynced,
                 )
                 runner.event("step_started", index, stage=stage, version=state.version)
                 started = time.perf_counter()
@@ -197,6 +215,10 @@ class PolicyEpisode:
                         )
                     continue
                 failures, state = 0, result.state
+                if runner.config.resync_enabled:
+                    rest_since = (
+                        time.time()
+                    )  # the robot is at rest: the next chunk's re-registration looks after this
                 if result.validation.grasped or result.validation.released:
                     stage = min(stage + 1, len(task.stages) - 1)
                     record.stage = stage
@@ -223,9 +245,13 @@ class PolicyEpisode:
             )
         return None
 
+    def _needs_query(self) -> bool:
+        """Whether the next step asks the policy for a new chunk (none held, or the held one used up)."""
+        return self.chunk is None or self.used >= min(len(self.chunk), self.spec.chunk)
+
     async def _step(self, step: StepRecord, state: TwinState) -> _Result:
         spec, runner = self.spec, self.runner
-        if self.chunk is None or self.used >= min(len(self.chunk), spec.chunk):
+        if self._needs_query():
             # No observation (the render workers) or no usable chunk (the server): the step fails with the reason.
             self.chunk = None
             try:

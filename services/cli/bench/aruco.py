@@ -79,37 +79,47 @@ def with_markers(scene: SceneSpec) -> SceneSpec:
     return scene.model_copy(update={"bodies": bodies})
 
 
-def intrinsics_of(camera: Camera) -> Intrinsics:
-    """The pinhole model of a PyBullet camera (pixel centres at integer coordinates, as OpenCV has them)."""
+def intrinsics_of(camera: Camera, supersample: int = 1) -> Intrinsics:
+    """The pinhole model of a PyBullet camera rendered at ``supersample`` times and averaged down, as a calibration
+    would find it (OpenCV has pixel centres at integer coordinates).
+
+    TinyRenderer samples each pixel at its corner, not its centre: its image is half a rendered pixel right of and
+    above an ideal pinhole's (measured on sponge_stacking seed 9, views 1, 2 and 6: the corners' mean offset was
+    (+0.56, -0.51) px at 1x, (+0.23, -0.25) at 2x, (+0.16, -0.16) at 3x, against 0.5, 0.25 and 0.17 predicted). A
+    calibration of the camera would put that in the principal point, so it is put there.
+    """
     f = camera.projection[1, 1] * camera.height / 2
+    shift = 0.5 / supersample
     return Intrinsics(
         fx=f,
         fy=f,
-        cx=camera.width / 2 - 0.5,
-        cy=camera.height / 2 - 0.5,
+        cx=camera.width / 2 - 0.5 + shift,
+        cy=camera.height / 2 - 0.5 - shift,
         width=camera.width,
         height=camera.height,
     )
 
 
-def camera_config(camera: Camera, base: np.ndarray, capture: str = "unused") -> CameraConfig:
+def camera_config(
+    camera: Camera, base: np.ndarray, capture: str = "unused", supersample: int = 1
+) -> CameraConfig:
     """A camera as its calibration would configure it: intrinsics, and its pose in the robot's Base frame."""
     camera_base = invert(base) @ invert(camera.view) @ GL_TO_CV
     q = matrix_to_quat(camera_base[:3, :3])
     return CameraConfig(
         name=camera.spec.name,
         capture=capture,
-        intrinsics=intrinsics_of(camera),
+        intrinsics=intrinsics_of(camera, supersample),
         extrinsic=Extrinsic(position=tuple(camera_base[:3, 3]), orientation=tuple(float(v) for v in q)),
     )
 
 
-def source_for(cameras: list[Camera], base: np.ndarray) -> ArucoSource:
-    """The aruco source of a cell with these calibrated cameras."""
+def source_for(cameras: list[Camera], base: np.ndarray, supersample: int = 1) -> ArucoSource:
+    """The aruco source of a cell with these calibrated cameras (their frames rendered at ``supersample``)."""
     config = PerceptionConfig(
         name="bench",
         source="aruco",
-        cameras=[camera_config(camera, base) for camera in cameras],
+        cameras=[camera_config(camera, base, supersample=supersample) for camera in cameras],
         dictionary=DICTIONARY,
     )
     return ArucoSource(config)
@@ -368,7 +378,7 @@ def measure(
                 marked = MarkedWorld(scene, Path(tmp))
                 try:
                     frames = [marked.render(camera, supersample) for camera in cameras]
-                    source = source_for(cameras, base)
+                    source = source_for(cameras, base, supersample)
                     source.set_scene(scene)
                     tally.add_scene(
                         marked, source, cameras, [f[0] for f in frames], [f[1] for f in frames], max_angle
