@@ -359,6 +359,25 @@ async def _episode(client_bus, project: ProjectConfig, store: EpisodeStore, vari
     return await EpisodeRunner(client_bus, project, store, record, store.save_event).run()
 
 
+async def _served(
+    client_bus, project: ProjectConfig, tmp_path: Path, server: Any, variant: str
+) -> tuple[EpisodeRecord, EpisodeRecord]:
+    """One policy episode against ``server`` (stopped after it): the record returned and the one kept in the store."""
+    try:
+        with EpisodeStore(tmp_path / "policy.sqlite") as store:
+            record = await _episode(client_bus, project, store, variant)
+            return record, store.require(record.id)
+    finally:
+        await server.stop()
+
+
+def _toward_start(offset: tuple[float, float, float]) -> tuple[np.ndarray, tuple[float, float, float]]:
+    """The base-frame TCP of sponge_stacking's reset pose, and a goal ``offset`` from it."""
+    tcp = WORLD_BASE.T @ (np.array(_state().tcp.position) - cell.ROBOT_BASE)
+    goal = tcp + np.array(offset)
+    return tcp, (float(goal[0]), float(goal[1]), float(goal[2]))
+
+
 def _with_policy(tmp_path: Path, endpoint: str, *extra: str, **table: Any) -> ProjectConfig:
     inline = ", ".join(f"{k} = {_toml(v)}" for k, v in table.items())
     return make_config(tmp_path, endpoint, f"policies=[{{{inline}}}]", *extra)
@@ -378,10 +397,8 @@ async def test_an_openpi_policy_moves_the_robot_only_as_filtered_validated_grant
     await start_service(TwinService, "main")
     await start_service(ExecutorService, "main")
     await start_service(RenderService, "w0")
-    start = _state()  # the reset pose of sponge_stacking (the base-frame TCP is about (-0.354, 0.006, 0.25))
-    tcp = WORLD_BASE.T @ (np.array(start.tcp.position) - cell.ROBOT_BASE)
-    goal = tcp + np.array([0.04, -0.03, -0.02])
-    policy = ScriptedPolicy(tuple(goal), step=0.015, horizon=4, state_key="observation/state", openpi=True)
+    tcp, goal = _toward_start((0.04, -0.03, -0.02))  # the base-frame TCP is about (-0.354, 0.006, 0.25)
+    policy = ScriptedPolicy(goal, step=0.015, horizon=4, state_key="observation/state", openpi=True)
     server = OpenPIProtocolServer(policy)
     await server.start()
     project = _with_policy(
@@ -396,12 +413,7 @@ async def test_an_openpi_policy_moves_the_robot_only_as_filtered_validated_grant
         cameras=[{"key": "observation/exterior_image_1_left", "view": 1, "width": 64, "height": 48}],
         state={"observation/state": ["tcp", "gripper"], "observation/joint_position": ["joints"]},
     )
-    try:
-        with EpisodeStore(tmp_path / "policy.sqlite") as store:
-            record = await _episode(client_bus, project, store, "policy:pi05")
-            kept = store.require(record.id)
-    finally:
-        await server.stop()
+    record, kept = await _served(client_bus, project, tmp_path, server, "policy:pi05")
     assert (
         record.status == "failed"
         and record.reason == "policy pi05: step limit of 5 actions reached, the task not achieved"
@@ -435,11 +447,8 @@ async def test_a_policy_episode_re_registers_the_twin_before_every_chunk_and_nev
 ):
     # The world's reset is 10 mm and 5 degrees off the twin's (a reality gap); the sim perception source sees it.
     noisy = ("executor.sim.position_noise=0.01", "executor.sim.yaw_noise_deg=5")
-    start = _state()
-    tcp = WORLD_BASE.T @ (np.array(start.tcp.position) - cell.ROBOT_BASE)
-    policy = ScriptedPolicy(
-        tuple(tcp + np.array([0.04, -0.03, -0.02])), step=0.015, horizon=4, state_key="state", openpi=False
-    )
+    _, goal = _toward_start((0.04, -0.03, -0.02))
+    policy = ScriptedPolicy(goal, step=0.015, horizon=4, state_key="state", openpi=False)
     server = OpenVLAProtocolServer(policy)
     await server.start()
     project = _with_policy(
@@ -458,12 +467,7 @@ async def test_a_policy_episode_re_registers_the_twin_before_every_chunk_and_nev
     twin = await start_service(TwinService, "main", project)
     await start_service(ExecutorService, "main", project)
     await start_service(PerceptionService, "sim", project)
-    try:
-        with EpisodeStore(tmp_path / "policy.sqlite") as store:
-            record = await _episode(client_bus, project, store, "policy:vla")
-            kept = store.require(record.id)
-    finally:
-        await server.stop()
+    record, kept = await _served(client_bus, project, tmp_path, server, "policy:vla")
     assert record.reason.startswith("policy vla: step limit of 5 actions"), record.reason
     assert [s.outcome.startswith("executed action") for s in kept.steps] == [True] * 5 and policy.calls == 2
     # Chunk 1 (steps 0-2) and chunk 2 (steps 3-4): a re-registration before each, none inside.
@@ -511,12 +515,7 @@ async def test_refused_actions_and_unusable_chunks_are_the_policys_failed_steps(
         max_failures=3,
         state={"state": ["tcp"]},
     )
-    try:
-        with EpisodeStore(tmp_path / "policy.sqlite") as store:
-            record = await _episode(client_bus, project, store, "policy:vla")
-            kept = store.require(record.id)
-    finally:
-        await server.stop()
+    record, kept = await _served(client_bus, project, tmp_path, server, "policy:vla")
     outcomes = [s.outcome for s in kept.steps]
     assert outcomes[0].startswith("filter refused action 0 of chunk 1 of policy vla: prefix:")
     assert outcomes[1].startswith("executed action 0 of chunk 2")
