@@ -35,9 +35,7 @@ class Detection:
     """One marker in one image: its id, its pose in the (OpenCV) camera frame, how large and how well it fits."""
 
     id: int
-    camera_marker: (
-        np.ndarray
-    )  # 4x4, the single-view pose (IPPE's solution, the upright prior on its ambiguity)
+    camera_marker: np.ndarray  # 4x4, the single-view pose (IPPE's, the upright prior on its ambiguity)
     side_px: float
     reprojection_px: float
     corners: np.ndarray  # 4x2, refined (pixels, cv2.aruco's order)
@@ -82,7 +80,8 @@ class ArucoDetector:
         parameters.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
         # A marker's bits are read from its perspective-corrected image: 8 px per cell (default 4) and the outer 30 %
         # of each cell ignored (default 13 %) read the blurred cells of a small marker right (measured on frames of
-        # other seeds than the bench's: 109 -> 116 of 131 facing markers found at 1x, 131 with ``upsample`` 2).
+        # other seeds than the bench's: 109 -> 116 of 131 facing markers found without upsampling, 131 with
+        # ``upsample`` 2).
         parameters.perspectiveRemovePixelPerCell = 8
         parameters.perspectiveRemoveIgnoredMarginPerCell = 0.3
         self.upsample = upsample
