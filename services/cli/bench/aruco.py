@@ -1,16 +1,21 @@
 """``ag bench aruco``: how well the aruco perception source recovers object poses from rendered camera frames.
 
-    ag bench aruco [--tasks all] [--seeds 3] [--width 640 --height 480] [--json]
+    ag bench aruco [--tasks all] [--seeds 3] [--cameras all] [--width 640 --height 480] [--supersample 3] [--json]
 
 Every movable body of each task's seeded scene gets a marker texture (``cv2.aruco.generateImageMarker``, a white
-quiet zone around it) on its top face: a textured quad drawn by PyBullet's own renderer (TinyRenderer), 0.5 mm above
-the face. Each scene is rendered from the eight views as written in the views file, the frames go through the aruco
-source's own detector and pose chain (intrinsics and the camera's pose in the robot's Base frame computed from the
-view, as a calibration would give them), and the recovered body poses are compared with the scene's truth.
+quiet zone around it) on its top face: a textured quad drawn by PyBullet's own renderer (TinyRenderer) on a card
+0.5 mm thick (the marker's pose says so, as a task file would). Each scene is rendered from the views as written in
+the views file (``--cameras``: which of them), and the frames go through one aruco source that has every view as a
+calibrated camera (intrinsics and the camera's pose in the robot's Base frame computed from the view, as a
+calibration would give them): its detector, its single-view pose chain and its fusion of the cameras that see a
+marker. The recovered body poses are compared with the scene's truth.
 
-``detected_rate`` counts the markers that face a camera: the printed face turned less than ``--max-angle`` degrees
-from the line of sight, the whole square inside the frame and at least 90 % of it unoccluded (PyBullet's
-segmentation mask); the errors are over every detection of those markers. A benchmark, not a test.
+``detected_rate`` is per view: of the markers that face that camera (the printed face turned less than
+``--max-angle`` degrees from the line of sight, the whole square inside the frame and at least 90 % of it unoccluded
+in PyBullet's segmentation mask), those its frame's detector found. ``position_error_mm_*`` and
+``rotation_error_deg_*`` are per object: the source's one estimate of each body it reports per scene (fused where
+two or more cameras found the marker: ``multi_view_*``, else that camera's own: ``single_view_*``).
+``per_view_*`` are the single-view poses of every per-view detection, no fusion. A benchmark, not a test.
 """
 
 from __future__ import annotations
