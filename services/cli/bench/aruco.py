@@ -432,7 +432,10 @@ def main(argv: list[str], prog: str) -> int:
             tasks.load_task(name)  # an unknown name fails here, with its message
         views = load_views(PROJECT_ROOT / config.render.views_file)
         if args.cameras != "all":
-            wanted = [int(v) for v in args.cameras.split(",")]
+            try:
+                wanted = [int(v) for v in args.cameras.split(",")]
+            except ValueError:
+                parser.error(f"--cameras: comma-separated view ids or all, not {args.cameras!r}")
             unknown = [v for v in wanted if v not in views]
             if unknown:
                 parser.error(
