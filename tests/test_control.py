@@ -14,6 +14,7 @@ import httpx
 import pytest
 from rerun.chunk import RrdReader
 
+from services.cli.bench.http_load import RawConnection
 from services.cli.supervisor import Supervisor
 from shared import keys
 from shared.messages import HealthRequest
@@ -114,6 +115,22 @@ async def test_steps_images_events_and_metrics_are_served(tmp_path):
         assert record["links"]["steps"] == f"/episodes/{episode}/steps"
         page = (await client.get(f"/episodes/{episode}/steps", params={"after": 0, "limit": 2})).json()
         assert [s["index"] for s in page] == [1, 2] and {"proposed", "feasible", "outcome"} <= page[0].keys()
+        # The summary is served from bytes cached per change of the episode: the last step as it ended, not as it
+        # was when it joined the record (its outcome and time are filled in after it executed).
+        steps = (await client.get(f"/episodes/{episode}/steps")).json()
+        assert record["last_step"] == steps[-1] and "executing" not in record["last_step"]["outcome"]
+        resource = await client.get(f"/episodes/{episode}")
+        assert resource.headers["content-type"] == "application/json" and resource.json() == record
+        unknown = await client.get("/episodes/nosuchepisode")
+        assert unknown.status_code == 404 and unknown.json()["detail"].startswith("episode_id: no episode")
+        assert (await client.get(f"/episodes/{'x' * 65}")).status_code == 422
+        # The bench's light client reads the same resource and event stream.
+        async with await RawConnection.open(client.base_url.host, client.base_url.port) as raw:
+            status, body = await raw.get(f"/episodes/{episode}")
+            assert status == 200 and json.loads(body) == record
+            seen = [0]
+            await raw.stream_events(f"/episodes/{episode}/events?live=false", asyncio.Event(), seen)
+            assert seen[0] == len(kinds)
         listed = (await client.get("/episodes")).json()
         assert listed[0]["id"] == episode and listed[0]["steps"] == 4 and listed[0]["last_step"] is None
         step = (await client.get(f"/episodes/{episode}/steps/0")).json()

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hmac
 import json
+import re
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
@@ -20,7 +21,6 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from prometheus_client import CONTENT_TYPE_LATEST
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from services.control.events import sse
 from services.control.records import (
     EpisodeOverview,
     EpisodeRecord,
@@ -45,6 +45,7 @@ if TYPE_CHECKING:
 
 DASHBOARD = Path(__file__).with_name("dashboard.html")
 EPISODE_ID = PathParam(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_-]+$")
+EPISODE_PATH_PATTERN = r"/episodes/([A-Za-z0-9_-]{1,64})"  # GET /episodes/{id} with EPISODE_ID's constraints
 _bearer = HTTPBearer(auto_error=False)
 
 
@@ -54,6 +55,34 @@ def _field_errors(exc: RequestValidationError) -> list[str]:
         location = ".".join(str(p) for p in error.get("loc", ()) if p != "body") or "body"
         messages.append(f"{location}: {error.get('msg', 'invalid')}")
     return messages
+
+
+class EpisodeReads:
+    """ASGI in front of the FastAPI app: ``GET /episodes/{id}`` of a known episode answered straight from its cached
+    bytes, everything else (an unknown id, a malformed one, any other path or method) passed on to FastAPI.
+
+    The route stays declared in FastAPI (the OpenAPI schema, the 404 and 422 answers, the same body, which it gets
+    from the same ``overview_json``). Why: dashboards poll this resource, and under ``ag bench api``'s load (100
+    event streams, 50 pollers) the middleware stack, routing and parameter handling of FastAPI were most of the
+    control process's CPU per request (py-spy, README "Under load"); this path skips them and nothing else.
+    """
+
+    _PATH = re.compile(EPISODE_PATH_PATTERN)
+
+    def __init__(self, app: FastAPI, control: ControlService) -> None:
+        self.app = app
+        self.control = control
+
+    async def __call__(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
+        if scope["type"] == "http" and scope["method"] == "GET":
+            match = self._PATH.fullmatch(scope["path"])
+            body = self.control.overview_json(match[1]) if match else None
+            if body is not None:
+                headers = [(b"content-type", b"application/json"), (b"content-length", b"%d" % len(body))]
+                await send({"type": "http.response.start", "status": 200, "headers": headers})
+                await send({"type": "http.response.body", "body": body})
+                return
+        await self.app(scope, receive, send)
 
 
 def create_app(control: ControlService) -> FastAPI:
@@ -136,13 +165,14 @@ def create_app(control: ControlService) -> FastAPI:
         return control.overviews(control.store.list(status=status, task=task, limit=limit, offset=offset))
 
     @app.get("/episodes/{episode_id}", response_model=EpisodeOverview)
-    async def get_episode(episode_id: Annotated[str, EPISODE_ID]) -> EpisodeOverview:
+    async def get_episode(episode_id: Annotated[str, EPISODE_ID]) -> Response:
         """The episode: status, who judged it, stage, counts, its last step's summary and links; its steps are
         paged at ``/episodes/{id}/steps`` and whole one at a time at ``/episodes/{id}/steps/{n}``."""
-        overview = control.overview(episode_id)
-        if overview is None:
+        # The summary's bytes, encoded once per change of the episode (overview.py): dashboards poll this.
+        body = control.overview_json(episode_id)
+        if body is None:
             raise HTTPException(404, f"episode_id: no episode {episode_id!r}")
-        return overview
+        return Response(body, media_type="application/json")
 
     @app.get("/episodes/{episode_id}/steps", response_model=list[StepSummary])
     async def list_steps(
@@ -195,12 +225,10 @@ def create_app(control: ControlService) -> FastAPI:
         record = episode_or_404(episode_id)
         running = record.status in ("pending", "running")
 
-        async def body():
-            async for event in control.hub.stream(episode_id, last_event_id or 0, live and running):
-                yield sse(event)
-
         return StreamingResponse(
-            body(), media_type="text/event-stream", headers={"Cache-Control": "no-cache"}
+            control.hub.stream(episode_id, last_event_id or 0, live and running),
+            media_type="text/event-stream",
+            headers={"Cache-Control": "no-cache"},
         )
 
     @app.post(

@@ -1,7 +1,8 @@
 """Episode events: recorded in the store, published on Zenoh, streamed to REST clients as server-sent events.
 
 An SSE client first gets every stored event of the episode after its ``Last-Event-ID``, then the live ones, and
-the stream ends after the episode's ``finished`` event, so a dashboard that reconnects misses nothing.
+the stream ends after the episode's ``finished`` event, so a dashboard that reconnects misses nothing. A live event
+is encoded once, when it is published, and the same bytes go to every listener (100 dashboards cost one encoding).
 """
 
 from __future__ import annotations
@@ -20,34 +21,38 @@ KEEPALIVE_S = 15.0
 class EventHub:
     def __init__(self, store: EpisodeStore) -> None:
         self.store = store
-        self._listeners: dict[str, set[asyncio.Queue[EpisodeEvent]]] = defaultdict(set)
+        self._listeners: dict[str, set[asyncio.Queue[tuple[EpisodeEvent, bytes]]]] = defaultdict(set)
 
     def publish(self, event: EpisodeEvent) -> None:
         self.store.save_event(event)
-        for queue in list(self._listeners.get(event.episode_id, ())):
-            queue.put_nowait(event)
+        listeners = self._listeners.get(event.episode_id)
+        if listeners:
+            encoded = sse(event)
+            for queue in list(listeners):
+                queue.put_nowait((event, encoded))
 
-    async def stream(self, episode_id: str, after: int, live: bool) -> AsyncIterator[EpisodeEvent | None]:
-        """Stored events after ``after``, then live ones until ``finished``; ``None`` is a keep-alive tick."""
-        queue: asyncio.Queue[EpisodeEvent] = asyncio.Queue()
+    async def stream(self, episode_id: str, after: int, live: bool) -> AsyncIterator[bytes]:
+        """Stored events after ``after``, then live ones until ``finished``, each as its server-sent-event text;
+        a keep-alive comment every ``KEEPALIVE_S`` without one."""
+        queue: asyncio.Queue[tuple[EpisodeEvent, bytes]] = asyncio.Queue()
         self._listeners[episode_id].add(queue)  # listen before reading the store: nothing falls in between
         try:
             last = after
             for event in self.store.events(episode_id, after):
                 last = event.seq
-                yield event
+                yield sse(event)
                 if event.kind == "finished":
                     return
             while live:
                 try:
-                    event = await asyncio.wait_for(queue.get(), KEEPALIVE_S)
+                    event, encoded = await asyncio.wait_for(queue.get(), KEEPALIVE_S)
                 except TimeoutError:
-                    yield None
+                    yield KEEPALIVE
                     continue
                 if event.seq <= last:
                     continue
                 last = event.seq
-                yield event
+                yield encoded
                 if event.kind == "finished":
                     return
         finally:
@@ -56,8 +61,9 @@ class EventHub:
                 del self._listeners[episode_id]
 
 
-def sse(event: EpisodeEvent | None) -> str:
-    if event is None:
-        return ": keep-alive\n\n"
+KEEPALIVE = b": keep-alive\n\n"
+
+
+def sse(event: EpisodeEvent) -> bytes:
     body = json.dumps({"kind": event.kind, "step": event.step, "time": event.time, "data": event.data})
-    return f"id: {event.seq}\nevent: {event.kind}\ndata: {body}\n\n"
+    return f"id: {event.seq}\nevent: {event.kind}\ndata: {body}\n\n".encode()

@@ -113,23 +113,28 @@ class StepSummary(BaseModel):
     total_ms: float
     vlm_calls: int
 
+    @staticmethod
+    def fields_of(step: StepRecord) -> dict[str, Any]:
+        """Everything of ``step`` that its summary shows (also what tells whether a cached summary is stale)."""
+        return {
+            "index": step.index,
+            "stage": step.stage,
+            "stage_name": step.stage_name,
+            "stage_step": step.stage_step,
+            "proposed": len(step.candidates),
+            "feasible": step.feasible,
+            "chosen": step.chosen,
+            "chosen_score": step.chosen_score,
+            "active_views": step.active_views,
+            "signals": step.signals,
+            "outcome": step.outcome,
+            "total_ms": step.timings_ms.get("total_ms", 0.0),
+            "vlm_calls": step.vlm_calls,
+        }
+
     @classmethod
     def of(cls, step: StepRecord) -> StepSummary:
-        return cls(
-            index=step.index,
-            stage=step.stage,
-            stage_name=step.stage_name,
-            stage_step=step.stage_step,
-            proposed=len(step.candidates),
-            feasible=step.feasible,
-            chosen=step.chosen,
-            chosen_score=step.chosen_score,
-            active_views=step.active_views,
-            signals=step.signals,
-            outcome=step.outcome,
-            total_ms=step.timings_ms.get("total_ms", 0.0),
-            vlm_calls=step.vlm_calls,
-        )
+        return cls(**cls.fields_of(step))
 
 
 class EpisodeRecord(BaseModel):

@@ -16,10 +16,11 @@ import uvicorn
 from fastapi import HTTPException
 
 from services.config import ProjectConfig
-from services.control.api import create_app
+from services.control.api import EpisodeReads, create_app
 from services.control.episode import EpisodeRunner
 from services.control.events import EventHub
 from services.control.metrics import Metrics
+from services.control.overview import OverviewCache, running_fingerprint
 from services.control.records import (
     EpisodeOverview,
     EpisodeRecord,
@@ -65,6 +66,7 @@ class ControlService(Service):
         self._server: _EmbeddedServer | None = None
         self._server_task: asyncio.Task[None] | None = None
         self.hub = EventHub(self.store)
+        self.summaries = OverviewCache()
         self.metrics = Metrics()
         self.api_token = self._api_token()
 
@@ -82,7 +84,9 @@ class ControlService(Service):
             ) from None
         self.port = sock.getsockname()[1]
         self._server = _EmbeddedServer(
-            uvicorn.Config(self.app, log_level="warning", lifespan="off", access_log=False)
+            uvicorn.Config(
+                EpisodeReads(self.app, self), log_level="warning", lifespan="off", access_log=False
+            )
         )
         self._server_task = asyncio.create_task(self._server.serve(sockets=[sock]))
         while not self._server.started:
@@ -239,6 +243,15 @@ class ControlService(Service):
         if head is None:
             return None
         return EpisodeOverview.of(head, self.store.step_count(episode_id), self.store.last_step(episode_id))
+
+    def overview_json(self, episode_id: str) -> bytes | None:
+        """``GET /episodes/{id}``'s body: the summary above, encoded again only when the episode changed."""
+        if episode_id in self.runners:
+            record = self.runners[episode_id][0].record
+            fingerprint: Any = running_fingerprint(record)
+        else:
+            fingerprint = ("stored", self.store.writes(episode_id))
+        return self.summaries.get(episode_id, fingerprint, lambda: self.overview(episode_id))
 
     def overviews(self, records: list[EpisodeRecord]) -> list[EpisodeOverview]:
         """List entries: the episodes with their step counts (no step read)."""

@@ -17,6 +17,7 @@ import json
 import sqlite3
 import threading
 import time
+from collections import defaultdict
 from pathlib import Path
 
 from services.control.records import EpisodeRecord, StepRecord
@@ -55,6 +56,9 @@ class EpisodeStore:
         path.parent.mkdir(parents=True, exist_ok=True)
         self.images.mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
+        # Writes to each episode (its record or a step) through this store object: a cached summary of a stored
+        # episode is current while this count is unchanged (the control service is the store's only writer).
+        self._writes: dict[str, int] = defaultdict(int)
         self._db = sqlite3.connect(str(path), check_same_thread=False, isolation_level=None)
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=NORMAL")
@@ -95,8 +99,12 @@ class EpisodeStore:
         return [row[0] for row in rows]
 
     # ------------------------------------------------------------------------------------------- writes
+    def writes(self, episode_id: str) -> int:
+        return self._writes.get(episode_id, 0)
+
     def save_episode(self, record: EpisodeRecord) -> None:
         with self._lock:
+            self._writes[record.id] += 1
             self._db.execute(
                 "INSERT INTO episodes (id, task, status, created_at, record) VALUES (?, ?, ?, ?, ?) "
                 "ON CONFLICT(id) DO UPDATE SET status = excluded.status, record = excluded.record",
@@ -111,6 +119,7 @@ class EpisodeStore:
 
     def save_step(self, episode_id: str, step: StepRecord) -> None:
         with self._lock:
+            self._writes[episode_id] += 1
             self._db.execute(
                 "INSERT INTO steps (episode_id, idx, record) VALUES (?, ?, ?) "
                 "ON CONFLICT(episode_id, idx) DO UPDATE SET record = excluded.record",

@@ -23,6 +23,7 @@ from typing import Any
 
 import httpx
 
+from services.cli.bench.http_load import HTTPLoadError, LoopLag, RawConnection
 from services.cli.common import (
     EXIT_FAILED,
     EXIT_OK,
@@ -40,7 +41,18 @@ from shared.errors import AGError
 P99_TARGET_MS = 250.0
 
 
-async def _listen(client: httpx.AsyncClient, path: str, stop: asyncio.Event, counts: list[int]) -> None:
+def _cpu_s(pid: int) -> float:
+    """CPU time (user + system) of a process so far, from /proc: what it cost, whatever the machine's load."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _own_cpu_s() -> float:
+    times = os.times()
+    return times.user + times.system
+
+
+async def _listen_httpx(client: httpx.AsyncClient, path: str, stop: asyncio.Event, counts: list[int]) -> None:
     events = 0
     try:
         async with client.stream("GET", path) as response:
@@ -50,10 +62,11 @@ async def _listen(client: httpx.AsyncClient, path: str, stop: asyncio.Event, cou
                     break
     except httpx.HTTPError:
         events = -1  # a broken stream counts as an error
-    counts.append(events)
+    finally:  # also when cancelled at the end of the load: the events seen still count
+        counts.append(events)
 
 
-async def _poll(
+async def _poll_httpx(
     client: httpx.AsyncClient, path: str, stop: asyncio.Event, latencies: list[float], errors: list[str]
 ) -> None:
     while not stop.is_set():
@@ -67,25 +80,74 @@ async def _poll(
         latencies.append((time.perf_counter() - started) * 1000)
 
 
-async def _measure(args: argparse.Namespace, base: str) -> dict[str, Any]:
-    limits = httpx.Limits(max_connections=args.listeners + args.pollers + 10)
-    async with httpx.AsyncClient(base_url=base, timeout=60.0, limits=limits) as client:
+async def _listen_raw(host: str, port: int, path: str, stop: asyncio.Event, counts: list[int]) -> None:
+    seen = [0]
+    try:
+        async with await RawConnection.open(host, port) as conn:
+            await conn.stream_events(path, stop, seen)
+    except (OSError, HTTPLoadError, asyncio.IncompleteReadError, ValueError):
+        seen[0] = -1  # a broken stream counts as an error
+    finally:  # also when cancelled at the end of the load: the events seen still count
+        counts.append(seen[0])
+
+
+async def _poll_raw(
+    host: str, port: int, path: str, stop: asyncio.Event, latencies: list[float], errors: list[str]
+) -> None:
+    conn: RawConnection | None = None
+    while not stop.is_set():
+        started = time.perf_counter()
+        try:
+            if conn is None:  # a new connection's handshake is part of the request that needed it
+                conn = await RawConnection.open(host, port)
+            status, _ = await conn.get(path)
+            if status != 200:
+                errors.append(f"{status}")
+        except (OSError, HTTPLoadError, asyncio.IncompleteReadError, ValueError) as exc:
+            errors.append(type(exc).__name__)
+            if conn is not None:
+                conn.close()
+            conn = None
+        latencies.append((time.perf_counter() - started) * 1000)
+    if conn is not None:
+        conn.close()
+
+
+def _load(
+    args: argparse.Namespace, client: httpx.AsyncClient, base: str, episode: str, state: dict[str, Any]
+) -> list[asyncio.Task[None]]:
+    """The listeners' and the pollers' tasks, with the chosen client."""
+    stop, counts, latencies, errors = state["stop"], state["counts"], state["latencies"], state["errors"]
+    events, resource = f"/episodes/{episode}/events", f"/episodes/{episode}"
+    if args.client == "httpx":
+        listen = [_listen_httpx(client, events, stop, counts) for _ in range(args.listeners)]
+        poll = [_poll_httpx(client, resource, stop, latencies, errors) for _ in range(args.pollers)]
+    else:
+        url = httpx.URL(base)
+        host, port = url.host, url.port or 80
+        listen = [_listen_raw(host, port, events, stop, counts) for _ in range(args.listeners)]
+        poll = [_poll_raw(host, port, resource, stop, latencies, errors) for _ in range(args.pollers)]
+    state["listeners"] = [asyncio.create_task(c) for c in listen]
+    return [asyncio.create_task(c) for c in poll]
+
+
+def _percentile(ordered: list[float], q: float) -> float | None:
+    return round(ordered[int(q * (len(ordered) - 1))], 1) if ordered else None
+
+
+async def _measure(args: argparse.Namespace, base: str, control_pid: int | None) -> dict[str, Any]:
+    async with httpx.AsyncClient(base_url=base, timeout=60.0) as client:
         response = await client.post("/episodes", json={"task": args.task, "seed": args.seed})
         if response.status_code != 201:
             raise AGError(f"POST /episodes answered {response.status_code}: {response.text}")
         episode = response.json()["id"]
-        stop = asyncio.Event()
-        counts: list[int] = []
-        latencies: list[float] = []
-        errors: list[str] = []
-        listeners = [
-            asyncio.create_task(_listen(client, f"/episodes/{episode}/events", stop, counts))
-            for _ in range(args.listeners)
-        ]
-        pollers = [
-            asyncio.create_task(_poll(client, f"/episodes/{episode}", stop, latencies, errors))
-            for _ in range(args.pollers)
-        ]
+        state: dict[str, Any] = {"stop": asyncio.Event(), "counts": [], "latencies": [], "errors": []}
+        stop: asyncio.Event = state["stop"]
+        lag = LoopLag()
+        lag_task = asyncio.create_task(lag.run(stop))
+        load_before = os.getloadavg()
+        cpu_before = (_own_cpu_s(), _cpu_s(control_pid) if control_pid else None)
+        pollers = _load(args, client, base, episode, state)
         started = time.monotonic()
         status = "running"
         while time.monotonic() - started < args.seconds and status in ("pending", "running"):
@@ -93,31 +155,47 @@ async def _measure(args: argparse.Namespace, base: str) -> dict[str, Any]:
             status = (await client.get(f"/episodes/{episode}")).json()["status"]
         elapsed = time.monotonic() - started
         stop.set()
-        await asyncio.gather(*pollers)
-        for listener in listeners:
+        await asyncio.gather(*pollers, lag_task)
+        cpu_after = (_own_cpu_s(), _cpu_s(control_pid) if control_pid else None)
+        load_after = os.getloadavg()
+        for listener in state["listeners"]:
             listener.cancel()
-        await asyncio.gather(*listeners, return_exceptions=True)
+        await asyncio.gather(*state["listeners"], return_exceptions=True)
         overview = (await client.get(f"/episodes/{episode}")).json()
         steps = (await client.get(f"/episodes/{episode}/steps", params={"limit": 1000})).json()
-    ordered = sorted(latencies)
+    latencies, counts = sorted(state["latencies"]), state["counts"]
+    lags = sorted(lag.lags_ms)
     step_times = [s["total_ms"] / 1000 for s in steps]
+    control_cpu = None if cpu_before[1] is None else cpu_after[1] - cpu_before[1]  # type: ignore[operator]
     return {
-        "get_episode_p50_ms": round(statistics.median(ordered), 1) if ordered else None,
-        "get_episode_p99_ms": round(ordered[int(0.99 * (len(ordered) - 1))], 1) if ordered else None,
-        "get_episode_max_ms": round(ordered[-1], 1) if ordered else None,
+        "client": args.client,
+        "get_episode_p50_ms": _percentile(latencies, 0.5),
+        "get_episode_p99_ms": _percentile(latencies, 0.99),
+        "get_episode_max_ms": round(latencies[-1], 1) if latencies else None,
         "requests": len(latencies),
         "requests_per_s": round(len(latencies) / max(elapsed, 1e-9), 1),
-        "errors": len(errors),
+        "errors": len(state["errors"]),
         "listeners": args.listeners,
         "pollers": args.pollers,
         "events_per_listener_median": statistics.median(counts) if counts else 0,
         "broken_streams": sum(c < 0 for c in counts),
         "seconds": round(elapsed, 1),
+        # What each side cost during the load (CPU seconds, whatever else ran): the control process (the API,
+        # the event streams and the episode loop together) and this load generator; and how late the generator's
+        # own event loop ran, the part of a latency above that is queueing in the client, not the server.
+        "control_cpu_s": None if control_cpu is None else round(control_cpu, 2),
+        "control_cpu_ms_per_request": None
+        if control_cpu is None or not latencies
+        else round(control_cpu * 1000 / len(latencies), 2),
+        "generator_cpu_s": round(cpu_after[0] - cpu_before[0], 2),
+        "generator_loop_lag_p50_ms": _percentile(lags, 0.5),
+        "generator_loop_lag_p99_ms": _percentile(lags, 0.99),
         "episode_status": overview["status"],
         "episode_steps": len(steps),
         "step_s_median": round(statistics.median(step_times), 3) if step_times else None,
         "response_bytes": len(httpx.Response(200, json=overview).content),
         "machine": f"{os.cpu_count()} cores",
+        "loadavg_1m": [round(load_before[0], 2), round(load_after[0], 2)],
     }
 
 
@@ -136,7 +214,9 @@ async def _run(args: argparse.Namespace) -> dict[str, Any]:
         try:
             await supervisor.wait_ready(120)
             port = await supervisor.control_port()
-            return await _measure(args, f"http://{config.control.host}:{port}")
+            control = next((c for c in supervisor.children if c.service == "control"), None)
+            pid = control.process.pid if control is not None and control.process is not None else None
+            return await _measure(args, f"http://{config.control.host}:{port}", pid)
         finally:
             await supervisor.stop()
 
@@ -150,6 +230,12 @@ def main(argv: list[str], prog: str = "ag bench api") -> int:
     parser.add_argument("--task", default="sponge_stacking", help="the episode's task")
     parser.add_argument("--seed", type=int, default=2, help="its reset seed")
     parser.add_argument("--no-render", action="store_true", help="oracle only: no views rendered")
+    parser.add_argument(
+        "--client",
+        choices=("raw", "httpx"),
+        default="raw",
+        help="raw: keep-alive HTTP/1.1 over asyncio streams (light); httpx: one httpx pool (the generator saturates)",
+    )
     parser.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
     args = parser.parse_args(argv)
     if args.listeners < 0 or args.pollers < 1 or not 1 <= args.seconds <= 600:
