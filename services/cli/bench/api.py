@@ -1,19 +1,28 @@
 """``ag bench api``: the REST API under dashboard-like load while an episode runs.
 
-    ag bench api [--listeners 100] [--pollers 50] [--seconds 30] [--task sponge_stacking] [--seed 2] [--json]
+    ag bench api [--listeners 100] [--pollers 50] [--seconds 30] [--task sponge_stacking] [--seed 2]
+                 [--client raw|httpx] [--json]
 
 Starts every service as ``ag up`` does, starts one episode through ``POST /episodes``, then opens ``--listeners``
 server-sent-event streams on it (``GET /episodes/{id}/events``, as many dashboards would) and runs ``--pollers``
 clients that request ``GET /episodes/{id}`` back to back for ``--seconds`` (or until the episode ends). Printed: the
-latency of those requests (p50, p99, max, ms), requests per second, errors, the events each listener received, and
-the episode's own median step time during the load with its status: the load must not slow the episode down. The
-target on a 2-core machine with 100 listeners and 50 pollers: p99 ≤ 250 ms and no errors.
+latency of those requests (p50, p99, max, ms) as each client measured it, from its request's first byte written to
+the response's last byte read; requests per second, errors, the events each listener received, and the episode's
+own median step time during the load with its status: the load must not slow the episode down (``--listeners 0
+--pollers 0`` runs the episode alone, the reference). Also what each side cost during the load: the control
+process's CPU (per request served, the event streams and the episode loop included), the generator's, each one's
+event-loop thread's time on a CPU and time waiting for one (/proc schedstat: on shared cores the latency is mostly
+that wait), how late the generator's own loop ran (its share of a latency), and the load average before and after.
+The clients are light keep-alive HTTP/1.1 connections over asyncio streams (``http_load.py``); ``--client httpx``
+uses one httpx pool instead, whose own cost on two cores is most of what it measures. The target on a 2-core
+machine with 100 listeners and 50 pollers: p99 ≤ 250 ms and no errors (exit 1 where it is missed).
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import math
 import os
 import statistics
 import tempfile
@@ -50,6 +59,22 @@ def _cpu_s(pid: int) -> float:
 def _own_cpu_s() -> float:
     times = os.times()
     return times.user + times.system
+
+
+def _sched_s(pid: int) -> tuple[float, float] | None:
+    """A process's main thread (its event loop): seconds on a CPU and seconds runnable but waiting for one, from
+    /proc's schedstat (None where the kernel does not keep it). The waiting is the machine's other work."""
+    try:
+        ran, waited, _ = Path(f"/proc/{pid}/task/{pid}/schedstat").read_text().split()
+    except (OSError, ValueError):
+        return None
+    return int(ran) / 1e9, int(waited) / 1e9
+
+
+def _sched_delta(before: tuple[float, float] | None, after: tuple[float, float] | None) -> dict[str, float]:
+    if before is None or after is None:
+        return {}
+    return {"ran_s": round(after[0] - before[0], 2), "waited_for_cpu_s": round(after[1] - before[1], 2)}
 
 
 async def _listen_httpx(client: httpx.AsyncClient, path: str, stop: asyncio.Event, counts: list[int]) -> None:
@@ -136,7 +161,9 @@ def _percentile(ordered: list[float], q: float) -> float | None:
 
 
 async def _measure(args: argparse.Namespace, base: str, control_pid: int | None) -> dict[str, Any]:
-    async with httpx.AsyncClient(base_url=base, timeout=60.0) as client:
+    # httpx's pool (one for the whole load with --client httpx) must hold every listener and poller at once.
+    limits = httpx.Limits(max_connections=args.listeners + args.pollers + 10)
+    async with httpx.AsyncClient(base_url=base, timeout=60.0, limits=limits) as client:
         response = await client.post("/episodes", json={"task": args.task, "seed": args.seed})
         if response.status_code != 201:
             raise AGError(f"POST /episodes answered {response.status_code}: {response.text}")
@@ -147,6 +174,7 @@ async def _measure(args: argparse.Namespace, base: str, control_pid: int | None)
         lag_task = asyncio.create_task(lag.run(stop))
         load_before = os.getloadavg()
         cpu_before = (_own_cpu_s(), _cpu_s(control_pid) if control_pid else None)
+        sched_before = (_sched_s(os.getpid()), _sched_s(control_pid) if control_pid else None)
         pollers = _load(args, client, base, episode, state)
         started = time.monotonic()
         status = "running"
@@ -157,6 +185,7 @@ async def _measure(args: argparse.Namespace, base: str, control_pid: int | None)
         stop.set()
         await asyncio.gather(*pollers, lag_task)
         cpu_after = (_own_cpu_s(), _cpu_s(control_pid) if control_pid else None)
+        sched_after = (_sched_s(os.getpid()), _sched_s(control_pid) if control_pid else None)
         load_after = os.getloadavg()
         for listener in state["listeners"]:
             listener.cancel()
@@ -182,12 +211,15 @@ async def _measure(args: argparse.Namespace, base: str, control_pid: int | None)
         "seconds": round(elapsed, 1),
         # What each side cost during the load (CPU seconds, whatever else ran): the control process (the API,
         # the event streams and the episode loop together) and this load generator; and how late the generator's
-        # own event loop ran, the part of a latency above that is queueing in the client, not the server.
+        # own event loop ran, the part of a latency above that is queueing in the client, not the server; and how
+        # long each side's event-loop thread ran and how long it was ready to run but waited for a CPU.
         "control_cpu_s": None if control_cpu is None else round(control_cpu, 2),
         "control_cpu_ms_per_request": None
         if control_cpu is None or not latencies
         else round(control_cpu * 1000 / len(latencies), 2),
+        "control_loop_thread": _sched_delta(sched_before[1], sched_after[1]),
         "generator_cpu_s": round(cpu_after[0] - cpu_before[0], 2),
+        "generator_loop_thread": _sched_delta(sched_before[0], sched_after[0]),
         "generator_loop_lag_p50_ms": _percentile(lags, 0.5),
         "generator_loop_lag_p99_ms": _percentile(lags, 0.99),
         "episode_status": overview["status"],
@@ -225,7 +257,12 @@ def main(argv: list[str], prog: str = "ag bench api") -> int:
     parser = tool_parser(prog, __doc__)
     add_config_args(parser)
     parser.add_argument("--listeners", type=int, default=100, help="server-sent-event streams on the episode")
-    parser.add_argument("--pollers", type=int, default=50, help="clients polling GET /episodes/{id}")
+    parser.add_argument(
+        "--pollers",
+        type=int,
+        default=50,
+        help="clients polling GET /episodes/{id} (0 with --listeners 0: no load, the episode's own step time)",
+    )
     parser.add_argument("--seconds", type=float, default=30.0, help="how long the load runs (at most)")
     parser.add_argument("--task", default="sponge_stacking", help="the episode's task")
     parser.add_argument("--seed", type=int, default=2, help="its reset seed")
@@ -238,14 +275,16 @@ def main(argv: list[str], prog: str = "ag bench api") -> int:
     )
     parser.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
     args = parser.parse_args(argv)
-    if args.listeners < 0 or args.pollers < 1 or not 1 <= args.seconds <= 600:
-        parser.error("--listeners >= 0, --pollers >= 1, --seconds 1..600")
+    if args.listeners < 0 or args.pollers < 0 or not 1 <= args.seconds <= 600:
+        parser.error("--listeners >= 0, --pollers >= 0, --seconds 1..600")
 
     def body() -> int:
         tasks.load_task(args.task)
         result = asyncio.run(_run(args))
         print_result(result, args.json)
-        met = (result["get_episode_p99_ms"] or 0) <= P99_TARGET_MS and result["errors"] == 0
+        if args.pollers == 0:  # the reference run: nothing was measured against the target
+            return EXIT_OK
+        met = (result["get_episode_p99_ms"] or math.inf) <= P99_TARGET_MS and result["errors"] == 0
         return EXIT_OK if met else EXIT_FAILED
 
     return run(prog, body)
