@@ -1,15 +1,22 @@
 """``GET /episodes/{id}``'s cached body (services/control/overview.py): encoded once per change of what it shows,
 and never stale: a running episode's loop changes its record and its last step in place, a stored episode changes
-through the store. Real records and a real SQLite store; the whole API under load is ``ag bench api``."""
+through the store; and the API's socket sends without Nagle's delays. Real records, a real SQLite store, real
+sockets; the whole API under load is ``ag bench api``."""
 
 from __future__ import annotations
 
+import asyncio
 import json
+import socket
 import time
+
+import pytest
 
 from services.control.overview import OverviewCache, running_fingerprint
 from services.control.records import EpisodeOverview, EpisodeRecord, StepRecord
+from services.control.service import listening_socket
 from services.control.store import EpisodeStore
+from shared.errors import ConfigError
 
 
 def _record() -> EpisodeRecord:
@@ -115,3 +122,37 @@ def test_the_cache_keeps_the_most_recently_read_episodes():
     assert cache.builds == 3
     _served(cache, records[0])  # the oldest was let go
     assert cache.builds == 4
+
+
+async def test_the_api_socket_answers_without_nagle_delays():
+    # asyncio turns Nagle off only on a socket whose protocol says TCP; uvicorn sends a response's head and body
+    # apart, so with Nagle on each body waited ~40 ms for the client's delayed ACK (README, "Under load").
+    sock = listening_socket("127.0.0.1", 0)
+    accepted: asyncio.Queue[asyncio.Transport] = asyncio.Queue()
+
+    class Accept(asyncio.Protocol):
+        def connection_made(self, transport: asyncio.BaseTransport) -> None:
+            accepted.put_nowait(transport)  # type: ignore[arg-type]
+
+    server = await asyncio.get_running_loop().create_server(Accept, sock=sock)
+    try:
+        _, writer = await asyncio.open_connection(*sock.getsockname())
+        transport = await asyncio.wait_for(accepted.get(), 5)
+        served = transport.get_extra_info("socket")
+        assert served.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) == 1
+        writer.close()
+        transport.close()
+    finally:
+        server.close()
+        await server.wait_closed()
+
+
+def test_a_port_in_use_is_a_config_error_naming_it():
+    sock = listening_socket("127.0.0.1", 0)
+    port = sock.getsockname()[1]
+    sock.listen()
+    try:
+        with pytest.raises(ConfigError, match=f"cannot listen on 127.0.0.1:{port}"):
+            listening_socket("127.0.0.1", port)
+    finally:
+        sock.close()

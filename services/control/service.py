@@ -51,6 +51,24 @@ class _EmbeddedServer(uvicorn.Server):
         yield
 
 
+def listening_socket(host: str, port: int) -> socket.socket:
+    """The REST API's bound socket, made here so that a port in use is a config error naming it.
+
+    Its protocol is named (``IPPROTO_TCP``, not 0): asyncio turns Nagle's algorithm off (``TCP_NODELAY``) only on
+    sockets whose ``proto`` says TCP, and uvicorn writes a response's head and body in two sends, so with Nagle on
+    every body waited for the client's delayed ACK of the head: ~40 ms on each request, whatever the load (``ag
+    bench api`` with one poller: p50 47.6 ms; services/control/README.md, "Under load").
+    """
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM, socket.IPPROTO_TCP)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as exc:
+        sock.close()
+        raise ConfigError(f"[control] cannot listen on {host}:{port}: {exc.strerror}") from None
+    return sock
+
+
 class ControlService(Service):
     name = "control"
 
@@ -73,15 +91,7 @@ class ControlService(Service):
     # ------------------------------------------------------------------------------------------ lifecycle
     async def start(self) -> None:
         self.bus.watch_alive(None, self._on_alive)
-        sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            sock.bind((self.config.control.host, self.config.control.port))
-        except OSError as exc:
-            sock.close()
-            raise ConfigError(
-                f"[control] cannot listen on {self.config.control.host}:{self.config.control.port}: {exc.strerror}"
-            ) from None
+        sock = listening_socket(self.config.control.host, self.config.control.port)
         self.port = sock.getsockname()[1]
         self._server = _EmbeddedServer(
             uvicorn.Config(
