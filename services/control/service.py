@@ -16,10 +16,11 @@ import uvicorn
 from fastapi import HTTPException
 
 from services.config import ProjectConfig
-from services.control.api import create_app
+from services.control.api import EpisodeReads, create_app
 from services.control.episode import EpisodeRunner
 from services.control.events import EventHub
 from services.control.metrics import Metrics
+from services.control.overview import OverviewCache, running_fingerprint
 from services.control.records import (
     EpisodeOverview,
     EpisodeRecord,
@@ -50,6 +51,24 @@ class _EmbeddedServer(uvicorn.Server):
         yield
 
 
+def listening_socket(host: str, port: int) -> socket.socket:
+    """The REST API's bound socket, made here so that a port in use is a config error naming it.
+
+    Its protocol is named (``IPPROTO_TCP``, not 0): asyncio turns Nagle's algorithm off (``TCP_NODELAY``) only on
+    sockets whose ``proto`` says TCP, and uvicorn writes a response's head and body in two sends, so with Nagle on
+    every body waited for the client's delayed ACK of the head: ~40 ms on each request, whatever the load (``ag
+    bench api`` with one poller: p50 47.6 ms; services/control/README.md, "Under load").
+    """
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM, socket.IPPROTO_TCP)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as exc:
+        sock.close()
+        raise ConfigError(f"[control] cannot listen on {host}:{port}: {exc.strerror}") from None
+    return sock
+
+
 class ControlService(Service):
     name = "control"
 
@@ -65,24 +84,19 @@ class ControlService(Service):
         self._server: _EmbeddedServer | None = None
         self._server_task: asyncio.Task[None] | None = None
         self.hub = EventHub(self.store)
+        self.summaries = OverviewCache()
         self.metrics = Metrics()
         self.api_token = self._api_token()
 
     # ------------------------------------------------------------------------------------------ lifecycle
     async def start(self) -> None:
         self.bus.watch_alive(None, self._on_alive)
-        sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            sock.bind((self.config.control.host, self.config.control.port))
-        except OSError as exc:
-            sock.close()
-            raise ConfigError(
-                f"[control] cannot listen on {self.config.control.host}:{self.config.control.port}: {exc.strerror}"
-            ) from None
+        sock = listening_socket(self.config.control.host, self.config.control.port)
         self.port = sock.getsockname()[1]
         self._server = _EmbeddedServer(
-            uvicorn.Config(self.app, log_level="warning", lifespan="off", access_log=False)
+            uvicorn.Config(
+                EpisodeReads(self.app, self), log_level="warning", lifespan="off", access_log=False
+            )
         )
         self._server_task = asyncio.create_task(self._server.serve(sockets=[sock]))
         while not self._server.started:
@@ -239,6 +253,15 @@ class ControlService(Service):
         if head is None:
             return None
         return EpisodeOverview.of(head, self.store.step_count(episode_id), self.store.last_step(episode_id))
+
+    def overview_json(self, episode_id: str) -> bytes | None:
+        """``GET /episodes/{id}``'s body: the summary above, encoded again only when the episode changed."""
+        if episode_id in self.runners:
+            record = self.runners[episode_id][0].record
+            fingerprint: Any = running_fingerprint(record)
+        else:
+            fingerprint = ("stored", self.store.writes(episode_id))
+        return self.summaries.get(episode_id, fingerprint, lambda: self.overview(episode_id))
 
     def overviews(self, records: list[EpisodeRecord]) -> list[EpisodeOverview]:
         """List entries: the episodes with their step counts (no step read)."""
