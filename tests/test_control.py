@@ -223,7 +223,13 @@ def test_control_refuses_to_start_without_a_token_when_auth_is_required(tmp_path
 async def test_a_control_restart_mid_episode_loses_nothing_it_recorded(tmp_path):
     async with running_system(tmp_path) as (supervisor, client, overrides):
         episode = await _start(client)
-        await episode_until(client, episode, lambda r: r["steps"] >= 4)
+        # Four segments the robot finished (a step count alone may include held steps, or one still executing).
+        await eventually(
+            lambda: _health(supervisor, "executor", "main"),
+            "four executed segments",
+            timeout=120.0,
+            until=lambda h: h.detail["executed"] >= 4,
+        )
         control = _child(supervisor, "control", "main")
         control.process.send_signal(signal.SIGKILL)
         await control.process.wait()
