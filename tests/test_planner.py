@@ -94,6 +94,25 @@ def test_the_prior_turns_away_when_every_candidate_was_bad():
     assert prior.axis[1] > best[1] + 0.3
 
 
+def test_directions_the_filter_dropped_push_the_prior_away_and_never_become_its_best():
+    """A corridor turning left: the best feasible candidate went straight on (+x), the proposals the filter dropped
+    lay ahead and to the right (a wall). Counted as the step's worst (``infeasible_penalty``) they turn the axis left
+    of straight on; without them the axis stays at +x. The paper's score-weighted sum takes none of them."""
+    origin = np.zeros(3)
+    ends = [np.array([1.0, 0.0, 0]), np.array([0.0, 1.0, 0])]
+    blocked = [np.array([1.0, -0.5, 0]), np.array([1.0, -1.0, 0]), np.array([0.7, -0.2, 0])]
+    plain = DirectionalPrior.from_scores(origin, ends, [6.0, 5.0])
+    pushed = DirectionalPrior.from_scores(origin, ends, [6.0, 5.0], blocked=blocked)
+    assert pushed.axis[1] > plain.axis[1] + 0.1 and pushed.axis[0] > 0  # turned left, still forward
+    weighted = DirectionalPrior.from_scores(origin, ends, [6.0, 5.0], rule="score_weighted", blocked=blocked)
+    assert weighted.axis == pytest.approx(
+        DirectionalPrior.from_scores(origin, ends, [6.0, 5.0], rule="score_weighted").axis
+    )
+    # However many were dropped, the best direction is a feasible candidate's: one feasible, pointing +y.
+    lone = DirectionalPrior.from_scores(origin, [np.array([0.0, 1.0, 0])], [2.0], blocked=blocked)
+    assert lone.axis[1] > 0.7
+
+
 def test_proposals_respect_lengths_and_the_sampling_box():
     sampler = ProposalSampler(CONFIG)
     origin = np.array([0.0, 0.0, 0.75])
@@ -212,7 +231,8 @@ def _literal(text: str) -> object:
 def test_every_departure_is_an_option_whose_paper_setting_is_the_paper_preset():
     rows = _departures()
     assert {"exploration", "lengths", "prior", "barren_reset", "n_min", "constrained_proposals",
-            "hold_alignment", "hold_shrink", "hold_widen", "transition_gate", "rejection_penalty"} <= set(rows)  # fmt: skip
+            "hold_alignment", "hold_shrink", "hold_widen", "transition_gate", "rejection_penalty",
+            "infeasible_penalty"} <= set(rows)  # fmt: skip
     default, _ = load_project_config(PROJECT_ROOT / "configs" / "default.toml")
     paper, _ = load_project_config(PROJECT_ROOT / "configs" / "paper.toml")
     for option, (project, literal) in rows.items():

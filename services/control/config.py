@@ -132,6 +132,13 @@ class PlannerConfig(ConfigModel):
         "step's worst (one point below the lowest score), so guidance turns away from the path the gate refused; "
         "false: the paper's text, every feasible candidate's S_j weights its direction as scored",
     )
+    infeasible_penalty: bool = Field(
+        True,
+        description="project's: the proposals the twin's filter dropped count in the next prior's score gradient as "
+        "the step's worst (one point below the lowest score), so guidance turns away from directions the twin found "
+        "blocked (a wall ahead) before its cap lies wholly in them; false: the paper's text, only the feasible "
+        "candidates' S_j weight directions (with prior = score_weighted nothing is added either way)",
+    )
     max_holds: int = Field(
         3, ge=1, description="consecutive held steps after which the best candidate proceeds anyway"
     )

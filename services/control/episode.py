@@ -631,10 +631,7 @@ class EpisodeRunner:
         chosen = next(s for s in segments if s.id == decision.chosen)
         self.event("chosen", step.index, id=decision.chosen, score=step.chosen_score, signals=step.signals)
         scores = {s.id: s.score for s in decision.scores}
-        rule = self.config.planner.prior
-        next_prior = DirectionalPrior.from_scores(
-            origin, [s.waypoints[-1] for s in segments], [scores.get(s.id, 0.0) for s in segments], rule
-        )
+        next_prior = self._prior(step, origin, segments, [scores.get(s.id, 0.0) for s in segments])
         held = self._hold(decision, progress.holds)
         if held is not None:
             step.outcome = held
@@ -652,7 +649,9 @@ class EpisodeRunner:
             # Planning resumes from the pre-validation state; guidance keeps the scores but avoids the rejected path
             # (``[planner] rejection_penalty``; off: the paper's prior from the scores as they were).
             penalise = self.config.planner.rejection_penalty
-            return Outcome("rejected", prior=self._retry_prior(origin, segments, scores, chosen, penalise))
+            return Outcome(
+                "rejected", prior=self._retry_prior(step, origin, segments, scores, chosen, penalise)
+            )
 
         # Committed before the robot moves: a crash after this line never loses a step that moved the robot.
         step.outcome = f"validated T{chosen.id}, executing"
@@ -683,7 +682,7 @@ class EpisodeRunner:
         if (
             executed.kind == "refused"
         ):  # nothing moved: plan again from where the robot is, away from that path
-            return Outcome("rejected", prior=self._retry_prior(origin, segments, scores, chosen, True))
+            return Outcome("rejected", prior=self._retry_prior(step, origin, segments, scores, chosen, True))
         if executed.kind == "halted":
             return Outcome("halted")
         if executed.kind == "missed":  # the stage goes on from the re-registered state, no transition
@@ -698,21 +697,35 @@ class EpisodeRunner:
             step.outcome += f" (released {validation.released})"
         return self._moved(chosen, validation, decision, next_prior)
 
+    def _prior(
+        self, step: StepRecord, origin: np.ndarray, segments: list[Segment], scores: list[float]
+    ) -> DirectionalPrior | None:
+        """The next step's directional prior from this step's scored segments (and, ``[planner]
+        infeasible_penalty``, the targets its filter dropped)."""
+        planner = self.config.planner
+        blocked = [np.array(c.target) for c in step.candidates if c.status == "dropped"]
+        return DirectionalPrior.from_scores(
+            origin,
+            [s.waypoints[-1] for s in segments],
+            scores,
+            planner.prior,
+            blocked if planner.infeasible_penalty else None,
+        )
+
     def _retry_prior(
         self,
+        step: StepRecord,
         origin: np.ndarray,
         segments: list[Segment],
         scores: dict[int, float],
         rejected: Segment,
         penalise: bool,
-    ) -> DirectionalPrior:
+    ) -> DirectionalPrior | None:
         """The guidance after ``rejected`` did not go: the step's scores, with the rejected one's below all others
         when ``penalise``."""
         floor = min(scores.values()) - 1.0 if penalise else 0.0
         penalised = [floor if penalise and s.id == rejected.id else scores.get(s.id, 0.0) for s in segments]
-        return DirectionalPrior.from_scores(
-            origin, [s.waypoints[-1] for s in segments], penalised, self.config.planner.prior
-        )
+        return self._prior(step, origin, segments, penalised)
 
     def _moved(
         self, chosen: Segment, validation: ValidateReply, decision: DecideReply, next_prior: DirectionalPrior

@@ -65,7 +65,13 @@ class DirectionalPrior:
         endpoints: list[np.ndarray],
         scores: list[float],
         rule: str = "best_gradient",
+        blocked: list[np.ndarray] | None = None,
     ) -> DirectionalPrior | None:
+        """``blocked``: targets of proposals the twin's filter dropped (``[planner] infeasible_penalty``); with
+        ``best_gradient`` each counts in the gradient as the step's worst (one point below the lowest score), so the
+        axis turns away from where the twin found the way blocked. The best direction is always a feasible one; the
+        paper's ``score_weighted`` sum has only positive weights and takes no blocked directions (any weight would
+        pull toward them)."""
         directions, kept = [], []
         for end, score in zip(endpoints, scores, strict=True):
             delta = np.asarray(end, dtype=np.float64) - origin
@@ -75,6 +81,15 @@ class DirectionalPrior:
                 kept.append(score)
         if not directions:
             return None
+        feasible = len(directions)
+        if blocked and rule != "score_weighted":
+            floor = min(kept) - 1.0
+            for target in blocked:
+                delta = np.asarray(target, dtype=np.float64) - origin
+                norm = float(np.linalg.norm(delta))
+                if norm > 1e-6:
+                    directions.append(delta / norm)
+                    kept.append(floor)
         d = np.array(directions)
         s = np.asarray(kept, dtype=np.float64)
         if rule == "score_weighted":
@@ -82,12 +97,13 @@ class DirectionalPrior:
             if float(np.linalg.norm(axis)) < 1e-9:
                 return None
             return cls(axis / np.linalg.norm(axis))
-        axis = d[int(np.argmax(s))].copy()
+        best = d[int(np.argmax(s[:feasible]))]
+        axis = best.copy()
         gradient = ((s - s.mean())[:, None] * d).sum(axis=0)
         if float(np.linalg.norm(gradient)) > 1e-9:
             axis += gradient / np.linalg.norm(gradient)
         if float(np.linalg.norm(axis)) < 1e-9:  # the gradient exactly opposes the best direction
-            axis = d[int(np.argmax(s))]
+            axis = best
         return cls(axis / np.linalg.norm(axis))
 
 
