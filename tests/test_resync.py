@@ -72,13 +72,7 @@ async def test_the_sim_source_re_registers_the_twin_and_the_old_grant_is_refused
     start_service, client_bus, tmp_path: Path, endpoint: str
 ):
     project = make_config(tmp_path, endpoint, *NOISY)
-    twin = await start_service(TwinService, "main", project)
-    executor = await start_service(ExecutorService, "main", project)
-    await start_service(PerceptionService, "sim", project)
-    reset = await ask(
-        client_bus, keys.TWIN_RESET, ResetRequest(episode_id="ep1", task="sponge_stacking", seed=0)
-    )
-    await ask(client_bus, keys.EXEC_BEGIN, BeginRequest(grant=reset.grant, scene=reset.scene, backend="sim"))
+    twin, executor, reset = await begun(start_service, client_bus, project)
     world = executor.backend.world
 
     def gap() -> float:  # the twin's worst body against the world's truth
@@ -122,6 +116,18 @@ async def test_the_sim_source_re_registers_the_twin_and_the_old_grant_is_refused
         client_bus, keys.EXEC_EXECUTE, ExecuteRequest(validated=fresh.validated, predicted=fresh.state)
     )
     assert moved.ok, moved.reason
+
+
+async def begun(start_service, client_bus: Bus, project):
+    """Twin, executor and the sim perception source up, a sponge_stacking episode reset and begun on the sim world."""
+    twin = await start_service(TwinService, "main", project)
+    executor = await start_service(ExecutorService, "main", project)
+    await start_service(PerceptionService, "sim", project)
+    reset = await ask(
+        client_bus, keys.TWIN_RESET, ResetRequest(episode_id="ep1", task="sponge_stacking", seed=0)
+    )
+    await ask(client_bus, keys.EXEC_BEGIN, BeginRequest(grant=reset.grant, scene=reset.scene, backend="sim"))
+    return twin, executor, reset
 
 
 def frames(source: str, body: str, pose: np.ndarray, count: int = 3, confidence: float = 0.9):
@@ -344,13 +350,7 @@ async def test_a_grasp_that_closes_on_nothing_is_retried_not_a_fault(
     told the gripper is empty, lets go and re-registers the sponge where the sim source sees it, and the executor
     takes the next grant. With ``"halt"`` the episode stops as on any divergence."""
     project = make_config(tmp_path, endpoint, f'executor.missed_grasp="{policy}"')
-    twin = await start_service(TwinService, "main", project)
-    executor = await start_service(ExecutorService, "main", project)
-    await start_service(PerceptionService, "sim", project)
-    reset = await ask(
-        client_bus, keys.TWIN_RESET, ResetRequest(episode_id="ep1", task="sponge_stacking", seed=0)
-    )
-    await ask(client_bus, keys.EXEC_BEGIN, BeginRequest(grant=reset.grant, scene=reset.scene, backend="sim"))
+    twin, executor, _ = await begun(start_service, client_bus, project)
     world = executor.backend.world
     position, orientation = world.pose("yellow_sponge")
     world.set_pose("yellow_sponge", position + np.array([0.0, 0.08, 0.0]), orientation)

@@ -343,16 +343,8 @@ class ExecutorService(Service):
                 self.episode_id,
                 request.predicted.attached,
             )
-            reply = self._reply(
-                backend,
-                False,
-                f"the grasp missed: the twin expects the gripper to hold {request.predicted.attached}, it closed on "
-                "nothing",
-                observation,
-                divergence,
-                outcome,
-                started,
-            )
+            missed_reason = "the grasp missed: " + self._closed_on_nothing(request.predicted)
+            reply = self._reply(backend, False, missed_reason, observation, divergence, outcome, started)
             reply.missed_grasp = True
             return reply
         if reason:
@@ -394,6 +386,10 @@ class ExecutorService(Service):
         """The twin validated a grasp (it predicts a held body) and the jaw closed on nothing."""
         return observation.holding is False and predicted.attached is not None
 
+    @staticmethod
+    def _closed_on_nothing(predicted: TwinState) -> str:
+        return f"the twin expects the gripper to hold {predicted.attached}, it closed on nothing"
+
     def _diverged(
         self,
         divergence: Divergence,
@@ -401,8 +397,8 @@ class ExecutorService(Service):
         predicted: TwinState,
         ignore_missed_grasp: bool = False,
     ) -> str:
-        """Why the world no longer matches the twin's committed prediction, or "" (``ignore_missed_grasp``: a jaw
-        that closed on nothing is not counted, ``[executor] missed_grasp = "retry"``)."""
+        """Why the world no longer matches the twin's committed prediction, or "" (``ignore_missed_grasp``: the
+        jaw closed on nothing and ``[executor] missed_grasp = "retry"``: that is not counted)."""
         reasons = []
         if divergence.tcp_m > self.config.divergence_tcp or divergence.objects_m > self.objects_limit:
             reasons.append(
@@ -411,14 +407,13 @@ class ExecutorService(Service):
             )
         if math.degrees(divergence.tcp_rad) > self.config.divergence_tcp_deg:
             reasons.append(f"TCP orientation {math.degrees(divergence.tcp_rad):.1f} deg")
-        missed = ignore_missed_grasp and self._missed_grasp(observation, predicted)
         if (
             observation.holding is not None
             and observation.holding != (predicted.attached is not None)
-            and not missed
+            and not ignore_missed_grasp
         ):
             reasons.append(
-                f"the twin expects the gripper to hold {predicted.attached}, it closed on nothing"
+                self._closed_on_nothing(predicted)
                 if predicted.attached is not None
                 else "the gripper holds something the twin does not expect"
             )

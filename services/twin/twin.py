@@ -517,9 +517,10 @@ class DigitalTwin:
         periods = {n: yaw_period(task, world.specs[n]) for n in poses}
         # A missed grasp: the gripper holds nothing, so the body the twin believed held is wherever it is seen.
         let_go = world.attached if request.gripper_empty else None
-        held = None if let_go is not None else world.attached
-        always = frozenset([let_go] if let_go is not None else [])
-        plan = plan_corrections(frames, poses, held, self.config, periods, always)
+        if let_go is None:
+            plan = plan_corrections(frames, poses, world.attached, self.config, periods)
+        else:
+            plan = plan_corrections(frames, poses, None, self.config, periods, always=frozenset({let_go}))
         count = sum(len(f) for f in frames.values())
         if plan.halt:
             if let_go is not None:
