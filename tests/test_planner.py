@@ -19,6 +19,7 @@ from services.control.planner import (
     motion_constraint,
     sample_cap,
     schedule,
+    step_budget,
 )
 from services.twin.twin import DigitalTwin
 from shared import tasks
@@ -283,3 +284,15 @@ def test_the_study_preset_turns_on_the_perception_noise_and_changes_nothing_else
     (oracle,) = study.evaluators
     assert oracle.provider == "oracle" and oracle.noise > 0
     assert oracle.model_dump(exclude={"noise"}) == default.evaluators[0].model_dump(exclude={"noise"})
+
+
+def test_each_task_plans_within_its_own_step_budget_unless_the_planner_caps_it() -> None:
+    """The task files' budgets (80-140 steps) govern; ``[planner] max_steps`` only lowers them (a quick run)."""
+    budgets = {name: tasks.load_task(name).max_steps for name in tasks.task_names()}
+    assert budgets["tape_stacking"] == 120 and budgets["waste_sorting"] == 140
+    default = load_project_config(PROJECT_ROOT / "configs" / "default.toml")[0].planner
+    assert default.max_steps is None
+    for budget in budgets.values():
+        assert step_budget(default, budget) == budget
+        assert step_budget(PlannerConfig(max_steps=50), budget) == min(budget, 50)
+        assert step_budget(PlannerConfig(max_steps=500), budget) == budget

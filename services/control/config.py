@@ -142,7 +142,12 @@ class PlannerConfig(ConfigModel):
     max_holds: int = Field(
         3, ge=1, description="consecutive held steps after which the best candidate proceeds anyway"
     )
-    max_steps: int = Field(80, ge=1, description="steps before an episode gives up (a task may set fewer)")
+    max_steps: int | None = Field(
+        None,
+        ge=1,
+        description="a ceiling on every task's step budget; unset: each task's own max_steps (its file's, 40 if it "
+        "sets none) is the step at which an episode gives up",
+    )
     pivot_iterations: int = Field(
         3, ge=1, le=10, description="PIVOT-style baseline: pick-refit-resample rounds per step"
     )

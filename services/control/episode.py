@@ -30,6 +30,7 @@ from services.control.planner import (
     Schedule,
     motion_constraint,
     schedule,
+    step_budget,
 )
 from services.control.policy_loop import PolicyEpisode
 from services.control.progress import InFlight, Outcome, Progress
@@ -244,7 +245,7 @@ class EpisodeRunner:
         """Plan, validate and execute steps until the episode ends; with ``[control] plan_ahead`` each step's
         planning overlaps the previous step's execution (``InFlight``)."""
         record, planner = self.record, self.config.planner
-        max_steps = min(self.task.max_steps, planner.max_steps)
+        max_steps = step_budget(planner, self.task.max_steps)
         index = -1
         while progress.planned < max_steps:
             index += 1

@@ -45,6 +45,12 @@ def schedule(config: PlannerConfig, stage_step: int) -> Schedule:
     return Schedule(count=count, radius=radius, theta=theta)
 
 
+def step_budget(config: PlannerConfig, task_budget: int) -> int:
+    """The planned steps after which an episode gives up: the task's own budget (its file's ``max_steps``), under
+    ``[planner] max_steps`` when that is set (a ceiling, e.g. for a quick run)."""
+    return task_budget if config.max_steps is None else min(task_budget, config.max_steps)
+
+
 @dataclass(frozen=True)
 class DirectionalPrior:
     """Where the next proposals point: a unit axis estimated from every scored direction of the last step.
