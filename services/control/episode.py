@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from services.config import ProjectConfig
+from services.control import rules
 from services.control.execution import execute, validate
 from services.control.planner import (
     DirectionalPrior,
@@ -41,7 +42,6 @@ from shared import keys, tasks
 from shared.bus import Bus
 from shared.errors import AGError, NoResponder, RequestTimeout
 from shared.messages import (
-    LAYOUT_VIEW,
     AbortRequest,
     BeginRequest,
     DecideReply,
@@ -544,7 +544,7 @@ class EpisodeRunner:
         step.timings_ms["decide_ms"] = (
             step.timings_ms.get("decide_ms", 0.0) + (time.perf_counter() - t) * 1000
         )
-        self._record_decision(step, decision)
+        rules.record_decision(step, decision, self.store)
         if decision.relation is not None:
             self._relation = (step.stage, decision.relation)
         self.event(
@@ -603,7 +603,7 @@ class EpisodeRunner:
         ``previous_executed``: plan-ahead, the previous step is still executing; awaited before this step validates
         (the twin is never more than one validated step ahead of the robot), and False discards this step.
         """
-        record = self.record
+        record, planner = self.record, self.config.planner
         state, active_views, view_prior = progress.state, progress.active_views, progress.view_prior
         origin = np.array(state.tcp.position)
         try:
@@ -632,8 +632,10 @@ class EpisodeRunner:
         chosen = next(s for s in segments if s.id == decision.chosen)
         self.event("chosen", step.index, id=decision.chosen, score=step.chosen_score, signals=step.signals)
         scores = {s.id: s.score for s in decision.scores}
-        next_prior = self._prior(step, origin, segments, [scores.get(s.id, 0.0) for s in segments])
-        held = self._hold(decision, progress.holds)
+        next_prior = rules.next_prior(
+            planner, step, origin, segments, [scores.get(s.id, 0.0) for s in segments]
+        )
+        held = rules.hold_reason(planner, record.variant, decision, progress.holds)
         if held is not None:
             step.outcome = held
             return Outcome("held", prior=next_prior)
@@ -649,10 +651,10 @@ class EpisodeRunner:
             step.outcome = f"validation rejected T{chosen.id}: {validation.reason}"
             # Planning resumes from the pre-validation state; guidance keeps the scores but avoids the rejected path
             # (``[planner] rejection_penalty``; off: the paper's prior from the scores as they were).
-            penalise = self.config.planner.rejection_penalty
-            return Outcome(
-                "rejected", prior=self._retry_prior(step, origin, segments, scores, chosen, penalise)
+            retry = rules.retry_prior(
+                planner, step, origin, segments, scores, chosen, planner.rejection_penalty
             )
+            return Outcome("rejected", prior=retry)
 
         # Committed before the robot moves: a crash after this line never loses a step that moved the robot.
         step.outcome = f"validated T{chosen.id}, executing"
@@ -662,7 +664,7 @@ class EpisodeRunner:
         )
         if not self.config.control.plan_ahead:
             return await execution
-        expected = self._moved(chosen, validation, decision, next_prior)
+        expected = rules.moved(planner, validation, decision, next_prior)
         expected.pending = asyncio.create_task(execution, name=f"execute-{record.id}-{step.index}")
         return expected
 
@@ -680,10 +682,10 @@ class EpisodeRunner:
     ) -> Outcome:
         """The executor runs exactly the validated segment; what the robot did decides the step's outcome."""
         executed = await execute(self, step, state, validation, f"T{chosen.id}")
-        if (
-            executed.kind == "refused"
-        ):  # nothing moved: plan again from where the robot is, away from that path
-            return Outcome("rejected", prior=self._retry_prior(step, origin, segments, scores, chosen, True))
+        if executed.kind == "refused":
+            # Nothing moved: plan again from where the robot is, away from that path.
+            retry = rules.retry_prior(self.config.planner, step, origin, segments, scores, chosen, True)
+            return Outcome("rejected", prior=retry)
         if executed.kind == "halted":
             return Outcome("halted")
         if executed.kind == "missed":  # the stage goes on from the re-registered state, no transition
@@ -696,105 +698,10 @@ class EpisodeRunner:
             step.outcome += f" (grasped {validation.grasped})"
         if validation.released:
             step.outcome += f" (released {validation.released})"
-        return self._moved(chosen, validation, decision, next_prior)
-
-    def _prior(
-        self, step: StepRecord, origin: np.ndarray, segments: list[Segment], scores: list[float]
-    ) -> DirectionalPrior | None:
-        """The next step's directional prior from this step's scored segments (and, ``[planner]
-        infeasible_penalty``, the targets its filter dropped)."""
-        planner = self.config.planner
-        blocked = [np.array(c.target) for c in step.candidates if c.status == "dropped"]
-        return DirectionalPrior.from_scores(
-            origin,
-            [s.waypoints[-1] for s in segments],
-            scores,
-            planner.prior,
-            blocked if planner.infeasible_penalty else None,
-        )
-
-    def _retry_prior(
-        self,
-        step: StepRecord,
-        origin: np.ndarray,
-        segments: list[Segment],
-        scores: dict[int, float],
-        rejected: Segment,
-        penalise: bool,
-    ) -> DirectionalPrior | None:
-        """The guidance after ``rejected`` did not go: the step's scores, with the rejected one's below all others
-        when ``penalise``."""
-        floor = min(scores.values()) - 1.0 if penalise else 0.0
-        penalised = [floor if penalise and s.id == rejected.id else scores.get(s.id, 0.0) for s in segments]
-        return self._prior(step, origin, segments, penalised)
-
-    def _moved(
-        self, chosen: Segment, validation: ValidateReply, decision: DecideReply, next_prior: DirectionalPrior
-    ) -> Outcome:
-        """Where a step leads once the robot reached its validated state."""
-        signals = decision.signals
-        transition = signals.stage_transition
-        gate = self.config.planner.transition_gate  # off: the paper's text, the signal always takes effect
-        if gate and transition and signals.gripper == "close" and validation.grasped is None:
-            transition = False  # the evaluators expected a grasp that did not happen: stay in the stage
-        if gate and transition and signals.gripper == "open" and validation.released is None:
-            transition = False
-        return Outcome(
-            "moved",
-            state=validation.state,
-            prior=next_prior,
-            transition=transition,
-            complete=signals.task_complete,
-        )
+        return rules.moved(self.config.planner, validation, decision, next_prior)
 
     def _constraint(self, step: StepRecord, state: TwinState) -> MotionConstraint | None:
         """The stage's motion constraint for the sampler (``[planner] constrained_proposals``), or None."""
         if not self.config.planner.constrained_proposals or self._scene is None:
             return None
         return motion_constraint(self.task, step.stage, self._scene, state)
-
-    def _hold(self, decision: DecideReply, holds: int) -> str | None:
-        """Why the chosen candidate is not executed (``[planner] hold_alignment``), or None when it proceeds.
-
-        The evaluators judged every candidate's task alignment; when even the chosen one moves away from the stage
-        goal, executing it would cost a step to undo. Holding keeps the state and samples again, guided by the
-        scores. After ``max_holds`` held steps in a row the best candidate proceeds (the evaluators may be wrong).
-        """
-        planner = self.config.planner
-        if planner.hold_alignment <= 0 or self.record.variant == "pivot" or holds >= planner.max_holds:
-            return None
-        signals = decision.signals
-        if signals.gripper != "none" or signals.stage_transition or signals.task_complete:
-            return None  # the evaluators expect the chosen motion to act there: it proceeds
-        chosen = next((s for s in decision.scores if s.id == decision.chosen), None)
-        if chosen is None or chosen.criteria is None or chosen.criteria[1] >= planner.hold_alignment:
-            return None
-        return (
-            f"held: the best candidate T{chosen.id} has task alignment {chosen.criteria[1]:.1f} < "
-            f"{planner.hold_alignment:g}: no candidate advances the stage"
-        )
-
-    def _record_decision(self, step: StepRecord, decision: DecideReply) -> None:
-        scores = {s.id: s.score for s in decision.scores}
-        for candidate in step.candidates:
-            candidate.score = scores.get(candidate.id)
-        step.chosen = decision.chosen
-        step.chosen_score = scores.get(decision.chosen) if decision.chosen is not None else None
-        step.active_views = decision.active_views
-        step.replacements = decision.replacements
-        step.views = [v.model_dump() for v in decision.views]
-        step.evaluators = [e.model_dump() for e in decision.evaluators]
-        step.assessments = [a.model_dump(mode="json") for a in decision.assessments]
-        step.signals = decision.signals.model_dump()
-        if decision.relation is not None:
-            step.signals["relation"] = decision.relation.model_dump()
-        step.vlm_calls = sum(e.calls for e in decision.evaluators)
-        step.speculation, step.rounds = decision.speculation, decision.rounds
-        step.speculative_calls, step.speculated_sets = decision.speculative_calls, decision.speculated_sets
-        step.tokens = sum(e.prompt_tokens + e.completion_tokens for e in decision.evaluators)
-        for name, value in decision.timings_ms.items():
-            step.timings_ms[f"decide.{name}"] = value
-        step.images = {
-            ("layout" if image.view == LAYOUT_VIEW else str(image.view)): self.store.put_image(image.png)
-            for image in decision.images
-        }
