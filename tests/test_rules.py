@@ -109,7 +109,7 @@ def test_a_rejected_candidate_turns_the_retry_prior_away_only_with_the_penalty()
 
 def test_proposals_the_filter_dropped_push_the_next_prior_away_with_infeasible_penalty() -> None:
     segments = [segment(1, (0.1, 0.0, 0.0)), segment(2, (0.0, 0.1, 0.0))]
-    scores = [7.0, 6.0]
+    scores = {1: 7.0, 2: 6.0}
     blocked = step((0.1, -0.1, 0.0), (0.1, -0.05, 0.0))  # a wall toward -y
     plain = rules.next_prior(PlannerConfig(infeasible_penalty=False), blocked, ORIGIN, segments, scores)
     penalised = rules.next_prior(PlannerConfig(), blocked, ORIGIN, segments, scores)

@@ -632,9 +632,7 @@ class EpisodeRunner:
         chosen = next(s for s in segments if s.id == decision.chosen)
         self.event("chosen", step.index, id=decision.chosen, score=step.chosen_score, signals=step.signals)
         scores = {s.id: s.score for s in decision.scores}
-        next_prior = rules.next_prior(
-            planner, step, origin, segments, [scores.get(s.id, 0.0) for s in segments]
-        )
+        next_prior = rules.next_prior(planner, step, origin, segments, scores)
         held = rules.hold_reason(planner, record.variant, decision, progress.holds)
         if held is not None:
             step.outcome = held

@@ -219,9 +219,8 @@ class PolicyEpisode:
                     continue
                 failures, state = 0, result.state
                 if runner.config.resync_enabled:
-                    rest_since = (
-                        time.time()
-                    )  # the robot is at rest: the next chunk's re-registration looks after this
+                    # The robot is at rest: the next chunk's re-registration looks after this.
+                    rest_since = time.time()
                 if result.validation.grasped or result.validation.released:
                     stage = min(stage + 1, len(task.stages) - 1)
                     record.stage = stage

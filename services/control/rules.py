@@ -1,8 +1,9 @@
 """The loop's rules between a step's decision and the next step (``EpisodeRunner._step`` applies them): the next
 step's directional prior, whether the best candidate is held, whether a transition signal takes effect, and what a
-step's record keeps of the decision. Pure functions of the config and the step's data, so each rule reads on its
-own; every departure from the paper's text here is a ``[planner]`` option (services/control/README.md,
-"Departures from the paper's method")."""
+step's record keeps of the decision. Functions of the config and the step's data, with no state of their own
+(``record_decision`` alone writes: the step's images, to the store), so each rule reads on its own; every departure
+from the paper's text here is a ``[planner]`` option (services/control/README.md, "Departures from the paper's
+method")."""
 
 from __future__ import annotations
 
@@ -17,15 +18,19 @@ from shared.messages import LAYOUT_VIEW, DecideReply, Segment, ValidateReply
 
 
 def next_prior(
-    planner: PlannerConfig, step: StepRecord, origin: np.ndarray, segments: list[Segment], scores: list[float]
+    planner: PlannerConfig,
+    step: StepRecord,
+    origin: np.ndarray,
+    segments: list[Segment],
+    scores: dict[int, float],
 ) -> DirectionalPrior | None:
-    """The next step's directional prior from this step's scored segments (and, ``[planner]
-    infeasible_penalty``, the targets its filter dropped)."""
+    """The next step's directional prior from this step's scored segments (S_j by id; a segment without a score
+    counts as 0) and, ``[planner] infeasible_penalty``, the targets its filter dropped."""
     blocked = [np.array(c.target) for c in step.candidates if c.status == "dropped"]
     return DirectionalPrior.from_scores(
         origin,
         [s.waypoints[-1] for s in segments],
-        scores,
+        [scores.get(s.id, 0.0) for s in segments],
         planner.prior,
         blocked if planner.infeasible_penalty else None,
     )
@@ -42,9 +47,9 @@ def retry_prior(
 ) -> DirectionalPrior | None:
     """The guidance after ``rejected`` did not go: the step's scores, with the rejected one's below all others
     when ``penalise``."""
-    floor = min(scores.values()) - 1.0 if penalise else 0.0
-    penalised = [floor if penalise and s.id == rejected.id else scores.get(s.id, 0.0) for s in segments]
-    return next_prior(planner, step, origin, segments, penalised)
+    if penalise:
+        scores = {**scores, rejected.id: min(scores.values()) - 1.0}
+    return next_prior(planner, step, origin, segments, scores)
 
 
 def hold_reason(planner: PlannerConfig, variant: str, decision: DecideReply, holds: int) -> str | None:

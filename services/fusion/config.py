@@ -41,8 +41,8 @@ class FusionConfig(ConfigModel):
         1,
         ge=1,
         le=16,
-        description="active-view sets whose assessment is asked speculatively (with speculate; more than 1 only with eager unused_views): 1 the "
-        "incumbent; K > 1 also the K - 1 sets one swap away most likely by the previous step's view ranks "
+        description="active-view sets whose assessment is asked speculatively (with speculate; more than 1 only "
+        "with eager unused_views): 1 the incumbent; K > 1 also the K - 1 sets one swap away most likely by the previous step's view ranks "
         "(services/fusion/speculation.py). Each set costs one call per evaluator; the unused ones are spent",
     )
     quorum: int = Field(1, ge=1, description="evaluators with valid answers needed for a decision")

@@ -148,8 +148,8 @@ class Decider:
         # (the same images, ids, views, seed), so the answer for the set it keeps is the protocol's answer; when it
         # keeps none of them the kept set is asked as before.
         speculated: dict[tuple[int, ...], asyncio.Task[tuple[dict[str, AssessReply], _Ledger, bytes]]] = {}
+        prior = dict(request.view_prior)
         if not single_view and self.config.speculate:
-            prior = dict(request.view_prior)
             count = self.config.speculate_sets if not lazy else 1
             for views in likely_sets(active, self.views, prior, count):
                 speculated[tuple(views)] = asyncio.create_task(
@@ -161,7 +161,6 @@ class Decider:
                 rank.update(await self._rank(request, first, images, prompt, ledger, id_set))
                 rounds += 1
                 if lazy:
-                    prior = dict(request.view_prior)
                     active, swaps, tries = await self._lazy_replace(
                         request, active, rank, prior, images, prompt, ledger, id_set, timings
                     )
