@@ -272,13 +272,17 @@ class CostToGo:
         return distance
 
     def _straight_free(self, point: np.ndarray, level: float) -> bool:
+        """Whether the straight line to the goal stays at or below ``level`` (the goal's own cell aside), sampled
+        every half cell. All samples at once: the oracle asks this for every candidate of every view (a fifth of
+        its time one sample at a time); each sample's cell is what ``_cell`` gives it (``rint`` rounds half to
+        even, as ``round`` does), so the answer is the same."""
         steps = max(2, int(np.linalg.norm(point[:2] - self.goal[:2]) / (CELL / 2)) + 1)
-        for t in np.linspace(0.0, 1.0, steps):
-            if self.floor_at(point + t * (self.goal - point)) > level + FREE_SLACK:
-                cell_here = self._cell(point + t * (self.goal - point))
-                if cell_here != self.goal_cell:
-                    return False
-        return True
+        samples = point + np.linspace(0.0, 1.0, steps)[:, None] * (self.goal - point)
+        i = np.clip(np.rint((samples[:, 0] - self.box_min[0]) / CELL), 0, len(self.xs) - 1).astype(np.intp)
+        j = np.clip(np.rint((samples[:, 1] - self.box_min[1]) / CELL), 0, len(self.ys) - 1).astype(np.intp)
+        above = self.floor[i, j] > level + FREE_SLACK
+        goal = (i == self.goal_cell[0]) & (j == self.goal_cell[1])
+        return not bool((above & ~goal).any())
 
     def _planar(self, level_index: int, point: np.ndarray) -> float:
         """D_h(point): exact where the straight line is free, else through the grid from a neighbouring cell."""
