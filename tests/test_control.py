@@ -51,6 +51,21 @@ async def _health(supervisor: Supervisor, service: str, instance: str):
     return await supervisor.hub.request(endpoint.key("c0", instance), endpoint, HealthRequest(), 5.0)
 
 
+async def _event(client: httpx.AsyncClient, episode: str, kind: str, since: float, where) -> dict:
+    """The first ``kind`` event of the episode's live stream stamped at or after ``since`` (``time.time()``) whose
+    data ``where`` accepts."""
+    async with client.stream("GET", f"/episodes/{episode}/events") as stream:
+        name = None
+        async for line in stream.aiter_lines():
+            if line.startswith("event: "):
+                name = line.removeprefix("event: ")
+            elif line.startswith("data: ") and name == kind:
+                event = json.loads(line.removeprefix("data: "))
+                if event["time"] >= since and where(event["data"]):
+                    return event
+    raise AssertionError(f"the episode's event stream ended without the {kind} event waited for")
+
+
 def _rerun_entities(path) -> dict[str, set[str]]:
     """Entity path -> its component columns, read back with Rerun's own reader."""
     entities: dict[str, set[str]] = {}
@@ -72,7 +87,7 @@ def _assert_recording(path, steps: int, views: list[int]) -> None:
         assert entity in entities, sorted(entities)
     assert "LineStrips3D:strips" in entities["/world/chosen"]
     assert "EncodedImage:blob" in entities["/views/layout"]
-    assert all("EncodedImage:blob" in entities[f"/views/view_{v}"] for v in views)
+    assert views and all("EncodedImage:blob" in entities[f"/views/view_{v}"] for v in views)
     bodies = [e for e in entities if e.startswith("/world/bodies/") and e.count("/") == 3]
     assert "/world/bodies/yellow_sponge" in bodies and all(
         "Transform3D:translation" in entities[b] for b in bodies
@@ -327,8 +342,19 @@ async def test_a_frozen_evaluator_and_a_killed_fusion_cost_time_not_the_episode(
             client, episode, lambda r: r["steps"] >= frozen_until + 2 or ended(r), timeout=120
         )
         fusion = _child(supervisor, "fusion", "main")
-        killed = time.monotonic()
-        fusion.process.send_signal(signal.SIGKILL)
+        # Killed while control waits for its decision: stopped first, killed once control has asked it (the
+        # candidates event of a step with feasible candidates comes right before the decide request). Killed at a
+        # random moment instead, ag up could have it back before control next asks, and no outage would be seen.
+        stopped = time.time()
+        fusion.process.send_signal(signal.SIGSTOP)
+        try:
+            await asyncio.wait_for(
+                _event(client, episode, "candidates", stopped, lambda data: data["feasible"] > 0), timeout=120
+            )
+            await asyncio.sleep(0.5)  # the decide request on its way to the stopped fusion
+        finally:
+            killed = time.monotonic()
+            fusion.process.send_signal(signal.SIGKILL)
         await episode_until(client, episode, ended, timeout=240)
         record = await whole_episode(client, episode)
         assert record["status"] == "succeeded", record["reason"]
@@ -336,10 +362,10 @@ async def test_a_frozen_evaluator_and_a_killed_fusion_cost_time_not_the_episode(
         assert any("no evaluator answered" in s["outcome"] for s in outages), [
             s["outcome"] for s in record["steps"]
         ]
-        assert any("fusion did not answer" in s["outcome"] for s in outages) or fusion.restarts == 1
+        decided = [s for s in outages if "fusion did not answer" in s["outcome"]]
+        assert decided, [s["outcome"] for s in record["steps"]]
         assert fusion.restarts == 1  # ag up brought it back
         # The dead fusion was noticed by its token, not by the 180 s decide deadline.
-        decided = [s for s in record["steps"] if "fusion did not answer" in s["outcome"]]
         assert all(s["timings_ms"]["decide_ms"] < 30_000 for s in decided)
         assert time.monotonic() - killed < 180
         events = (await client.get(f"/episodes/{episode}/events", params={"live": "false"})).text

@@ -674,4 +674,7 @@ def test_the_rtde_loop_benchmark_streams_a_path_and_reports_its_periods(tmp_path
         "scheduling",
     ):
         assert key in report
-    assert 7.0 < report["period_p50_ms"] < 9.0  # servo targets go out at 125 Hz
+    # Servo targets go out at 125 Hz (8 ms): the median period shows the loop's rate, not twice or half of it.
+    # A wide bound: this test runs on cores shared with the rest of the suite, where any cycle can be preempted;
+    # the loop's timing itself (p99 <= 10 ms under load, on an otherwise idle machine) is `ag bench rtde`'s figure.
+    assert 6.0 < report["period_p50_ms"] < 16.0, report

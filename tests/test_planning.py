@@ -79,20 +79,16 @@ async def test_every_variant_runs_an_episode_with_its_own_behaviour(system):
     assert [s["count"] for s in records["full"]["steps"][:3]] == [
         schedule(planner, t).count for t in range(3)
     ]
-    # rcrm: no orientation-sensitive rigid transfer of a held object, but the grasp's alignment stays (the twin's
-    # tests hold the held-object half: tests/test_twin.py)
+    # rcrm: no orientation-sensitive rigid transfer of a held object, but the grasp's alignment stays. The held-object
+    # half is the twin's test (tests/test_twin.py, test_rcrm_keeps_the_grasp_alignment_...): this 4-step episode
+    # never leaves the grasp stage, so a check of its place steps here would check nothing.
     assert records["rcrm"]["steps"][0]["stage_name"] == "grasp"
     assert records["rcrm"]["steps"][0]["orientation_target"] is not None
-    relation_stages = {"place"}  # sponge_stacking's match_yaw stage
-    assert all(
-        s["orientation_target"] is None
-        for s in records["rcrm"]["steps"]
-        if s["stage_name"] in relation_stages
-    )
     # pivot: pick, refit, resample for the configured iterations on the canonical view
-    for step in records["pivot"]["steps"]:
-        if step["chosen"] is not None:
-            assert len(step["pivot"]) == 3 and step["active_views"] == [1]
+    picked = [s for s in records["pivot"]["steps"] if s["chosen"] is not None]
+    assert picked, [s["outcome"] for s in records["pivot"]["steps"]]
+    for step in picked:
+        assert len(step["pivot"]) == 3 and step["active_views"] == [1]
 
 
 async def test_a_dead_evaluator_out_of_three_does_not_stop_the_episode(system):
@@ -126,7 +122,7 @@ async def test_lazy_view_ranking_asks_fewer_questions_than_eager(tmp_path):
             record = await run_episode(client, {"task": "sponge_stacking", "seed": 2, "evaluators": ["o1"]})
         calls[policy] = [s["vlm_calls"] for s in record["steps"]]
     assert calls["eager"] == [9, 9]  # 8 ranking prompts + 1 assessment
-    assert all(3 + 1 <= lazy < 9 for lazy in calls["lazy"]), calls
+    assert calls["lazy"] and all(3 + 1 <= lazy < 9 for lazy in calls["lazy"]), calls
 
 
 async def test_nothing_feasible_gives_up_after_the_barren_budget_without_waiting(tmp_path):

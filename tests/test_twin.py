@@ -274,7 +274,9 @@ def test_the_filter_benchmark_reports_its_median(capsys):
     assert filter_bench.main(["--json", "--runs", "2"]) == 0
     result = json.loads(capsys.readouterr().out)
     assert result["filter_ms"] > 0 and result["candidates"] == 8 and result["waypoints_per_candidate"] == 20
-    assert result["validate_ms"] is None or result["validate_ms"] > 0
+    # The benchmark's scene is seeded: some candidates are feasible, so a validation was timed (validate_ms is
+    # None only where none was).
+    assert result["outcomes"].get("ok", 0) >= 1 and result["validate_ms"] > 0, result
 
 
 def test_rcrm_keeps_the_grasp_alignment_and_drops_only_the_held_objects_rigid_transfer(twin):
