@@ -78,6 +78,27 @@ def quat_from_axis_angle(axis: ArrayLike, angle: float) -> np.ndarray:
     return np.array([axis[0] * s, axis[1] * s, axis[2] * s, math.cos(angle / 2)])
 
 
+def quat_to_rotvec(q: ArrayLike) -> np.ndarray:
+    """(x, y, z, w) -> rotation vector (axis times angle, radians; UR's pose orientation), angle in [0, pi]."""
+    x, y, z, w = normalize(q)
+    if w < 0:  # same rotation; take the short angle
+        x, y, z, w = -x, -y, -z, -w
+    s = math.sqrt(x * x + y * y + z * z)
+    if s < 1e-15:
+        return np.zeros(3)
+    angle = 2.0 * math.atan2(s, w)
+    return np.array([x, y, z]) / s * angle
+
+
+def rotvec_to_quat(r: ArrayLike) -> np.ndarray:
+    """Rotation vector (axis times angle, radians) -> (x, y, z, w)."""
+    r = np.asarray(r, dtype=np.float64)
+    angle = float(np.linalg.norm(r))
+    if angle < 1e-15:
+        return np.array([0.0, 0.0, 0.0, 1.0])
+    return quat_from_axis_angle(r / angle, angle)
+
+
 def quat_from_yaw(yaw: float) -> np.ndarray:
     return quat_from_axis_angle((0.0, 0.0, 1.0), yaw)
 

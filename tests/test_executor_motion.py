@@ -13,10 +13,18 @@ import pytest
 
 from services.cli import fake_ur
 from services.executor import motion
-from services.executor.frames import BaseFrame, continuous_rotvec, quat_to_rotvec, rotvec_to_quat
+from services.executor.frames import BaseFrame, continuous_rotvec
 from shared import tasks
 from shared.errors import SafetyError
-from shared.geometry import interpolate_segment, quat_angle, quat_from_axis_angle, quat_multiply, slerp
+from shared.geometry import (
+    interpolate_segment,
+    quat_angle,
+    quat_from_axis_angle,
+    quat_multiply,
+    quat_to_rotvec,
+    rotvec_to_quat,
+    slerp,
+)
 from shared.sim import cell, ur5e
 
 LIMITS = motion.MotionLimits(tool_speed=0.25, tool_acceleration=1.0, tool_angular_speed=1.0, joint_speed=1.0)

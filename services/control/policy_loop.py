@@ -48,6 +48,8 @@ from shared.geometry import (
     quat_from_axis_angle,
     quat_multiply,
     quat_to_matrix,
+    quat_to_rotvec,
+    rotvec_to_quat,
 )
 from shared.imaging import decode_png
 from shared.messages import Gripper, Proposal, RenderRequest, TwinState, ValidateReply
@@ -59,20 +61,6 @@ if TYPE_CHECKING:
 KIN = ur5e.UR5eKinematics(cell.ROBOT_BASE, cell.ROBOT_BASE_YAW)
 WORLD_BASE = KIN.world_base[:3, :3]  # the robot base frame's axes in the world frame
 BASE_QUAT = matrix_to_quat(WORLD_BASE)
-
-
-def rotvec(q: np.ndarray) -> np.ndarray:
-    """Axis-angle (axis times angle, radians) of a unit quaternion (x, y, z, w)."""
-    q = np.asarray(q, dtype=np.float64)
-    q = q if q[3] >= 0 else -q
-    half = math.atan2(float(np.linalg.norm(q[:3])), float(q[3]))
-    norm = np.linalg.norm(q[:3])
-    return np.zeros(3) if norm < 1e-12 else q[:3] / norm * (2 * half)
-
-
-def quat_from_rotvec(v: np.ndarray) -> np.ndarray:
-    angle = float(np.linalg.norm(v))
-    return np.array([0.0, 0.0, 0.0, 1.0]) if angle < 1e-12 else quat_from_axis_angle(v / angle, angle)
 
 
 def quat_from_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
@@ -101,7 +89,7 @@ def state_vector(fields: list[str], state: TwinState) -> np.ndarray:
         elif field == "tcp":
             position = WORLD_BASE.T @ (np.array(state.tcp.position) - np.array(cell.ROBOT_BASE))
             in_base = quat_multiply(quat_conjugate(BASE_QUAT), state.tcp.orientation)
-            parts += [position, rotvec(in_base)]
+            parts += [position, quat_to_rotvec(in_base)]
         else:  # gripper: how far the jaw is closed, 0 open .. 1 closed
             parts.append(np.array([1.0 - min(max(state.opening / ur5e.MAX_OPENING, 0.0), 1.0)]))
     return np.concatenate(parts).astype(np.float32)
@@ -115,7 +103,7 @@ def action_target(spec: PolicyConfig, action: np.ndarray, state: TwinState) -> T
         position = position + WORLD_BASE @ (action[:3] * spec.translation_scale)
         if spec.rotation != "none":
             delta = action[3:6] * spec.rotation_scale
-            turn = quat_from_rpy(*delta) if spec.rotation == "rpy" else quat_from_rotvec(delta)
+            turn = quat_from_rpy(*delta) if spec.rotation == "rpy" else rotvec_to_quat(delta)
             # A rotation delta in the base frame, applied in the world frame: R' = (W_R_B dR W_R_B^T) R.
             world_turn = matrix_to_quat(WORLD_BASE @ quat_to_matrix(turn) @ WORLD_BASE.T)
             orientation = quat_multiply(world_turn, orientation)

@@ -18,31 +18,11 @@ import numpy as np
 from shared.geometry import (
     invert,
     matrix_to_quat,
-    normalize,
     pose_matrix,
-    quat_from_axis_angle,
     quat_from_yaw,
+    quat_to_rotvec,
+    rotvec_to_quat,
 )
-
-
-def quat_to_rotvec(q: Sequence[float] | np.ndarray) -> np.ndarray:
-    """(x, y, z, w) -> rotation vector with angle in [0, pi]."""
-    x, y, z, w = normalize(q)
-    if w < 0:  # same rotation; take the short angle
-        x, y, z, w = -x, -y, -z, -w
-    s = math.sqrt(x * x + y * y + z * z)
-    if s < 1e-15:
-        return np.zeros(3)
-    angle = 2.0 * math.atan2(s, w)
-    return np.array([x, y, z]) / s * angle
-
-
-def rotvec_to_quat(r: Sequence[float] | np.ndarray) -> np.ndarray:
-    r = np.asarray(r, dtype=np.float64)
-    angle = float(np.linalg.norm(r))
-    if angle < 1e-15:
-        return np.array([0.0, 0.0, 0.0, 1.0])
-    return quat_from_axis_angle(r / angle, angle)
 
 
 def continuous_rotvec(r: np.ndarray, previous: np.ndarray | None) -> np.ndarray:
