@@ -77,3 +77,118 @@ def test_every_slow_test_says_why_it_must_be_slow():
         f"{path.name}::{node.name}" for path, node in slow if "Slow:" not in (ast.get_docstring(node) or "")
     ]
     assert not silent, f"say why these are slow (a 'Slow: ...' sentence in the docstring): {silent}"
+
+
+# ------------------------------------------------------------------------------------------------ import cycles
+# Cycles known and not yet restructured, each the exact set of modules in it with the reason it is still there. Any
+# other cycle fails the test, and so does one of these that grew a module or is gone (then delete its line).
+KNOWN_CYCLES = {
+    frozenset(
+        {"services.control.episode", "services.control.execution", "services.control.policy_loop"}
+    ): "issue 31 §2: the episode loop's seams are not yet an interface",
+}
+
+
+def _modules(root: Path, packages: tuple[str, ...]) -> dict[str, Path]:
+    """Dotted module name -> file, for every module of ``packages`` under ``root`` (a package is its __init__)."""
+    found = {}
+    for package in packages:
+        for path in sorted((root / package).rglob("*.py")):
+            parts = path.relative_to(root).with_suffix("").parts
+            found[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
+    return found
+
+
+def _imported(name: str, path: Path, known: dict[str, Path]) -> set[str]:
+    """The project modules ``name`` imports anywhere in its file: at the top, inside functions (lazy) and under
+    ``if TYPE_CHECKING`` alike; relative imports resolved; ``from package import module`` is that module."""
+    package = name.split(".") if path.name == "__init__.py" else name.split(".")[:-1]
+    targets = []
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            targets += [alias.name for alias in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = ".".join(
+                    package[: len(package) - node.level + 1] + ([node.module] if node.module else [])
+                )
+            else:
+                base = node.module or ""
+            targets += [
+                f"{base}.{alias.name}" if f"{base}.{alias.name}" in known else base for alias in node.names
+            ]
+    imported = set()
+    for target in targets:
+        while target and target not in known:  # a name inside a module: the module
+            target = target.rpartition(".")[0]
+        if target and target != name:
+            imported.add(target)
+    return imported
+
+
+def _import_cycles(root: Path, packages: tuple[str, ...]) -> list[frozenset[str]]:
+    """The import cycles among the modules of ``packages``: the strongly connected components of the import graph
+    with more than one module (Tarjan's algorithm)."""
+    known = _modules(root, packages)
+    graph = {name: sorted(_imported(name, path, known)) for name, path in known.items()}
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    cycles = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in graph[v]:
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = set()
+            while True:
+                w = stack.pop()
+                component.add(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                cycles.append(frozenset(component))
+
+    for name in sorted(graph):
+        if name not in index:
+            visit(name)
+    return cycles
+
+
+def test_no_modules_import_each_other_in_a_cycle():
+    """No import cycles between modules (issue 31 §2): the imports inside a package run one way. Typing-only
+    imports count: a cycle hidden behind ``TYPE_CHECKING`` is still two modules that need each other."""
+    cycles = _import_cycles(ROOT, ("services", "shared"))
+    unknown = sorted(sorted(c) for c in cycles if c not in KNOWN_CYCLES)
+    assert not unknown, f"make the imports of these run one way: {unknown}"
+    gone = sorted(sorted(c) for c in KNOWN_CYCLES if c not in cycles)
+    assert not gone, f"these listed cycles are gone or changed: update KNOWN_CYCLES: {gone}"
+
+
+def test_the_cycle_check_catches_runtime_lazy_and_typing_only_cycles(tmp_path):
+    package = tmp_path / "pkg"
+    (package / "sub").mkdir(parents=True)
+    files = {
+        "__init__.py": "",
+        "a.py": "from pkg import b\n",  # runtime, absolute
+        "b.py": "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from .a import A\n",  # typing-only
+        "c.py": "import pkg.a\n",  # imports into the cycle, is not in it
+        "sub/__init__.py": "",
+        "sub/d.py": "def f():\n    from ..e import g\n",  # lazy, relative, across a level
+        "e.py": "from pkg.sub.d import f\nimport os\n",
+    }
+    for name, text in files.items():
+        (package / name).write_text(text)
+    assert sorted(sorted(c) for c in _import_cycles(tmp_path, ("pkg",))) == [
+        ["pkg.a", "pkg.b"],
+        ["pkg.e", "pkg.sub.d"],
+    ]
+    (package / "b.py").write_text("import os\n")
+    (package / "sub" / "d.py").write_text("def f():\n    pass\n")
+    assert _import_cycles(tmp_path, ("pkg",)) == []

@@ -11,7 +11,7 @@ import hmac
 import json
 import re
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any
+from typing import Annotated, Any, Protocol
 
 from fastapi import Depends, FastAPI, Header, HTTPException, Query, Request
 from fastapi import Path as PathParam
@@ -21,6 +21,9 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from prometheus_client import CONTENT_TYPE_LATEST
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from services.config import ProjectConfig
+from services.control.events import EventHub
+from services.control.metrics import Metrics
 from services.control.records import (
     EpisodeOverview,
     EpisodeRecord,
@@ -30,6 +33,7 @@ from services.control.records import (
     StepSummary,
     VerdictRequest,
 )
+from services.control.store import EpisodeStore
 from shared import palette, tasks
 from shared.messages import (
     CRITERIA,
@@ -40,8 +44,29 @@ from shared.messages import (
     ExecutorResetRequest,
 )
 
-if TYPE_CHECKING:
-    from services.control.service import ControlService
+
+class Control(Protocol):
+    """What the HTTP API asks of the control service (``services.control.service.ControlService`` is one). The
+    service builds the app (``create_app(self)``); the API depends on this, not on the service's module."""
+
+    config: ProjectConfig
+    store: EpisodeStore
+    hub: EventHub
+    metrics: Metrics
+    api_token: str | None
+
+    def head(self, episode_id: str) -> EpisodeRecord | None: ...
+    def overview(self, episode_id: str) -> EpisodeOverview | None: ...
+    def overview_json(self, episode_id: str) -> bytes | None: ...
+    def overviews(self, records: list[EpisodeRecord]) -> list[EpisodeOverview]: ...
+    def steps(self, episode_id: str, after: int, limit: int) -> list[StepRecord] | None: ...
+    def step(self, episode_id: str, index: int) -> StepRecord | None: ...
+    def record_verdict(self, record: EpisodeRecord, body: VerdictRequest) -> EpisodeRecord: ...
+    async def start_episode(self, body: EpisodeRequest) -> EpisodeRecord: ...
+    async def reset_executor(self, body: ExecutorResetRequest) -> ExecutorResetReply: ...
+    async def abort_episode(self, episode_id: str) -> EpisodeRecord: ...
+    async def health(self) -> dict[str, Any]: ...
+
 
 DASHBOARD = Path(__file__).with_name("dashboard.html")
 EPISODE_ID = PathParam(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_-]+$")
@@ -69,7 +94,7 @@ class EpisodeReads:
 
     _PATH = re.compile(EPISODE_PATH_PATTERN)
 
-    def __init__(self, app: FastAPI, control: ControlService) -> None:
+    def __init__(self, app: FastAPI, control: Control) -> None:
         self.app = app
         self.control = control
 
@@ -85,7 +110,7 @@ class EpisodeReads:
         await self.app(scope, receive, send)
 
 
-def create_app(control: ControlService) -> FastAPI:
+def create_app(control: Control) -> FastAPI:
     app = FastAPI(
         title="AntiGrounding control",
         version="0.1.0",

@@ -6,6 +6,8 @@
 - ``DryRunBackend``: checks and records, moves nothing; the "robot" is wherever it was last commanded.
 - ``RtdeBackend`` (``rtde_backend.py``): the real UR5e over ur_rtde.
 
+The executor picks one by name through ``registry.make_backend``; no backend imports the registry or another backend.
+
 Every backend executes the same ``motion.Trajectory``: the validated waypoints timed by the executor (one sample
 per control period). The executor service calls a backend from one thread at a time, except ``stop``, which may come
 from any thread while a segment runs and must make it end early (``Observation.aborted``).
@@ -22,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.executor.config import ExecutorConfig, SimWorldConfig
+from services.executor.config import SimWorldConfig
 from services.executor.motion import Trajectory
 from shared import tasks
 from shared.errors import KinematicsError, SafetyError, StateError
@@ -263,15 +265,3 @@ class DryRunBackend(RobotBackend):
         if self.tcp is None:
             raise SafetyError("dry run has no episode: begin one first")
         return Observation(tcp=self.tcp, bodies=None, joints=self.joints)
-
-
-def make_backend(name: str, config: ExecutorConfig, secret_env: str = "AG_TOKEN_SECRET") -> RobotBackend:
-    if name == "sim":
-        return SimWorldBackend(config.sim, config.control_hz)
-    if name == "dry-run":
-        return DryRunBackend(config.control_hz)
-    if name == "rtde":
-        from services.executor.rtde_backend import RtdeBackend  # only where a robot is configured
-
-        return RtdeBackend(config, secret_env)
-    raise SafetyError(f"unknown executor backend {name!r}")

@@ -26,7 +26,8 @@ import numpy as np
 
 from services.config import ProjectConfig
 from services.executor import motion
-from services.executor.backends import Observation, RobotBackend, make_backend
+from services.executor.backends import Observation, RobotBackend
+from services.executor.registry import make_backend
 from shared import keys, tokens
 from shared.bus import Bus
 from shared.errors import MotionRefused, SafetyError, StopFailed, TokenError

@@ -12,7 +12,7 @@ import abc
 import functools
 import math
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Literal, Protocol
 
 import numpy as np
 from pydantic import Field, PrivateAttr, model_validator
@@ -496,3 +496,11 @@ class ParticlesSpec(ConfigModel):
     mass: float = Field(0.001, gt=0)
     friction: float = Field(0.05, ge=0)
     color: Color = (0.3, 0.55, 0.95, 1.0)
+
+
+class TaskObjects(Protocol):
+    """A task's objects by name, as the pose look-ups and the success predicates need them (``TaskSpec`` is one):
+    they depend on this, not on the task module, so the imports of ``shared.tasks`` run one way (spec -> success
+    -> poses -> objects)."""
+
+    def object(self, name: str) -> ObjectBase | None: ...

@@ -7,16 +7,13 @@ goals (``shared.tasks.goals``) and the success predicates (``shared.tasks.succes
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from shared.errors import TaskError
 from shared.geometry import pose_matrix, quat_to_matrix
 from shared.messages import BodySpec, JointSpec, SceneSpec, TwinState
-
-if TYPE_CHECKING:
-    from shared.tasks.spec import TaskSpec
+from shared.tasks.objects import TaskObjects
 
 Poses = dict[str, tuple[np.ndarray, np.ndarray]]  # body name -> (position, quaternion)
 
@@ -57,7 +54,7 @@ def nearest_equivalent_yaw(desired: float, current: float, period: float | None)
     return desired + k * period
 
 
-def yaw_period(task: TaskSpec, spec: BodySpec) -> float | None:
+def yaw_period(task: TaskObjects, spec: BodySpec) -> float | None:
     """The yaw period under which a body looks the same (None: every yaw, round things)."""
     obj = task.object(spec.name)
     if obj is not None:

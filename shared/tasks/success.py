@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import abc
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Annotated, Literal
+from typing import Annotated, Literal, Protocol
 
 import numpy as np
 from pydantic import Field
@@ -19,11 +20,8 @@ from shared.geometry import quat_to_matrix, wrap_angle, yaw_of
 from shared.messages import BodySpec, SceneSpec, TwinState
 from shared.sim import cell
 from shared.sim.shapes import envelope_shape, half_height
-from shared.tasks.objects import BoardObject, ObjectBase, Range, below_rim, inside_envelope
+from shared.tasks.objects import BoardObject, ObjectBase, Range, TaskObjects, below_rim, inside_envelope
 from shared.tasks.poses import Poses, body_spec, joint_from_pose, nearest_equivalent_yaw, pose_in, yaw_period
-
-if TYPE_CHECKING:
-    from shared.tasks.spec import TaskSpec
 
 RESTING = 0.012  # metres: a body this close to its resting height counts as resting
 # The fields of a predicate that name a body of the task.
@@ -34,7 +32,7 @@ _BODY_FIELDS = ("top", "bottom", "object", "container", "reference", "support", 
 class Observed:
     """A world state to judge: body poses (fixtures may be left out), the held body, particle centres."""
 
-    task: TaskSpec
+    task: TaskObjects
     scene: SceneSpec
     poses: Poses
     attached: str | None
@@ -306,8 +304,15 @@ Predicate = Annotated[
 ]
 
 
+class JudgedTask(TaskObjects, Protocol):
+    """A task as ``succeeded`` judges it: its objects and its success predicates (``TaskSpec`` is one)."""
+
+    @property
+    def success(self) -> Sequence[Predicate]: ...
+
+
 def succeeded(
-    task: TaskSpec,
+    task: JudgedTask,
     scene: SceneSpec,
     poses: Poses,
     attached: str | None,
@@ -319,7 +324,7 @@ def succeeded(
     return all(ok for ok, _ in results), "; ".join(detail for _, detail in results)
 
 
-def succeeded_in_state(task: TaskSpec, scene: SceneSpec, state: TwinState) -> tuple[bool, str]:
+def succeeded_in_state(task: JudgedTask, scene: SceneSpec, state: TwinState) -> tuple[bool, str]:
     poses = {b.name: (np.array(b.position), np.array(b.orientation)) for b in state.bodies}
     particles = np.array(state.particles) if state.particles else None
     return succeeded(task, scene, poses, state.attached, particles)
