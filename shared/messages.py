@@ -35,7 +35,8 @@ from shared.scene import TwinState as TwinState
 from shared.scene import Vec3 as Vec3
 
 Gripper = Literal["open", "close", "none"]
-# The method (full) and its ablations (paper Table II), and the PIVOT-style baseline (DESIGN.md §5).
+# The method (full) and its ablations (paper Table II), and the PIVOT-style baseline (docs/architecture.md,
+# "Variants").
 MethodVariant = Literal["full", "svt", "mvecw", "vgtg", "rcrm", "pivot"]
 VARIANTS: tuple[str, ...] = get_args(MethodVariant)
 # An external VLA policy configured under ``[[policies]]`` runs as the variant ``policy:<name>`` (paper Table I's

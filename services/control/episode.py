@@ -1,4 +1,4 @@
-"""The receding-horizon episode loop (paper §III, DESIGN.md §1), run by control against the other services.
+"""The receding-horizon episode loop (paper §III; docs/architecture.md, "One planning step"), run by control.
 
 Per step: sample proposals (score-guided prior, N/R/θ schedule) -> the twin filters whole segments -> fusion renders,
 asks every evaluator and fuses (Eq. 1-3, 5) -> the twin validates the chosen segment with physics (rollback on

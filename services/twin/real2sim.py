@@ -1,12 +1,13 @@
 """Real2Sim import: externally estimated scenes (meshes + 6-DoF poses in the camera frame) into a twin scene.
 
-Real2Sim models are not run here (DESIGN.md §8): this module imports their outputs, e.g. SPAR3D meshes and SAM-6D
-pose estimates, with the camera's extrinsics. The file format is documented in ``configs/scenes/README.md``; in short,
-a TOML file names the task whose stages and success predicates apply, the camera pose in the world frame, and one
-entry per object: a mesh (OBJ/STL) or the task's own model of it (a drawer, a maze, a bin...), its pose in the
-camera frame (``rotation`` 3x3 or ``quaternion``, ``translation`` in ``units``), and optionally mass, centre of mass,
-inertia and friction. The world pose is ``T_world_object = T_world_camera · T_camera_object``; a mesh is recentred
-on its bounding box (the body frame every simulator user shares) and the pose composed accordingly.
+Real2Sim models are not run here (docs/architecture.md, "Stated limits"): this module imports their outputs, e.g.
+SPAR3D meshes and SAM-6D pose estimates, with the camera's extrinsics. The file format is documented in
+``configs/scenes/README.md``; in short, a TOML file names the task whose stages and success predicates apply, the
+camera pose in the world frame, and one entry per object: a mesh (OBJ/STL) or the task's own model of it (a drawer,
+a maze, a bin...), its pose in the camera frame (``rotation`` 3x3 or ``quaternion``, ``translation`` in ``units``),
+and optionally mass, centre of mass, inertia and friction. The world pose is
+``T_world_object = T_world_camera · T_camera_object``; a mesh is recentred on its bounding box (the body frame every
+simulator user shares) and the pose composed accordingly.
 
 Every check happens before anything is built: a missing mesh, a rotation that is not orthonormal, NaN or infinite
 numbers, an unknown task object, a mesh that does not parse: one ``ConfigError`` naming the file, the object and the
