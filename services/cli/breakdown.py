@@ -28,7 +28,7 @@ STAGES: tuple[tuple[str, str], ...] = (
     ("render", "fusion: the views rendered"),
     ("rank", "fusion: the per-view ranking round (Eq. 1), evaluator calls included"),
     ("assess", "fusion: the assessment round (Eq. 2-3), evaluator calls included"),
-    ("fuse", "fusion: Eq. 2-3, 5 on the answers"),
+    ("fuse", "fusion: Eq. 2-3, 7 on the answers"),
     (
         "oracle",
         "the evaluators' own time: per round (ranking, assessment) its slowest answer, queueing included",

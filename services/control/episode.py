@@ -1,7 +1,7 @@
 """The receding-horizon episode loop (paper §III; docs/architecture.md, "One planning step"), run by control.
 
 Per step: sample proposals (score-guided prior, N/R/θ schedule) -> the twin filters whole segments -> fusion renders,
-asks every evaluator and fuses (Eq. 1-3, 5) -> the twin validates the chosen segment with physics (rollback on
+asks every evaluator and fuses (Eq. 1-3, 7) -> the twin validates the chosen segment with physics (rollback on
 failure) -> the step is committed to the store -> the executor executes exactly the validated waypoints and gripper
 command -> signals advance the stage or end the episode. Every request crosses Zenoh with an explicit deadline.
 """
