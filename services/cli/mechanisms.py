@@ -87,7 +87,7 @@ def mechanisms(records: list[EpisodeRecord]) -> list[dict[str, Any]]:
     for cell in sorted(cells):
         setup, evaluators, variant, task = cell
         episodes = cells[cell]
-        steps = [s for r in episodes for s in r.steps if not s.outcome.startswith(("outage", "discarded"))]
+        steps = [s for r in episodes for s in r.steps if s.decided]
         kinds = {k: 0 for k in KINDS}
         guided, cones, hits = [], [], []
         regret, pick_best, advancing, chosen_alignment = [], [], [], []

@@ -70,6 +70,12 @@ class StepRecord(BaseModel):
     # Stored images of the step: view id (as text) or "layout" -> content-addressed file name in the store.
     images: dict[str, str] = Field(default_factory=dict)
 
+    @property
+    def decided(self) -> bool:
+        """Whether the step is one of the loop's decisions: not planned ahead and discarded, not an outage that
+        nobody answered (the steps ``serial_index`` counts)."""
+        return not self.outcome.startswith(("discarded", "outage"))
+
 
 def decisions(steps: list[StepRecord]) -> list[dict[str, Any]]:
     """Everything the loop decided at each step that counts (a step planned ahead and discarded, or one nobody
@@ -82,7 +88,7 @@ def decisions(steps: list[StepRecord]) -> list[dict[str, Any]]:
     episodes it served), times, costs of discarded steps, and how the steps are numbered in the record."""
     rows = []
     for step in steps:
-        if step.outcome.startswith(("discarded", "outage")):
+        if not step.decided:
             continue
         state = {k: v for k, v in (step.state or {}).items() if k not in ("version", "episode_id")}
         resync = step.resync or {}
