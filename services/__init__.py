@@ -1,1 +1,5 @@
-"""The six AntiGrounding services; each ``services/<name>/`` has ``__main__.py``, ``config.py``, ``service.py``, ``README.md``."""
+"""The seven AntiGrounding services and the tools above them (``services/cli``).
+
+Each ``services/<name>/`` has ``__main__.py``, ``service.py`` and ``README.md``; its config table's model is
+``shared/settings/<name>.py``.
+"""

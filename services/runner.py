@@ -6,11 +6,11 @@ import argparse
 import sys
 from collections.abc import Callable
 
-from services.config import ProjectConfig, load_project_config
 from shared.bus import zenoh_config
 from shared.errors import ConfigError
 from shared.logging import setup_logging
 from shared.service import Service, run_service
+from shared.settings.project import ProjectConfig, load_project_config
 
 
 def service_main(

@@ -2,7 +2,7 @@
 
 The file is chosen by ``--config FILE``, else the ``AG_CONFIG`` environment variable, else ``configs/default.toml``.
 Section models live beside the service that owns them (``services/<name>/config.py``); the whole file is
-validated by ``services.config.ProjectConfig`` so that a bad file stops every service, not just the one that
+validated by ``shared.settings.project.ProjectConfig`` so that a bad file stops every service, not just the one that
 happens to read the bad key.
 """
 

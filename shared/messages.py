@@ -73,6 +73,16 @@ PROMPT_KINDS: tuple[str, ...] = get_args(PromptKind)
 # The four criteria in the paper's order (``CandidateScores`` fields), and the paper's weights in that order (§III-B).
 CRITERIA = ("safety", "alignment", "efficiency", "plausibility")
 PAPER_WEIGHTS = (0.25, 0.35, 0.20, 0.20)
+
+
+def check_weights(weights: tuple[float, ...] | list[float] | np.ndarray) -> np.ndarray:
+    """Criterion weights as an array: four non-negative numbers summing to 1 (the config and fusion both check)."""
+    w = np.asarray(weights, dtype=np.float64)
+    if w.shape != (4,) or np.any(w < 0) or not np.isclose(w.sum(), 1.0):
+        raise ValueError(f"criterion weights must be 4 non-negative numbers summing to 1, got {list(w)}")
+    return w
+
+
 # "completed": the evaluators declared the task done and only the twin's simulation says it is (dry run, the real
 # robot): it awaits a person's verdict, which makes it succeeded or failed.
 EpisodeStatus = Literal["pending", "running", "completed", "succeeded", "failed", "aborted", "interrupted"]

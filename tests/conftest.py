@@ -24,11 +24,9 @@ import pytest
 
 from services.cli.reference import ReferenceSolver
 from services.cli.supervisor import Supervisor
-from services.config import ProjectConfig, load_project_config
 from services.control.episode import EpisodeRunner
 from services.control.records import EpisodeRecord
 from services.control.store import EpisodeStore
-from services.twin.config import TwinConfig
 from services.twin.twin import DigitalTwin
 from shared import keys, tasks
 from shared.bus import Bus, free_tcp_port
@@ -38,6 +36,8 @@ from shared.errors import NoResponder, RequestTimeout
 from shared.keys import Endpoint
 from shared.messages import HealthReply, HealthRequest
 from shared.service import Service
+from shared.settings.project import ProjectConfig, load_project_config
+from shared.settings.twin import TwinConfig
 
 SECRET = "test-secret-0123456789abcdef"
 

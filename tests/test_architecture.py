@@ -35,8 +35,13 @@ def test_the_import_contract_holds():
 def test_every_service_folder_has_the_same_shape(service):
     folder = ROOT / "services" / service
     missing = [
-        n for n in ("__main__.py", "config.py", "service.py", "README.md") if not (folder / n).is_file()
+        f"services/{service}/{n}"
+        for n in ("__main__.py", "service.py", "README.md")
+        if not (folder / n).is_file()
     ]
+    # The config table's model sits in the bottom layer (docs/architecture.md, "Config"): the schema imports no service.
+    if not (ROOT / "shared" / "settings" / f"{service}.py").is_file():
+        missing.append(f"shared/settings/{service}.py")
     assert not missing, f"services/{service} lacks {missing}"
 
 
@@ -80,13 +85,6 @@ def test_every_slow_test_says_why_it_must_be_slow():
 
 
 # ------------------------------------------------------------------------------------------------ import cycles
-# Cycles known and not yet restructured, each the exact set of modules in it with the reason it is still there. Any
-# other cycle fails the test, and so does one of these that grew a module or is gone (then delete its line).
-KNOWN_CYCLES = {
-    frozenset(
-        {"services.control.episode", "services.control.execution", "services.control.policy_loop"}
-    ): "issue 31 §2: the episode loop's seams are not yet an interface",
-}
 
 
 def _modules(root: Path, packages: tuple[str, ...]) -> dict[str, Path]:
@@ -164,11 +162,8 @@ def _import_cycles(root: Path, packages: tuple[str, ...]) -> list[frozenset[str]
 def test_no_modules_import_each_other_in_a_cycle():
     """No import cycles between modules (issue 31 §2): the imports inside a package run one way. Typing-only
     imports count: a cycle hidden behind ``TYPE_CHECKING`` is still two modules that need each other."""
-    cycles = _import_cycles(ROOT, ("services", "shared"))
-    unknown = sorted(sorted(c) for c in cycles if c not in KNOWN_CYCLES)
-    assert not unknown, f"make the imports of these run one way: {unknown}"
-    gone = sorted(sorted(c) for c in KNOWN_CYCLES if c not in cycles)
-    assert not gone, f"these listed cycles are gone or changed: update KNOWN_CYCLES: {gone}"
+    cycles = sorted(sorted(c) for c in _import_cycles(ROOT, ("services", "shared")))
+    assert not cycles, f"make the imports of these run one way: {cycles}"
 
 
 def test_the_cycle_check_catches_runtime_lazy_and_typing_only_cycles(tmp_path):

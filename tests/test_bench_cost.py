@@ -16,10 +16,8 @@ import pytest
 
 from services.cli.bench.estimate import tokens_per_call
 from services.cli.main import main as ag_main
-from services.config import load_project_config
 from services.control.records import EpisodeRecord, StepRecord
 from services.control.store import EpisodeStore
-from services.evaluator.config import OpenAIEvaluatorConfig
 from services.evaluator.providers import OpenAIProvider
 from services.evaluator.service import EvaluatorService
 from services.executor.service import ExecutorService
@@ -28,6 +26,8 @@ from services.render.service import RenderService
 from services.twin.service import TwinService
 from shared import tasks
 from shared.config import PROJECT_ROOT
+from shared.settings.evaluator import OpenAIEvaluatorConfig
+from shared.settings.project import load_project_config
 
 from .test_evaluator_openai import question
 from .test_vlm_servers import PRICE, table

@@ -17,8 +17,8 @@ import httpx
 import pytest
 
 from services.cli.bench.latency import oracle_settings, service_overrides
-from services.config import load_project_config
 from services.control.store import EpisodeStore
+from shared.settings.project import load_project_config
 
 from .conftest import free_port, subprocess_env
 

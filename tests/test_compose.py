@@ -29,7 +29,7 @@ import pytest
 import yaml
 import zenoh
 
-from services.config import load_project_config
+from shared.settings.project import load_project_config
 
 REPO = Path(__file__).resolve().parents[1]
 COMPOSE_FILE = REPO / "docker-compose.yml"

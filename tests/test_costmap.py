@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 
 from services.cli.reference import ReferenceSolver
-from services.evaluator.config import OracleEvaluatorConfig
 from services.evaluator.costmap import scene_cost
 from services.evaluator.oracle import Oracle, approach_potential, stage_progress
 from services.twin.twin import DigitalTwin
 from shared.cameras import load_views
 from shared.geometry import quat_to_matrix
 from shared.messages import Segment
+from shared.settings.evaluator import OracleEvaluatorConfig
 from tests.conftest import twin_after
 
 

@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 
 from services.cli.bench.latency import serialized
-from services.fusion.config import FusionConfig
 from services.fusion.decider import Decider
 from services.fusion.fuse import fuse
 from services.fusion.speculation import likely_sets
@@ -29,6 +28,7 @@ from shared.messages import (
     ViewAssessment,
     ViewImage,
 )
+from shared.settings.fusion import FusionConfig
 
 VIEWS = list(range(1, 9))
 PNG = encode_png(np.zeros((24, 32, 3), dtype=np.uint8))

@@ -217,7 +217,7 @@ async def test_refinement_fits_weights_and_a_meta_evaluator_writes_a_new_templat
     assert sum(fitted["weights"]) == pytest.approx(1.0, abs=1e-3) and min(fitted["weights"]) >= 0
 
     from services.cli.refine import revise_wording
-    from services.evaluator.config import OpenAIEvaluatorConfig
+    from shared.settings.evaluator import OpenAIEvaluatorConfig
 
     server = ChatServer()
     await server.start()

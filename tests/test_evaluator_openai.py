@@ -18,9 +18,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from services.config import ProjectConfig
 from services.evaluator.chat import ChatClient, Message
-from services.evaluator.config import OpenAIEvaluatorConfig
 from services.evaluator.service import EvaluatorService
 from services.fusion.service import FusionService
 from services.render.service import RenderService
@@ -37,6 +35,8 @@ from shared.messages import (
     StageInfo,
     TaskContext,
 )
+from shared.settings.evaluator import OpenAIEvaluatorConfig
+from shared.settings.project import ProjectConfig
 
 from .conftest import eventually, health
 from .vlm_servers import LoopbackHTTP, Seen, default_answer, http_response

@@ -9,7 +9,6 @@ import math
 import numpy as np
 import pytest
 
-from services.evaluator.config import OracleEvaluatorConfig, PerceptionModel
 from services.evaluator.oracle import DEFAULT_WEIGHTS, Oracle
 from services.evaluator.perception import FACTORS, smooth_normals, spreads, target_occlusion
 from services.evaluator.service import EvaluatorService
@@ -18,6 +17,7 @@ from services.twin.service import TwinService
 from shared import keys, tasks
 from shared.cameras import load_views
 from shared.messages import AssessRequest, BodySpec, Pose, ResetRequest, Segment
+from shared.settings.evaluator import OracleEvaluatorConfig, PerceptionModel
 from shared.sim import cell, ur5e
 from shared.sim.world import World
 from tests.conftest import make_config

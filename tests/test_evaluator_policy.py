@@ -13,14 +13,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.config import ProjectConfig
 from services.evaluator import prompts, retry
 from services.evaluator.cache import ResponseCache, cache_key
-from services.evaluator.config import OpenAIEvaluatorConfig, PriceTable
 from shared import tasks
 from shared.config import PROJECT_ROOT, read_toml, validate
 from shared.errors import ConfigError
 from shared.messages import AssessRequest, Segment
+from shared.settings.evaluator import OpenAIEvaluatorConfig, PriceTable
+from shared.settings.project import ProjectConfig
 
 PROMPTS = PROJECT_ROOT / "configs" / "prompts"
 

@@ -8,10 +8,10 @@ import asyncio
 
 import pytest
 
-from services.evaluator.config import OpenAIEvaluatorConfig
 from services.evaluator.providers import OpenAIProvider
 from services.evaluator.ratelimit import RateLimiter, estimate_tokens
 from shared.errors import ProviderError
+from shared.settings.evaluator import OpenAIEvaluatorConfig
 
 from .conftest import eventually
 from .test_evaluator_openai import ChatServer, Reply, question

@@ -16,10 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.config import load_project_config
 from services.executor import motion
 from services.executor.backends import SimWorldBackend
-from services.executor.config import SimWorldConfig
 from services.executor.service import ExecutorService
 from services.twin.service import TwinService
 from shared import keys, tasks, tokens
@@ -38,6 +36,8 @@ from shared.messages import (
     Segment,
     ValidateRequest,
 )
+from shared.settings.executor import SimWorldConfig
+from shared.settings.project import load_project_config
 from tests.conftest import make_config
 
 TIMEOUT = 30.0

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from services.fusion import equations as eq
+from shared.messages import check_weights
 
 W = np.array([0.25, 0.35, 0.20, 0.20])
 
@@ -102,6 +103,6 @@ def test_best_unused_view_replaces_the_worst_active_until_no_improvement(
 
 def test_weights_must_be_a_distribution():
     with pytest.raises(ValueError, match="summing to 1"):
-        eq.check_weights([0.5, 0.5, 0.5, 0.0])
+        check_weights([0.5, 0.5, 0.5, 0.0])
     with pytest.raises(ValueError):
-        eq.check_weights([1.2, -0.2, 0.0, 0.0])
+        check_weights([1.2, -0.2, 0.0, 0.0])

@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 
 from services.cli.bench import legibility as bench
-from services.config import load_project_config
 from services.render.labels import LabelRequest, Marker, colliding_pairs, place_labels
 from services.render.legibility import read_view
 from services.render.overlay import LABEL_PAD, LABEL_SCALE, LABEL_THICKNESS, _text_size
@@ -21,6 +20,7 @@ from shared.cameras import Camera, ViewSpec, load_views
 from shared.config import PROJECT_ROOT
 from shared.imaging import decode_png
 from shared.messages import Segment
+from shared.settings.project import load_project_config
 from shared.sim.bullet import pb
 from shared.sim.world import World
 

@@ -24,8 +24,6 @@ import pytest
 
 from services.cli.lerobot import stats
 from services.cli.lerobot.frames import episode_frames, frame_count
-from services.config import load_project_config
-from services.control.config import PolicyCamera
 from services.control.records import EpisodeRecord
 from services.control.store import EpisodeStore
 from services.render.renderer import SceneMirror
@@ -37,6 +35,8 @@ from shared.config import PROJECT_ROOT
 from shared.errors import RemoteError
 from shared.imaging import decode_png
 from shared.messages import RenderRequest, ResetRequest, SceneSpec, TwinState
+from shared.settings.control import PolicyCamera
+from shared.settings.project import load_project_config
 from shared.sim import cell
 from shared.sim.ur5e import UR5eKinematics
 

@@ -13,11 +13,8 @@ import numpy as np
 import pytest
 
 from services.cli.bench.aruco import MarkedWorld, camera_config, source_for, with_markers
-from services.config import load_project_config
 from services.executor.backends import SimWorldBackend
-from services.executor.config import SimWorldConfig
 from services.perception.aruco import ArucoSource
-from services.perception.config import PerceptionConfig
 from services.perception.simsource import SimSource
 from shared import tasks
 from shared.cameras import Camera, ViewSpec
@@ -25,6 +22,9 @@ from shared.config import PROJECT_ROOT
 from shared.errors import ConfigError
 from shared.geometry import matrix_to_quat, pose_matrix, quat_angle, quat_from_yaw
 from shared.messages import WorldState
+from shared.settings.executor import SimWorldConfig
+from shared.settings.perception import PerceptionConfig
+from shared.settings.project import load_project_config
 
 BASE = pose_matrix((0.0, -0.34, 0.7), quat_from_yaw(-math.pi / 2))
 INTRINSICS = "{fx=600, fy=600, cx=320, cy=240}"

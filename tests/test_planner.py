@@ -10,8 +10,6 @@ import tomllib
 import numpy as np
 import pytest
 
-from services.config import load_project_config
-from services.control.config import PlannerConfig
 from services.control.planner import (
     LIFT_MARGIN,
     DirectionalPrior,
@@ -26,6 +24,8 @@ from shared import tasks
 from shared.config import PROJECT_ROOT
 from shared.errors import ConfigError
 from shared.messages import FilterRequest
+from shared.settings.control import PlannerConfig
+from shared.settings.project import load_project_config
 from shared.sim import cell
 from tests.conftest import twin_after
 

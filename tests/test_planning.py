@@ -9,10 +9,10 @@ import signal
 
 import pytest
 
-from services.config import load_project_config
-from services.control.config import PlannerConfig
 from services.control.planner import schedule
 from shared.config import PROJECT_ROOT
+from shared.settings.control import PlannerConfig
+from shared.settings.project import load_project_config
 
 from .conftest import run_episode, running_system
 

@@ -22,8 +22,6 @@ import pytest
 
 from services.cli import report
 from services.cli.policy_server import OpenPIProtocolServer, OpenVLAProtocolServer, ScriptedPolicy
-from services.config import ProjectConfig
-from services.control.config import PolicyConfig
 from services.control.policy_clients import (
     dumps_json_numpy,
     loads_json_numpy,
@@ -36,17 +34,19 @@ from services.control.policy_loop import WORLD_BASE, action_target, state_vector
 from services.control.records import EpisodeRecord, EpisodeRequest, StepRecord
 from services.control.service import ControlService
 from services.control.store import EpisodeStore
-from services.executor.config import WorkspaceBox
 from services.executor.service import ExecutorService
 from services.perception.service import PerceptionService
 from services.render.service import RenderService
-from services.twin.config import TwinConfig
 from services.twin.service import TwinService
 from services.twin.twin import DigitalTwin
 from shared.config import PROJECT_ROOT, read_toml, validate
 from shared.errors import ConfigError, PolicyError
 from shared.geometry import quat_angle, quat_from_axis_angle, quat_multiply
 from shared.messages import FilterRequest, Pose, Proposal, TwinState
+from shared.settings.control import PolicyConfig
+from shared.settings.executor import WorkspaceBox
+from shared.settings.project import ProjectConfig
+from shared.settings.twin import TwinConfig
 from shared.sim import cell
 
 from .conftest import episode_in_process, make_config, subprocess_env

@@ -14,7 +14,6 @@ import pytest
 
 from services.cli import real2sim
 from services.cli.reference import ReferenceSolver
-from services.twin.config import TwinConfig
 from services.twin.real2sim import Real2SimImporter
 from services.twin.twin import DigitalTwin
 from shared.errors import ConfigError
@@ -26,6 +25,7 @@ from shared.geometry import (
     quat_from_axis_angle,
     quat_from_yaw,
 )
+from shared.settings.twin import TwinConfig
 from shared.sim.meshes import load_mesh
 
 SECRET = b"r" * 32

@@ -10,7 +10,6 @@ import pybullet as pb
 import pytest
 
 from services.cli.supervisor import Supervisor
-from services.config import load_project_config
 from services.render.renderer import SceneMirror
 from shared import framing, keys, palette, tasks
 from shared.cameras import Camera, load_views
@@ -28,6 +27,7 @@ from shared.messages import (
     SceneSpec,
     Segment,
 )
+from shared.settings.project import load_project_config
 from shared.sim import cell
 from shared.sim.world import World
 
@@ -241,8 +241,8 @@ def test_no_image_carries_the_goal_orientation():
     judged) are the same, and every view is the same image, bodies' axes drawn. The answer is the evaluator's to
     judge, not the renderer's to show."""
     from services.cli.reference import ReferenceSolver
-    from services.twin.config import TwinConfig
     from services.twin.twin import DigitalTwin
+    from shared.settings.twin import TwinConfig
 
     # What a render request can carry: no field for a target orientation.
     assert set(RenderRequest.model_fields) == {"episode_id", "version", "views", "segments", "width", "height", "marks", "axes"}  # fmt: skip

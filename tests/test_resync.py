@@ -21,7 +21,6 @@ from services.cli.reference import ReferenceSolver
 from services.executor.service import ExecutorService
 from services.perception.service import PerceptionService
 from services.perception.simsource import SimSource
-from services.twin.config import TwinConfig
 from services.twin.service import TwinService
 from shared import keys
 from shared.bus import Bus
@@ -43,6 +42,7 @@ from shared.messages import (
     ValidateRequest,
     WorldState,
 )
+from shared.settings.twin import TwinConfig
 from tests.conftest import (
     ended,
     episode_until,

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 from services.control import rules
-from services.control.config import PlannerConfig
 from services.control.progress import Progress
 from services.control.records import CandidateRecord, StepRecord
 from shared.messages import CandidateScore, DecideReply, Segment, Signals, ValidateReply
 from shared.scene import Pose, TwinState
+from shared.settings.control import PlannerConfig
 
 ORIGIN = np.zeros(3)
 STATE = TwinState(

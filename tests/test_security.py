@@ -27,7 +27,6 @@ import numpy as np
 import pytest
 import zenoh
 
-from services.config import ProjectConfig, load_project_config
 from services.executor.service import ExecutorService
 from services.twin.service import TwinService
 from shared import keys
@@ -47,6 +46,7 @@ from shared.messages import (
     ValidateRequest,
 )
 from shared.service import Service
+from shared.settings.project import ProjectConfig, load_project_config
 
 from . import test_compose as compose_run
 from .conftest import answered, eventually, free_port, health, service_ready

@@ -19,12 +19,12 @@ import pytest
 from services.cli import check_tasks
 from services.cli.reference import ReferenceSolver, solve
 from services.evaluator.signals import predict_signals
-from services.twin.config import TwinConfig
 from services.twin.twin import DigitalTwin
 from shared import tasks
 from shared.errors import TaskError
 from shared.geometry import quat_angle, quat_from_yaw, quat_multiply, quat_to_matrix, rigid_transfer
 from shared.messages import FilterRequest, Proposal, ValidateRequest
+from shared.settings.twin import TwinConfig
 from shared.sim.world import World
 
 SECRET = b"t" * 32

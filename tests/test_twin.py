@@ -10,7 +10,6 @@ import pybullet as pb
 import pytest
 
 from services.cli.bench import filter as filter_bench
-from services.twin.config import TwinConfig
 from services.twin.twin import DigitalTwin
 from shared import tasks, tokens
 from shared.errors import MessageError, StaleStateError, TokenError
@@ -24,6 +23,7 @@ from shared.geometry import (
     yaw_of,
 )
 from shared.messages import FilterRequest, OrientationRelation, Proposal, Segment, ValidateRequest
+from shared.settings.twin import TwinConfig
 from shared.sim import cell, ur5e
 from tests.conftest import twin_after
 

@@ -20,12 +20,10 @@ import pytest
 
 from services.cli.main import main as ag_main
 from services.cli.replay import Replayer
-from services.config import ProjectConfig
 from services.control.service import ControlService
 from services.control.store import EpisodeStore
 from services.evaluator import adapt
 from services.evaluator.chat import ChatClient, Message, Part
-from services.evaluator.config import OpenAIEvaluatorConfig
 from services.evaluator.providers import OpenAIProvider
 from services.evaluator.service import EvaluatorService
 from services.executor.service import ExecutorService
@@ -34,6 +32,8 @@ from services.render.service import RenderService
 from services.twin.service import TwinService
 from shared.config import PROJECT_ROOT
 from shared.errors import CacheMiss, ProviderError
+from shared.settings.evaluator import OpenAIEvaluatorConfig
+from shared.settings.project import ProjectConfig
 
 from .conftest import ended, episode_until, subprocess_env, whole_episode
 from .test_evaluator_openai import layout, question

@@ -18,10 +18,10 @@ from concurrent.futures import ProcessPoolExecutor
 
 from services.cli.common import EXIT_FAILED, EXIT_OK, add_config_args, load_config, run, tool_parser
 from services.cli.reference import solve
-from services.twin.config import TwinConfig
 from services.twin.twin import DigitalTwin
 from shared import tasks
 from shared.errors import AGError
+from shared.settings.twin import TwinConfig
 
 _SECRET = b"check-tasks-only-" + b"0" * 16  # tokens issued here are never verified by anyone
 

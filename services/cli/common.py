@@ -21,10 +21,10 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from services.config import ProjectConfig, load_project_config
 from services.control.store import EpisodeStore
 from shared.config import PROJECT_ROOT, resolve_path
 from shared.errors import AGError
+from shared.settings.project import ProjectConfig, load_project_config
 
 EXIT_OK = 0
 EXIT_FAILED = 1

@@ -18,12 +18,12 @@ import httpx
 from services.cli.common import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, run, tool_parser
 from services.cli.supervisor import Supervisor
 from services.cli.up import add_system_args, install_stop, system_overrides
-from services.config import ProjectConfig, load_project_config
-from services.evaluator.config import OracleEvaluatorConfig
 from shared import tasks
 from shared.errors import AGError
 from shared.logging import setup_logging
 from shared.messages import VARIANTS
+from shared.settings.evaluator import OracleEvaluatorConfig
+from shared.settings.project import ProjectConfig, load_project_config
 
 # The demo's default seed. Not every seed succeeds: seed 2 finishes in a demo of reasonable length.
 DEMO_SEED = 2

@@ -38,11 +38,11 @@ from services.cli.common import (
     run,
     tool_parser,
 )
-from services.config import ProjectConfig
 from services.control.records import EpisodeRecord
 from services.control.store import EpisodeStore
 from shared.config import resolve_path
 from shared.errors import ConfigError, NotFoundError
+from shared.settings.project import ProjectConfig
 
 
 def export_episode(store: EpisodeStore, episode_id: str, out: Path) -> Path:

@@ -37,11 +37,11 @@ from services.cli.common import (
 )
 from services.control.records import EpisodeRecord
 from services.evaluator.chat import ChatClient, Message
-from services.evaluator.config import OpenAIEvaluatorConfig
 from services.evaluator.prompts import load_template
 from shared.config import PROJECT_ROOT, resolve_path
 from shared.errors import AGError, ConfigError
 from shared.messages import CRITERIA
+from shared.settings.evaluator import OpenAIEvaluatorConfig
 
 
 @dataclass(frozen=True)

@@ -27,19 +27,27 @@ from services.cli.common import (
     run,
     tool_parser,
 )
-from services.config import ProjectConfig
 from services.control.records import EpisodeRecord, StepRecord
 from services.control.store import EpisodeStore
-from services.evaluator.config import OracleEvaluatorConfig
 from services.evaluator.oracle import Oracle
 from services.evaluator.providers import OpenAIProvider
-from services.fusion import equations as eq
 from services.fusion.fuse import NO_VALID_VIEW, fuse
 from shared import tasks
 from shared.cameras import load_views
 from shared.config import resolve_path
 from shared.errors import AGError
-from shared.messages import AssessReply, AssessRequest, SceneSpec, Segment, TwinState, policy_name, prompt_for
+from shared.messages import (
+    AssessReply,
+    AssessRequest,
+    SceneSpec,
+    Segment,
+    TwinState,
+    check_weights,
+    policy_name,
+    prompt_for,
+)
+from shared.settings.evaluator import OracleEvaluatorConfig
+from shared.settings.project import ProjectConfig
 
 
 class Replayer:
@@ -49,7 +57,7 @@ class Replayer:
         self.config = config
         self.specs = [config.evaluator(name) for name in names]
         self.store = store
-        self.weights = eq.check_weights(config.fusion.weights)
+        self.weights = check_weights(config.fusion.weights)
         self.views = load_views(resolve_path(config.render.views_file))
         self._oracles: dict[str, Oracle] = {}
         self._providers: dict[str, OpenAIProvider] = {}

@@ -20,13 +20,13 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from services.config import ProjectConfig
 from shared import keys
 from shared.bus import Bus
 from shared.config import ZenohSettings
 from shared.errors import AGError, ConfigError, StateError
 from shared.messages import HealthRequest
 from shared.service import PARENT_ENV
+from shared.settings.project import ProjectConfig
 from shared.tokens import new_secret
 
 log = logging.getLogger("ag")

@@ -17,8 +17,8 @@ from pathlib import Path
 
 from services.cli.common import EXIT_OK, add_config_args, run, tool_parser
 from services.cli.supervisor import Supervisor
-from services.config import ProjectConfig, load_project_config
 from shared.logging import setup_logging
+from shared.settings.project import ProjectConfig, load_project_config
 
 
 def add_system_args(parser: argparse.ArgumentParser) -> None:

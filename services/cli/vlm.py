@@ -32,10 +32,8 @@ import numpy as np
 
 from services.cli.bench.estimate import calls_per_step
 from services.cli.common import EXIT_FAILED, EXIT_OK, add_config_args, load_config, run, tool_parser
-from services.config import ProjectConfig
 from services.evaluator import adapt, prompts
 from services.evaluator.chat import ChatClient, ChatResult, Message, Part, Refused
-from services.evaluator.config import OpenAIEvaluatorConfig
 from services.evaluator.providers import OpenAIProvider
 from services.render.renderer import SceneMirror
 from services.twin.twin import DigitalTwin
@@ -45,6 +43,8 @@ from shared.config import resolve_path
 from shared.errors import AGError, ConfigError, ProviderError
 from shared.imaging import compose_layout, decode_png, encode_png
 from shared.messages import AssessReply, AssessRequest, FilterRequest, Proposal, Segment
+from shared.settings.evaluator import OpenAIEvaluatorConfig
+from shared.settings.project import ProjectConfig
 
 TASK, SEED = "sponge_stacking", 0
 COLOUR, COLOUR_RGB = "green", (40, 200, 60)

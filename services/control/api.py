@@ -21,7 +21,6 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from prometheus_client import CONTENT_TYPE_LATEST
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from services.config import ProjectConfig
 from services.control.events import EventHub
 from services.control.metrics import Metrics
 from services.control.records import (
@@ -43,6 +42,7 @@ from shared.messages import (
     ExecutorResetReply,
     ExecutorResetRequest,
 )
+from shared.settings.project import ProjectConfig
 
 
 class Control(Protocol):

@@ -4,6 +4,11 @@ Per step: sample proposals (score-guided prior, N/R/θ schedule) -> the twin fil
 asks every evaluator and fuses (Eq. 1-3, 7) -> the twin validates the chosen segment with physics (rollback on
 failure) -> the step is committed to the store -> the executor executes exactly the validated waypoints and gripper
 command -> signals advance the stage or end the episode. Every request crosses Zenoh with an explicit deadline.
+
+What a step needs from the services (the bus, the record and store, events, the twin's reset and filter) is the
+episode's ``EpisodeSession`` (services/control/session.py), which a ``policy:<name>`` episode's loop
+(services/control/policy_loop.py) and the safety path (services/control/execution.py) share; this module holds only
+the planner's loop and its state (the sampler, the RNG, the relation, the step in flight).
 """
 
 from __future__ import annotations
@@ -17,11 +22,9 @@ import math
 import time
 from collections.abc import Awaitable, Callable
 from dataclasses import replace
-from typing import Any
 
 import numpy as np
 
-from services.config import ProjectConfig
 from services.control import rules
 from services.control.execution import execute, validate
 from services.control.planner import (
@@ -35,37 +38,28 @@ from services.control.planner import (
 )
 from services.control.policy_loop import PolicyEpisode
 from services.control.progress import InFlight, Outcome, Progress
-from services.control.records import CandidateRecord, EpisodeRecord, StepRecord
+from services.control.records import EpisodeRecord, StepRecord
 from services.control.resync import resync
+from services.control.session import EpisodeSession, add_ms
 from services.control.store import EpisodeStore
-from shared import keys, tasks
+from shared import keys
 from shared.bus import Bus
 from shared.errors import AGError, NoResponder, RequestTimeout
 from shared.messages import (
-    AbortRequest,
-    BeginRequest,
     DecideReply,
     DecideRequest,
     EpisodeEvent,
-    FilterReply,
-    FilterRequest,
     JudgedBy,
     OrientationRelation,
     Proposal,
-    ResetRequest,
-    SceneSpec,
     Segment,
     TwinState,
     ValidateReply,
     policy_name,
 )
+from shared.settings.project import ProjectConfig
 
 log = logging.getLogger("ag.control")
-
-
-def _add_ms(step: StepRecord, key: str, since: float) -> None:
-    """Add the milliseconds since ``since`` (``time.perf_counter()``) to the step's ``timings_ms[key]``."""
-    step.timings_ms[key] = step.timings_ms.get(key, 0.0) + (time.perf_counter() - since) * 1000
 
 
 class _Outage(Exception):
@@ -84,80 +78,53 @@ class EpisodeRunner:
         on_event: Callable[[EpisodeEvent], None],
         on_step: Callable[[StepRecord], None] = lambda step: None,
     ) -> None:
-        self.bus = bus
-        self.config = config
-        self.store = store
-        self.record = record
-        self.task = tasks.load_task(record.task)
+        self.session = EpisodeSession(bus, config, store, record, on_event, on_step)
+        self.config, self.record, self.task = config, record, self.session.task
         self.sampler = ProposalSampler(config.planner)
         self.rng = np.random.default_rng(record.seed)
-        self._on_event = on_event
-        self._on_step = on_step
-        self._seq = 0
-        self._aborted: str | None = None
         # The orientation relation the evaluators last judged, and for which stage: the next filter of that stage
         # turns it into the TCP's orientation target (paper §III-C; a stage transition makes it stale).
         self._relation: tuple[int, OrientationRelation] | None = None
-        self._scene: SceneSpec | None = None  # the twin's scene of this episode, from its reset
         self._in_flight: InFlight | None = None  # plan-ahead: the step the robot is executing
         # Steps that leave no trace in the serial loop's numbering (``StepRecord.serial_index``): planned ahead and
         # discarded, or an outage (nobody answered), so far.
         self._skipped = 0
-        # The seq of the simulated world's state the executor last reported (begin, every segment; None: no
-        # simulated world): the state a re-registration looks at (``ResyncRequest.world_seq``).
-        self.world_seq: int | None = None
-        cell = config.cell
-        self.twin_key = lambda ep: ep.key(cell, config.twin.instance)
-        self.exec_key = lambda ep: ep.key(cell, config.executor.instance)
-        self.fusion_key = keys.FUSION_DECIDE.key(cell, config.fusion.instance)
-
-    # --------------------------------------------------------------------------------------------- events
-    def event(self, kind: str, step: int | None = None, **data: Any) -> None:
-        self._seq += 1
-        message = EpisodeEvent(
-            episode_id=self.record.id, seq=self._seq, kind=kind, step=step, time=time.time(), data=data
-        )
-        try:
-            self.bus.publish_raw(keys.episode_event_key(self.config.cell, self.record.id), message)
-        except Exception as exc:  # events are best effort; the store is the record
-            log.debug("event publish failed: %s", exc)
-        self._on_event(message)
+        self.fusion_key = keys.FUSION_DECIDE.key(config.cell, config.fusion.instance)
 
     def abort(self, reason: str) -> None:
-        self._aborted = reason
-
-    @property
-    def aborted(self) -> bool:
-        return self._aborted is not None
+        """Stop the episode between or during steps; ``run()`` then stops the robot."""
+        self.session.abort(reason)
 
     # ----------------------------------------------------------------------------------------------- run
     async def run(self) -> EpisodeRecord:
         record = self.record
         record.status = "running"
-        self.store.save_episode(record)
-        self.event("started", task=record.task, variant=record.variant, seed=record.seed)
+        self.session.store.save_episode(record)
+        self.session.event("started", task=record.task, variant=record.variant, seed=record.seed)
         try:
             name = policy_name(record.variant)
             # A policy:<name> episode: an external VLA's actions through the same filter, gate and executor.
-            loop = self._loop() if name is None else PolicyEpisode(self, self.config.policy(name)).run()
+            loop = (
+                self._loop() if name is None else PolicyEpisode(self.session, self.config.policy(name)).run()
+            )
             status, reason = await loop
         except asyncio.CancelledError:
-            status, reason = "aborted", self._aborted or "cancelled"
-            status, reason = await self._stop_robot(status, reason)
+            status, reason = "aborted", self.session.abort_reason or "cancelled"
+            status, reason = await self.session.stop_robot(status, reason)
         except AGError as exc:
             status, reason = "failed", f"{type(exc).__name__}: {exc.message}"
-            status, reason = await self._stop_robot(status, reason)
+            status, reason = await self.session.stop_robot(status, reason)
         except Exception as exc:  # a bug must still end the episode cleanly and stop the robot
             log.exception("episode %s crashed", record.id)
             status, reason = "failed", f"internal error: {type(exc).__name__}: {exc}"
-            status, reason = await self._stop_robot(status, reason)
+            status, reason = await self.session.stop_robot(status, reason)
         record.status = status  # type: ignore[assignment]
         record.reason = reason
         if record.judged_by is None:
             record.judged_by = self._judge_of_world()
         record.finished_at = time.time()
-        self.store.save_episode(record)
-        self.event("finished", status=status, reason=reason, steps=len(record.steps))
+        self.session.store.save_episode(record)
+        self.session.event("finished", status=status, reason=reason, steps=len(record.steps))
         log.info("episode %s %s: %s", record.id, status, reason)
         return record
 
@@ -191,53 +158,8 @@ class EpisodeRunner:
             )
         return "failed", "the evaluators signalled completion but the twin judges the task not achieved"
 
-    async def _stop_robot(self, status: str, reason: str) -> tuple[str, str]:
-        """Stop the robot for an episode that ends early; a stop that did not take fails the episode, saying so."""
-        timeout = self.config.executor.stop_timeout_s + 5.0
-        try:
-            reply = await self.bus.request(
-                self.exec_key(keys.EXEC_ABORT),
-                keys.EXEC_ABORT,
-                AbortRequest(episode_id=self.record.id, reason=reason),
-                timeout=timeout,
-            )
-        except AGError as exc:
-            # The executor halts by itself when this control service's liveliness token goes; here it is alive
-            # but did not answer: say so loudly, the episode cannot be called stopped.
-            log.error("could not reach the executor to stop episode %s: %s", self.record.id, exc)
-            return "failed", f"{reason}; the stop did not reach the executor: {exc}"
-        if reply.faulted:
-            log.error(
-                "episode %s: the stop did not take, the executor is faulted: %s",
-                self.record.id,
-                reply.faulted,
-            )
-            return "failed", f"{reason}; the executor is faulted: {reply.faulted}"
-        return status, reason
-
-    async def begin(self) -> TwinState:
-        """Reset the twin to the episode's task and seed and open the executor with the reset grant."""
-        record = self.record
-        reset = await self.bus.request(
-            self.twin_key(keys.TWIN_RESET),
-            keys.TWIN_RESET,
-            ResetRequest(episode_id=record.id, task=record.task, seed=record.seed),
-            timeout=self.config.control.twin_timeout_s,
-        )
-        begin = await self.bus.request(
-            self.exec_key(keys.EXEC_BEGIN),
-            keys.EXEC_BEGIN,
-            BeginRequest(grant=reset.grant, scene=reset.scene, backend=record.backend),
-            timeout=self.config.control.executor_timeout_s,
-        )
-        record.backend = begin.backend
-        self.world_seq = begin.world_seq
-        record.scene = reset.scene.model_dump(mode="json")
-        self._scene = reset.scene
-        return reset.state
-
     async def _loop(self) -> tuple[str, str]:
-        progress = Progress(state=await self.begin())
+        progress = Progress(state=await self.session.begin())
         if (
             self.config.resync_enabled
         ):  # the world is at rest after the begin: re-register before the first step
@@ -261,7 +183,7 @@ class EpisodeRunner:
         index = -1
         while progress.planned < max_steps:
             index += 1
-            if self._aborted:
+            if self.session.aborted:
                 raise asyncio.CancelledError
             budget = self.config.control.max_cost_usd
             # Checked between steps, so every recorded step is whole (the one in flight is waited for).
@@ -273,7 +195,12 @@ class EpisodeRunner:
             resynced, progress.resynced = progress.resynced, {}
             if progress.rest_since is not None:  # the world came to rest: re-register before planning on it
                 synced = await resync(
-                    self.bus, self.config, record.id, progress.state, progress.rest_since, self.world_seq
+                    self.session.bus,
+                    self.config,
+                    record.id,
+                    progress.state,
+                    progress.rest_since,
+                    self.session.world_seq,
                 )
                 progress.rest_since, progress.state, resynced = None, synced.state, synced.record
                 if synced.halt:
@@ -303,7 +230,7 @@ class EpisodeRunner:
                 state=progress.state.model_dump(mode="json"),
                 resync=resynced,
             )
-            self.event("step_started", index, stage=progress.stage, version=progress.state.version)
+            self.session.event("step_started", index, stage=progress.stage, version=progress.state.version)
             started = time.perf_counter()
             ahead = self._in_flight
             # A step planned ahead may be discarded, and nobody may answer a step (an outage): then what it drew from
@@ -328,7 +255,7 @@ class EpisodeRunner:
             if ahead is not None:  # at most one step ahead: the previous step settles before this one goes on
                 proceed = await self._settle(ahead)
                 self._in_flight = None
-                self._finish(ahead.step)
+                self.session.finish(ahead.step)
                 synced = ahead.resynced
                 if synced is not None and proceed:
                     step.resync = synced.record  # the check this step validated after
@@ -342,8 +269,8 @@ class EpisodeRunner:
                     step.outcome = (
                         f"discarded: planned ahead on step {ahead.step.index}'s validated state, {why}"
                     )
-                    self._add(step, final=True)
-                    self.event("discarded", index, previous=ahead.step.index)
+                    self.session.add(step, final=True)
+                    self.session.event("discarded", index, previous=ahead.step.index)
                     if (
                         synced is not None
                     ):  # the robot did what was validated; the twin's belief of the world moved
@@ -365,11 +292,11 @@ class EpisodeRunner:
             if outcome.pending is not None and not outcome.complete:
                 # The robot executes this step while the next one is planned from its validated state.
                 self._in_flight = InFlight(step, outcome.pending, copy.deepcopy(progress), plan)
-                self._add(step, final=False)
+                self.session.add(step, final=False)
             else:
                 if outcome.pending is not None:  # the last step: its outcome is judged on what the robot did
                     outcome = await outcome.pending
-                self._add(step, final=True)
+                self.session.add(step, final=True)
             ended = await self._advance(progress, step, outcome, plan)
             if ended is not None:
                 return await self._settled(ended)
@@ -384,7 +311,12 @@ class EpisodeRunner:
             moved = ahead.task.result() if proceed else None
             if moved is not None and moved.state is not None and self.config.resync_enabled:
                 ahead.resynced = await resync(
-                    self.bus, self.config, self.record.id, moved.state, time.time(), self.world_seq
+                    self.session.bus,
+                    self.config,
+                    self.record.id,
+                    moved.state,
+                    time.time(),
+                    self.session.world_seq,
                 )
                 proceed = not ahead.resynced.halt and ahead.resynced.state.version == moved.state.version
             ahead.settled = proceed
@@ -396,40 +328,10 @@ class EpisodeRunner:
         if flight is None:
             return ended
         executed = await flight.executed()
-        self._finish(flight.step)
+        self.session.finish(flight.step)
         if not executed and flight.task.result().kind == "halted":  # result() raises the execution's error
             return "failed", flight.step.outcome
         return ended
-
-    def _add(self, step: StepRecord, final: bool) -> None:
-        """A step joins the record (saved; its costs counted); ``final``: it will not change any more. A step not
-        final is executing: it was saved before the robot moved and is saved again when that ends (``_finish``), so
-        it is not written a third time here."""
-        record = self.record
-        record.steps.append(step)
-        if final:
-            self._save(step)
-        record.vlm_calls += step.vlm_calls
-        record.tokens += step.tokens
-        record.cost_usd += sum(float(e.get("cost_usd", 0.0)) for e in step.evaluators)
-        if final:
-            self._on_step(step)
-
-    def step_done(self, step: StepRecord) -> None:
-        """A step that will not change any more joins the record (a policy's: executed before it returns)."""
-        self._add(step, final=True)
-
-    def _finish(self, step: StepRecord) -> None:
-        """A planned-ahead step's execution ended: its record is final."""
-        self._save(step)
-        self._on_step(step)
-
-    def _save(self, step: StepRecord) -> None:
-        """Write the step to the store; ``timings_ms["store_ms"]`` adds up its writes (a write cannot count itself in
-        what it writes: the step's last write is in its record only where a later one follows, as in plan-ahead)."""
-        t = time.perf_counter()
-        self.store.save_step(self.record.id, step)
-        _add_ms(step, "store_ms", t)
 
     async def _advance(
         self, progress: Progress, step: StepRecord, outcome: Outcome, plan: Schedule
@@ -443,7 +345,7 @@ class EpisodeRunner:
             now = time.monotonic()
             if progress.outage_since is None:
                 progress.outage_since = now
-                self.event("outage", step.index, reason=step.outcome)
+                self.session.event("outage", step.index, reason=step.outcome)
                 log.warning("episode %s: outage: %s", record.id, step.outcome)
             waited = now - progress.outage_since
             if waited > planner.max_outage_s:
@@ -455,7 +357,9 @@ class EpisodeRunner:
             await asyncio.sleep(min(planner.barren_backoff_s * progress.outage_steps, 5.0))
             return None
         if progress.outage_since is not None:
-            self.event("outage_over", step.index, waited_s=round(time.monotonic() - progress.outage_since, 1))
+            self.session.event(
+                "outage_over", step.index, waited_s=round(time.monotonic() - progress.outage_since, 1)
+            )
             progress.outage_since, progress.outage_steps = None, 0
         progress.planned += 1
         if outcome.kind == "barren":
@@ -498,50 +402,10 @@ class EpisodeRunner:
         return None
 
     # ---------------------------------------------------------------------------------------------- step
-    async def filter_proposals(
-        self, step: StepRecord, state: TwinState, proposals: list[Proposal]
-    ) -> list[Segment]:
-        """Ask the twin to filter ``proposals``; record every candidate with its reason; return the feasible set.
-
-        The held object's rigid transfer (Eq. 4) applies except in AG-RCRM; a policy's actions carry their own
-        orientation, which the twin takes over the stage's target.
-        """
-        record = self.record
+    async def _filter(self, step: StepRecord, state: TwinState, proposals: list[Proposal]) -> list[Segment]:
+        """The twin filters ``proposals`` with the orientation relation the evaluators last judged in this stage."""
         relation = self._relation[1] if self._relation and self._relation[0] == step.stage else None
-        step.relation = None if relation is None else relation.model_dump()
-        t = time.perf_counter()
-        filtered: FilterReply = await self.bus.request(
-            self.twin_key(keys.TWIN_FILTER),
-            keys.TWIN_FILTER,
-            FilterRequest(
-                episode_id=record.id,
-                version=state.version,
-                stage=step.stage,
-                proposals=proposals,
-                rigid_transfer=record.variant != "rcrm",  # AG-RCRM: no Eq. 4 transfer of the held object
-                relation=relation,
-            ),
-            timeout=self.config.control.twin_timeout_s,
-        )
-        _add_ms(step, "filter_ms", t)
-        step.timings_ms["filter.twin_ms"] = step.timings_ms.get("filter.twin_ms", 0.0) + filtered.elapsed_ms
-        step.orientation_target = filtered.orientation_target
-        targets = {p.id: p.target for p in proposals}
-        segments: list[Segment] = []
-        step.candidates = []
-        for outcome in filtered.outcomes:
-            candidate = CandidateRecord(
-                id=outcome.id, target=targets[outcome.id], status=outcome.status, reason=outcome.reason
-            )
-            if outcome.segment is not None:
-                segments.append(outcome.segment)
-                candidate.waypoints = len(outcome.segment.waypoints)
-                candidate.endpoint = tuple(float(x) for x in outcome.segment.waypoints[-1])
-            step.candidates.append(candidate)
-        step.feasible = len(segments)
-        step.segments = [s.model_dump(mode="json") for s in segments]
-        self.event("candidates", step.index, feasible=step.feasible, proposed=len(proposals))
-        return segments
+        return await self.session.filter(step, state, proposals, relation)
 
     async def _decide(
         self,
@@ -560,7 +424,7 @@ class EpisodeRunner:
         )
         t = time.perf_counter()
         try:
-            decision: DecideReply = await self.bus.request_while_alive(
+            decision: DecideReply = await self.session.bus.request_while_alive(
                 self.fusion_key,
                 keys.FUSION_DECIDE,
                 DecideRequest(
@@ -568,7 +432,7 @@ class EpisodeRunner:
                     step=step.index if step.serial_index is None else step.serial_index,
                     version=state.version,
                     variant=record.variant,
-                    task=self.task.context(step.stage, self._scene).model_copy(
+                    task=self.task.context(step.stage, self.session.scene).model_copy(
                         update={"instruction": record.instruction}
                     ),
                     segments=segments,
@@ -589,11 +453,11 @@ class EpisodeRunner:
             step.timings_ms.get("decide_ms", 0.0) + (time.perf_counter() - t) * 1000
         )
         t = time.perf_counter()
-        rules.record_decision(step, decision, self.store)  # the step's images go to the store here
-        _add_ms(step, "store_ms", t)
+        rules.record_decision(step, decision, self.session.store)  # the step's images go to the store here
+        add_ms(step, "store_ms", t)
         if decision.relation is not None:
             self._relation = (step.stage, decision.relation)
-        self.event(
+        self.session.event(
             "scores",
             step.index,
             scores={s.id: s.score for s in decision.scores},
@@ -611,12 +475,12 @@ class EpisodeRunner:
         constraint = self._constraint(step, state)
         t = time.perf_counter()
         proposals = self.sampler.propose(origin, plan, None, self.rng, constraint)
-        _add_ms(step, "propose_ms", t)
+        add_ms(step, "propose_ms", t)
         segments: list[Segment] = []
         decision: DecideReply | None = None
         calls = tokens = 0
         for iteration in range(planner.pivot_iterations):
-            segments = await self.filter_proposals(step, state, proposals)
+            segments = await self._filter(step, state, proposals)
             if not segments:
                 return segments, None
             decision = await self._decide(step, state, segments, [], [])
@@ -664,8 +528,8 @@ class EpisodeRunner:
             else:
                 t = time.perf_counter()
                 proposals = self.sampler.propose(origin, plan, prior, self.rng, self._constraint(step, state))
-                _add_ms(step, "propose_ms", t)
-                segments = await self.filter_proposals(step, state, proposals)
+                add_ms(step, "propose_ms", t)
+                segments = await self._filter(step, state, proposals)
                 if not segments:
                     step.outcome = "no feasible candidate"
                     return Outcome("barren")
@@ -680,7 +544,9 @@ class EpisodeRunner:
             step.outcome = f"no decision: {decision.reason}"  # they answered, but nothing usable
             return Outcome("barren")
         chosen = next(s for s in segments if s.id == decision.chosen)
-        self.event("chosen", step.index, id=decision.chosen, score=step.chosen_score, signals=step.signals)
+        self.session.event(
+            "chosen", step.index, id=decision.chosen, score=step.chosen_score, signals=step.signals
+        )
         scores = {s.id: s.score for s in decision.scores}
         next_prior = rules.next_prior(planner, step, origin, segments, scores)
         held = rules.hold_reason(planner, record.variant, decision, progress.holds)
@@ -694,7 +560,7 @@ class EpisodeRunner:
             if not executed:
                 return Outcome("discarded")
 
-        validation = await validate(self, step, state, chosen, decision.signals.gripper)
+        validation = await validate(self.session, step, state, chosen, decision.signals.gripper)
         if not validation.ok or validation.validated is None:
             step.outcome = f"validation rejected T{chosen.id}: {validation.reason}"
             # Planning resumes from the pre-validation state; guidance keeps the scores but avoids the rejected path
@@ -706,7 +572,7 @@ class EpisodeRunner:
 
         # Committed before the robot moves: a crash after this line never loses a step that moved the robot.
         step.outcome = f"validated T{chosen.id}, executing"
-        self._save(step)
+        self.session.save(step)
         execution = self._execute(
             step, state, chosen, validation, decision, segments, scores, origin, next_prior
         )
@@ -729,7 +595,7 @@ class EpisodeRunner:
         next_prior: DirectionalPrior,
     ) -> Outcome:
         """The executor runs exactly the validated segment; what the robot did decides the step's outcome."""
-        executed = await execute(self, step, state, validation, f"T{chosen.id}")
+        executed = await execute(self.session, step, state, validation, f"T{chosen.id}")
         if executed.kind == "refused":
             # Nothing moved: plan again from where the robot is (away from that path with rejection_penalty).
             planner = self.config.planner
@@ -753,6 +619,6 @@ class EpisodeRunner:
 
     def _constraint(self, step: StepRecord, state: TwinState) -> MotionConstraint | None:
         """The stage's motion constraint for the sampler (``[planner] constrained_proposals``), or None."""
-        if not self.config.planner.constrained_proposals or self._scene is None:
+        if not self.config.planner.constrained_proposals or self.session.scene is None:
             return None
-        return motion_constraint(self.task, step.stage, self._scene, state)
+        return motion_constraint(self.task, step.stage, self.session.scene, state)

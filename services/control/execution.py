@@ -10,10 +10,11 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Literal
+from typing import Literal
 
 from services.control.records import StepRecord
 from services.control.resync import resync
+from services.control.session import EpisodeSession
 from shared import keys
 from shared.errors import AGError, MotionRefused, RemoteError, StateError
 from shared.messages import (
@@ -26,22 +27,21 @@ from shared.messages import (
     ValidateRequest,
 )
 
-if TYPE_CHECKING:
-    from services.control.episode import EpisodeRunner
-
 log = logging.getLogger("ag.control")
 
 
 async def validate(
-    runner: EpisodeRunner, step: StepRecord, state: TwinState, segment: Segment, gripper: Gripper
+    session: EpisodeSession, step: StepRecord, state: TwinState, segment: Segment, gripper: Gripper
 ) -> ValidateReply:
     """The twin validates ``segment`` from ``state`` with physics; the step records how long and what it found."""
     t = time.perf_counter()
-    validation: ValidateReply = await runner.bus.request(
-        runner.twin_key(keys.TWIN_VALIDATE),
+    validation: ValidateReply = await session.bus.request(
+        session.twin_key(keys.TWIN_VALIDATE),
         keys.TWIN_VALIDATE,
-        ValidateRequest(episode_id=runner.record.id, version=state.version, segment=segment, gripper=gripper),
-        timeout=runner.config.control.twin_timeout_s,
+        ValidateRequest(
+            episode_id=session.record.id, version=state.version, segment=segment, gripper=gripper
+        ),
+        timeout=session.config.control.twin_timeout_s,
     )
     step.timings_ms["validate_ms"] = (time.perf_counter() - t) * 1000
     step.timings_ms["validate.twin_ms"] = validation.elapsed_ms  # the twin's physics; the rest is the hop
@@ -69,7 +69,7 @@ class Executed:
 
 
 async def execute(
-    runner: EpisodeRunner, step: StepRecord, state: TwinState, validation: ValidateReply, label: str
+    session: EpisodeSession, step: StepRecord, state: TwinState, validation: ValidateReply, label: str
 ) -> Executed:
     """The executor runs exactly the validated segment (the step was saved as executing before); any executor
     error but a refusal propagates, the twin restored first."""
@@ -77,16 +77,16 @@ async def execute(
         raise StateError(f"step {step.index}: {label} has no validation grant to execute")
     t = time.perf_counter()
     try:
-        executed = await runner.bus.request(
-            runner.exec_key(keys.EXEC_EXECUTE),
+        executed = await session.bus.request(
+            session.exec_key(keys.EXEC_EXECUTE),
             keys.EXEC_EXECUTE,
             ExecuteRequest(validated=validation.validated, predicted=validation.state),
-            timeout=runner.config.control.executor_timeout_s,
+            timeout=session.config.control.executor_timeout_s,
         )
     except RemoteError as exc:
         # The executor answers an error only where it did not run the segment: the twin goes back with the robot.
         step.timings_ms["execute_ms"] = (time.perf_counter() - t) * 1000
-        restored = await roll_back(runner, state, validation.state, exc)
+        restored = await roll_back(session, state, validation.state, exc)
         step.execution = {
             "ok": False,
             "reason": exc.remote_message,
@@ -102,7 +102,7 @@ async def execute(
     step.timings_ms["execute_ms"] = (time.perf_counter() - t) * 1000
     step.timings_ms["execute.executor_ms"] = executed.elapsed_ms  # the executor's own time (its physics)
     # The world state the robot is in now: what the re-registration after this segment looks at.
-    runner.world_seq = executed.world_seq
+    session.world_seq = executed.world_seq
     step.execution = {
         "ok": executed.ok,
         "reason": executed.reason,
@@ -116,17 +116,17 @@ async def execute(
         "joints": executed.joints,
         "timing": None if executed.timing is None else executed.timing.model_dump(mode="json"),
     }
-    runner.event("executed", step.index, ok=executed.ok, divergence_tcp_m=executed.divergence.tcp_m)
+    session.event("executed", step.index, ok=executed.ok, divergence_tcp_m=executed.divergence.tcp_m)
     if executed.missed_grasp:
         # The robot is where the twin predicted, its jaw closed on nothing: the twin lets go of the body and places
         # it where perception sees it (or, unseen, the episode halts), and the stage plans again from there.
         synced = await resync(
-            runner.bus,
-            runner.config,
-            runner.record.id,
+            session.bus,
+            session.config,
+            session.record.id,
             validation.state,
             time.time(),
-            runner.world_seq,
+            session.world_seq,
             gripper_empty=True,
         )
         step.execution["missed_grasp"] = True
@@ -143,23 +143,23 @@ async def execute(
 
 
 async def roll_back(
-    runner: EpisodeRunner, before: TwinState, committed: TwinState, cause: RemoteError
+    session: EpisodeSession, before: TwinState, committed: TwinState, cause: RemoteError
 ) -> bool:
     """Return the twin from ``committed`` to ``before`` (the executor did not run that segment); False when the twin
     cannot (then the episode ends with the reason)."""
     try:
-        await runner.bus.request(
-            runner.twin_key(keys.TWIN_ROLLBACK),
+        await session.bus.request(
+            session.twin_key(keys.TWIN_ROLLBACK),
             keys.TWIN_ROLLBACK,
             RollbackRequest(
-                episode_id=runner.record.id,
+                episode_id=session.record.id,
                 from_version=committed.version,
                 to_version=before.version,
                 reason=f"the executor refused the segment: {cause.remote_message}",
             ),
-            timeout=runner.config.control.twin_timeout_s,
+            timeout=session.config.control.twin_timeout_s,
         )
     except AGError as exc:
-        log.error("episode %s: the twin could not return to v%d: %s", runner.record.id, before.version, exc)
+        log.error("episode %s: the twin could not return to v%d: %s", session.record.id, before.version, exc)
         return False
     return True

@@ -18,9 +18,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.control.config import PlannerConfig
 from shared import tasks
 from shared.messages import Proposal, SceneSpec, TwinState
+from shared.settings.control import PlannerConfig
 from shared.sim import cell, ur5e
 from shared.sim.shapes import half_height
 

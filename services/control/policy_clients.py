@@ -33,9 +33,9 @@ import numpy as np
 import websockets
 from websockets.asyncio.client import ClientConnection, connect
 
-from services.control.config import PolicyConfig
 from shared.errors import ConfigError, PolicyError
 from shared.logging import redact, register_secret
+from shared.settings.control import PolicyConfig
 
 # numpy dtype kinds that carry Python objects or raw records: never built from a peer's bytes (that is pickle's
 # territory); a server that sends them gets a clear error instead.

@@ -30,15 +30,15 @@ import asyncio
 import math
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any, Literal
 
 import numpy as np
 
-from services.control.config import PolicyConfig
 from services.control.execution import execute, validate
 from services.control.policy_clients import PolicyClient, policy_client
 from services.control.records import StepRecord
 from services.control.resync import resync
+from services.control.session import EpisodeSession
 from shared import keys
 from shared.errors import AGError, PolicyError
 from shared.geometry import (
@@ -53,10 +53,8 @@ from shared.geometry import (
 )
 from shared.imaging import decode_png
 from shared.messages import Gripper, Proposal, RenderRequest, TwinState, ValidateReply
+from shared.settings.control import PolicyConfig
 from shared.sim import cell, ur5e
-
-if TYPE_CHECKING:
-    from services.control.episode import EpisodeRunner
 
 KIN = ur5e.UR5eKinematics(cell.ROBOT_BASE, cell.ROBOT_BASE_YAW)
 WORLD_BASE = KIN.world_base[:3, :3]  # the robot base frame's axes in the world frame
@@ -141,10 +139,12 @@ class _Result:
 
 
 class PolicyEpisode:
-    """Runs one ``policy:<name>`` episode with the episode runner's services, store and events."""
+    """Runs one ``policy:<name>`` episode in an episode's session (its services, record, store and events)."""
 
-    def __init__(self, runner: EpisodeRunner, spec: PolicyConfig, client: PolicyClient | None = None) -> None:
-        self.runner = runner
+    def __init__(
+        self, session: EpisodeSession, spec: PolicyConfig, client: PolicyClient | None = None
+    ) -> None:
+        self.session = session
         self.spec = spec
         self.client = client or policy_client(spec)
         self.chunk: np.ndarray | None = None
@@ -156,15 +156,15 @@ class PolicyEpisode:
         )  # the last observation's stored images and views
 
     async def run(self) -> tuple[str, str]:
-        runner, spec = self.runner, self.spec
-        task, record = runner.task, runner.record
+        session, spec = self.session, self.spec
+        task, record = session.task, session.record
         try:
-            state = await runner.begin()
+            state = await session.begin()
             stage, failures = 0, 0
             # ``[twin] resync``: when the world last came to rest unregistered (the begin, then every executed action).
-            rest_since = time.time() if runner.config.resync_enabled else None
+            rest_since = time.time() if session.config.resync_enabled else None
             for index in range(spec.max_actions):
-                if runner.aborted:
+                if session.aborted:
                     raise asyncio.CancelledError  # the runner ends an aborted episode and stops the robot
                 resynced: dict[str, Any] = {}
                 if rest_since is not None and self._needs_query():
@@ -172,7 +172,7 @@ class PolicyEpisode:
                     # re-registered state (its rendered views show where the objects are). Never inside a chunk:
                     # its actions were planned from one observation, and a correction under them would change it.
                     synced = await resync(
-                        runner.bus, runner.config, record.id, state, rest_since, runner.world_seq
+                        session.bus, session.config, record.id, state, rest_since, session.world_seq
                     )
                     rest_since, state, resynced = None, synced.state, synced.record
                     if synced.halt:
@@ -189,11 +189,11 @@ class PolicyEpisode:
                     state=state.model_dump(mode="json"),
                     resync=resynced,
                 )
-                runner.event("step_started", index, stage=stage, version=state.version)
+                session.event("step_started", index, stage=stage, version=state.version)
                 started = time.perf_counter()
                 result = await self._step(step, state)
                 step.timings_ms["total_ms"] = (time.perf_counter() - started) * 1000
-                runner.step_done(step)
+                session.add(step, final=True)
                 if result.kind == "halted":
                     return "failed", step.outcome
                 if result.kind == "missed" and result.state is not None:  # the robot moved; no stage advance
@@ -208,7 +208,7 @@ class PolicyEpisode:
                         )
                     continue
                 failures, state = 0, result.state
-                if runner.config.resync_enabled:
+                if session.config.resync_enabled:
                     # The robot is at rest: the next chunk's re-registration looks after this.
                     rest_since = time.time()
                 if result.validation.grasped or result.validation.released:
@@ -225,7 +225,7 @@ class PolicyEpisode:
 
     def _judged(self, index: int, step: StepRecord, validation: ValidateReply) -> tuple[str, str] | None:
         """The outcome once the task is achieved (the world judges where it can see it, else the twin), or None."""
-        record, actions = self.runner.record, index + 1
+        record, actions = self.session.record, index + 1
         if step.execution.get("task_success"):
             record.judged_by = "world"
             return "succeeded", f"task achieved after {actions} actions of policy {self.spec.name}"
@@ -242,7 +242,7 @@ class PolicyEpisode:
         return self.chunk is None or self.used >= min(len(self.chunk), self.spec.chunk)
 
     async def _step(self, step: StepRecord, state: TwinState) -> _Result:
-        spec, runner = self.spec, self.runner
+        spec, session = self.spec, self.session
         if self._needs_query():
             # No observation (the render workers) or no usable chunk (the server): the step fails with the reason.
             self.chunk = None
@@ -277,7 +277,7 @@ class PolicyEpisode:
             target=tuple(float(x) for x in target.position),
             orientation=tuple(float(x) for x in target.orientation),
         )
-        segments = await runner.filter_proposals(step, state, [proposal])
+        segments = await session.filter(step, state, [proposal])
         candidate = step.candidates[0]
         if candidate.status != "ok" or not segments:
             self.chunk = None  # the rest of the chunk was planned from a state that will not come about
@@ -296,15 +296,15 @@ class PolicyEpisode:
             )
             return _Result("refused")
         step.chosen = 1
-        validation = await validate(runner, step, state, segment, target.gripper)
+        validation = await validate(session, step, state, segment, target.gripper)
         if not validation.ok or validation.validated is None:
             self.chunk = None
             step.outcome = f"validation rejected {label} of policy {spec.name}: {validation.reason}"
             return _Result("refused")
         # Committed before the robot moves: a crash after this line never loses a step that moved the robot.
         step.outcome = f"validated {label}, executing"
-        runner.store.save_step(runner.record.id, step)
-        executed = await execute(runner, step, state, validation, label)
+        session.save(step)
+        executed = await execute(session, step, state, validation, label)
         if executed.kind == "refused":
             self.chunk = None
             return _Result("refused")
@@ -324,7 +324,7 @@ class PolicyEpisode:
 
     async def _observe(self, step: StepRecord, state: TwinState) -> dict[str, Any]:
         """The observation the server expects: the rendered views, the state entries, the instruction, extras."""
-        spec, runner = self.spec, self.runner
+        spec, session = self.spec, self.session
         observation: dict[str, Any] = {}
         t = time.perf_counter()
         for camera, png in zip(spec.cameras, await self._render(state), strict=True):
@@ -332,7 +332,7 @@ class PolicyEpisode:
             if camera.layout == "chw":
                 image = np.ascontiguousarray(image.transpose(2, 0, 1))
             _nest(observation, camera.key, image)
-            step.images[str(camera.view)] = runner.store.put_image(png)
+            step.images[str(camera.view)] = session.store.put_image(png)
         step.active_views = [c.view for c in spec.cameras]
         self.seen = (dict(step.images), list(step.active_views))
         if spec.cameras:
@@ -340,7 +340,7 @@ class PolicyEpisode:
         for key, fields in spec.state.items():
             _nest(observation, key, state_vector(fields, state))
         prompt = spec.prompt_key if spec.provider == "openpi" else "instruction"
-        _nest(observation, prompt, runner.record.instruction)
+        _nest(observation, prompt, session.record.instruction)
         for key, value in spec.extra.items():
             _nest(observation, key, value)
         return observation
@@ -363,23 +363,23 @@ class PolicyEpisode:
 
     async def _render(self, state: TwinState) -> list[bytes]:
         """The configured views of the committed state, in the cameras' order (one request per image size)."""
-        spec, runner = self.spec, self.runner
+        spec, session = self.spec, self.session
         images: dict[tuple[int, int, int], bytes] = {}
         sizes = sorted({(c.width, c.height) for c in spec.cameras})
         for width, height in sizes:
             views = sorted({c.view for c in spec.cameras if (c.width, c.height) == (width, height)})
-            reply = await runner.bus.request(
-                keys.RENDER_VIEWS.any_instance(runner.config.cell),
+            reply = await session.bus.request(
+                keys.RENDER_VIEWS.any_instance(session.config.cell),
                 keys.RENDER_VIEWS,
                 RenderRequest(
-                    episode_id=runner.record.id,
+                    episode_id=session.record.id,
                     version=state.version,
                     views=views,
                     segments=[],
                     width=width,
                     height=height,
                 ),
-                timeout=runner.config.render.timeout_s,
+                timeout=session.config.render.timeout_s,
             )
             for image in reply.images:
                 images[(image.view, width, height)] = image.png

@@ -12,10 +12,10 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
-from services.config import ProjectConfig
 from shared import keys
 from shared.bus import Bus
 from shared.messages import ResyncRequest, SyncRequest, TwinState
+from shared.settings.project import ProjectConfig
 
 
 @dataclass

@@ -11,12 +11,12 @@ import math
 
 import numpy as np
 
-from services.control.config import PlannerConfig
 from services.control.planner import DirectionalPrior
 from services.control.progress import Outcome, Progress
 from services.control.records import StepRecord
 from services.control.store import EpisodeStore
 from shared.messages import LAYOUT_VIEW, DecideReply, Segment, ValidateReply
+from shared.settings.control import PlannerConfig
 
 
 def next_prior(

@@ -15,7 +15,6 @@ from typing import TYPE_CHECKING, Any
 import uvicorn
 from fastapi import HTTPException
 
-from services.config import ProjectConfig
 from services.control.api import EpisodeReads, create_app
 from services.control.episode import EpisodeRunner
 from services.control.events import EventHub
@@ -36,6 +35,7 @@ from shared.errors import AGError, ConfigError, TaskError
 from shared.logging import register_secret
 from shared.messages import ExecutorResetReply, ExecutorResetRequest, HealthRequest, policy_name
 from shared.service import Service
+from shared.settings.project import ProjectConfig
 
 if TYPE_CHECKING:
     from services.control.recording import EpisodeRecording

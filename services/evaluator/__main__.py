@@ -1,9 +1,9 @@
 """`python -m services.evaluator [--config FILE] [--instance NAME] [--set KEY=VALUE]`: one evaluator worker; NAME is the evaluator."""
 
-from services.config import ProjectConfig
 from services.evaluator.service import EvaluatorService
 from services.runner import service_main
 from shared.errors import ConfigError
+from shared.settings.project import ProjectConfig
 
 
 def _only_evaluator(config: ProjectConfig) -> str:

@@ -33,7 +33,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from services.evaluator.config import Quirks
+from shared.settings.evaluator import Quirks
 
 ADAPTABLE_STATUSES = frozenset({400, 422})
 BOUND_KEYWORDS = ("minimum", "maximum", "minItems", "maxItems")

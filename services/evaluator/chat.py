@@ -34,9 +34,9 @@ import httpx
 
 from services.evaluator import adapt, ratelimit, retry
 from services.evaluator.cache import RESPONSE_FIELDS, ResponseCache, cache_key
-from services.evaluator.config import OpenAIEvaluatorConfig, Quirks
 from shared.errors import CacheMiss, ProviderError
 from shared.logging import redact, register_secret
+from shared.settings.evaluator import OpenAIEvaluatorConfig, Quirks
 
 log = logging.getLogger("ag.evaluator.chat")
 ERROR_SNIPPET = 300

@@ -40,7 +40,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.evaluator.config import OracleEvaluatorConfig
 from services.evaluator.costmap import (
     CostToGo,
     Prism,
@@ -77,6 +76,7 @@ from shared.messages import (
     TwinState,
     ViewAssessment,
 )
+from shared.settings.evaluator import OracleEvaluatorConfig
 from shared.sim import cell, ur5e
 from shared.sim.shapes import signed_distance
 

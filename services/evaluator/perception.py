@@ -41,7 +41,6 @@ from functools import lru_cache
 
 import numpy as np
 
-from services.evaluator.config import OracleEvaluatorConfig
 from shared.cameras import Camera
 from shared.geometry import path_length, quat_to_matrix
 from shared.messages import (
@@ -53,6 +52,7 @@ from shared.messages import (
     Segment,
     TwinState,
 )
+from shared.settings.evaluator import OracleEvaluatorConfig
 from shared.sim import cell, ur5e
 from shared.sim.shapes import envelope_shape, half_height
 from shared.tasks import TaskSpec, body_pose

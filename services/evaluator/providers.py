@@ -28,7 +28,6 @@ from typing import Protocol
 from services.evaluator import adapt, parsing, prompts
 from services.evaluator.cache import ResponseCache
 from services.evaluator.chat import ChatClient, ChatResult, Message, Part
-from services.evaluator.config import OpenAIEvaluatorConfig, OracleEvaluatorConfig
 from services.evaluator.oracle import Oracle
 from shared import tasks
 from shared.bus import Bus
@@ -38,6 +37,7 @@ from shared.errors import CacheMiss, ConfigError, ProviderError, StateError
 from shared.logging import redact
 from shared.messages import PROMPT_KINDS, AssessReply, AssessRequest, Signals, Usage, ViewAssessment
 from shared.mirror import StateFollower
+from shared.settings.evaluator import OpenAIEvaluatorConfig, OracleEvaluatorConfig
 
 log = logging.getLogger("ag.evaluator")
 Detail = dict[str, str | int | float | bool | None]

@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import time
 
-from services.config import ProjectConfig
-from services.evaluator.config import OpenAIEvaluatorConfig, OracleEvaluatorConfig
 from services.evaluator.providers import OpenAIProvider, OracleProvider, Provider
 from shared import keys
 from shared.bus import Bus
@@ -19,6 +17,8 @@ from shared.config import resolve_path
 from shared.errors import ConfigError, MessageError
 from shared.messages import AssessReply, AssessRequest
 from shared.service import Service
+from shared.settings.evaluator import OpenAIEvaluatorConfig, OracleEvaluatorConfig
+from shared.settings.project import ProjectConfig
 
 IMAGE_MAGIC = (b"\x89PNG\r\n\x1a\n", b"\xff\xd8\xff")
 

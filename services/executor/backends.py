@@ -24,12 +24,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.executor.config import SimWorldConfig
 from services.executor.motion import Trajectory
 from shared import tasks
 from shared.errors import KinematicsError, SafetyError, StateError
 from shared.geometry import quat_from_yaw, quat_multiply
 from shared.messages import BodySpec, BodyState, Gripper, Pose, SceneSpec, Segment
+from shared.settings.executor import SimWorldConfig
 from shared.sim import cell, ur5e
 from shared.sim.world import World
 

@@ -10,8 +10,8 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from services.executor.backends import DryRunBackend, RobotBackend, SimWorldBackend
-from services.executor.config import ExecutorConfig
 from shared.errors import SafetyError
+from shared.settings.executor import ExecutorConfig
 
 BackendFactory = Callable[[ExecutorConfig, str], RobotBackend]
 

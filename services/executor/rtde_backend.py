@@ -33,12 +33,12 @@ from typing import Any
 import numpy as np
 
 from services.executor.backends import Observation, RobotBackend
-from services.executor.config import ExecutorConfig
 from services.executor.frames import BaseFrame
 from services.executor.motion import Trajectory
 from services.executor.rtde_driver import RELEASED
 from shared.errors import ConfigError, MotionRefused, SafetyError, StopFailed
 from shared.messages import Gripper, Pose, SceneSpec, Segment
+from shared.settings.executor import ExecutorConfig
 from shared.sim import ur5e
 
 log = logging.getLogger("ag.executor.rtde")

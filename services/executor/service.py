@@ -24,7 +24,6 @@ from collections import deque
 
 import numpy as np
 
-from services.config import ProjectConfig
 from services.executor import motion
 from services.executor.backends import Observation, RobotBackend
 from services.executor.registry import make_backend
@@ -51,6 +50,7 @@ from shared.messages import (
     WorldState,
 )
 from shared.service import SerialWorker, Service
+from shared.settings.project import ProjectConfig
 from shared.sim.bodies import scene_id
 
 log = logging.getLogger("ag.executor")

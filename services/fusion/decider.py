@@ -16,7 +16,6 @@ from collections.abc import Awaitable, Callable
 import numpy as np
 
 from services.fusion import equations as eq
-from services.fusion.config import FusionConfig
 from services.fusion.fuse import fuse, score_matrix
 from services.fusion.speculation import likely_sets
 from shared.errors import AGError
@@ -32,8 +31,10 @@ from shared.messages import (
     PromptKind,
     ViewImage,
     ViewScore,
+    check_weights,
     prompt_for,
 )
+from shared.settings.fusion import FusionConfig
 
 RenderFn = Callable[[DecideRequest, list[int]], Awaitable[dict[int, ViewImage]]]
 AskFn = Callable[[str, AssessRequest], Awaitable[AssessReply]]
@@ -108,7 +109,7 @@ class Decider:
     def __init__(self, config: FusionConfig, views: list[int], render: RenderFn, ask: AskFn) -> None:
         self.config = config
         self.views = sorted(views)
-        self.weights = eq.check_weights(config.weights)
+        self.weights = check_weights(config.weights)
         self._render = render
         self._ask = ask
 

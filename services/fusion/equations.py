@@ -18,17 +18,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from shared.messages import PAPER_WEIGHTS
-
-DEFAULT_WEIGHTS = PAPER_WEIGHTS
-
-
-def check_weights(weights: tuple[float, ...] | list[float] | np.ndarray) -> np.ndarray:
-    w = np.asarray(weights, dtype=np.float64)
-    if w.shape != (4,) or np.any(w < 0) or not np.isclose(w.sum(), 1.0):
-        raise ValueError(f"criterion weights must be 4 non-negative numbers summing to 1, got {list(w)}")
-    return w
-
 
 def weighted(scores: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """Σ_k w_k s[..., k]: the criterion-weighted score of every (evaluator, candidate)."""

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from services.config import ProjectConfig
 from services.fusion.decider import Decider
 from services.render.farm import RenderFarm
 from shared import keys
@@ -12,6 +11,7 @@ from shared.config import resolve_path
 from shared.errors import MessageError
 from shared.messages import AssessReply, AssessRequest, DecideReply, DecideRequest, RenderRequest, ViewImage
 from shared.service import Service
+from shared.settings.project import ProjectConfig
 
 
 class FusionService(Service):

@@ -1,9 +1,9 @@
 """`python -m services.perception [--config FILE] [--instance NAME] [--set KEY=VALUE]`: one perception source."""
 
-from services.config import ProjectConfig
 from services.perception.service import PerceptionService
 from services.runner import service_main
 from shared.errors import ConfigError
+from shared.settings.project import ProjectConfig
 
 
 def _first_source(config: ProjectConfig) -> str:

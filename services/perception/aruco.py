@@ -19,11 +19,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from services.perception.config import CameraConfig, Extrinsic, Intrinsics, PerceptionConfig
 from services.perception.fusion import View, fuse, marker_points
 from shared.errors import ConfigError
 from shared.geometry import invert, matrix_pose, matrix_to_quat, pose_matrix, quat_from_yaw
 from shared.messages import BodySpec, MarkerSpec, ObservedPose, PerceptionFrame, Pose, SceneSpec
+from shared.settings.perception import CameraConfig, Extrinsic, Intrinsics, PerceptionConfig
 from shared.sim.shapes import half_height
 
 LOW_CONFIDENCE = 0.3

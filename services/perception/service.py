@@ -21,9 +21,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 
-from services.config import ProjectConfig
 from services.perception.aruco import ArucoSource
-from services.perception.config import PerceptionConfig
 from services.perception.simsource import SimSource
 from shared import keys
 from shared.bus import Bus
@@ -38,6 +36,8 @@ from shared.messages import (
 )
 from shared.mirror import StateFollower
 from shared.service import SerialWorker, Service
+from shared.settings.perception import PerceptionConfig
+from shared.settings.project import ProjectConfig
 
 log = logging.getLogger("ag.perception")
 

@@ -21,9 +21,9 @@ import math
 
 import numpy as np
 
-from services.perception.config import PerceptionConfig
 from shared.geometry import quat_from_axis_angle, quat_multiply, quat_to_matrix
 from shared.messages import BodySpec, ObservedPose, PerceptionFrame, Pose, WorldState
+from shared.settings.perception import PerceptionConfig
 from shared.sim.bullet import pb
 from shared.sim.shapes import envelope_shape, half_height
 from shared.sim.world import World

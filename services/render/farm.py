@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import asyncio
 
-from services.render.config import RenderConfig
 from shared import keys
 from shared.bus import Bus
 from shared.errors import AGError, BusError
 from shared.messages import RenderRequest, ViewImage
+from shared.settings.render import RenderConfig
 
 
 class RenderFarm:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import time
 
-from services.config import ProjectConfig
 from services.render.renderer import SceneMirror
 from shared import keys
 from shared.bus import Bus
@@ -14,6 +13,7 @@ from shared.errors import MessageError, StaleStateError
 from shared.messages import RenderReply, RenderRequest, SceneSpec, TwinState, ViewImage
 from shared.mirror import StateFollower
 from shared.service import SerialWorker, Service
+from shared.settings.project import ProjectConfig
 
 
 class RenderService(Service):

@@ -24,7 +24,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.twin.config import TwinConfig
 from shared.geometry import (
     invert,
     pose_matrix,
@@ -35,6 +34,7 @@ from shared.geometry import (
     quat_to_matrix,
 )
 from shared.messages import Correction, PerceptionFrame
+from shared.settings.twin import TwinConfig
 
 KEEP_FRAMES = 64  # per source: a few seconds at a camera's rate, far more than any window
 

@@ -6,7 +6,6 @@ import asyncio
 import time
 from typing import Any
 
-from services.config import ProjectConfig
 from services.twin.resync import ObservationBuffer
 from services.twin.twin import DigitalTwin
 from shared import keys, tokens
@@ -30,6 +29,7 @@ from shared.messages import (
     ValidateRequest,
 )
 from shared.service import SerialWorker, Service
+from shared.settings.project import ProjectConfig
 
 # A capture request's deadline beyond the wait it grants the source: the reply's own way back.
 CAPTURE_SLACK_S = 1.0

@@ -24,7 +24,6 @@ from pathlib import Path
 
 import numpy as np
 
-from services.twin.config import TwinConfig
 from services.twin.real2sim import Real2SimImporter, same_geometry
 from services.twin.resync import held_grasp, plan_corrections
 from services.twin.sweep import SweepScene
@@ -57,6 +56,7 @@ from shared.messages import (
     ValidateReply,
     ValidateRequest,
 )
+from shared.settings.twin import TwinConfig
 from shared.sim import cell
 from shared.sim.bodies import ROBOT, Contact
 from shared.sim.bullet import pb

@@ -38,12 +38,12 @@ from services.cli.common import (
     tool_parser,
 )
 from services.perception.aruco import ArucoSource, marker_image, marker_in_body
-from services.perception.config import CameraConfig, Extrinsic, Intrinsics, PerceptionConfig
 from shared import tasks
 from shared.cameras import Camera, ViewSpec, load_views
 from shared.config import PROJECT_ROOT
 from shared.geometry import invert, matrix_to_quat, pose_matrix, quat_angle, quat_from_yaw
 from shared.messages import BodySpec, MarkerSpec, Pose, SceneSpec
+from shared.settings.perception import CameraConfig, Extrinsic, Intrinsics, PerceptionConfig
 from shared.sim.bullet import pb
 from shared.sim.shapes import half_height
 from shared.sim.world import World

@@ -27,14 +27,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from services.config import ProjectConfig
 from services.control.planner import step_budget
 from services.control.store import EpisodeStore
-from services.evaluator.config import OpenAIEvaluatorConfig, OracleEvaluatorConfig
 from shared import tasks
 from shared.cameras import load_views
 from shared.config import resolve_path
 from shared.messages import policy_name
+from shared.settings.evaluator import OpenAIEvaluatorConfig, OracleEvaluatorConfig
+from shared.settings.project import ProjectConfig
 
 
 def calls_per_step(config: ProjectConfig) -> tuple[int, int]:

@@ -46,10 +46,7 @@ from services.cli.common import (
     tool_parser,
 )
 from services.cli.supervisor import Supervisor
-from services.config import load_project_config
-from services.control.config import PlannerConfig
 from services.control.planner import ProposalSampler, schedule
-from services.evaluator.config import OracleEvaluatorConfig
 from services.fusion.decider import AskFn, Decider, RenderFn
 from shared import keys, tasks
 from shared.bus import Bus, free_tcp_port
@@ -66,6 +63,9 @@ from shared.messages import (
     Segment,
     ViewImage,
 )
+from shared.settings.control import PlannerConfig
+from shared.settings.evaluator import OracleEvaluatorConfig
+from shared.settings.project import load_project_config
 
 TIMEOUT = 120.0
 

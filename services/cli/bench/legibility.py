@@ -50,11 +50,8 @@ from services.cli.common import (
     tool_parser,
 )
 from services.cli.reference import ReferenceSolver, ScriptFailure
-from services.config import ProjectConfig
-from services.control.config import PlannerConfig
 from services.control.planner import DirectionalPrior, ProposalSampler, schedule
 from services.control.store import EpisodeStore
-from services.evaluator.config import OracleEvaluatorConfig
 from services.evaluator.oracle import Oracle
 from services.fusion.decider import Decider
 from services.render.legibility import ViewReading, read_view
@@ -79,6 +76,9 @@ from shared.messages import (
     ValidateReply,
     ViewImage,
 )
+from shared.settings.control import PlannerConfig
+from shared.settings.evaluator import OracleEvaluatorConfig
+from shared.settings.project import ProjectConfig
 from shared.sim import cell
 from shared.sim.bullet import pb
 

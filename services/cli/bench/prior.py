@@ -35,9 +35,7 @@ from services.cli.common import (
     source_revision,
     tool_parser,
 )
-from services.control.config import PlannerConfig
 from services.control.planner import DirectionalPrior, ProposalSampler, schedule
-from services.evaluator.config import OracleEvaluatorConfig
 from services.evaluator.oracle import Oracle
 from services.fusion.fuse import fuse
 from shared import tasks
@@ -45,6 +43,8 @@ from shared.cameras import load_views
 from shared.config import resolve_path
 from shared.errors import ConfigError
 from shared.messages import PAPER_WEIGHTS, AssessRequest, Proposal, SceneSpec, Segment, TwinState
+from shared.settings.control import PlannerConfig
+from shared.settings.evaluator import OracleEvaluatorConfig
 from shared.sim.world import World
 
 RULES = ("best_gradient", "score_weighted", "softmax")

@@ -22,13 +22,13 @@ import numpy as np
 
 from services.cli.common import EXIT_OK, add_config_args, load_config, print_result, run, tool_parser
 from services.cli.supervisor import Supervisor
-from services.control.config import PlannerConfig
 from services.control.planner import ProposalSampler, schedule
 from services.render.farm import RenderFarm
 from shared import keys, tasks
 from shared.bus import free_tcp_port
 from shared.errors import AGError
 from shared.messages import FilterRequest, Proposal, RenderRequest, ResetRequest
+from shared.settings.control import PlannerConfig
 
 
 async def _run(args: argparse.Namespace) -> dict[str, Any]:

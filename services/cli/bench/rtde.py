@@ -34,10 +34,10 @@ from services.cli.common import (
     tool_parser,
 )
 from services.cli.fake_ur import FakeUR
-from services.executor.config import ExecutorConfig
 from services.executor.rtde_backend import DriverProcess
 from shared import tasks
 from shared.errors import SafetyError
+from shared.settings.executor import ExecutorConfig
 
 PERIOD_P99_TARGET_MS = 10.0
 FAKE_PRIORITY = 70  # the stand-in controller: below the driver's loop, above the load

@@ -38,7 +38,6 @@ from services.cli import report
 from services.cli.bench.estimate import describe, estimate
 from services.cli.common import BENCH_DIR, EXIT_OK, add_config_args, run, source_revision, tool_parser
 from services.cli.supervisor import Supervisor
-from services.config import ProjectConfig, load_project_config
 from services.control.episode import EpisodeRunner
 from services.control.records import EpisodeRecord
 from services.control.store import EpisodeStore
@@ -47,6 +46,7 @@ from shared.bus import Bus, free_tcp_port
 from shared.config import ZenohSettings
 from shared.errors import AGError, ConfigError
 from shared.messages import POLICY_PREFIX, VARIANTS, HealthRequest, policy_name
+from shared.settings.project import ProjectConfig, load_project_config
 
 
 def new_run_id() -> str:

@@ -18,12 +18,12 @@ from __future__ import annotations
 import numpy as np
 
 from services.cli.lerobot.frames import EpisodeFrames, scene_state
-from services.config import ProjectConfig
 from services.render.renderer import SceneMirror
 from shared.cameras import ViewSpec, load_views
 from shared.config import resolve_path
 from shared.errors import ConfigError
 from shared.messages import SceneSpec
+from shared.settings.project import ProjectConfig
 from shared.sim import cell
 from shared.sim.ur5e import UR5eKinematics
 

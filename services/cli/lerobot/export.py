@@ -18,9 +18,9 @@ from typing import Any
 from services.cli.lerobot import dataset
 from services.cli.lerobot.cameras import base_view, render_episode
 from services.cli.lerobot.frames import episode_frames
-from services.config import ProjectConfig
 from services.control.records import EpisodeRecord
 from shared.errors import ConfigError
+from shared.settings.project import ProjectConfig
 
 CARD = """---
 license: apache-2.0

@@ -27,12 +27,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from services.config import ProjectConfig
 from services.control.records import EpisodeRecord, StepRecord
 from services.executor import motion
 from shared.errors import ConfigError
 from shared.geometry import matrix_pose, normalize, pose_matrix, slerp
 from shared.messages import Pose, TwinState
+from shared.settings.project import ProjectConfig
 from shared.sim import cell
 from shared.sim.ur5e import UR5eKinematics
 

@@ -6,14 +6,14 @@ from typing import Literal
 
 from pydantic import Field, field_validator, model_validator
 
-from services.fusion.equations import DEFAULT_WEIGHTS, check_weights
 from shared.config import ConfigModel
+from shared.messages import PAPER_WEIGHTS, check_weights
 
 
 class FusionConfig(ConfigModel):
     instance: str = Field("main", description="instance name in the fusion keys")
     weights: tuple[float, float, float, float] = Field(
-        DEFAULT_WEIGHTS,
+        PAPER_WEIGHTS,
         description="criterion weights: safety, task alignment, efficiency, physical plausibility",
     )
     lambda_c: float = Field(0.5, ge=0, description="disagreement penalty of Eq. 2 (σ_v of Eq. 7)")

@@ -1,6 +1,6 @@
 """The whole config file as one validated object: every service loads it, so a bad file stops them all.
 
-Section models live beside their service (``services/<name>/config.py``); this module composes them.
+Each table's model is its own module of ``shared/settings/`` (``twin``, ``render``, ...); this module composes them.
 """
 
 from __future__ import annotations
@@ -11,16 +11,16 @@ from typing import Literal
 
 from pydantic import Field, field_validator, model_validator
 
-from services.control.config import ControlConfig, PlannerConfig, PolicyConfig
-from services.evaluator.config import EvaluatorConfig
-from services.executor.config import ExecutorConfig
-from services.fusion.config import FusionConfig
-from services.perception.config import PerceptionConfig
-from services.render.config import RenderConfig
-from services.twin.config import TwinConfig
 from shared import config as config_io
 from shared.config import ConfigModel, ZenohSettings, unique_names
 from shared.errors import ConfigError
+from shared.settings.control import ControlConfig, PlannerConfig, PolicyConfig
+from shared.settings.evaluator import EvaluatorConfig
+from shared.settings.executor import ExecutorConfig
+from shared.settings.fusion import FusionConfig
+from shared.settings.perception import PerceptionConfig
+from shared.settings.render import RenderConfig
+from shared.settings.twin import TwinConfig
 from shared.tokens import SecuritySettings
 
 
