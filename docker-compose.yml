@@ -163,7 +163,7 @@ services:
         aliases:
           - zenoh
     ports:
-      # For services on other hosts (README.md, "Deployment across hosts").
+      # For services on other hosts (docs/deployment.md, "Deployment across hosts").
       - "7448:7448"
 
   twin-secure:
@@ -262,7 +262,7 @@ services:
 
   # Opt-in: `docker compose --profile ursim up` adds Universal Robots' URSim, a simulated UR5e controller with
   # PolyScope in the browser (http://localhost:6080/vnc.html). Episodes that ask for the "rtde" backend drive it:
-  # the executor reaches it as host "ursim" (configs/compose.toml, [executor.rtde]). README: "A simulated UR5e".
+  # the executor reaches it as host "ursim" (configs/compose.toml, [executor.rtde]). docs/deployment.md: "A simulated UR5e".
   ursim:
     image: universalrobots/ursim_e-series:5.21.0
     profiles: ["ursim"]

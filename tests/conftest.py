@@ -42,6 +42,13 @@ from shared.settings.twin import TwinConfig
 SECRET = "test-secret-0123456789abcdef"
 
 
+def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
+    """``-n auto`` (pyproject addopts): one worker more than the cores, at most 8. The tests mostly wait (on Zenoh
+    sockets, deadlines, the fake robot's 125 Hz clock, child processes), so a worker beyond the cores keeps them busy;
+    every test already takes its own free port, unix socket and temporary folder, so workers share nothing."""
+    return min(8, (os.cpu_count() or 1) + 1)
+
+
 def free_port() -> int:
     return free_tcp_port()
 

@@ -126,7 +126,7 @@ def test_the_cache_keeps_the_most_recently_read_episodes():
 
 async def test_the_api_socket_answers_without_nagle_delays():
     # asyncio turns Nagle off only on a socket whose protocol says TCP; uvicorn sends a response's head and body
-    # apart, so with Nagle on each body waited ~40 ms for the client's delayed ACK (README, "Under load").
+    # apart, so with Nagle on each body waited ~40 ms for the client's delayed ACK (services/control/README.md, "Under load").
     sock = listening_socket("127.0.0.1", 0)
     accepted: asyncio.Queue[asyncio.Transport] = asyncio.Queue()
 

@@ -1,6 +1,6 @@
 """What every ``ag`` command shares: its config flags, one exit-code convention, one error line.
 
-Exit codes (README, "Exit codes"):
+Exit codes (README, "The `ag` command"):
 
     0    success
     1    the run failed: an episode, a benchmark's target, a service that did not come up, a robot that refused

@@ -89,7 +89,7 @@ class EpisodeReads:
     The route stays declared in FastAPI (the OpenAPI schema, the 404 and 422 answers, the same body, which it gets
     from the same ``overview_json``). Why: dashboards poll this resource, and under ``ag bench api``'s load (100
     event streams, 50 pollers) the middleware stack, routing and parameter handling of FastAPI were most of the
-    control process's CPU per request (py-spy, README "Under load"); this path skips them and nothing else.
+    control process's CPU per request (py-spy, services/control/README.md, "Under load"); this path skips them and nothing else.
     """
 
     _PATH = re.compile(EPISODE_PATH_PATTERN)

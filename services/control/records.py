@@ -199,7 +199,7 @@ class EpisodeRecord(BaseModel):
     # The configuration a benchmark ran it under (``ag bench tasks --label``, default the config file's stem:
     # "default", "paper", "study"), so that a report of several runs shows each preset's row beside the others.
     setup: str | None = None
-    # Who judged the outcome (README, "Outcomes"): "world" where the backend observes the task (the simulated
+    # Who judged the outcome (README, "What runs", step 6): "world" where the backend observes the task (the simulated
     # world), "twin" where only the twin's simulation does (dry run, the real robot), "operator" after a verdict.
     judged_by: JudgedBy | None = None
     verdict: dict[str, Any] | None = None  # the operator's verdict: success, note, time

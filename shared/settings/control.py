@@ -244,7 +244,7 @@ StateField = Literal["joints", "tcp", "gripper"]
 
 
 class PolicyConfig(ConfigModel):
-    """An external VLA policy server, run as the episode variant ``policy:<name>`` (README, "VLA baselines").
+    """An external VLA policy server, run as the episode variant ``policy:<name>`` (docs/policies.md).
 
     Its actions become TCP targets that the twin filters and validates and the executor executes under a grant,
     exactly like AntiGrounding's segments; what the filter or the gate refuses is the policy's failed step.
