@@ -12,7 +12,7 @@ import pytest
 
 from services.cli.bench import legibility as bench
 from services.render.labels import LabelRequest, Marker, colliding_pairs, place_labels
-from services.render.legibility import read_view
+from services.render.legibility import MIN_ANGLE_DEG, MIN_END_SEPARATION_PX, read_view, screen_geometry
 from services.render.overlay import LABEL_PAD, LABEL_SCALE, LABEL_THICKNESS, _text_size
 from services.render.renderer import SceneMirror
 from shared import framing, palette, tasks
@@ -126,10 +126,11 @@ def _behind_the_arm(mirror: SceneMirror, spec: ViewSpec) -> Segment:
 
 
 def test_a_candidate_hidden_behind_the_arm_is_not_legible(sponge):
+    # Judged from 12 px of path: what this test is about is the occlusion, not the length (tested below).
     mirror, _, _ = sponge
     spec = ViewSpec(id=9, name="test", eye=(0.0, 1.3, 1.4), target=(0.0, -0.1, 1.0), fov_deg=45)
     segment = _behind_the_arm(mirror, spec)
-    _, reading = read_view(mirror, spec, W, H, [segment], False, mirror.workspace)
+    _, reading = read_view(mirror, spec, W, H, [segment], False, mirror.workspace, min_path_px=12)
     (candidate,) = reading.candidates
     assert candidate.in_frame and candidate.path_px >= 12 and candidate.label_clear
     assert candidate.hidden_by == "robot" and not candidate.legible
@@ -137,7 +138,7 @@ def test_a_candidate_hidden_behind_the_arm_is_not_legible(sponge):
     ray = segment.waypoints[-1] - np.asarray(spec.eye)
     shift = -0.24 * ray / np.linalg.norm(ray)
     in_front = _segment(1, segment.waypoints[0] + shift, segment.waypoints[-1] + shift)
-    _, clear = read_view(mirror, spec, W, H, [in_front], False, mirror.workspace)
+    _, clear = read_view(mirror, spec, W, H, [in_front], False, mirror.workspace, min_path_px=12)
     assert clear.candidates[0].hidden_by is None and clear.candidates[0].legible
 
 
@@ -149,10 +150,70 @@ def test_a_short_path_is_not_legible_and_a_grasp_inside_its_object_is_not_hidden
         _segment(1, sponge_centre + [0, 0, 0.12], sponge_centre + [0, 0, 0.002]),  # down into the sponge
         _segment(2, np.array(state.tcp.position), np.array(state.tcp.position) + [0.004, 0, 0]),  # 4 mm
     ]
-    _, reading = read_view(mirror, spec, W, H, segments, False, mirror.workspace)
+    _, reading = read_view(mirror, spec, W, H, segments, False, mirror.workspace, min_path_px=12)
     into, tiny = reading.candidates
     assert into.hidden_by is None and into.legible  # the sponge's own faces do not hide a grasp inside it
     assert tiny.path_px < 12 and not tiny.legible
+
+
+def _length_for(camera: Camera, start: np.ndarray, direction: np.ndarray, pixels: float) -> float:
+    """How many metres along ``direction`` from ``start`` draw ``pixels`` of path in ``camera`` (near the start)."""
+    a, b = camera.project(np.array([start, start + 0.01 * direction]))[0]
+    return 0.01 * pixels / float(np.linalg.norm(b - a))
+
+
+def test_the_path_threshold_decides_and_the_reading_says_which_it_used(sponge):
+    mirror, _, state = sponge
+    spec = load_views(PAPER)[1]
+    here = np.array(state.tcp.position)
+    along = np.array([1.0, 0.0, 0.0])
+    length = _length_for(mirror.camera(spec, W, H), here, along, 30.0)  # a path drawn ~30 px long
+    segment = _segment(1, here, here + length * along)
+    _, at_12 = read_view(mirror, spec, W, H, [segment], False, mirror.workspace, min_path_px=12)
+    _, at_48 = read_view(mirror, spec, W, H, [segment], False, mirror.workspace)  # the default
+    (short12,), (short48,) = at_12.candidates, at_48.candidates
+    assert 20 < short12.path_px < 40 and short12.path_px == short48.path_px
+    assert short12.min_path_px == 12 and short48.min_path_px == 48
+    assert short12.legible and not short48.legible
+
+
+def test_candidates_drawn_the_same_way_to_the_same_place_cannot_be_told_apart(sponge):
+    mirror, _, state = sponge
+    spec = load_views(PAPER)[1]
+    camera = mirror.camera(spec, W, H)
+    here = np.array(state.tcp.position)
+
+    def towards(degrees: float) -> np.ndarray:
+        return np.array([math.cos(math.radians(degrees)), math.sin(math.radians(degrees)), 0.0])
+
+    length = _length_for(camera, here, towards(0), 80.0)
+    twins = [_segment(1, here, here + length * towards(0)), _segment(2, here, here + length * towards(1))]
+    apart = _segment(3, here, here + length * towards(90))
+    geometry = screen_geometry(camera, [*twins, apart])
+    (_, _, angle1, end1, distinct1), (_, _, _, _, distinct2) = geometry[1], geometry[2]
+    assert angle1 < MIN_ANGLE_DEG and end1 < MIN_END_SEPARATION_PX  # the pair is drawn on top of each other
+    assert not distinct1 and not distinct2 and geometry[3][4]  # the third is told apart from both
+    _, reading = read_view(mirror, spec, W, H, [*twins, apart], False, mirror.workspace, min_path_px=12)
+    by_id = {c.id: c for c in reading.candidates}
+    assert not by_id[1].legible and not by_id[2].legible and not by_id[1].distinct
+    assert by_id[3].distinct and by_id[3].nearest_angle_deg >= MIN_ANGLE_DEG
+    # Same direction, far-apart endpoints: two lines of different lengths can still be told apart.
+    long = _segment(2, here, here + 3 * length * towards(1))
+    assert screen_geometry(camera, [twins[0], long])[1][4]
+
+
+def test_a_view_says_whether_the_stages_target_is_in_it(sponge):
+    mirror, _, _ = sponge
+    spec = load_views(PAPER)[1]
+    _, seen = read_view(mirror, spec, W, H, [], False, mirror.workspace, target="yellow_sponge")
+    assert seen.target_visible is True
+    up = ViewSpec(
+        id=9, name="sky", eye=(0.0, 0.0, 2.0), target=(0.0, 0.0, 3.0), up=(0.0, 1.0, 0.0), fov_deg=45
+    )
+    _, away = read_view(mirror, up, W, H, [], False, mirror.workspace, target="yellow_sponge")
+    assert away.target_visible is False
+    _, unnamed = read_view(mirror, spec, W, H, [], False, mirror.workspace)
+    assert unnamed.target_visible is None
 
 
 # ------------------------------------------------------------------------------------------------ framing
@@ -267,6 +328,8 @@ def test_the_benchmark_prints_its_measures(capsys):
     code = bench.main(["--tasks", "sponge_stacking", "--scenes", "2", "--json"])
     result = json.loads(capsys.readouterr().out)
     assert {"label_overlap_rate", "legible_rate", "workspace_fill", "active_legible_rate"} <= result.keys()
+    assert result["min_path_px"] == 48 and result["active_median_path_px"] > 0
+    assert 0 <= result["active"]["indistinct_rate"] <= 1 and 0 <= result["active"]["target_visible_rate"] <= 1
     assert result["scenes"] == 2 and result["label_overlap_rate"] == 0.0
     assert 0 < result["legible_rate"] <= 1 and 0 < result["workspace_fill"] <= 1
     assert set(result["per_view"]) == {str(v) for v in range(1, 9)}

@@ -6,17 +6,22 @@ mask and depth buffer of that same render:
 - label collisions: of every pair of labels in the view (candidate ids and Set-of-Mark numbers), the pairs whose
   boxes intersect or where one covers the other's marker (``services.render.labels.colliding_pairs``); and the labels that
   leave the frame;
-- per candidate, legible when: its path is at least ``MIN_PATH_PX`` long inside the frame; its endpoint is inside
-  the frame and not hidden (at most half of the pixels around it show a surface nearer than the endpoint by more
+- per candidate, legible when: its path is at least ``min_path_px`` long inside the frame (``MIN_PATH_PX`` by
+  default); its direction is distinguishable from every other candidate's in this view (their on-screen directions
+  at least ``MIN_ANGLE_DEG`` apart, or their endpoints at least ``MIN_END_SEPARATION_PX`` apart); its endpoint is
+  inside the frame and not hidden (at most half of the pixels around it show a surface nearer than the endpoint by more
   than the renderer's occlusion margin, not counting a body the endpoint lies in: the object a grasp closes on,
   the cup the TCP dips into); and its label is inside the frame and collides with no other label or marker. A
   hidden endpoint is named by what hides it: ``robot`` (the arm or the gripper) or a body;
+- whether the stage's target body is visible in the view (at least ``TARGET_MIN_PIXELS`` of it in the
+  segmentation mask): a candidate's direction is judged against what it approaches;
 - workspace fill: the share of the image covered by a given workspace box, and the share of that box's silhouette
   that is inside the frame (``shared.framing.box_coverage``).
 """
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from dataclasses import dataclass
 
@@ -26,11 +31,19 @@ from services.render.labels import Placement, colliding_pairs
 from services.render.overlay import OCCLUSION_MARGIN, Drawn, DrawnCandidate
 from services.render.renderer import SceneMirror, View
 from shared import framing
-from shared.cameras import ViewSpec
+from shared.cameras import Camera, ViewSpec
 from shared.messages import Segment
 from shared.sim.shapes import grip_distance, signed_distance
 
-MIN_PATH_PX = 12.0
+# A label is about 20 px tall at 640x480; a direction is read against the objects around it, which takes a line of a
+# few label heights. 48 px (about two and a half) is the default; 12 px, the earlier threshold, is a line shorter than
+# its own label (``ag bench legibility --min-path-px``).
+MIN_PATH_PX = 48.0
+# Two candidates can be told apart when their drawn directions differ by this much, or their endpoints lie apart by
+# more than a marker's diameter (two lines that point the same way but end in different places).
+MIN_ANGLE_DEG = 10.0
+MIN_END_SEPARATION_PX = 12.0
+TARGET_MIN_PIXELS = 25  # a 5x5 patch: less of the target than this is not something a model can judge against
 HIDDEN_SHARE = 0.5  # an endpoint is hidden when more than this share of the pixels around it is occluded
 PATCH = 2  # pixels: the endpoint's neighbourhood is (2·PATCH + 1)² pixels
 INSIDE = 0.01  # metres: an endpoint this close to a body's surface lies in it (that body does not hide it)
@@ -43,10 +56,25 @@ class CandidateReading:
     in_frame: bool
     hidden_by: str | None  # "robot", a body name, or None
     label_clear: bool
+    min_path_px: float = MIN_PATH_PX  # the threshold this reading was judged with
+    direction_deg: float | None = (
+        None  # the drawn direction, start to end, in image coordinates; None: behind
+    )
+    nearest_angle_deg: float | None = (
+        None  # to the nearest other candidate's direction (None: alone in the view)
+    )
+    nearest_end_px: float | None = None  # to the nearest other candidate's endpoint (None: alone in the view)
+    distinct: bool = True  # told apart from every other candidate (MIN_ANGLE_DEG or MIN_END_SEPARATION_PX)
 
     @property
     def legible(self) -> bool:
-        return self.path_px >= MIN_PATH_PX and self.in_frame and self.hidden_by is None and self.label_clear
+        return (
+            self.path_px >= self.min_path_px
+            and self.distinct
+            and self.in_frame
+            and self.hidden_by is None
+            and self.label_clear
+        )
 
 
 @dataclass(frozen=True)
@@ -58,6 +86,7 @@ class ViewReading:
     labels_outside: int
     workspace_fill: float
     workspace_shown: float  # share of the workspace's silhouette inside the frame (a close-up shows a part)
+    target_visible: bool | None = None  # the stage's target in view; None: no target named
 
     @property
     def legible(self) -> int:
@@ -114,6 +143,64 @@ def occluder(mirror: SceneMirror, view: View, candidate: DrawnCandidate, endpoin
     return sorted(counts.items(), key=lambda item: (-item[1], item[0]))[0][0]
 
 
+def _angle_between(a: float, b: float) -> float:
+    """The smaller angle between two directions given in degrees."""
+    difference = abs(a - b) % 360.0
+    return min(difference, 360.0 - difference)
+
+
+def screen_geometry(
+    camera: Camera, segments: list[Segment]
+) -> dict[int, tuple[float | None, np.ndarray | None, float | None, float | None, bool]]:
+    """Per candidate: its drawn direction (degrees), its endpoint pixel, and how far it is from its nearest other
+    candidate (direction angle, endpoint separation) and whether it is told apart from every other one."""
+    drawn: dict[int, tuple[float | None, np.ndarray | None]] = {}
+    for segment in segments:
+        pixels, depth = camera.project(np.array([segment.waypoints[0], segment.waypoints[-1]]))
+        if np.any(depth <= 0):
+            drawn[segment.id] = (None, None)  # behind the camera: no direction on screen
+            continue
+        dx, dy = pixels[1] - pixels[0]
+        drawn[segment.id] = (math.degrees(math.atan2(dy, dx)) % 360.0, pixels[1])
+    geometry = {}
+    for key, (direction, end) in drawn.items():
+        angles, separations, distinct = [], [], True
+        for other, (other_direction, other_end) in drawn.items():
+            if (
+                other == key
+                or direction is None
+                or other_direction is None
+                or end is None
+                or other_end is None
+            ):
+                continue
+            angle = _angle_between(direction, other_direction)
+            separation = float(np.linalg.norm(end - other_end))
+            angles.append(angle)
+            separations.append(separation)
+            distinct &= angle >= MIN_ANGLE_DEG or separation >= MIN_END_SEPARATION_PX
+        geometry[key] = (
+            direction,
+            end,
+            round(min(angles), 2) if angles else None,
+            round(min(separations), 2) if separations else None,
+            distinct,
+        )
+    return geometry
+
+
+def target_visible(mirror: SceneMirror, view: View, target: str) -> bool:
+    """At least ``TARGET_MIN_PIXELS`` of the body ``target`` show in this render's segmentation mask."""
+    world = mirror.world
+    if world is None or view.segmentation is None:
+        return False
+    bodies = [body for (body, _link), name in world.names.items() if name == target]
+    if not bodies:
+        return False
+    ids = view.segmentation.astype(np.int64) & ((1 << 24) - 1)
+    return int(np.isin(ids, bodies).sum()) >= TARGET_MIN_PIXELS
+
+
 def read_view(
     mirror: SceneMirror,
     spec: ViewSpec,
@@ -123,22 +210,34 @@ def read_view(
     marks: bool,
     workspace: tuple[np.ndarray, np.ndarray],
     axes: list[str] | None = None,
+    min_path_px: float = MIN_PATH_PX,
+    target: str | None = None,
 ) -> tuple[View, ViewReading]:
-    """Draw one view as the render farm does (plus the segmentation mask) and measure what a model can read."""
+    """Draw one view as the render farm does (plus the segmentation mask) and measure what a model can read:
+    candidates judged legible from ``min_path_px`` of path; ``target``: the stage's body whose visibility counts."""
     view = mirror.draw(spec, width, height, segments, marks, axes or [], segmentation=True)
     drawn = view.drawn
     ends = {s.id: np.asarray(s.waypoints[-1]) for s in segments}
-    readings = [
-        CandidateReading(
-            id=c.id,
-            path_px=round(c.path_px, 2),
-            in_frame=c.endpoint_in_frame,
-            hidden_by=occluder(mirror, view, c, ends[c.id]),
-            label_clear=_label_clear(c.label, drawn, width, height),
+    geometry = screen_geometry(drawn.camera, segments)
+    readings = []
+    for c in drawn.candidates:
+        direction, _end, nearest_angle, nearest_end, distinct = geometry[c.id]
+        readings.append(
+            CandidateReading(
+                id=c.id,
+                path_px=round(c.path_px, 2),
+                in_frame=c.endpoint_in_frame,
+                hidden_by=occluder(mirror, view, c, ends[c.id]),
+                label_clear=_label_clear(c.label, drawn, width, height),
+                min_path_px=min_path_px,
+                direction_deg=None if direction is None else round(direction, 2),
+                nearest_angle_deg=nearest_angle,
+                nearest_end_px=nearest_end,
+                distinct=distinct,
+            )
         )
-        for c in drawn.candidates
-    ]
     bad, pairs = colliding_pairs(drawn.labels)
     outside = sum(not p.box.inside(width, height) for p in drawn.labels)
     fill, shown = framing.box_coverage(drawn.camera, *workspace)
-    return view, ViewReading(spec.id, readings, pairs, bad, outside, fill, shown)
+    visible = None if target is None else target_visible(mirror, view, target)
+    return view, ViewReading(spec.id, readings, pairs, bad, outside, fill, shown, visible)

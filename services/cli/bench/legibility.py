@@ -1,6 +1,7 @@
 """``ag bench legibility``: can a model read the visual prompt? Label collisions, legible candidates, framing.
 
-    ag bench legibility [--tasks all] [--seed 0] [--scenes 5] [--store PATH [--episodes 20]] [--out DIR] [--json]
+    ag bench legibility [--tasks all] [--seed 0] [--scenes 5] [--store PATH [--episodes 20]] [--min-path-px 48]
+                        [--out DIR] [--json]
 
 Scenes come from every task's scripted reference solution (``services.cli.reference``), or with ``--store`` from
 the recorded steps of a study (an episode store written by ``ag bench tasks`` or control). Reference scenes: the
@@ -17,20 +18,26 @@ view (``services.render.legibility``) and summed over views and scenes:
 
 - ``label_overlap_rate``: colliding label pairs / label pairs (boxes that intersect, or a label over another's
   marker; candidate ids and Set-of-Mark numbers);
-- ``legible_rate``: legible candidates / candidates (path ≥ 12 px in the frame, endpoint in the frame and not
-  hidden by a body or the arm, label clear and inside the frame);
+- ``legible_rate``: legible candidates / candidates (path ≥ ``--min-path-px`` in the frame, 48 by default: a
+  direction is read against the objects around it, which takes a line of a few label heights, and a label is about
+  20 px tall; direction told apart from every other candidate's, 10° or endpoints 12 px apart; endpoint in the frame
+  and not hidden by a body or the arm; label clear and inside the frame);
+- ``median_path_px``, ``indistinct_rate`` and ``target_visible_rate`` (the views that show the stage's target:
+  its ``target`` body, or the ``object`` a grasp stage approaches) say which of these a reading fails;
 - ``workspace_fill``: the mean share of the image covered by the task's workspace (the box around the task's bodies
   over the run and every TCP waypoint of the reference solution, or of the recorded steps);
 - the same over the three active views (``active_*``: the layout the model is sent), and per view id and per task.
 
 The exit status is 1 when a target is missed (``label_overlap_rate`` = 0, ``active_legible_rate`` ≥ 0.9,
-``workspace_fill`` ≥ 0.5). A benchmark, not a test: it takes about a minute on two shared cores.
+``active_view_legible_rate`` ≥ 0.6, ``workspace_fill`` ≥ 0.5). The JSON states the threshold it judged with
+(``min_path_px``) and the median path length in the active views (``active_median_path_px``). A benchmark, not a test: it takes about a minute on two shared cores.
 """
 
 from __future__ import annotations
 
 import asyncio
 import os
+import shlex
 import statistics
 import time
 from collections import defaultdict
@@ -47,6 +54,7 @@ from services.cli.common import (
     load_config,
     print_result,
     run,
+    source_revision,
     tool_parser,
 )
 from services.cli.reference import ReferenceSolver, ScriptFailure
@@ -54,7 +62,7 @@ from services.control.planner import DirectionalPrior, ProposalSampler, schedule
 from services.control.store import EpisodeStore
 from services.evaluator.oracle import Oracle
 from services.fusion.decider import Decider
-from services.render.legibility import ViewReading, read_view
+from services.render.legibility import MIN_PATH_PX, ViewReading, read_view
 from services.render.renderer import SceneMirror
 from services.twin.twin import DigitalTwin
 from shared import framing, tasks
@@ -82,7 +90,12 @@ from shared.settings.project import ProjectConfig
 from shared.sim import cell
 from shared.sim.bullet import pb
 
-TARGETS = {"label_overlap_rate": 0.0, "active_legible_rate": 0.9, "workspace_fill": 0.5}
+TARGETS = {
+    "label_overlap_rate": 0.0,
+    "active_legible_rate": 0.9,
+    "active_view_legible_rate": 0.6,
+    "workspace_fill": 0.5,
+}
 _SECRET = b"bench-legibility-" + b"0" * 16  # tokens issued here are never verified by anyone
 
 
@@ -262,10 +275,12 @@ class _Fusion:
         return asyncio.run(self.decider.decide(request))
 
 
-def _summary(readings: list[ViewReading]) -> dict[str, Any]:
+def _summary(readings: list[ViewReading], min_path_px: float) -> dict[str, Any]:
     pairs = sum(r.label_pairs for r in readings)
     candidates = sum(len(r.candidates) for r in readings)
     hidden = [c.hidden_by for r in readings for c in r.candidates if c.hidden_by is not None]
+    paths = [c.path_px for r in readings for c in r.candidates]
+    targeted = [r.target_visible for r in readings if r.target_visible is not None]
     return {
         "label_overlap_rate": round(sum(r.colliding_pairs for r in readings) / pairs, 4) if pairs else 0.0,
         "legible_rate": round(sum(r.legible for r in readings) / candidates, 4) if candidates else 0.0,
@@ -274,9 +289,12 @@ def _summary(readings: list[ViewReading]) -> dict[str, Any]:
         if readings
         else 0.0,
         "labels_outside_frame": sum(r.labels_outside for r in readings),
-        "short_path_rate": round(sum(c.path_px < 12 for r in readings for c in r.candidates) / candidates, 4)
+        "short_path_rate": round(sum(p < min_path_px for p in paths) / candidates, 4) if candidates else 0.0,
+        "median_path_px": round(statistics.median(paths), 1) if paths else 0.0,
+        "indistinct_rate": round(sum(not c.distinct for r in readings for c in r.candidates) / candidates, 4)
         if candidates
         else 0.0,
+        "target_visible_rate": round(sum(targeted) / len(targeted), 4) if targeted else None,
         "hidden_rate": round(len(hidden) / candidates, 4) if candidates else 0.0,
         "hidden_by_robot_rate": round(sum(h == "robot" for h in hidden) / candidates, 4)
         if candidates
@@ -285,7 +303,9 @@ def _summary(readings: list[ViewReading]) -> dict[str, Any]:
     }
 
 
-def measure(config: ProjectConfig, sources: list[TaskScenes], out: Path | None) -> dict[str, Any]:
+def measure(
+    config: ProjectConfig, sources: list[TaskScenes], out: Path | None, min_path_px: float = MIN_PATH_PX
+) -> dict[str, Any]:
     width, height, marks = config.render.width, config.render.height, config.render.marks
     views = load_views(resolve_path(config.render.views_file))
     fusion = _Fusion(config, views)
@@ -311,11 +331,21 @@ def measure(config: ProjectConfig, sources: list[TaskScenes], out: Path | None) 
             active: list[int] = []
             for index, step in enumerate(source.steps):
                 mirror.apply(step.state)
+                stage = source.task.stages[step.stage]
                 readings: dict[int, ViewReading] = {}
                 fusion.images = {}
                 for view_id, spec in views.items():
                     view, reading = read_view(
-                        mirror, spec, width, height, step.segments, marks, workspace, step.axes
+                        mirror,
+                        spec,
+                        width,
+                        height,
+                        step.segments,
+                        marks,
+                        workspace,
+                        step.axes,
+                        min_path_px=min_path_px,
+                        target=stage.target or stage.object,
                     )
                     readings[view_id] = reading
                     fusion.images[view_id] = ViewImage(
@@ -344,9 +374,11 @@ def measure(config: ProjectConfig, sources: list[TaskScenes], out: Path | None) 
                     (out / f"{name}.png").write_bytes(layout)
     finally:
         mirror.close()
-    overall = _summary(every)
-    act = _summary(active_readings)
+    overall = _summary(every, min_path_px)
+    act = _summary(active_readings, min_path_px)
     result: dict[str, Any] = {
+        "min_path_px": min_path_px,
+        "active_median_path_px": act["median_path_px"],
         "label_overlap_rate": overall["label_overlap_rate"],
         "legible_rate": overall["legible_rate"],
         "workspace_fill": overall["workspace_fill"],
@@ -358,14 +390,14 @@ def measure(config: ProjectConfig, sources: list[TaskScenes], out: Path | None) 
         "active": act,
         "per_view": {
             str(v): {
-                **_summary(r),
+                **_summary(r, min_path_px),
                 "times_active": chosen.get(v, 0),
                 "name": views[v].name,
                 "framing": views[v].framing,
             }
             for v, r in sorted(per_view.items())
         },
-        "per_task": {name: _summary(r) for name, r in sorted(per_task.items())},
+        "per_task": {name: _summary(r, min_path_px) for name, r in sorted(per_task.items())},
         "scenes": sum(len(s.steps) for s in sources),
         "candidates": sum(len(step.segments) for s in sources for step in s.steps),
         "views_file": config.render.views_file,
@@ -386,11 +418,17 @@ def main(argv: list[str], prog: str = "ag bench legibility") -> int:
     parser.add_argument(
         "--episodes", type=int, default=20, help="with --store: the newest this many episodes"
     )
+    parser.add_argument(
+        "--min-path-px",
+        type=float,
+        default=MIN_PATH_PX,
+        help=f"path length in pixels from which a candidate can be read (default {MIN_PATH_PX:g})",
+    )
     parser.add_argument("--out", help="write every step's layout image (PNG) here")
     parser.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
     args = parser.parse_args(argv)
-    if args.scenes < 1 or args.episodes < 1:
-        parser.error("--scenes >= 1, --episodes >= 1")
+    if args.scenes < 1 or args.episodes < 1 or args.min_path_px < 0:
+        parser.error("--scenes >= 1, --episodes >= 1, --min-path-px >= 0")
 
     def body() -> int:
         config, _ = load_config(args)
@@ -409,16 +447,19 @@ def main(argv: list[str], prog: str = "ag bench legibility") -> int:
         )
         if not sources:
             raise AGError("no scenes to measure (an empty store?)")
-        result = measure(config, sources, Path(args.out) if args.out else None)
+        result = measure(config, sources, Path(args.out) if args.out else None, args.min_path_px)
         result["targets"] = TARGETS
         met = (
             result["label_overlap_rate"] <= TARGETS["label_overlap_rate"]
             and result["active_legible_rate"] >= TARGETS["active_legible_rate"]
+            and result["active_view_legible_rate"] >= TARGETS["active_view_legible_rate"]
             and result["workspace_fill"] >= TARGETS["workspace_fill"]
         )
         result["met"] = met
         result["elapsed_s"] = round(time.perf_counter() - started, 1)
         result["machine"] = f"{os.cpu_count()} cores"
+        result["command"] = "ag bench legibility " + shlex.join(argv)
+        result.update(source_revision())
         print_result(result, args.json)
         return EXIT_OK if met else EXIT_FAILED
 
