@@ -106,6 +106,8 @@ RENDER_VIEWS = Endpoint("render", "views", m.RenderRequest, m.RenderReply)
 EVAL_ASSESS = Endpoint("evaluator", "assess", m.AssessRequest, m.AssessReply)
 # fusion
 FUSION_DECIDE = Endpoint("fusion", "decide", m.DecideRequest, m.DecideReply)
+# The completion check after a completion signal ([control] confirm_completion): fresh views, one question.
+FUSION_CONFIRM = Endpoint("fusion", "confirm", m.ConfirmRequest, m.ConfirmReply)
 # executor
 EXEC_BEGIN = Endpoint("executor", "begin", m.BeginRequest, m.BeginReply)
 EXEC_EXECUTE = Endpoint("executor", "execute", m.ExecuteRequest, m.ExecuteReply)

@@ -75,8 +75,7 @@ CRITERIA = ("safety", "alignment", "efficiency", "plausibility")
 PAPER_WEIGHTS = (0.25, 0.35, 0.20, 0.20)
 
 
-def check_weights(weights: tuple[float, ...] | list[float] | np.ndarray) -> np.ndarray:
-    """Criterion weights as an array: four non-negative numbers summing to 1 (the config and fusion both check)."""
+def check_weights(weights: tuple[float, ...] | list[float] | np.ndarray) -> np.ndarray:  # config and fusion
     w = np.asarray(weights, dtype=np.float64)
     if w.shape != (4,) or np.any(w < 0) or not np.isclose(w.sum(), 1.0):
         raise ValueError(f"criterion weights must be 4 non-negative numbers summing to 1, got {list(w)}")
@@ -243,9 +242,7 @@ class FilterOutcome(Message):
 class FilterReply(Message):
     version: int
     outcomes: list[FilterOutcome]
-    orientation_target: Quat | None = (
-        None  # the TCP's target (W_R_E*, Eq. 4, or a grasp's alignment) every segment SLERPs to
-    )
+    orientation_target: Quat | None = None  # the TCP's target (W_R_E*, Eq. 4, a grasp's alignment) SLERPed to
     elapsed_ms: float
 
 
@@ -373,6 +370,8 @@ class TaskContext(Message):
     instruction: str
     stage: StageInfo
     marks: list[Mark] = Field(default_factory=list)  # the Set-of-Mark numbers drawn (empty: none drawn)
+    # Every stage in order, (name, description): what a completion check names an unfinished stage from (else empty).
+    stages: list[tuple[str, str]] = Field(default_factory=list)
 
 
 class AssessRequest(Message):
@@ -382,19 +381,32 @@ class AssessRequest(Message):
     ``kind == "assess"``: the active views concatenated horizontally; ``images`` holds the one layout PNG and
     ``views`` names the views left to right. ``prompt`` selects the structured four-criterion assessment, the
     holistic single score (AG-SVT) or PIVOT-style selection.
+    ``kind == "confirm"``: the completion check (``[control] confirm_completion``): the active views without
+    candidates (``segments`` empty) in one layout; the answer is ``AssessReply.completion``.
     """
 
     episode_id: str
     step: int
     version: int
-    kind: Literal["view", "assess"]
+    kind: Literal["view", "assess", "confirm"]
     prompt: PromptKind = "structured"
     task: TaskContext
-    segments: list[Segment] = Field(min_length=1)
+    segments: list[Segment] = Field(default_factory=list)
     views: list[int] = Field(min_length=1)
     # Empty when fusion runs with rendering off ([fusion] render = false): only the oracle answers without images.
     images: list[bytes] = Field(default_factory=list)
     seed: int = 0
+
+    @model_validator(mode="after")
+    def _candidates(self) -> AssessRequest:
+        if self.kind == "confirm":
+            if self.segments:
+                raise ValueError("segments: a 'confirm' question draws no candidates, got some")
+            if not self.task.stages:
+                raise ValueError("task.stages: a 'confirm' question names the task's stages, got none")
+        elif not self.segments:
+            raise ValueError(f"segments: a {self.kind!r} question needs at least one candidate")
+        return self
 
 
 class CandidateScores(Message):
@@ -425,6 +437,14 @@ class Signals(Message):
     task_complete: bool = False
 
 
+class Completion(Message):
+    """A completion check's answer: complete, or the first stage (``TaskContext.stages`` index) shown undone."""
+
+    complete: bool
+    unfinished_stage: int | None = Field(None, ge=0)
+    reason: str = Field("", max_length=1000)
+
+
 class Usage(Message):
     calls: int = 0  # model calls answered by the provider (re-asks included, HTTP retries and cache hits not)
     prompt_tokens: int = 0
@@ -438,9 +458,10 @@ class Usage(Message):
 class AssessReply(Message):
     evaluator: str
     provider: str
-    kind: Literal["view", "assess"]
+    kind: Literal["view", "assess", "confirm"]
     views: list[ViewAssessment]
     signals: Signals | None = None
+    completion: Completion | None = None  # the answer to a "confirm" question (None: none usable)
     usage: Usage = Field(default_factory=Usage)
     latency_ms: float
     template_version: str
@@ -506,9 +527,8 @@ class EvaluatorOutcome(Message):
     adapted: list[str] = Field(default_factory=list)
 
 
-LAYOUT_VIEW = (
-    0  # ViewImage.view of the assessment layout (the active views side by side) in DecideReply.images
-)
+# ViewImage.view of the assessment layout (the active views side by side) in DecideReply.images
+LAYOUT_VIEW = 0
 
 
 class DecideReply(Message):
@@ -523,9 +543,8 @@ class DecideReply(Message):
     relation: OrientationRelation | None = None
     evaluators: list[EvaluatorOutcome]
     assessments: list[AssessReply] = Field(default_factory=list)
-    images: list[ViewImage] = Field(
-        default_factory=list
-    )  # the active views as rendered, and the layout (view 0)
+    # the active views as rendered, and the layout (view 0)
+    images: list[ViewImage] = Field(default_factory=list)
     timings_ms: dict[str, float] = Field(default_factory=dict)
     reason: str = ""
     # Speculative assessment ([fusion] speculate, speculate_sets): "hit" (the set Eq. 1's replacement kept was one
@@ -536,6 +555,32 @@ class DecideReply(Message):
     rounds: int = 0
     speculative_calls: int = 0
     speculated_sets: int = 0
+
+
+class ConfirmRequest(Message):
+    """The completion check (``[control] confirm_completion``; services/control/completion.py): the active views of
+    ``version`` without candidates, one question to every evaluator: is the task complete."""
+
+    episode_id: str
+    step: int
+    version: int
+    task: TaskContext  # with ``stages``: what an unfinished stage is named from
+    evaluators: list[str] = Field(min_length=1)
+    active_views: list[int] = Field(default_factory=list)  # empty: the configured start
+    seed: int = 0
+
+
+class ConfirmReply(Message):
+    """``confirmed``: more than half of those that answered say complete (None: no usable answer);
+    ``unfinished_stage``: the refusers' most named stage (ties: the earliest; None: none named)."""
+
+    confirmed: bool | None
+    unfinished_stage: int | None = None
+    answers: dict[str, Completion] = Field(default_factory=dict)  # evaluator -> its usable answer
+    evaluators: list[EvaluatorOutcome] = Field(default_factory=list)
+    views: list[int] = Field(default_factory=list)
+    images: list[ViewImage] = Field(default_factory=list)  # the layout the evaluators were shown (view 0)
+    reason: str = ""
 
 
 # ------------------------------------------------------------------------------------------------ executor
@@ -573,9 +618,8 @@ class SegmentTiming(Message):
 
     dt: float = Field(gt=0)
     progress: list[float] = Field(min_length=1)
-    joints: list[float] | None = (
-        None  # the arm's joints where the segment began, where the backend knows them
-    )
+    # the arm's joints where the segment began, where the backend knows them
+    joints: list[float] | None = None
 
 
 class ExecuteReply(Message):
@@ -712,9 +756,8 @@ class ResyncReply(Message):
     )
     corrections: list[Correction] = Field(default_factory=list)
     grant: ValidatedSegment | None = None  # ``resync`` grant for the executor; None when nothing moved
-    halt: str = (
-        ""  # a correction past the safety bound: the episode stops (re-registration never hides a fault)
-    )
+    # a correction past the safety bound: the episode stops (re-registration never hides a fault)
+    halt: str = ""
     frames: int = 0  # frames that were considered
     waited_ms: float = 0.0  # of which waiting for the frames
     elapsed_ms: float = 0.0  # the twin's whole time on the request

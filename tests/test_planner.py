@@ -258,14 +258,14 @@ def test_every_departure_is_an_option_whose_paper_setting_is_the_paper_preset():
         assert getattr(paper.planner, option) == _literal(literal), option
         assert getattr(paper.planner, option) != getattr(default.planner, option), option
     # The preset changes nothing but the departures: every other key is the default's, except the paper's serial,
-    # never re-registering loop (plan-ahead and re-registration are outside [planner]).
-    assert (paper.twin.resync, paper.control.plan_ahead) == (False, False)
-    assert default.resync_enabled and default.control.plan_ahead
+    # never re-registering loop that ends on the completion signal (outside [planner]: the control README's
+    # second table).
+    assert not (paper.twin.resync or paper.control.plan_ahead or paper.control.confirm_completion)
+    assert default.resync_enabled and default.control.plan_ahead and default.control.confirm_completion
     others = paper.model_dump(exclude={"planner"})
-    others["twin"]["resync"], others["control"]["plan_ahead"] = (
-        default.twin.resync,
-        default.control.plan_ahead,
-    )
+    others["twin"]["resync"] = default.twin.resync
+    others["control"]["plan_ahead"] = default.control.plan_ahead
+    others["control"]["confirm_completion"] = default.control.confirm_completion
     assert others == default.model_dump(exclude={"planner"})
     changed = {k for k, v in paper.planner.model_dump().items() if v != getattr(default.planner, k)}
     assert changed == {k for k, (_, literal) in rows.items() if not literal.startswith("—")}

@@ -26,6 +26,7 @@ from dataclasses import replace
 import numpy as np
 
 from services.control import rules
+from services.control.completion import check_completion
 from services.control.execution import execute, validate
 from services.control.planner import (
     DirectionalPrior,
@@ -392,13 +393,37 @@ class EpisodeRunner:
                 time.time()
             )  # serially the robot is at rest now (planned ahead: ``_settle``)
         if outcome.complete:
-            return self._judge(step.index, step)
+            if not self.config.control.confirm_completion:
+                return self._judge(step.index, step)  # the paper's loop: the episode ends on the signal
+            return await self._confirm(progress, step)
         if outcome.transition:
             progress.stage = min(progress.stage + 1, len(self.task.stages) - 1)
             record.stage = progress.stage
             progress.stage_step, progress.prior, progress.trust = 0, None, math.inf
         else:
             progress.stage_step += 1
+        return None
+
+    async def _confirm(self, progress: Progress, step: StepRecord) -> tuple[str, str] | None:
+        """The completion check (services/control/completion.py): the episode's end, or None to go on in the stage
+        the evaluators named unfinished, planned afresh there as after a stage transition."""
+        checked = await check_completion(
+            self.session, step, progress.state, progress.stage, progress.active_views, progress.refusals
+        )
+        if checked.verdict == "halted":
+            return "failed", checked.reason
+        progress.state, progress.rest_since = checked.state, None  # re-registered just now (with resync)
+        progress.resynced = step.confirmation.get("resync") or {}
+        if checked.verdict != "refused" or checked.stage is None:
+            return self._judge(step.index, step)
+        progress.stage = checked.stage
+        self.record.stage = checked.stage
+        progress.stage_step, progress.prior, progress.trust = 0, None, math.inf
+        step.outcome += (
+            f"; the completion check refused it, back to stage {self.task.stages[checked.stage].name}"
+        )
+        self.session.save(step)
+        log.info("episode %s: completion refused at step %d: %s", self.record.id, step.index, checked.reason)
         return None
 
     # ---------------------------------------------------------------------------------------------- step

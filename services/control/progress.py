@@ -46,6 +46,8 @@ class Progress:
     # and the record of a re-registration for the next step to carry
     rest_since: float | None = None
     resynced: dict[str, Any] = field(default_factory=dict)
+    # [control] confirm_completion: refused completion checks so far, per stage gone on in
+    refusals: dict[int, int] = field(default_factory=dict)
 
 
 @dataclass

@@ -67,6 +67,9 @@ class StepRecord(BaseModel):
     outcome: str = ""  # what this step led to, in words
     # Re-registration before this step planned ([twin] resync): which bodies moved, by how much, from which source.
     resync: dict[str, Any] = Field(default_factory=dict)
+    # The completion check after this step signalled completion ([control] confirm_completion): the re-registration,
+    # every evaluator's answer, the verdict, the stage gone on in, its cost (services/control/completion.py).
+    confirmation: dict[str, Any] = Field(default_factory=dict)
     # Stored images of the step: view id (as text) or "layout" -> content-addressed file name in the store.
     images: dict[str, str] = Field(default_factory=dict)
 

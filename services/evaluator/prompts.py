@@ -100,11 +100,19 @@ class RenderedPrompt:
         return self.template.version
 
     def reask(self, errors: list[str]) -> str:
-        listed = "\n".join(f"- {e}" for e in errors) or "- the answer was not usable"
-        return self.template.reask.substitute(self.context, errors=listed)
+        return reask_text(self.template.reask, self.context, errors)
 
 
-def _check(template: string.Template, path: Path, key: str) -> None:
+def reask_text(reask: string.Template, context: dict[str, str], errors: list[str]) -> str:
+    """The follow-up question that carries an unusable answer's validation errors."""
+    listed = "\n".join(f"- {e}" for e in errors) or "- the answer was not usable"
+    return reask.substitute(context, errors=listed)
+
+
+def check_placeholders(
+    template: string.Template, path: Path, key: str, known: set[str] = PLACEHOLDERS
+) -> None:
+    """Every ``$name`` of ``template`` is one of ``known``; a stray ``$`` or an unknown name names file and key."""
     unknown = set()
     for match in template.pattern.finditer(template.template):
         name = match.group("named") or match.group("braced")
@@ -112,22 +120,23 @@ def _check(template: string.Template, path: Path, key: str) -> None:
             raise ConfigError(
                 f"{path}: {key}: a '$' that starts no placeholder (write '$$' for a dollar sign)"
             )
-        if name and name not in PLACEHOLDERS:
+        if name and name not in known:
             unknown.add(name)
     if unknown:
-        raise ConfigError(
-            f"{path}: {key}: unknown placeholders {sorted(unknown)} (known: {sorted(PLACEHOLDERS)})"
-        )
+        raise ConfigError(f"{path}: {key}: unknown placeholders {sorted(unknown)} (known: {sorted(known)})")
 
 
-def load_template(directory: Path, version: str, prompt: PromptKind) -> Template:
-    """Read and check ``<directory>/<version>.toml``; errors name the file and the key."""
+def read_template_file(
+    directory: Path, version: str, prompt: str, required: tuple[str, ...]
+) -> tuple[Path, dict[str, str]]:
+    """``<directory>/<version>.toml`` checked: the ``required`` strings present and nothing unknown, its ``version``
+    its file name, its ``prompt`` the kind it is configured for; errors name the file and the key."""
     path = directory / f"{version}.toml"
     data = read_toml(path)
-    for key in REQUIRED_KEYS:
+    for key in required:
         if not isinstance(data.get(key), str) or not data[key].strip():
             raise ConfigError(f"{path}: {key}: a non-empty string is required")
-    extra = sorted(set(data) - set(REQUIRED_KEYS) - {"description"})
+    extra = sorted(set(data) - set(required) - {"description"})
     if extra:
         raise ConfigError(f"{path}: unknown keys {extra}")
     if data["version"] != version:
@@ -136,9 +145,15 @@ def load_template(directory: Path, version: str, prompt: PromptKind) -> Template
         raise ConfigError(
             f"{path}: prompt: this template answers {data['prompt']!r}, configured for {prompt!r}"
         )
+    return path, data
+
+
+def load_template(directory: Path, version: str, prompt: PromptKind) -> Template:
+    """Read and check ``<directory>/<version>.toml``; errors name the file and the key."""
+    path, data = read_template_file(directory, version, prompt, REQUIRED_KEYS)
     parts = {key: string.Template(data[key].strip()) for key in ("system", "view", "assess", "reask")}
     for key, template in parts.items():
-        _check(template, path, key)
+        check_placeholders(template, path, key)
     for key in SHAPES:
         if "$format" not in data[key] and "${format}" not in data[key]:
             raise ConfigError(f"{path}: {key}: must contain $format (servers without a schema need the form)")

@@ -23,11 +23,13 @@ import asyncio
 import logging
 import os
 import time
-from typing import Protocol
+from typing import Any, Protocol
 
-from services.evaluator import adapt, parsing, prompts
+from services.evaluator import adapt, completion_prompt, parsing, prompts
 from services.evaluator.cache import ResponseCache
 from services.evaluator.chat import ChatClient, ChatResult, Message, Part
+from services.evaluator.completion import judge_completion
+from services.evaluator.oracle import TEMPLATE_VERSION as ORACLE_TEMPLATE_VERSION
 from services.evaluator.oracle import Oracle
 from shared import tasks
 from shared.bus import Bus
@@ -35,7 +37,16 @@ from shared.cameras import ViewSpec
 from shared.config import resolve_path
 from shared.errors import CacheMiss, ConfigError, ProviderError, StateError
 from shared.logging import redact
-from shared.messages import PROMPT_KINDS, AssessReply, AssessRequest, Signals, Usage, ViewAssessment
+from shared.messages import (
+    PROMPT_KINDS,
+    AssessReply,
+    AssessRequest,
+    SceneSpec,
+    Signals,
+    TwinState,
+    Usage,
+    ViewAssessment,
+)
 from shared.mirror import StateFollower
 from shared.settings.evaluator import OpenAIEvaluatorConfig, OracleEvaluatorConfig
 
@@ -85,7 +96,10 @@ class OracleProvider:
         # oracle's CPU time, which a VLM behind an API would not add.
         started = time.perf_counter()
         try:
-            reply = await asyncio.to_thread(self.oracle.assess, request, task, scene, state)
+            if request.kind == "confirm":
+                reply = self.confirm(request, task, scene, state)
+            else:
+                reply = await asyncio.to_thread(self.oracle.assess, request, task, scene, state)
         finally:
             remaining = self.spec.latency_s - (time.perf_counter() - started)
             if remaining > 0:
@@ -96,8 +110,72 @@ class OracleProvider:
     def health_detail(self) -> Detail:
         return {}
 
+    def confirm(
+        self, request: AssessRequest, task: tasks.TaskSpec, scene: SceneSpec, state: TwinState
+    ) -> AssessReply:
+        """The completion check: the task's success predicates on the state the check shows (exact: no perception
+        model here; the twin's state after re-registration is what the check's views draw)."""
+        return AssessReply(
+            evaluator=self.spec.name,
+            provider=self.spec.provider,
+            kind="confirm",
+            views=[],
+            completion=judge_completion(task, scene, state),
+            latency_ms=0.0,
+            template_version=ORACLE_TEMPLATE_VERSION,
+        )
+
 
 # --------------------------------------------------------------------------------------------------- VLM
+class _Call:
+    """The calls of one question (the first ask and its re-asks): what they cost and returned, summed."""
+
+    def __init__(
+        self,
+        client: ChatClient,
+        spec: OpenAIEvaluatorConfig,
+        schema: dict[str, Any],
+        schema_name: str,
+        template_version: str,
+        deadline: float,
+    ) -> None:
+        self.client, self.spec = client, spec
+        self.schema, self.schema_name, self.template_version, self.deadline = (
+            schema,
+            schema_name,
+            template_version,
+            deadline,
+        )
+        self.usage = Usage()
+        self.raw: list[str] = []
+        self.adapted: dict[str, object] = {}
+        self.cached = True
+
+    async def ask(self, conversation: list[Message], max_tokens: int) -> ChatResult:
+        result = await self.client.complete(
+            conversation,
+            max_tokens=max_tokens,
+            schema=self.schema,
+            schema_name=self.schema_name,
+            template_version=self.template_version,
+            deadline=self.deadline,
+        )
+        self.cached = self.cached and result.cached
+        self.adapted.update(result.adapted)
+        usage = self.usage
+        if result.cached:
+            usage.cached_calls += 1
+        else:
+            usage.calls += 1
+            usage.prompt_tokens += result.prompt_tokens
+            usage.completion_tokens += result.completion_tokens
+            usage.retries += result.retries
+            if self.spec.price is not None:
+                usage.cost_usd += self.spec.price.cost(result.prompt_tokens, result.completion_tokens)
+        self.raw.append(redact(result.content))
+        return result
+
+
 def _invalid(view: int, reason: str) -> ViewAssessment:
     return ViewAssessment(view=view, valid=False, reason=reason[:500])
 
@@ -112,6 +190,9 @@ class OpenAIProvider:
             kind: prompts.load_template(directory, getattr(spec.templates, kind), kind)
             for kind in PROMPT_KINDS
         }
+        self.completion_template = completion_prompt.load_completion_template(
+            directory, spec.templates.completion
+        )
         self.cache = ResponseCache(resolve_path(spec.cache_dir), spec.cache) if spec.cache != "off" else None
         self.client: ChatClient | None = None
         self.invalid_views = 0
@@ -162,6 +243,8 @@ class OpenAIProvider:
         ]
 
     async def assess(self, request: AssessRequest) -> AssessReply:
+        if request.kind == "confirm":
+            return await self.confirm(request)
         client = self.client
         if client is None:
             raise StateError(f"evaluator {self.spec.name}: assess() before start()")
@@ -172,34 +255,8 @@ class OpenAIProvider:
         prompt = prompts.render(self.templates[request.prompt], request)
         expect = prompt.expectation
         messages = self.messages(prompt, request.images)
-        usage = Usage()
-        raw: list[str] = []
-        adapted: dict[str, object] = {}
-        cached = True
-
-        async def ask(conversation: list[Message], max_tokens: int) -> ChatResult:
-            nonlocal cached
-            result = await client.complete(
-                conversation,
-                max_tokens=max_tokens,
-                schema=prompt.schema,
-                schema_name=prompts.schema_name(expect),
-                template_version=prompt.version,
-                deadline=deadline,
-            )
-            cached = cached and result.cached
-            adapted.update(result.adapted)
-            if result.cached:
-                usage.cached_calls += 1
-            else:
-                usage.calls += 1
-                usage.prompt_tokens += result.prompt_tokens
-                usage.completion_tokens += result.completion_tokens
-                usage.retries += result.retries
-                if self.spec.price is not None:
-                    usage.cost_usd += self.spec.price.cost(result.prompt_tokens, result.completion_tokens)
-            raw.append(redact(result.content))
-            return result
+        call = _Call(client, self.spec, prompt.schema, prompts.schema_name(expect), prompt.version, deadline)
+        usage, raw, adapted, ask = call.usage, call.raw, call.adapted, call.ask
 
         first = await ask(messages, self.spec.max_tokens)
         notes: list[str] = []
@@ -214,7 +271,9 @@ class OpenAIProvider:
         refusal = self._refusal(first)
         if refusal is not None:
             views = [_invalid(v, f"refused: {refusal}") for v in expect.views]
-            return self._reply(request, prompt, views, None, usage, raw, cached, "the model refused", adapted)
+            return self._reply(
+                request, prompt, views, None, usage, raw, call.cached, "the model refused", adapted
+            )
         parsed = self._parse(first, expect)
         if not parsed.ok and self.spec.reask:
             usage.reasks += 1
@@ -243,7 +302,63 @@ class OpenAIProvider:
                 errors = parsed.view_errors.get(view) or [f"view {view}: no entry"]
                 views.append(_invalid(view, "; ".join(errors + parsed.global_errors)))
         reason = "; ".join(parsed.global_errors + notes)
-        return self._reply(request, prompt, views, parsed.signals, usage, raw, cached, reason, adapted)
+        return self._reply(request, prompt, views, parsed.signals, usage, raw, call.cached, reason, adapted)
+
+    async def confirm(self, request: AssessRequest) -> AssessReply:
+        """The completion check (``kind == "confirm"``): one question on the layout, re-asked once when unusable."""
+        client = self.client
+        if client is None:
+            raise StateError(f"evaluator {self.spec.name}: confirm() before start()")
+        deadline = (
+            asyncio.get_running_loop().time() + self.spec.timeout_s - min(1.0, 0.1 * self.spec.timeout_s)
+        )
+        prompt = completion_prompt.render_completion(self.completion_template, request)
+        messages = [
+            Message.text("system", prompt.system),
+            Message("user", (Part(text=prompt.user), *(Part(image=image) for image in request.images))),
+        ]
+        version = prompt.template.version
+        call = _Call(client, self.spec, prompt.schema, "antigrounding_completion", version, deadline)
+        first = await call.ask(messages, self.spec.max_tokens)
+        refusal = self._refusal(first)
+        completion, errors = (None, [f"refused: {refusal}"]) if refusal is not None else (None, [])
+        if refusal is None:
+            completion, errors = completion_prompt.parse_completion(first.content, prompt.stage_count)
+            if completion is None and self.spec.reask:
+                call.usage.reasks += 1
+                self.reasks += 1
+                follow_up = [
+                    *messages,
+                    Message.text("assistant", first.content or "(empty)"),
+                    Message.text("user", prompt.reask(errors)),
+                ]
+                try:
+                    second = await call.ask(follow_up, self.spec.max_tokens_retry)
+                except CacheMiss:
+                    raise
+                except ProviderError as exc:
+                    errors.append(f"the re-ask failed: {exc.message}")
+                else:
+                    if self._refusal(second) is None:
+                        completion, again = completion_prompt.parse_completion(
+                            second.content, prompt.stage_count
+                        )
+                        errors = again or errors
+        return AssessReply(
+            evaluator=self.spec.name,
+            provider=self.spec.provider,
+            kind="confirm",
+            views=[],
+            completion=completion,
+            usage=call.usage,
+            latency_ms=0.0,
+            template_version=version,
+            raw=call.raw,
+            cached=call.cached,
+            model=self.spec.model,
+            reason="" if completion is not None else "; ".join(errors)[:1000],
+            adapted=[f"{name}={adapt.toml_value(value)}" for name, value in sorted(call.adapted.items())],
+        )
 
     @staticmethod
     def _refusal(result: ChatResult) -> str | None:

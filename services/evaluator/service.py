@@ -1,4 +1,5 @@
-"""An evaluator worker as a Zenoh service: answers ``assess`` on ``ag/<cell>/evaluator/<name>/assess``.
+"""An evaluator worker as a Zenoh service: answers ``assess`` on ``ag/<cell>/evaluator/<name>/assess``: the view
+ranking and assessment questions of a step, and the completion check (``kind == "confirm"``).
 
 The provider (``providers``) is chosen by the evaluator's ``provider``: the oracle mirrors the twin state and
 scores from it; ``openai`` asks a VLM over HTTP. Either way the request's shape is checked here first, and a
@@ -70,8 +71,10 @@ class EvaluatorService(Service):
             raise MessageError(
                 "AssessRequest: a 'view' request carries exactly one view and at most one image"
             )
-        if request.kind == "assess" and len(request.images) > 1:
-            raise MessageError("AssessRequest: an 'assess' request carries one layout image of its views")
+        if request.kind in ("assess", "confirm") and len(request.images) > 1:
+            raise MessageError(
+                f"AssessRequest: an {request.kind!r} request carries one layout image of its views"
+            )
         ids = [s.id for s in request.segments]
         if len(set(ids)) != len(ids):
             raise MessageError(f"AssessRequest.segments: candidate ids must be unique, got {ids}")

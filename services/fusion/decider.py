@@ -25,6 +25,8 @@ from shared.messages import (
     AssessReply,
     AssessRequest,
     CandidateScore,
+    ConfirmReply,
+    ConfirmRequest,
     DecideReply,
     DecideRequest,
     EvaluatorOutcome,
@@ -113,8 +115,9 @@ class Decider:
         self._render = render
         self._ask = ask
 
-    def _start_views(self, request: DecideRequest) -> list[int]:
-        active = [v for v in request.active_views if v in self.views] or [
+    def start_views(self, previous: list[int]) -> list[int]:
+        """The step's active views: the previous step's (those configured), else the configured start, topped up."""
+        active = [v for v in previous if v in self.views] or [
             v for v in self.config.initial_views if v in self.views
         ]
         active = active[: self.config.active_views]
@@ -135,7 +138,7 @@ class Decider:
         # AG-MVECW and the PIVOT-style baseline look through one canonical view: no ranking, no replacement.
         single_view = request.variant in ("mvecw", "pivot")
         lazy = self.config.unused_views == "lazy"
-        active = [self.config.canonical_view] if single_view else self._start_views(request)
+        active = [self.config.canonical_view] if single_view else self.start_views(request.active_views)
         first = active if single_view or lazy else self.views
 
         t = time.perf_counter()
@@ -228,6 +231,63 @@ class Decider:
         ledger = _Ledger(request.evaluators)
         question = _question(request, "assess", prompt, views, layout_png)
         return await self._ask_all(request.evaluators, question, ledger), ledger, layout_png
+
+    # ---------------------------------------------------------------------------------------- completion
+    async def confirm(
+        self, request: ConfirmRequest, views: list[int], images: dict[int, ViewImage]
+    ) -> ConfirmReply:
+        """The completion check: ``views`` of the state (rendered without candidates, or none with rendering off)
+        side by side, one question to every evaluator; more than half of those that answered decide."""
+        layout_png, size = b"", (0, 0)
+        if self.config.render:
+            decoded = [decode_png(images[v].png) for v in views]
+            layout = await asyncio.to_thread(compose_layout, decoded, views, [])
+            layout_png, size = await asyncio.to_thread(encode_png, layout), (layout.shape[1], layout.shape[0])
+        ledger = _Ledger(request.evaluators)
+        question = AssessRequest(
+            episode_id=request.episode_id,
+            step=request.step,
+            version=request.version,
+            kind="confirm",
+            task=request.task,
+            views=views,
+            images=[layout_png] if layout_png else [],
+            seed=request.seed,
+        )
+        replies = await self._ask_all(request.evaluators, question, ledger)
+        answers = {name: r.completion for name, r in sorted(replies.items()) if r.completion is not None}
+        for name, reply in replies.items():
+            if reply.completion is None:
+                ledger.outcomes[name].ok = False
+                ledger.outcomes[name].reason = reply.reason or "no usable completion answer"
+        image = (
+            [ViewImage(view=LAYOUT_VIEW, png=layout_png, width=size[0], height=size[1])] if layout_png else []
+        )
+        evaluators = list(ledger.outcomes.values())
+        if not answers:
+            reasons = "; ".join(f"{o.evaluator}: {o.reason}" for o in evaluators if o.reason) or "no answer"
+            return ConfirmReply(
+                confirmed=None, evaluators=evaluators, views=views, images=image, reason=reasons
+            )
+        confirmed = sum(a.complete for a in answers.values()) > len(answers) / 2
+        named = [
+            a.unfinished_stage for a in answers.values() if not a.complete and a.unfinished_stage is not None
+        ]
+        # The stage most refusers name; of equally named ones the earliest: going back too far costs steps, going
+        # back too little leaves the work undone.
+        stage = min(set(named), key=lambda s: (-named.count(s), s)) if named and not confirmed else None
+        votes = (
+            f"{sum(a.complete for a in answers.values())} of {len(answers)} answering evaluators say complete"
+        )
+        return ConfirmReply(
+            confirmed=confirmed,
+            unfinished_stage=stage,
+            answers=answers,
+            evaluators=evaluators,
+            views=views,
+            images=image,
+            reason=votes,
+        )
 
     # -------------------------------------------------------------------------------------------- asking
     async def _ask_all(

@@ -36,6 +36,14 @@ class ControlConfig(ConfigModel):
         "step k; step k+1 validates only once step k executed as validated, and is discarded when it did not. "
         "Decisions are the serial loop's; only the wall time differs (false: the paper's serial loop)",
     )
+    confirm_completion: bool = Field(
+        True,
+        description="after the evaluators signal the task complete and the robot executed that step, re-register "
+        "from perception (with [twin] resync) and ask the evaluators once more, on fresh views of the state reached "
+        "and with no candidates, only whether the task is complete; a refusal goes on in the stage they name as "
+        "unfinished (N, R, theta and the prior reset as on a stage transition). False: the paper's loop, the "
+        "episode ends on the signal",
+    )
     max_cost_usd: float | None = Field(
         None,
         gt=0,

@@ -204,6 +204,11 @@ class PromptTemplates(ConfigModel):
     structured: str = Field("structured-v2", pattern=NAME_PATTERN, description="four-criterion assessment")
     holistic: str = Field("holistic-v2", pattern=NAME_PATTERN, description="single holistic score (AG-SVT)")
     pivot: str = Field("pivot-v2", pattern=NAME_PATTERN, description="PIVOT-style selection of the best ids")
+    completion: str = Field(
+        "completion-v1",
+        pattern=NAME_PATTERN,
+        description="the completion check ([control] confirm_completion)",
+    )
 
 
 class OpenAIEvaluatorConfig(ConfigModel):

@@ -195,9 +195,12 @@ class TaskSpec(ConfigModel):
                 return o.drawer_label
         return name
 
-    def context(self, stage_index: int, scene: SceneSpec | None = None) -> TaskContext:
+    def context(
+        self, stage_index: int, scene: SceneSpec | None = None, with_stages: bool = False
+    ) -> TaskContext:
         """What the evaluator is told about the stage: its words, the orientation relation it asks to judge (and
-        between which bodies), and, given the scene, which object each Set-of-Mark number marks."""
+        between which bodies), and, given the scene, which object each Set-of-Mark number marks; ``with_stages``:
+        every stage's name and description too (a completion check names an unfinished one from them)."""
         stage = self.stages[stage_index]
         relation = stage.relation
         return TaskContext(
@@ -213,6 +216,7 @@ class TaskSpec(ConfigModel):
                 reference_label=self.label(stage.target or "") if relation and stage.target else "",
             ),
             marks=[] if scene is None else [Mark(number=n, label=label) for n, _, label in scene.marks()],
+            stages=[(s.name, s.description) for s in self.stages] if with_stages else [],
         )
 
 
