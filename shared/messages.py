@@ -641,6 +641,7 @@ class ExecuteReply(Message):
     # ended (the backend's own measurement where it has one).
     timing: SegmentTiming | None = None
     joints: list[float] | None = None
+    touched: list[str] = Field(default_factory=list)  # bodies held or touched (measured: sim world)
 
 
 class AbortRequest(Message):
@@ -737,6 +738,9 @@ class ResyncRequest(Message):
     # The gripper reports holding nothing where the twin believes it holds a body (a missed grasp): the twin lets
     # go of it first. Honoured with re-registration off too (then nothing else is corrected).
     gripper_empty: bool = False
+    # Bodies the robot touched since the last re-registration, as the executor measured (sim world): one seen past the
+    # safety bound is taken where seen (tipped by the robot), not a halt. The twin adds the contacts of its own gate.
+    touched: list[str] = Field(default_factory=list)
 
 
 class Correction(Message):
@@ -748,6 +752,7 @@ class Correction(Message):
     rotation_deg: float  # how far it turned
     held: bool = False  # corrected relative to the gripper (a held body slipped)
     observations: int = 0  # observations in the window that agreed
+    tipped: bool = False  # past the safety bound, taken where seen because the robot touched it
 
 
 class ResyncReply(Message):

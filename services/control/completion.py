@@ -26,7 +26,6 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 from services.control.records import StepRecord
-from services.control.resync import resync
 from services.control.session import EpisodeSession
 from shared import keys
 from shared.errors import NoResponder, RequestTimeout
@@ -56,7 +55,7 @@ async def check_completion(
     started = time.perf_counter()
     check: dict[str, Any] = {}
     if config.resync_enabled:
-        synced = await resync(session.bus, config, record.id, state, time.time(), session.world_seq)
+        synced = await session.resync(state, time.time())
         check["resync"] = synced.record
         if synced.halt:
             check["verdict"] = "halted"

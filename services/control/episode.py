@@ -22,6 +22,7 @@ import math
 import time
 from collections.abc import Awaitable, Callable
 from dataclasses import replace
+from typing import Any
 
 import numpy as np
 
@@ -40,7 +41,6 @@ from services.control.planner import (
 from services.control.policy_loop import PolicyEpisode
 from services.control.progress import InFlight, Outcome, Progress
 from services.control.records import EpisodeRecord, StepRecord
-from services.control.resync import resync
 from services.control.session import EpisodeSession, add_ms
 from services.control.store import EpisodeStore
 from shared import keys
@@ -195,17 +195,11 @@ class EpisodeRunner:
                 )
             resynced, progress.resynced = progress.resynced, {}
             if progress.rest_since is not None:  # the world came to rest: re-register before planning on it
-                synced = await resync(
-                    self.session.bus,
-                    self.config,
-                    record.id,
-                    progress.state,
-                    progress.rest_since,
-                    self.session.world_seq,
-                )
+                synced = await self.session.resync(progress.state, progress.rest_since)
                 progress.rest_since, progress.state, resynced = None, synced.state, synced.record
                 if synced.halt:
                     return await self._settled(("failed", synced.halt))
+                self._regrasp_tipped(progress, synced.record)
             uniform = record.variant == "vgtg"
             plan = schedule(planner, 0 if uniform else progress.stage_step)
             if progress.trust < plan.radius and not uniform:
@@ -278,6 +272,7 @@ class EpisodeRunner:
                         if synced.halt:
                             return "failed", synced.halt
                         progress.state, progress.resynced = synced.state, synced.record
+                        self._regrasp_tipped(progress, synced.record)
                         continue
                     # Back to the bookkeeping before the previous step's expected outcome, and on with its real one.
                     progress = ahead.before
@@ -311,14 +306,7 @@ class EpisodeRunner:
             proceed = await ahead.executed()
             moved = ahead.task.result() if proceed else None
             if moved is not None and moved.state is not None and self.config.resync_enabled:
-                ahead.resynced = await resync(
-                    self.session.bus,
-                    self.config,
-                    self.record.id,
-                    moved.state,
-                    time.time(),
-                    self.session.world_seq,
-                )
+                ahead.resynced = await self.session.resync(moved.state, time.time())
                 proceed = not ahead.resynced.halt and ahead.resynced.state.version == moved.state.version
             ahead.settled = proceed
         return ahead.settled
@@ -403,6 +391,19 @@ class EpisodeRunner:
         else:
             progress.stage_step += 1
         return None
+
+    def _regrasp_tipped(self, progress: Progress, resynced: dict[str, Any]) -> None:
+        """A body the robot knocked over was re-registered where it lies: back to the stage that grasps it
+        (``rules.regrasp_stage``), planned afresh there as after a stage transition."""
+        back = rules.regrasp_stage(self.task, progress.stage, progress.state.attached, resynced)
+        if back is None:
+            return
+        progress.stage, self.record.stage = back, back
+        progress.stage_step, progress.prior, progress.trust = 0, None, math.inf
+        tipped = [c["body"] for c in resynced.get("corrections", []) if c.get("tipped")]
+        resynced["regrasp"] = {"bodies": tipped, "stage": back, "stage_name": self.task.stages[back].name}
+        self.session.event("regrasp", None, bodies=tipped, stage=back)
+        log.info("episode %s: %s knocked over, back to stage %d", self.record.id, ", ".join(tipped), back)
 
     async def _confirm(self, progress: Progress, step: StepRecord) -> tuple[str, str] | None:
         """The completion check (services/control/completion.py): the episode's end, or None to go on in the stage

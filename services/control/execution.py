@@ -13,7 +13,6 @@ from dataclasses import dataclass
 from typing import Literal
 
 from services.control.records import StepRecord
-from services.control.resync import resync
 from services.control.session import EpisodeSession
 from shared import keys
 from shared.errors import AGError, MotionRefused, RemoteError, StateError
@@ -101,8 +100,9 @@ async def execute(
         raise
     step.timings_ms["execute_ms"] = (time.perf_counter() - t) * 1000
     step.timings_ms["execute.executor_ms"] = executed.elapsed_ms  # the executor's own time (its physics)
-    # The world state the robot is in now: what the re-registration after this segment looks at.
+    # The world state the robot is in now: what the re-registration after this segment looks at, and what it touched.
     session.world_seq = executed.world_seq
+    session.touched.update(executed.touched)
     step.execution = {
         "ok": executed.ok,
         "reason": executed.reason,
@@ -115,20 +115,13 @@ async def execute(
         "tcp": list(executed.tcp.position),
         "joints": executed.joints,
         "timing": None if executed.timing is None else executed.timing.model_dump(mode="json"),
+        "touched": executed.touched,
     }
     session.event("executed", step.index, ok=executed.ok, divergence_tcp_m=executed.divergence.tcp_m)
     if executed.missed_grasp:
         # The robot is where the twin predicted, its jaw closed on nothing: the twin lets go of the body and places
         # it where perception sees it (or, unseen, the episode halts), and the stage plans again from there.
-        synced = await resync(
-            session.bus,
-            session.config,
-            session.record.id,
-            validation.state,
-            time.time(),
-            session.world_seq,
-            gripper_empty=True,
-        )
+        synced = await session.resync(validation.state, time.time(), gripper_empty=True)
         step.execution["missed_grasp"] = True
         step.execution["let_go"] = synced.record
         if synced.halt:

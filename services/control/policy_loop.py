@@ -37,7 +37,6 @@ import numpy as np
 from services.control.execution import execute, validate
 from services.control.policy_clients import PolicyClient, policy_client
 from services.control.records import StepRecord
-from services.control.resync import resync
 from services.control.session import EpisodeSession
 from shared import keys
 from shared.errors import AGError, PolicyError
@@ -171,9 +170,7 @@ class PolicyEpisode:
                     # Between chunks, as the planner's loop between steps: the next chunk is asked for from the
                     # re-registered state (its rendered views show where the objects are). Never inside a chunk:
                     # its actions were planned from one observation, and a correction under them would change it.
-                    synced = await resync(
-                        session.bus, session.config, record.id, state, rest_since, session.world_seq
-                    )
+                    synced = await session.resync(state, rest_since)
                     rest_since, state, resynced = None, synced.state, synced.record
                     if synced.halt:
                         return "failed", synced.halt

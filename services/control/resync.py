@@ -33,10 +33,12 @@ async def resync(
     after: float,
     world_seq: int | None,
     gripper_empty: bool = False,
+    touched: list[str] | None = None,
 ) -> ResyncOutcome:
     """``after``: when the world came to rest (no frame captured before counts); ``world_seq``: the simulated world's
     state the executor reached (its last reply's), what a sim source's frames show; ``gripper_empty``: the grasp
-    missed, the twin lets go of the body it believed held and places it where seen."""
+    missed, the twin lets go of the body it believed held and places it where seen; ``touched``: the bodies the
+    executor measured the robot touching since the last re-registration (one seen past the bound was tipped)."""
     twin = config.twin
     started = time.perf_counter()
     request = ResyncRequest(
@@ -45,6 +47,7 @@ async def resync(
         after=after,
         world_seq=world_seq,
         gripper_empty=gripper_empty,
+        touched=touched or [],
     )
     reply = await bus.request(
         keys.TWIN_RESYNC.key(config.cell, twin.instance),

@@ -8,6 +8,7 @@ bookkeeping), so each rule reads on its own; every departure from the paper's te
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
@@ -15,6 +16,7 @@ from services.control.planner import DirectionalPrior
 from services.control.progress import Outcome, Progress
 from services.control.records import StepRecord
 from services.control.store import EpisodeStore
+from shared import tasks
 from shared.messages import LAYOUT_VIEW, DecideReply, Segment, ValidateReply
 from shared.settings.control import PlannerConfig
 
@@ -134,3 +136,19 @@ def after_barren(planner: PlannerConfig, progress: Progress) -> None:
         progress.stage_step, progress.trust = 0, math.inf
     else:
         progress.stage_step += 1
+
+
+def regrasp_stage(
+    task: tasks.TaskSpec, stage: int, attached: str | None, resynced: dict[str, Any]
+) -> int | None:
+    """Where the loop goes after a re-registration that took a body knocked over by the robot (a correction
+    ``tipped``, services/twin/resync.py): the earliest stage that grasps such a body, when it is this stage or an
+    earlier one and the gripper holds nothing (a body held stays held, and the completion check finds what is left
+    undone later); None: the loop goes on where it is."""
+    tipped = {c["body"] for c in resynced.get("corrections", []) if c.get("tipped")}
+    grasps = [
+        i
+        for i, spec in enumerate(task.stages)
+        if spec.kind == "grasp" and spec.object in tipped and i <= stage
+    ]
+    return min(grasps) if grasps and attached is None else None

@@ -17,6 +17,7 @@ from collections.abc import Callable
 from typing import Any
 
 from services.control.records import CandidateRecord, EpisodeRecord, StepRecord
+from services.control.resync import ResyncOutcome, resync
 from services.control.store import EpisodeStore
 from shared import keys, tasks
 from shared.bus import Bus
@@ -69,6 +70,9 @@ class EpisodeSession:
         # The seq of the simulated world's state the executor last reported (begin, every segment; None: no
         # simulated world): the state a re-registration looks at (``ResyncRequest.world_seq``).
         self.world_seq: int | None = None
+        # The bodies the executor measured the robot touching since the last re-registration (the sim world): the
+        # twin takes one of them where it is seen even past its safety bound (knocked over by the robot).
+        self.touched: set[str] = set()
 
     def twin_key(self, endpoint: keys.Endpoint[Any, Any]) -> str:
         """The key of ``endpoint`` on this cell's twin."""
@@ -129,6 +133,23 @@ class EpisodeSession:
         add_ms(step, "store_ms", t)
 
     # ------------------------------------------------------------------------------------ twin and executor
+    async def resync(self, state: TwinState, after: float, gripper_empty: bool = False) -> ResyncOutcome:
+        """Re-register from what perception saw after ``after`` of the world state the executor last reported
+        (services/control/resync.py), with the bodies it touched since the last time."""
+        synced = await resync(
+            self.bus,
+            self.config,
+            self.record.id,
+            state,
+            after,
+            self.world_seq,
+            gripper_empty=gripper_empty,
+            touched=sorted(self.touched),
+        )
+        if not synced.halt:
+            self.touched.clear()
+        return synced
+
     async def begin(self) -> TwinState:
         """Reset the twin to the episode's task and seed and open the executor with the reset grant."""
         record = self.record

@@ -20,7 +20,7 @@ import hashlib
 import math
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -43,6 +43,9 @@ class Observation:
     holding: bool | None = None  # the gripper holds something (after a close); None: not measured
     aborted: str | None = None  # the segment ended early, and why (protective stop, abort, lost connection)
     detail: str = ""
+    # Bodies the robot or the body it holds touched during the segment, where the backend can tell which (the
+    # simulated world); a real robot's force signal does not say which body: empty there.
+    touched: list[str] = field(default_factory=list)
 
 
 class RobotBackend(abc.ABC):
@@ -161,9 +164,11 @@ class SimWorldBackend(RobotBackend):
         substeps = max(1, round(trajectory.dt / world.time_step))
         reached = [0]
         started = time.monotonic()
+        touched: set[str] = set()
 
         def check(index: int) -> None:
             reached[0] = index
+            touched.update(world.touched_by_robot())
             if self.config.realtime:  # sample k is due at k dt, as on the robot's controller
                 self._stop.wait(max(0.0, started + index * trajectory.dt - time.monotonic()))
             if self._stop.is_set():
@@ -188,7 +193,9 @@ class SimWorldBackend(RobotBackend):
         world.finish_segment(
             gripper, tasks.GRASP_REACH, self.config.settle_steps, self.config.particle_settle_steps
         )
+        touched.update(world.touched_by_robot())  # the gripper's action at the end
         observation = self._observation(detail=f"{len(trajectory)} samples at {1 / trajectory.dt:.0f} Hz")
+        observation.touched = sorted(touched)
         if gripper == "close":
             observation.holding = world.attached is not None
         return observation

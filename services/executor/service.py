@@ -397,6 +397,7 @@ class ExecutorService(Service):
             elapsed_ms=(time.perf_counter() - started) * 1000,
             world_seq=self.world_seq,
             joints=None if observation.joints is None else [float(x) for x in observation.joints],
+            touched=observation.touched,
         )
 
     @staticmethod

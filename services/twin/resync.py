@@ -10,7 +10,9 @@ A body moves when an observation of it is confident (``resync_min_confidence``),
 disagrees with the twin beyond ``resync_position`` / ``resync_rotation_deg``. A held body is corrected relative to the
 gripper: the grasp transform becomes the observed one (it slipped), so every later rigid transfer (paper Eq. 4) uses
 where the object really is in the hand. A correction past ``resync_max_correction`` / ``resync_max_correction_deg``
-is not applied: the episode halts with the reason (re-registration explains the world, it never hides a fault).
+is not applied: the episode halts with the reason (re-registration explains the world, it never hides a fault),
+unless the robot touched that body since the last re-registration (the gate's physics or the executor's measured
+contacts): then the robot knocked it over, and the twin takes it where it is seen (``tipped``; issue 30 §3).
 Any correction bumps the state version and issues a ``resync`` grant: the executor moves its version chain on with
 it, so every grant for the old version is void.
 """
@@ -150,12 +152,16 @@ def plan_corrections(
     config: TwinConfig,
     periods: dict[str, float | None] | None = None,
     always: frozenset[str] = frozenset(),
+    touched: frozenset[str] = frozenset(),
 ) -> Plan:
     """Compare each body's consistent observation (first source by name that has one) with the twin's pose, up to
     the body's yaw symmetry (``periods``: name -> yaw period, None for round bodies; absent: no symmetry).
 
     A body in ``always`` (one the gripper just let go of, though the twin believed it held) moves to where it was
-    seen however close that is, and not seeing it halts: nothing else tells the twin where it is."""
+    seen however close that is, and not seeing it halts: nothing else tells the twin where it is. A body in
+    ``touched`` (the robot touched it since the last re-registration) that is seen past the safety bound was
+    knocked over by the robot: it is taken where seen, position and full orientation (``Correction.tipped``), where
+    a body nobody touched still halts. A held body past the bound halts either way (the hand cannot say where)."""
     moves: list[tuple[Estimate, Correction]] = []
     halts: list[str] = []
     notes: list[str] = []
@@ -179,7 +185,9 @@ def plan_corrections(
         turned = math.degrees(quat_angle(found.orientation, orientation))
         if moved <= config.resync_position and turned <= config.resync_rotation_deg and name not in always:
             continue
-        if moved > config.resync_max_correction or turned > config.resync_max_correction_deg:
+        past = moved > config.resync_max_correction or turned > config.resync_max_correction_deg
+        tipped = past and name in touched and name != held
+        if past and not tipped:
             halts.append(
                 f"{name} seen by {found.source} {moved * 1000:.0f} mm / {turned:.0f} deg from the twin, over the "
                 f"safety bound (twin.resync_max_correction = {config.resync_max_correction * 1000:.0f} mm, "
@@ -193,6 +201,7 @@ def plan_corrections(
             rotation_deg=turned,
             held=name == held,
             observations=found.count,
+            tipped=tipped,
         )
         moves.append((found, correction))
     halt = ("re-registration refused: " + "; ".join(halts)) if halts else ""

@@ -112,6 +112,10 @@ class DigitalTwin:
         # The state before the last committed segment, kept until the next commit: when the robot does not execute
         # that segment (the executor refused it before anything moved) the twin returns to it exactly (``rollback``).
         self._undo: tuple[int, _Saved] | None = None
+        # The bodies the robot (or what it held) touched in the gate's physics of each segment committed since the
+        # last re-registration, by the version it committed: one of them seen past the safety bound was tipped by
+        # the robot, and is taken where seen (issue 30 §3). A rollback drops the versions it undoes.
+        self._touched: dict[int, set[str]] = {}
 
     # ------------------------------------------------------------------------------------------- lifecycle
     def close(self) -> None:
@@ -138,6 +142,7 @@ class DigitalTwin:
         world.step(self.config.reset_settle_steps)
         world.settle_particles(self.config.particle_settle_steps)
         self._drop_undo(world)
+        self._touched = {}
         self.version += 1
         state = self.snapshot()
         grant = tokens.issue(
@@ -427,9 +432,10 @@ class DigitalTwin:
         context = self._context(world, request.segment)
         saved = self._save(world)
         grasped = released = None
+        touched: set[str] = set()
         try:
             self._check_start(world, request.segment)
-            self._follow(world, request.segment, context)
+            self._follow(world, request.segment, context, touched)
             end_error = float(np.linalg.norm(world.tcp()[0] - request.segment.waypoints[-1]))
             if end_error > self.config.reach_tolerance:
                 raise Violation(f"target_not_reached:{end_error * 1000:.1f}mm")
@@ -439,6 +445,7 @@ class DigitalTwin:
                 self.config.settle_steps,
                 self.config.particle_settle_steps,
             )
+            touched |= world.touched_by_robot()
             self._check_settled(world, saved, grasped, released)
         except Violation as violation:
             self._restore(world, saved)
@@ -453,6 +460,7 @@ class DigitalTwin:
         self._drop_undo(world)
         self._undo = (from_version, saved)
         self.version += 1
+        self._touched[self.version] = touched
         state = self.snapshot()
         validated = tokens.issue(
             self._secret,
@@ -495,6 +503,7 @@ class DigitalTwin:
         self._undo = None
         self._restore(world, saved)
         self.version = to_version
+        self._touched = {v: bodies for v, bodies in self._touched.items() if v <= to_version}
         log.warning(
             "episode %s: back from v%d to v%d (%s)",
             self.episode_id,
@@ -517,16 +526,22 @@ class DigitalTwin:
         periods = {n: yaw_period(task, world.specs[n]) for n in poses}
         # A missed grasp: the gripper holds nothing, so the body the twin believed held is wherever it is seen.
         let_go = world.attached if request.gripper_empty else None
+        # Touched by the robot since the last re-registration (the gate's physics, the executor's measurement): a
+        # body of these seen past the safety bound was knocked over by the robot and is taken where seen.
+        touched = frozenset(set(request.touched).union(*self._touched.values()))
         if let_go is None:
-            plan = plan_corrections(frames, poses, world.attached, self.config, periods)
+            plan = plan_corrections(frames, poses, world.attached, self.config, periods, touched=touched)
         else:
-            plan = plan_corrections(frames, poses, None, self.config, periods, always=frozenset({let_go}))
+            plan = plan_corrections(
+                frames, poses, None, self.config, periods, always=frozenset({let_go}), touched=touched
+            )
         count = sum(len(f) for f in frames.values())
         if plan.halt:
             if let_go is not None:
                 plan.halt = f"the grasp of {let_go} missed and re-registration cannot place it: {plan.halt}"
             log.warning("episode %s: %s", self.episode_id, plan.halt)
             return ResyncReply(state=self.snapshot(), halt=plan.halt, frames=count)
+        self._touched = {}  # looked at since: a later tipping comes with a later touch
         if let_go is not None:
             world.detach()
             world.close_gripper_empty()  # the jaw stays closed on nothing, as the robot's is
@@ -615,7 +630,7 @@ class DigitalTwin:
         if float(np.linalg.norm(segment.waypoints[0] - start)) > 0.005:
             raise Violation("segment does not start at the current TCP")
 
-    def _follow(self, world: World, segment: Segment, context: _Context) -> None:
+    def _follow(self, world: World, segment: Segment, context: _Context, touched: set[str]) -> None:
         held = world.attached
         bodies = [world.robot] + ([world.ids[held]] if held else [])
         limit = (context.max_lift or 0.0) + self.config.physics_margin
@@ -624,6 +639,7 @@ class DigitalTwin:
         started = {(c.a, c.b): c.distance for c in world.current_contacts(bodies) if c.distance < 0}
 
         def check(index: int) -> None:
+            touched.update(world.touched_by_robot())
             reason = self.classify(
                 world.current_contacts(bodies),
                 context.target,

@@ -38,6 +38,9 @@ from shared.sim.shapes import grip_distance, grip_part
 DEFAULT_ANGULAR_SPEED = 1.0  # rad/s: the fastest the tool turns while following a segment
 
 
+TOUCH_DISTANCE = 0.001  # metres: a contact point this close (or deeper) is a touch
+
+
 class World:
     def __init__(
         self,
@@ -496,6 +499,20 @@ class World:
                 pairs[pair] = (min(depth, float(point[8])), force + float(point[9]))
             queried.add(body)
         return [Contact(a, b, depth, force) for (a, b), (depth, force) in pairs.items()]
+
+    def touched_by_robot(self) -> set[str]:
+        """The movable bodies the robot holds, or it or the body it holds touches now (after the last physics
+        step): what a body knocked over by the robot is told apart by (re-registration past its bound, issue 30
+        §3). A held body counts: the robot moved it, and a release can leave it anywhere."""
+        held = self.attached
+        bodies = [self.robot] + ([self.ids[held]] if held is not None else [])
+        movable = set(self.movable())
+        found = {held} if held is not None else set()
+        for contact in self.current_contacts(bodies):
+            for name in (contact.a, contact.b):
+                if name in movable and contact.distance <= TOUCH_DISTANCE:
+                    found.add(name)
+        return found
 
     def _contact_name(self, body: int, link: int) -> str:
         if body == self.robot:
