@@ -7,12 +7,14 @@ from __future__ import annotations
 import numpy as np
 
 from services.control import rules
+from services.twin.twin import DigitalTwin
 from shared import tasks
 from shared.geometry import pose_matrix, quat_from_axis_angle, quat_multiply
 from shared.messages import ResyncRequest
+from shared.settings.twin import TwinConfig
 from shared.sim.world import World
 
-from .conftest import twin_after
+from .conftest import SECRET, twin_after
 from .test_resync import frames
 
 
@@ -55,12 +57,19 @@ def test_a_body_the_executor_saw_touched_is_taken_too_and_the_twin_alone_halts()
         untouched = twin.resync(request, frames("cam", "blue_sponge", seen))
         assert "safety bound" in untouched.halt and twin.version == request.version
         # The simulated world measured the robot touching it (ExecuteReply.touched, passed on by control).
-        touched = twin.resync(
-            request.model_copy(update={"touched": ["blue_sponge"]}), frames("cam", "blue_sponge", seen)
-        )
+        told = request.model_copy(update={"touched": ["blue_sponge"]})
+        touched = twin.resync(told, frames("cam", "blue_sponge", seen))
         assert not touched.halt and [c.tipped for c in touched.corrections] == [True]
     finally:
         twin.close()
+    # [twin] resync_take_tipped = false: the behaviour before issue 30, the same body halts however it was touched.
+    before = DigitalTwin(TwinConfig(resync_take_tipped=False), "c0", SECRET.encode())
+    try:
+        before.reset("ep", "sponge_stacking", 0)
+        told = ResyncRequest(episode_id="ep", version=before.version, after=0.0, touched=["blue_sponge"])
+        assert "safety bound" in before.resync(told, frames("cam", "blue_sponge", seen)).halt
+    finally:
+        before.close()
 
 
 def test_the_world_tells_which_bodies_the_robot_touches():

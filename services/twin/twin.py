@@ -528,7 +528,11 @@ class DigitalTwin:
         let_go = world.attached if request.gripper_empty else None
         # Touched by the robot since the last re-registration (the gate's physics, the executor's measurement): a
         # body of these seen past the safety bound was knocked over by the robot and is taken where seen.
-        touched = frozenset(set(request.touched).union(*self._touched.values()))
+        touched = (
+            frozenset(set(request.touched).union(*self._touched.values()))
+            if self.config.resync_take_tipped
+            else frozenset()
+        )
         if let_go is None:
             plan = plan_corrections(frames, poses, world.attached, self.config, periods, touched=touched)
         else:

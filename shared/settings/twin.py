@@ -115,6 +115,12 @@ class TwinConfig(ConfigModel):
     resync_max_correction_deg: float = Field(
         45.0, gt=0, le=180, description="safety bound on a correction's rotation, degrees (past it: halt)"
     )
+    resync_take_tipped: bool = Field(
+        True,
+        description="a body the robot touched since the last re-registration (held, or in contact in the gate's "
+        "physics or the executor's measurement) seen past the safety bound was knocked over by the robot: take it "
+        "where seen and go back to the stage that grasps it; false: it halts like any other (before issue 30)",
+    )
     resync_wait_s: float = Field(
         0.6,
         ge=0,
