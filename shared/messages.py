@@ -435,6 +435,7 @@ class Signals(Message):
     gripper: Gripper = "none"
     stage_transition: bool = False
     task_complete: bool = False
+    regress_to: int | None = Field(None, ge=0)  # an earlier stage (index) whose result no longer holds
 
 
 class Completion(Message):

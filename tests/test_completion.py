@@ -109,10 +109,9 @@ def test_a_completion_answer_is_parsed_or_refused_with_what_was_wrong(text, comp
 
 
 def test_a_confirm_question_draws_no_candidates_and_names_the_stages():
-    with pytest.raises(ValueError, match="segments"):
-        AssessRequest.model_validate(
-            {**_confirm_question().model_dump(), "segments": [{"id": 1, "waypoints": [[0, 0, 0]] * 2}]}
-        )
+    candidate = {"id": 1, "waypoints": [[0, 0, 0]] * 2, "orientations": [[1, 0, 0, 0]] * 2}
+    with pytest.raises(ValueError, match="draws no candidates"):
+        AssessRequest.model_validate({**_confirm_question().model_dump(), "segments": [candidate]})
     with pytest.raises(ValueError, match=r"task\.stages"):
         AssessRequest(episode_id="e", step=0, version=1, kind="confirm", task=SPONGE.context(1), views=[1])
     with pytest.raises(ValueError, match="at least one candidate"):
@@ -152,6 +151,22 @@ async def test_fusion_checks_completion_on_fresh_views_with_every_evaluator(star
 
 
 # ------------------------------------------------------------------------------ a whole episode, a VLM
+async def vlm_episode(
+    start_service, config: ProjectConfig, tmp_path, fake: FakeModel, max_steps: int, **control: Any
+) -> dict[str, Any]:
+    """One sponge_stacking episode through every service in this process, judged by one VLM evaluator whose
+    answers ``fake`` gives behind a local OpenAI-compatible server; ``control``: [control] settings."""
+    server = await started(OpenAIChat, {"fake": fake})
+    try:
+        data = config.model_dump()
+        data["evaluators"] = [table(server, tmp_path, name="vlm", timeout_s=30.0)]
+        data["planner"]["max_steps"] = max_steps
+        data["control"].update(control)
+        return await whole_system_episode(start_service, ProjectConfig.model_validate(data))
+    finally:
+        await server.stop()
+
+
 class DoneTooSoon(FakeModel):
     """A model that signals the task complete at every step and, asked to look again, says the sponge is not even
     grasped yet (stage 1 of 2): a false completion, as a VLM judging a segment's drawn end can give."""
@@ -173,15 +188,7 @@ class DoneTooSoon(FakeModel):
 async def test_a_false_completion_is_refused_and_the_episode_goes_on(
     start_service, config, tmp_path, confirm
 ):
-    server = await started(OpenAIChat, {"fake": DoneTooSoon()})
-    try:
-        data = config.model_dump()
-        data["evaluators"] = [table(server, tmp_path, name="vlm", timeout_s=30.0)]
-        data["planner"]["max_steps"] = 3
-        data["control"]["confirm_completion"] = confirm
-        record = await whole_system_episode(start_service, ProjectConfig.model_validate(data))
-    finally:
-        await server.stop()
+    record = await vlm_episode(start_service, config, tmp_path, DoneTooSoon(), 3, confirm_completion=confirm)
     first = record["steps"][0]
     if not confirm:  # the paper's loop: the signal ends the episode, and the world says it is not done
         assert len(record["steps"]) == 1 and record["status"] == "failed", record["reason"]

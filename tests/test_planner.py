@@ -260,12 +260,13 @@ def test_every_departure_is_an_option_whose_paper_setting_is_the_paper_preset():
     # The preset changes nothing but the departures: every other key is the default's, except the paper's serial,
     # never re-registering loop that ends on the completion signal (outside [planner]: the control README's
     # second table).
-    assert not (paper.twin.resync or paper.control.plan_ahead or paper.control.confirm_completion)
-    assert default.resync_enabled and default.control.plan_ahead and default.control.confirm_completion
+    control = ("plan_ahead", "confirm_completion", "stage_regression")
+    assert not paper.twin.resync and not any(getattr(paper.control, k) for k in control)
+    assert default.resync_enabled and all(getattr(default.control, k) for k in control)
     others = paper.model_dump(exclude={"planner"})
     others["twin"]["resync"] = default.twin.resync
-    others["control"]["plan_ahead"] = default.control.plan_ahead
-    others["control"]["confirm_completion"] = default.control.confirm_completion
+    for key in control:
+        others["control"][key] = getattr(default.control, key)
     assert others == default.model_dump(exclude={"planner"})
     changed = {k for k, v in paper.planner.model_dump().items() if v != getattr(default.planner, k)}
     assert changed == {k for k, (_, literal) in rows.items() if not literal.startswith("—")}

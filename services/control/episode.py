@@ -363,6 +363,13 @@ class EpisodeRunner:
         ] or progress.view_prior
         if outcome.kind == "halted":
             return "failed", step.outcome
+        if outcome.kind == "regressed" and outcome.regress_to is not None:
+            back = outcome.regress_to
+            progress.regressions[back] = progress.regressions.get(back, 0) + 1
+            progress.stage, record.stage = back, back
+            progress.stage_step, progress.prior, progress.trust, progress.holds = 0, None, math.inf, 0
+            self.session.event("regressed", step.index, stage=back, times=progress.regressions[back])
+            return None
         progress.holds = progress.holds + 1 if outcome.kind == "held" else 0
         if planner.hold_shrink < 1:
             # A trust region on the sampling radius: a held step (every candidate moved away from the goal)
@@ -458,9 +465,10 @@ class EpisodeRunner:
                     step=step.index if step.serial_index is None else step.serial_index,
                     version=state.version,
                     variant=record.variant,
-                    task=self.task.context(step.stage, self.session.scene).model_copy(
-                        update={"instruction": record.instruction}
-                    ),
+                    # The stages: what an earlier stage come undone is named from ([control] stage_regression).
+                    task=self.task.context(
+                        step.stage, self.session.scene, with_stages=self.config.control.stage_regression
+                    ).model_copy(update={"instruction": record.instruction}),
                     segments=segments,
                     evaluators=record.evaluators,
                     active_views=active_views,
@@ -574,6 +582,16 @@ class EpisodeRunner:
             "chosen", step.index, id=decision.chosen, score=step.chosen_score, signals=step.signals
         )
         scores = {s.id: s.score for s in decision.scores}
+        back = decision.signals.regress_to
+        if self.config.control.stage_regression and back is not None and back < step.stage:
+            # The stage's premise no longer holds (a held object dropped, a placed one knocked off): nothing moves,
+            # the loop goes back to the stage the evaluators name.
+            times = progress.regressions.get(back, 0) + 1
+            step.outcome = (
+                f"stage regressed: the evaluators see stage {self.task.stages[back].name}'s result undone, back "
+                f"to it (time {times} for that stage)"
+            )
+            return Outcome("regressed", regress_to=back)
         next_prior = rules.next_prior(planner, step, origin, segments, scores)
         held = rules.hold_reason(planner, record.variant, decision, progress.holds)
         if held is not None:

@@ -16,11 +16,15 @@ from shared.messages import TwinState
 
 @dataclass
 class Outcome:
-    kind: str  # barren | outage | held | rejected | moved | missed (a grasp closed on nothing) | halted | discarded
+    # barren | outage | held | rejected | moved | missed (a grasp closed on nothing) | halted | discarded | regressed
+    kind: str
     state: TwinState | None = None
     prior: DirectionalPrior | None = None
     transition: bool = False
     complete: bool = False
+    regress_to: int | None = (
+        None  # regressed: the earlier stage the evaluators see undone ([control] stage_regression)
+    )
     # [control] plan_ahead: the validated step's execution, still running; the fields above are what it leads to
     # when the robot reaches the validated state (``kind == "moved"``), the task's result is what it did.
     pending: asyncio.Task[Outcome] | None = None
@@ -48,6 +52,8 @@ class Progress:
     resynced: dict[str, Any] = field(default_factory=dict)
     # [control] confirm_completion: refused completion checks so far, per stage gone on in
     refusals: dict[int, int] = field(default_factory=dict)
+    # [control] stage_regression: regressions so far, per stage gone back to
+    regressions: dict[int, int] = field(default_factory=dict)
 
 
 @dataclass

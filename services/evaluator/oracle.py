@@ -40,6 +40,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services.evaluator.completion import lost_precondition
 from services.evaluator.costmap import (
     CostToGo,
     Prism,
@@ -554,7 +555,8 @@ class Oracle:
         goal: tasks.StageGoal,
         best: Segment,
     ) -> Signals:
-        """Gripper, stage transition and completion, judged for the best candidate's endpoint.
+        """Gripper, stage transition and completion, judged for the best candidate's endpoint; whether an earlier
+        stage's result no longer holds, judged of the state (``services.evaluator.completion``).
 
         What would happen there is the task's own semantics (``services.evaluator.signals``); the oracle only
         decides which candidate it judges.
@@ -566,4 +568,6 @@ class Oracle:
             gripper=predicted.gripper,
             stage_transition=predicted.stage_transition,
             task_complete=predicted.task_complete,
+            # Of the state the step starts from, not of the candidate: exact, as the completion check's answer.
+            regress_to=lost_precondition(task, stage, scene, state),
         )

@@ -27,6 +27,7 @@ from shared.messages import AXES, CRITERIA, CandidateScores, OrientationRelation
 _FENCE = re.compile(r"```[ \t]*(?:json|JSON|json5|javascript)?[ \t]*\r?\n?(.*?)(?:```|$)", re.S)
 _NUMBER = re.compile(r"^\s*([-+]?\d+(?:\.\d+)?)\s*(?:/\s*10(?:\.0+)?)?\s*$")
 _ID = re.compile(r"^\s*(?:T|t|id|ID|#)?\s*(\d+)\s*$")
+_STAGE = re.compile(r"^\s*(?:stage\s*)?(\d+)\s*$", re.IGNORECASE)
 _VIEW = re.compile(r"^\s*(?:view|View|VIEW|v|V)?\s*[_ #-]?\s*(\d+)\s*$")
 _REFUSAL = re.compile(
     r"\b(I'?m sorry|I am sorry|I apologi[sz]e|I can(?:no|')t (?:help|assist|comply|provide|do)|"
@@ -511,7 +512,7 @@ def _labels(ids: tuple[int, ...]) -> str:
     return ", ".join(palette.label(i) for i in ids)
 
 
-def _signals(data: dict[str, Any]) -> tuple[Signals | None, list[str]]:
+def _signals(data: dict[str, Any], earlier_stages: int = 0) -> tuple[Signals | None, list[str]]:
     errors: list[str] = []
     found, raw = _lookup(data, ("gripper", "gripper_action", "gripper_command"))
     gripper = None
@@ -532,9 +533,20 @@ def _signals(data: dict[str, Any]) -> tuple[Signals | None, list[str]]:
             errors.append(f"{name} must be true or false, got {raw!r}")
         else:
             flags[name] = value
+    regress: int | None = None
+    if earlier_stages:
+        # Missing reads as 0 (nothing undone): a model that leaves it out has not seen a stage come undone.
+        found, raw = _lookup(data, ("back_to_stage",))
+        back = _integer_like(raw, _STAGE) if found and raw is not None else 0
+        if back is None or not 0 <= back <= earlier_stages:
+            errors.append(
+                f"back_to_stage must be 0 or an earlier stage's number 1-{earlier_stages}, got {raw!r}"
+            )
+        elif back:
+            regress = back - 1
     if errors or gripper not in GRIPPER:  # the loop above names an unknown gripper command
         return None, errors
-    return Signals(gripper=gripper, **flags), []  # type: ignore[arg-type]
+    return Signals(gripper=gripper, regress_to=regress, **flags), []  # type: ignore[arg-type]
 
 
 def _view_entries(data: dict[str, Any], expect: Expectation) -> tuple[list[Any] | None, list[str]]:
@@ -555,7 +567,7 @@ def _view_entries(data: dict[str, Any], expect: Expectation) -> tuple[list[Any] 
 def validate(data: dict[str, Any], expect: Expectation) -> Parsed:
     """Check an extracted object against what was asked; every problem becomes an error for the re-ask."""
     parsed = Parsed()
-    parsed.signals, parsed.global_errors = _signals(data)
+    parsed.signals, parsed.global_errors = _signals(data, expect.earlier_stages)
     entries, errors = _view_entries(data, expect)
     if entries is None:
         parsed.global_errors += errors

@@ -10,7 +10,9 @@ Placeholders (``string.Template``: ``$name``): ``$instruction``, ``$task``, ``$s
 ``$count``, ``$max_picks``, ``$view`` (``view`` shape), ``$views`` and ``$view_count`` (``assess`` shape),
 ``$marks`` (which object each Set-of-Mark number marks, one ``<number>: <object>`` line each; a sentence saying so
 when none are drawn), ``$relation`` (the orientation question of an orientation-sensitive stage, with its
-vocabulary; empty otherwise), ``$format`` (the answer's JSON form, generated here), ``$errors`` (``reask`` only).
+vocabulary; empty otherwise), ``$precondition`` (from the second stage on: the earlier stages, and whether one's
+result no longer holds, answered as ``back_to_stage``; empty in the first stage; a template without it is not asked,
+as the v2 templates are not), ``$format`` (the answer's JSON form, generated here), ``$errors`` (``reask`` only).
 
 The schema is built here, not in the file: it depends on the request's views and candidate ids (enums), and strict
 structured output needs every property required, ``additionalProperties: false`` and per-candidate scores as an
@@ -56,6 +58,7 @@ PLACEHOLDERS = {
     "errors",
     "marks",
     "relation",
+    "precondition",
 }
 TILT_RANGE = (0, 180)  # degrees from upright a tilt relation may name
 
@@ -70,6 +73,11 @@ class Template:
     reask: string.Template
     path: Path
 
+    @property
+    def precondition(self) -> bool:
+        """Whether this template asks if an earlier stage's result no longer holds (``$precondition``)."""
+        return any("precondition" in part.get_identifiers() for part in (self.view, self.assess))
+
 
 @dataclass(frozen=True)
 class Expectation:
@@ -80,6 +88,9 @@ class Expectation:
     views: tuple[int, ...]
     ids: tuple[int, ...]
     relation: RelationKind | None = None  # the orientation relation every view entry must give (None: none)
+    earlier_stages: int = (
+        0  # back_to_stage is asked, 0 .. this (0: not asked: the first stage, or a v2 template)
+    )
 
     @property
     def max_picks(self) -> int:
@@ -196,11 +207,16 @@ def answer_format(expectation: Expectation) -> str:
         _view_example(expectation.prompt, v, expectation.ids, expectation.max_picks, expectation.relation)
         for v in expectation.views
     )
+    back = (
+        f', "back_to_stage": <0, or the number 1-{expectation.earlier_stages} of an earlier stage undone>'
+        if expectation.earlier_stages
+        else ""
+    )
     return (
         '{"views": [\n'
         f"{entries}\n"
         '  ],\n  "gripper": "open" | "close" | "none", "stage_transition": true | false, '
-        '"task_complete": true | false}'
+        f'"task_complete": true | false{back}}}'
     )
 
 
@@ -249,6 +265,11 @@ def answer_schema(expectation: Expectation, bounds: bool = True) -> dict[str, An
             "gripper": {"type": "string", "enum": list(GRIPPER)},
             "stage_transition": {"type": "boolean"},
             "task_complete": {"type": "boolean"},
+            **(
+                {"back_to_stage": number("integer", 0, expectation.earlier_stages)}
+                if expectation.earlier_stages
+                else {}
+            ),
         }
     )
 
@@ -290,11 +311,32 @@ def relation_text(request: AssessRequest) -> str:
     return ""
 
 
+def precondition_text(request: AssessRequest, earlier: int) -> str:
+    """The question whether an earlier stage's result no longer holds, with those stages; empty when not asked."""
+    if not earlier:
+        return ""
+    lines = "\n".join(
+        f"{i + 1}. {name}: {text}" for i, (name, text) in enumerate(request.task.stages[:earlier])
+    )
+    return (
+        f"Earlier stages of this task, done before this one:\n{lines}\nIf the views show that the result of one of "
+        "them no longer holds (the object it grasped is not in the gripper, the object it placed is no longer where "
+        'it was placed), answer "back_to_stage" with that stage\'s number, the earliest such; otherwise 0.'
+    )
+
+
 def render(template: Template, request: AssessRequest, bounds: bool = True) -> RenderedPrompt:
     ids = tuple(s.id for s in request.segments)
     stage = request.task.stage
+    # Asked from the second stage on, of a template that asks it, when the request names the stages.
+    earlier = min(stage.index, len(request.task.stages)) if template.precondition else 0
     expectation = Expectation(
-        prompt=request.prompt, kind=request.kind, views=tuple(request.views), ids=ids, relation=stage.relation
+        prompt=request.prompt,
+        kind=request.kind,
+        views=tuple(request.views),
+        ids=ids,
+        relation=stage.relation,
+        earlier_stages=earlier,
     )
     context = {
         "instruction": request.task.instruction,
@@ -313,6 +355,7 @@ def render(template: Template, request: AssessRequest, bounds: bool = True) -> R
         "format": answer_format(expectation),
         "marks": marks_text(request),
         "relation": relation_text(request),
+        "precondition": precondition_text(request, earlier),
     }
     # A one-view layout (AG-MVECW, the PIVOT-style baseline) is that view with a banner and legend: the single-view
     # wording fits it, "1 views side by side" does not.

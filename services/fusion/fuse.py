@@ -97,10 +97,13 @@ def vote(signals: list[Signals | None]) -> Signals:
     gripper = Counter(s.gripper for s in present).most_common()
     top = gripper[0][0] if len(gripper) == 1 or gripper[0][1] > gripper[1][1] else "none"
     half = len(present) / 2
+    named = Counter(s.regress_to for s in present if s.regress_to is not None).most_common(1)
     return Signals(
         gripper=top,
         stage_transition=sum(s.stage_transition for s in present) > half,
         task_complete=sum(s.task_complete for s in present) > half,
+        # More than half name the same earlier stage undone: the loop goes back there ([control] stage_regression).
+        regress_to=named[0][0] if named and named[0][1] > half else None,
     )
 
 

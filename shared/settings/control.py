@@ -44,6 +44,13 @@ class ControlConfig(ConfigModel):
         "unfinished (N, R, theta and the prior reset as on a stage transition). False: the paper's loop, the "
         "episode ends on the signal",
     )
+    stage_regression: bool = Field(
+        True,
+        description="from the second stage on, the evaluators are asked whether an earlier stage's result no longer "
+        "holds (a held object dropped, a placed one knocked off: the v3 templates' back_to_stage); when most of them "
+        "name one, nothing moves and the loop goes back to it, N, R, theta and the prior reset as on a stage "
+        "transition (the step counts toward the budget). False: the paper's loop, stages only advance",
+    )
     max_cost_usd: float | None = Field(
         None,
         gt=0,
