@@ -739,9 +739,9 @@ class ResyncRequest(Message):
     # The gripper reports holding nothing where the twin believes it holds a body (a missed grasp): the twin lets
     # go of it first. Honoured with re-registration off too (then nothing else is corrected).
     gripper_empty: bool = False
-    # Bodies the robot touched since the last re-registration, as the executor measured (sim world): one seen past the
-    # safety bound is taken where seen (tipped by the robot), not a halt. The twin adds the contacts of its own gate.
+    # Touched by the robot since the last one (measured: sim world); one past the safety bound is taken, not a halt.
     touched: list[str] = Field(default_factory=list)
+    exact: bool = False  # every consistent observation moves its body, however small (the completion check)
 
 
 class Correction(Message):

@@ -98,3 +98,19 @@ def test_the_loop_goes_back_to_the_stage_that_grasps_a_knocked_over_body():
     assert rules.regrasp_stage(tape, 1, None, blue) is None  # its grasp is still ahead
     moved = {"corrections": [{"body": "red_tape", "tipped": False}]}
     assert rules.regrasp_stage(tape, 1, None, moved) is None  # a correction within the bound changes no stage
+
+
+def test_an_exact_re_registration_moves_a_body_however_little_it_is_off():
+    """The completion check re-registers exactly: a body 3 mm off, which the usual 5 mm threshold leaves where the
+    twin believes it, moves to where it is seen."""
+    twin = twin_after("sponge_stacking", 0, 0)
+    try:
+        pose = pose_matrix(*twin.world.pose("blue_sponge"))
+        pose[:3, 3] += (0.003, 0.0, 0.0)
+        request = ResyncRequest(episode_id="ep", version=twin.version, after=0.0)
+        assert not twin.resync(request, frames("cam", "blue_sponge", pose)).corrections
+        exact = twin.resync(request.model_copy(update={"exact": True}), frames("cam", "blue_sponge", pose))
+        assert [c.body for c in exact.corrections] == ["blue_sponge"] and exact.grant is not None
+        assert np.allclose(twin.world.pose("blue_sponge")[0], pose[:3, 3], atol=5e-4)
+    finally:
+        twin.close()

@@ -3,7 +3,8 @@
 The evaluators signal ``task_complete`` while judging candidates, before the robot moved: from the twin's prediction
 of a segment's end. What the robot then did can differ (a ring released 1 cm off, a stack knocked apart in the last
 release). So once the step that signalled completion has executed, the world is re-registered from perception
-(``[twin] resync``, when on) and fusion asks every evaluator one more question on fresh views of that state, drawn
+(``[twin] resync``, when on; exactly: every consistent observation moves its body, however small the difference, so
+the check judges what is seen rather than a belief the usual 5 mm threshold left standing) and fusion asks every evaluator one more question on fresh views of that state, drawn
 without candidates: is the task complete, and if not, which stage is unfinished (``keys.FUSION_CONFIRM``).
 
 - confirmed (more than half of those that answered): the episode ends as the signal said, judged as every episode
@@ -55,7 +56,10 @@ async def check_completion(
     started = time.perf_counter()
     check: dict[str, Any] = {}
     if config.resync_enabled:
-        synced = await session.resync(state, time.time())
+        # Exact: the task is judged on what is seen. With the usual threshold a body 5 mm from the twin's belief is
+        # left where the twin believes it, and a 10 mm tolerance is then judged on a belief up to 5 mm off (seen in
+        # the study: a roll 8.4 mm off in the world judged 10.9 mm off, a success refused).
+        synced = await session.resync(state, time.time(), exact=True)
         check["resync"] = synced.record
         if synced.halt:
             check["verdict"] = "halted"

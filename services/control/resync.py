@@ -34,6 +34,7 @@ async def resync(
     world_seq: int | None,
     gripper_empty: bool = False,
     touched: list[str] | None = None,
+    exact: bool = False,
 ) -> ResyncOutcome:
     """``after``: when the world came to rest (no frame captured before counts); ``world_seq``: the simulated world's
     state the executor reached (its last reply's), what a sim source's frames show; ``gripper_empty``: the grasp
@@ -48,6 +49,7 @@ async def resync(
         world_seq=world_seq,
         gripper_empty=gripper_empty,
         touched=touched or [],
+        exact=exact,
     )
     reply = await bus.request(
         keys.TWIN_RESYNC.key(config.cell, twin.instance),

@@ -133,9 +133,12 @@ class EpisodeSession:
         add_ms(step, "store_ms", t)
 
     # ------------------------------------------------------------------------------------ twin and executor
-    async def resync(self, state: TwinState, after: float, gripper_empty: bool = False) -> ResyncOutcome:
+    async def resync(
+        self, state: TwinState, after: float, gripper_empty: bool = False, exact: bool = False
+    ) -> ResyncOutcome:
         """Re-register from what perception saw after ``after`` of the world state the executor last reported
-        (services/control/resync.py), with the bodies it touched since the last time."""
+        (services/control/resync.py), with the bodies it touched since the last time; ``exact``: every consistent
+        observation moves its body, however small the difference."""
         synced = await resync(
             self.bus,
             self.config,
@@ -145,6 +148,7 @@ class EpisodeSession:
             self.world_seq,
             gripper_empty=gripper_empty,
             touched=sorted(self.touched),
+            exact=exact,
         )
         if not synced.halt:
             self.touched.clear()

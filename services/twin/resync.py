@@ -153,6 +153,7 @@ def plan_corrections(
     periods: dict[str, float | None] | None = None,
     always: frozenset[str] = frozenset(),
     touched: frozenset[str] = frozenset(),
+    exact: bool = False,
 ) -> Plan:
     """Compare each body's consistent observation (first source by name that has one) with the twin's pose, up to
     the body's yaw symmetry (``periods``: name -> yaw period, None for round bodies; absent: no symmetry).
@@ -161,7 +162,8 @@ def plan_corrections(
     seen however close that is, and not seeing it halts: nothing else tells the twin where it is. A body in
     ``touched`` (the robot touched it since the last re-registration) that is seen past the safety bound was
     knocked over by the robot: it is taken where seen, position and full orientation (``Correction.tipped``), where
-    a body nobody touched still halts. A held body past the bound halts either way (the hand cannot say where)."""
+    a body nobody touched still halts. A held body past the bound halts either way (the hand cannot say where).
+    ``exact``: every consistent observation moves its body, however close to the twin's (the completion check)."""
     moves: list[tuple[Estimate, Correction]] = []
     halts: list[str] = []
     notes: list[str] = []
@@ -183,7 +185,8 @@ def plan_corrections(
             found = Estimate(found.body, found.source, found.position, turned_to, found.count)
         moved = float(np.linalg.norm(found.position - position))
         turned = math.degrees(quat_angle(found.orientation, orientation))
-        if moved <= config.resync_position and turned <= config.resync_rotation_deg and name not in always:
+        close = moved <= config.resync_position and turned <= config.resync_rotation_deg
+        if close and name not in always and not (exact and (moved > 0 or turned > 0)):
             continue
         past = moved > config.resync_max_correction or turned > config.resync_max_correction_deg
         tipped = past and name in touched and name != held

@@ -534,7 +534,9 @@ class DigitalTwin:
             else frozenset()
         )
         if let_go is None:
-            plan = plan_corrections(frames, poses, world.attached, self.config, periods, touched=touched)
+            plan = plan_corrections(
+                frames, poses, world.attached, self.config, periods, touched=touched, exact=request.exact
+            )
         else:
             plan = plan_corrections(
                 frames, poses, None, self.config, periods, always=frozenset({let_go}), touched=touched
