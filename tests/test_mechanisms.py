@@ -9,7 +9,7 @@ import argparse
 import numpy as np
 import pytest
 
-from services.cli import mechanisms, report
+from services.cli import mechanisms, recovery, report
 from services.cli.bench import prior
 from services.control.records import EpisodeRecord, StepRecord
 from shared.config import PROJECT_ROOT
@@ -103,3 +103,34 @@ def test_the_prior_bench_measures_each_rule_against_the_known_best_direction_and
         assert 1.0 <= row["chosen_alignment_mean"] <= row["best_alignment_mean"] <= 10.0
     with pytest.raises(ConfigError, match="--rules"):
         prior.measure(argparse.Namespace(**{**vars(args), "rules": "median"}))
+
+
+def test_the_recovery_table_counts_false_completions_halts_checks_tipped_bodies_and_regressions():
+    checked = _step(0, "executed T1; the completion check refused it, back to stage grasp", 180.0)
+    checked.confirmation = {"verdict": "refused", "calls": 2}
+    confirmed = _step(1, "executed T2", 30.0)
+    confirmed.confirmation = {"verdict": "confirmed", "calls": 2}
+    tipped = _step(2, "executed T3", 30.0)
+    tipped.resync = {"corrections": [{"body": "yellow_sponge", "tipped": True}], "regrasp": {"stage": 0}}
+    regressed = _step(3, "stage regressed: the evaluators see stage grasp's result undone", 30.0)
+    ok = _episode("succeeded", [checked, tipped, regressed, confirmed])
+    false = _episode("failed", [_step(0, "executed T1", 180.0)])
+    false.reason = "the evaluators signalled completion but the task is not achieved: offset 12 mm"
+    halted = _episode("failed", [_step(0, "executed T1", 180.0), _step(1, "executed T2", 30.0)])
+    halted.reason = "re-registration refused: blue_sponge seen by sim 200 mm / 3 deg from the twin"
+    (row,) = recovery.recovery([ok, false, halted])
+    assert (row["episodes"], row["successes"], row["false_completions"], row["bound_halts"]) == (3, 1, 1, 1)
+    assert (row["checks_confirmed"], row["checks_refused"], row["checks_unanswered"]) == (1, 1, 0)
+    assert row["check_calls"] == 4 and row["check_calls_per_episode"] == round(4 / 3, 3)
+    assert (row["tipped"], row["regrasps"], row["regressions"]) == (1, 1, 1)
+    assert recovery.totals([row, row])["false_completions"] == 2
+    table = report.markdown([ok, false, halted])
+    assert (
+        "## Recovery" in table
+        and "| full | sponge_stacking | 1/3 | 1 | 1 | 1 / 1 / 0 | 1.333 | 1 (1) | 1 |" in table
+    )
+    # Nothing of it happened: no section.
+    assert (
+        recovery.markdown(recovery.recovery([_episode("succeeded", [_step(0, "executed T1", 180.0)])]), False)
+        == []
+    )

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from services.cli import breakdown, mechanisms
+from services.cli import breakdown, mechanisms, recovery
 from services.control.records import EpisodeRecord, StepRecord
 from shared.errors import ConfigError
 from shared.messages import CRITERIA, VARIANTS, policy_name
@@ -291,6 +291,7 @@ def markdown(records: list[EpisodeRecord], link: str = "", run: dict[str, Any] |
         lines.append("")
     lines += breakdown.markdown(breakdown.breakdown(records))
     lines += mechanisms.markdown(mechanisms.mechanisms(records), several)
+    lines += recovery.markdown(recovery.recovery(records), several)
     failed = [r for r in records if r.status not in ("succeeded", "completed")]
     if failed:
         categories = Counter()
@@ -430,6 +431,7 @@ def write(
         "summary": _step_summaries(records),
         "step_breakdown": breakdown.breakdown(records),
         "mechanisms": mechanisms.mechanisms(records),
+        "recovery": recovery.recovery(records),
         "simulation": True,
     }
     (out / "results.json").write_text(json.dumps(document, indent=2))
