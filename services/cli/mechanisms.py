@@ -78,15 +78,23 @@ def _share(flags: list[bool]) -> float | None:
     return round(sum(flags) / len(flags), 3) if flags else None
 
 
+Cell = tuple[str, str, str, str]
+
+
+def cells(records: list[EpisodeRecord]) -> list[tuple[Cell, list[EpisodeRecord]]]:
+    """The report's cells (setup, evaluators, variant, task) in order, each with its episodes."""
+    grouped: dict[Cell, list[EpisodeRecord]] = defaultdict(list)
+    for record in records:
+        grouped[(record.setup or "-", "+".join(record.evaluators), record.variant, record.task)].append(
+            record
+        )
+    return sorted(grouped.items())
+
+
 def mechanisms(records: list[EpisodeRecord]) -> list[dict[str, Any]]:
     """One row per cell: where its steps went and how good its picks were (see the module's docstring)."""
-    cells: dict[tuple[str, str, str, str], list[EpisodeRecord]] = defaultdict(list)
-    for record in records:  # the report's cells: setup, evaluators, variant, task
-        cells[(record.setup or "-", "+".join(record.evaluators), record.variant, record.task)].append(record)
     rows = []
-    for cell in sorted(cells):
-        setup, evaluators, variant, task = cell
-        episodes = cells[cell]
+    for (setup, evaluators, variant, task), episodes in cells(records):
         steps = [s for r in episodes for s in r.steps if s.decided]
         kinds = {k: 0 for k in KINDS}
         guided, cones, hits = [], [], []

@@ -17,9 +17,10 @@ Every count is read from what the episodes recorded; none depends on the evaluat
 
 from __future__ import annotations
 
-from collections import Counter, defaultdict
+from collections import Counter
 from typing import Any
 
+from services.cli.mechanisms import cells
 from services.control.records import EpisodeRecord
 
 FALSE_COMPLETION = "signalled completion but the task is not achieved"
@@ -29,11 +30,8 @@ VERDICTS = ("confirmed", "refused", "unanswered", "halted")
 
 def recovery(records: list[EpisodeRecord]) -> list[dict[str, Any]]:
     """One row per cell (see the module's docstring)."""
-    cells: dict[tuple[str, str, str, str], list[EpisodeRecord]] = defaultdict(list)
-    for record in records:
-        cells[(record.setup or "-", "+".join(record.evaluators), record.variant, record.task)].append(record)
     rows = []
-    for (setup, evaluators, variant, task), episodes in sorted(cells.items()):
+    for (setup, evaluators, variant, task), episodes in cells(records):
         checks = [s.confirmation for r in episodes for s in r.steps if s.confirmation]
         verdicts = Counter(c.get("verdict") for c in checks)
         calls = sum(int(c.get("calls", 0)) for c in checks)
