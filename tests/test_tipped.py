@@ -7,10 +7,12 @@ from __future__ import annotations
 import numpy as np
 
 from services.control import rules
+from services.executor.backends import Observation
+from services.executor.service import divergence_from
 from services.twin.twin import DigitalTwin
 from shared import tasks
 from shared.geometry import pose_matrix, quat_from_axis_angle, quat_multiply
-from shared.messages import ResyncRequest
+from shared.messages import BodyState, Pose, ResyncRequest
 from shared.settings.twin import TwinConfig
 from shared.sim.world import World
 
@@ -114,3 +116,25 @@ def test_an_exact_re_registration_moves_a_body_however_little_it_is_off():
         assert np.allclose(twin.world.pose("blue_sponge")[0], pose[:3, 3], atol=5e-4)
     finally:
         twin.close()
+
+
+def test_the_executor_leaves_a_body_the_robot_touched_to_re_registration_and_halts_on_any_other():
+    twin = twin_after("sponge_stacking", 0, 0)
+    try:
+        predicted = twin.snapshot()
+    finally:
+        twin.close()
+    knocked = [
+        BodyState(name=b.name, position=(b.position[0] + 0.15, *b.position[1:]), orientation=b.orientation)
+        if b.name == "yellow_sponge"
+        else b
+        for b in predicted.bodies
+    ]
+    seen = Observation(
+        tcp=Pose(position=predicted.tcp.position, orientation=predicted.tcp.orientation), bodies=knocked
+    )
+    assert (
+        divergence_from(seen, predicted, set()).worst_object == "yellow_sponge"
+    )  # 150 mm: the monitor halts
+    exempt = divergence_from(seen, predicted, {"yellow_sponge"})  # the robot touched it: re-registration's
+    assert exempt.objects_m < 0.001 and exempt.worst_object != "yellow_sponge"

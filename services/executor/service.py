@@ -102,6 +102,9 @@ class ExecutorService(Service):
             if config.resync_enabled
             else self.config.divergence_objects
         )
+        # ... and a body the robot touched during the segment (knocked over by it) past that bound is the twin's to
+        # take where it is seen (``[twin] resync_take_tipped``, issue 30 §3): it does not halt the monitor.
+        self.exempt_touched = config.resync_enabled and config.twin.resync_take_tipped
 
     async def start(self) -> None:
         self.bus.serve(self.key(keys.EXEC_BEGIN), keys.EXEC_BEGIN, self.begin)
@@ -328,7 +331,8 @@ class ExecutorService(Service):
             start_joints = None if self.last is None else self.last.joints
             self.last = observation
             self.world_seq = self._publish_world(backend, observation)
-            divergence = self._divergence(observation, request.predicted)
+            exempt = set(observation.touched) if self.exempt_touched else set()
+            divergence = divergence_from(observation, request.predicted, exempt)
             self.last_divergence = divergence
             if observation.aborted:
                 # The robot stopped somewhere inside the segment: the twin's state no longer holds.
@@ -438,20 +442,6 @@ class ExecutorService(Service):
             )
         return ("divergence from the twin: " + "; ".join(reasons)) if reasons else ""
 
-    @staticmethod
-    def _divergence(observation: Observation, predicted: TwinState) -> Divergence:
-        tcp = float(np.linalg.norm(np.array(observation.tcp.position) - np.array(predicted.tcp.position)))
-        turn = quat_angle(observation.tcp.orientation, predicted.tcp.orientation)
-        worst, worst_name = 0.0, None
-        if observation.bodies is not None:
-            actual = {b.name: np.array(b.position) for b in observation.bodies}
-            for body in predicted.bodies:
-                if body.name in actual:
-                    error = float(np.linalg.norm(actual[body.name] - np.array(body.position)))
-                    if error > worst:
-                        worst, worst_name = error, body.name
-        return Divergence(tcp_m=tcp, tcp_rad=turn, objects_m=worst, worst_object=worst_name)
-
     def _publish_world(
         self, backend: RobotBackend, observation: Observation, moving: bool = False
     ) -> int | None:
@@ -546,3 +536,19 @@ class ExecutorService(Service):
         if self.backend is not None:
             detail.update(self.backend.health())
         return detail
+
+
+def divergence_from(observation: Observation, predicted: TwinState, exempt: set[str]) -> Divergence:
+    """How far the world is from the twin's prediction: the TCP, and the worst body not in ``exempt`` (with
+    re-registration on, the bodies the robot touched during the segment: the twin takes them where they are seen)."""
+    tcp = float(np.linalg.norm(np.array(observation.tcp.position) - np.array(predicted.tcp.position)))
+    turn = quat_angle(observation.tcp.orientation, predicted.tcp.orientation)
+    worst, worst_name = 0.0, None
+    if observation.bodies is not None:
+        actual = {b.name: np.array(b.position) for b in observation.bodies}
+        for body in predicted.bodies:
+            if body.name in actual and body.name not in exempt:
+                error = float(np.linalg.norm(actual[body.name] - np.array(body.position)))
+                if error > worst:
+                    worst, worst_name = error, body.name
+    return Divergence(tcp_m=tcp, tcp_rad=turn, objects_m=worst, worst_object=worst_name)
