@@ -333,6 +333,11 @@ def test_compare_reports_each_named_run_only_its_own_episodes_side_by_side(tmp_p
     document = json.loads((out / "results.json").read_text())
     rows = {row["setup"]: (row["successes"], row["episodes"]) for row in document["results"]}
     assert rows == {"default": (2, 3), "paper": (1, 3)}
+    # The comparison names what made it and each run (docs/results.md: every artifact names commit and command).
+    provenance = document["provenance"]
+    assert provenance["command"].startswith("ag bench compare ") and "--out" in provenance["command"]
+    assert len(provenance.get("commit") or "") == 40
+    assert [r["run"] for r in provenance["runs"]] == ["run-a", "run-b"]
     markdown = (out / "report.md").read_text()
     assert "| AntiGrounding (full (default)) | 2/3 |" in markdown
     assert "| AntiGrounding (full (paper)) | 1/3 |" in markdown

@@ -420,12 +420,18 @@ def plots(records: list[EpisodeRecord], out: Path) -> list[Path]:
 
 
 def write(
-    records: list[EpisodeRecord], out: Path, link: str = "", run: dict[str, Any] | None = None
+    records: list[EpisodeRecord],
+    out: Path,
+    link: str = "",
+    run: dict[str, Any] | None = None,
+    provenance: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """``report.md``, ``results.json`` and the plots in ``out``, from exactly ``records``; ``run`` says what ran."""
+    """``report.md``, ``results.json`` and the plots in ``out``, from exactly ``records``; ``run`` says what ran,
+    ``provenance`` (a comparison of several runs) what made the report and each run."""
     out.mkdir(parents=True, exist_ok=True)
     document = {
         "run": run or {},
+        **({"provenance": provenance} if provenance else {}),
         "judged": judgements(records),
         "results": results(records),
         "summary": _step_summaries(records),

@@ -14,12 +14,13 @@ project's defaults. The report (``report.md``, ``results.json``, plots) goes to 
 from __future__ import annotations
 
 import json
+import shlex
 import time
 from pathlib import Path
 from typing import Any
 
 from services.cli import report
-from services.cli.common import BENCH_DIR, EXIT_OK, run, tool_parser
+from services.cli.common import BENCH_DIR, EXIT_OK, run, source_revision, tool_parser
 from services.control.records import EpisodeRecord
 from services.control.store import EpisodeStore
 from shared.errors import ConfigError
@@ -80,7 +81,20 @@ def main(argv: list[str], prog: str = "ag bench compare") -> int:
             f"run {k + 1}": f"{d['run']} ({d['setup']}): {d.get('command', '')}".rstrip(": ")
             for k, d in enumerate(described)
         }
-        document = report.write(records, out, run=runs)
+        # What made this report: the comparison itself (its command and checkout), and every run's own command and
+        # commit, so each figure can be traced to the code that produced it (docs/results.md).
+        provenance = {
+            "command": "ag bench compare " + shlex.join(argv),
+            **source_revision(),
+            "runs": [
+                {
+                    key: d.get(key)
+                    for key in ("run", "setup", "command", "commit", "dirty", "machine", "wall_s")
+                }
+                for d in described
+            ],
+        }
+        document = report.write(records, out, run=runs, provenance=provenance)
         if args.json:
             print(json.dumps({"results": document["results"], "out": str(out), "episodes": len(records)}))
         else:
