@@ -138,3 +138,19 @@ def test_the_executor_leaves_a_body_the_robot_touched_to_re_registration_and_hal
     )  # 150 mm: the monitor halts
     exempt = divergence_from(seen, predicted, {"yellow_sponge"})  # the robot touched it: re-registration's
     assert exempt.objects_m < 0.001 and exempt.worst_object != "yellow_sponge"
+
+
+def test_a_held_body_seen_askew_in_the_hand_past_the_bound_is_corrected_in_the_grip():
+    """A grasp that closed on its body askew (seen in a study: a screwdriver 36 mm / 46 deg from the twin's belief,
+    in the hand): the robot holds it, so it was touched; it is corrected relative to the gripper, not a halt."""
+    twin = twin_after("sponge_stacking", 0, 1)  # the yellow sponge is held
+    try:
+        seen = _tipped_pose(*twin.world.pose("yellow_sponge"), shift=(0.0, 0.0, 0.0))
+        request = ResyncRequest(episode_id="ep", version=twin.version, after=0.0)
+        reply = twin.resync(request, frames("cam", "yellow_sponge", seen))
+        assert not reply.halt, reply.halt
+        (correction,) = reply.corrections
+        assert correction.held and correction.tipped and correction.rotation_deg > 45
+        assert twin.world.attached == "yellow_sponge"  # still in the hand, where it is seen
+    finally:
+        twin.close()

@@ -162,7 +162,8 @@ def plan_corrections(
     seen however close that is, and not seeing it halts: nothing else tells the twin where it is. A body in
     ``touched`` (the robot touched it since the last re-registration) that is seen past the safety bound was
     knocked over by the robot: it is taken where seen, position and full orientation (``Correction.tipped``), where
-    a body nobody touched still halts. A held body past the bound halts either way (the hand cannot say where).
+    a body nobody touched still halts. A held body is touched by definition: one seen past the bound in the hand (a
+    grasp closed on it askew) is corrected relative to the gripper like any slip, however far.
     ``exact``: every consistent observation moves its body, however close to the twin's (the completion check)."""
     moves: list[tuple[Estimate, Correction]] = []
     halts: list[str] = []
@@ -189,7 +190,7 @@ def plan_corrections(
         if close and name not in always and not (exact and (moved > 0 or turned > 0)):
             continue
         past = moved > config.resync_max_correction or turned > config.resync_max_correction_deg
-        tipped = past and name in touched and name != held
+        tipped = past and name in touched
         if past and not tipped:
             halts.append(
                 f"{name} seen by {found.source} {moved * 1000:.0f} mm / {turned:.0f} deg from the twin, over the "
