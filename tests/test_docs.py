@@ -137,4 +137,6 @@ ARTIFACTS = sorted((ROOT / "docs" / "results").rglob("*.json"))
 def test_every_result_artifact_names_its_commit_and_command(path):
     commit, command = provenance(json.loads(path.read_text(encoding="utf-8")))
     assert commit and re.fullmatch(r"[0-9a-f]{40}", commit), f"{path}: no full commit hash"
-    assert command and command.startswith("ag "), f"{path}: no ag command"
+    # An ag command (a bench, a study), or the README's test command for the suite's own timings.
+    made_by = ("ag ", ".venv/bin/python -m pytest")
+    assert command and command.startswith(made_by), f"{path}: no ag or test command"

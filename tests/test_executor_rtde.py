@@ -61,6 +61,9 @@ def scene():
 @pytest.fixture
 def fake(scene) -> Iterator[FakeUR]:
     with FakeUR.start(joints=scene.robot_joints, unlock_delay_s=0.3) as ur:
+        # A real controller is a computer of its own: the fake must not be slowed by the suite's other workers (seen:
+        # ur_rtde's setTcp unanswered in time while the slow tier ran beside it). As ag bench rtde raises it.
+        ur.raise_priority(70)
         yield ur
 
 

@@ -21,7 +21,6 @@ import math
 import multiprocessing
 import os
 import time
-from pathlib import Path
 from typing import Any
 
 from services.cli.common import (
@@ -63,16 +62,6 @@ def _path(start: list[float], seconds: float, frequency: float) -> list[list[flo
     return targets
 
 
-def _raise_priority(pid: int, priority: int) -> str:
-    """Every thread of process ``pid`` to SCHED_FIFO ``priority`` (scheduling is per thread on Linux)."""
-    try:
-        for task in Path(f"/proc/{pid}/task").iterdir():
-            os.sched_setscheduler(int(task.name), os.SCHED_FIFO, os.sched_param(priority))
-    except (PermissionError, FileNotFoundError):
-        return "normal"
-    return f"SCHED_FIFO {priority}"
-
-
 def measure(args: argparse.Namespace, executor: ExecutorConfig) -> dict[str, Any]:
     scene = tasks.load_task("sponge_stacking").reset(0)
     fake = FakeUR.start(joints=list(scene.robot_joints))
@@ -80,7 +69,7 @@ def measure(args: argparse.Namespace, executor: ExecutorConfig) -> dict[str, Any
     loaders = [multiprocessing.Process(target=_busy, args=(stop,), daemon=True) for _ in range(args.load)]
     driver: DriverProcess | None = None
     try:
-        fake_scheduling = _raise_priority(fake.process.pid, FAKE_PRIORITY)
+        fake_scheduling = fake.raise_priority(FAKE_PRIORITY)
         rtde = executor.rtde.model_copy(
             update={"host": fake.host, "gripper": "none", "realtime_priority": args.priority, "cpu": args.cpu}
         )

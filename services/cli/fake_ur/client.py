@@ -5,12 +5,14 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import random
 import socket
 import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 from services.cli.fake_ur.protocol import CONTROL_PORT, DASHBOARD_PORT
@@ -49,6 +51,17 @@ class FakeUR:
                 return cls(process, host)
             process.wait(timeout=10)
         raise RuntimeError("no free loopback address for the fake UR controller")
+
+    def raise_priority(self, priority: int) -> str:
+        """Every thread of the fake's process to SCHED_FIFO ``priority``: it stands for a controller that is a computer
+        of its own, which other work on this machine must not slow. Returns the scheduling it got ("normal" without
+        the right to raise it)."""
+        try:
+            for task in Path(f"/proc/{self.process.pid}/task").iterdir():
+                os.sched_setscheduler(int(task.name), os.SCHED_FIFO, os.sched_param(priority))
+        except (PermissionError, FileNotFoundError, OSError):
+            return "normal"
+        return f"SCHED_FIFO {priority}"
 
     def call(self, op: str, **args: Any) -> dict[str, Any]:
         self._control.sendall((json.dumps({"op": op, **args}) + "\n").encode())
