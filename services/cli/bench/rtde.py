@@ -20,6 +20,7 @@ import argparse
 import math
 import multiprocessing
 import os
+import shlex
 import time
 from typing import Any
 
@@ -30,6 +31,7 @@ from services.cli.common import (
     load_config,
     print_result,
     run,
+    source_revision,
     tool_parser,
 )
 from services.cli.fake_ur import FakeUR
@@ -152,6 +154,7 @@ def main(argv: list[str], prog: str = "ag bench rtde") -> int:
             result = measure(args, executor)
         except SafetyError as exc:
             raise SafetyError(f"the driver failed against the fake controller: {exc.message}") from None
+        result.update(command="ag bench rtde " + shlex.join(argv), **source_revision())
         print_result(result, args.json)
         met = (
             result["period_p99_ms"] <= PERIOD_P99_TARGET_MS
