@@ -91,10 +91,23 @@ def cells(records: list[EpisodeRecord]) -> list[tuple[Cell, list[EpisodeRecord]]
     return sorted(grouped.items())
 
 
+def cell_columns(cell: Cell, episodes: list[EpisodeRecord]) -> dict[str, Any]:
+    """The columns every per-cell table starts with: the cell, its episodes and its successes."""
+    setup, evaluators, variant, task = cell
+    return {
+        "setup": setup,
+        "evaluators": evaluators,
+        "variant": variant,
+        "task": task,
+        "episodes": len(episodes),
+        "successes": sum(r.status == "succeeded" for r in episodes),
+    }
+
+
 def mechanisms(records: list[EpisodeRecord]) -> list[dict[str, Any]]:
     """One row per cell: where its steps went and how good its picks were (see the module's docstring)."""
     rows = []
-    for (setup, evaluators, variant, task), episodes in cells(records):
+    for cell, episodes in cells(records):
         steps = [s for r in episodes for s in r.steps if s.decided]
         kinds = {k: 0 for k in KINDS}
         guided, cones, hits = [], [], []
@@ -127,12 +140,7 @@ def mechanisms(records: list[EpisodeRecord]) -> list[dict[str, Any]]:
             set_alignment[is_guided].append(float(np.mean([v[1] for v in truth.values()])))
         rows.append(
             {
-                "setup": setup,
-                "evaluators": evaluators,
-                "variant": variant,
-                "task": task,
-                "episodes": len(episodes),
-                "successes": sum(r.status == "succeeded" for r in episodes),
+                **cell_columns(cell, episodes),
                 "steps": len(steps),
                 **{f"{k}_steps": v for k, v in kinds.items()},
                 "guided_share": _share(guided),

@@ -20,7 +20,7 @@ from __future__ import annotations
 from collections import Counter
 from typing import Any
 
-from services.cli.mechanisms import cells
+from services.cli.mechanisms import cell_columns, cells
 from services.control.records import EpisodeRecord
 
 FALSE_COMPLETION = "signalled completion but the task is not achieved"
@@ -31,19 +31,14 @@ VERDICTS = ("confirmed", "refused", "unanswered", "halted")
 def recovery(records: list[EpisodeRecord]) -> list[dict[str, Any]]:
     """One row per cell (see the module's docstring)."""
     rows = []
-    for (setup, evaluators, variant, task), episodes in cells(records):
+    for cell, episodes in cells(records):
         checks = [s.confirmation for r in episodes for s in r.steps if s.confirmation]
         verdicts = Counter(c.get("verdict") for c in checks)
         calls = sum(int(c.get("calls", 0)) for c in checks)
         corrections = [c for r in episodes for s in r.steps for c in (s.resync or {}).get("corrections", [])]
         rows.append(
             {
-                "setup": setup,
-                "evaluators": evaluators,
-                "variant": variant,
-                "task": task,
-                "episodes": len(episodes),
-                "successes": sum(r.status == "succeeded" for r in episodes),
+                **cell_columns(cell, episodes),
                 "false_completions": sum(FALSE_COMPLETION in (r.reason or "") for r in episodes),
                 "bound_halts": sum(BOUND_HALT in (r.reason or "") for r in episodes),
                 **{f"checks_{v}": verdicts.get(v, 0) for v in VERDICTS},

@@ -146,9 +146,5 @@ def regrasp_stage(
     earlier one and the gripper holds nothing (a body held stays held, and the completion check finds what is left
     undone later); None: the loop goes on where it is."""
     tipped = {c["body"] for c in resynced.get("corrections", []) if c.get("tipped")}
-    grasps = [
-        i
-        for i, spec in enumerate(task.stages)
-        if spec.kind == "grasp" and spec.object in tipped and i <= stage
-    ]
+    grasps = [i for body in tipped if (i := task.grasp_stage(body)) is not None and i <= stage]
     return min(grasps) if grasps and attached is None else None

@@ -75,15 +75,12 @@ def lost_precondition(task: tasks.TaskSpec, stage: int, scene: SceneSpec, state:
             continue
         ok, _ = rule.judge(world)
         if not ok:
-            return min(
-                (_grasp_of(task, name, stage) for name in bodies if _grasp_of(task, name, stage) is not None),
-                default=None,
-            )
+            grasps = [g for name in bodies if (g := _grasp_of(task, name, stage)) is not None]
+            return min(grasps, default=None)
     return None
 
 
 def _grasp_of(task: tasks.TaskSpec, body: str, before: int) -> int | None:
-    """The first stage before ``before`` that grasps ``body``."""
-    return next(
-        (i for i, s in enumerate(task.stages[:before]) if s.kind == "grasp" and s.object == body), None
-    )
+    """The stage before ``before`` that grasps ``body`` (its first grasp stage, when that comes earlier)."""
+    grasp = task.grasp_stage(body)
+    return grasp if grasp is not None and grasp < before else None

@@ -195,6 +195,10 @@ class TaskSpec(ConfigModel):
                 return o.drawer_label
         return name
 
+    def grasp_stage(self, body: str) -> int | None:
+        """The first stage that grasps ``body`` (None: no stage does)."""
+        return next((i for i, s in enumerate(self.stages) if s.kind == "grasp" and s.object == body), None)
+
     def context(
         self, stage_index: int, scene: SceneSpec | None = None, with_stages: bool = False
     ) -> TaskContext:
