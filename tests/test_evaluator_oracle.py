@@ -10,7 +10,16 @@ import numpy as np
 import pytest
 
 from services.evaluator.oracle import DEFAULT_WEIGHTS, Oracle
-from services.evaluator.perception import FACTORS, smooth_normals, spreads, target_occlusion
+from services.evaluator.perception import (
+    FACTORS,
+    RAY_STEP,
+    Occluders,
+    arm_capsules,
+    distances,
+    smooth_normals,
+    spreads,
+    target_occlusion,
+)
 from services.evaluator.service import EvaluatorService
 from services.fusion.fuse import fuse
 from services.twin.service import TwinService
@@ -19,6 +28,7 @@ from shared.cameras import load_views
 from shared.messages import AssessRequest, BodySpec, Pose, ResetRequest, Segment
 from shared.settings.evaluator import OracleEvaluatorConfig, PerceptionModel
 from shared.sim import cell, ur5e
+from shared.sim.shapes import signed_distance, signed_distances
 from shared.sim.world import World
 from tests.conftest import make_config
 
@@ -363,3 +373,55 @@ async def test_the_injected_latency_delays_every_answer(
     reply = await client_bus.request(keys.EVAL_ASSESS.key("c0", "slow"), keys.EVAL_ASSESS, question, 20.0)
     assert reply.latency_ms >= 400 and reply.usage.calls == 1
     assert all(v.valid for v in reply.views)
+
+
+def _brute_hidden(eye, points, scene, state, exclude):
+    """Every ray sample against every solid: what ``Occluders.hidden`` culls by bounding spheres."""
+    lengths = np.linalg.norm(points - eye, axis=1)
+    count = max(2, int(float(lengths.max()) / RAY_STEP))
+    stop = np.maximum(0.0, 1.0 - 0.015 / np.maximum(lengths, 1e-6))
+    t = np.linspace(0.0, 1.0, count)[None, :] * stop[:, None]
+    flat = (eye + t[:, :, None] * (points - eye)[:, None, :]).reshape(-1, 3)
+    blocked = np.zeros(len(flat), dtype=bool)
+    for body in scene.bodies:
+        if body.name not in exclude:
+            blocked |= distances(body, *tasks.body_pose(scene, state, body.name), flat) < 0.0
+    for a, b, radius in arm_capsules(state.joints):
+        ab = b - a
+        along = np.clip(((flat - a) @ ab) / float(ab @ ab), 0.0, 1.0)
+        blocked |= np.linalg.norm(flat - (a + along[:, None] * ab), axis=1) < radius
+    return blocked.reshape(len(points), count).any(axis=1)
+
+
+@pytest.mark.parametrize("name", tasks.task_names())
+def test_culled_occlusion_and_batched_distances_answer_as_the_brute_force(name):
+    """The oracle's speed-ups change no answer: occlusion tested only inside bounding spheres equals every sample
+    against every solid, and the batched signed distances equal the one-point ones, for every body of every task,
+    with lines of sight from every view through the bodies and the arm."""
+    task = tasks.load_task(name)
+    scene = task.reset(1)
+    sim = World(scene, gravity=False)
+    try:
+        state = sim.snapshot("ep", 1)
+    finally:
+        sim.close()
+    rng = np.random.default_rng(7)
+    centres = np.array([tasks.body_pose(scene, state, b.name)[0] for b in scene.bodies if b.name != "table"])
+    points = np.concatenate(
+        [centres + rng.normal(0.0, 0.03, centres.shape) for _ in range(4)] + [np.array([state.tcp.position])]
+    )
+    occluders = Occluders.of(scene, state)
+    for view in load_views().values():
+        eye = np.array(view.eye)
+        for exclude in (set(), {scene.bodies[-1].name}):
+            expected = _brute_hidden(eye, points, scene, state, exclude)
+            assert np.array_equal(occluders.hidden(eye, points, exclude), expected)
+    assert any(
+        _brute_hidden(np.array(v.eye), points, scene, state, set()).any() for v in load_views().values()
+    )  # some line of sight is blocked: the comparison is not between two empty answers
+    for body in scene.bodies:
+        position, orientation = tasks.body_pose(scene, state, body.name)
+        one_by_one = [signed_distance(body, position, orientation, p) for p in points]
+        assert np.allclose(
+            signed_distances(body, position, orientation, points), one_by_one, rtol=0, atol=1e-12
+        )

@@ -101,8 +101,37 @@ def prism(points: np.ndarray) -> Prism:
     return Prism(convex_hull(points[:, :2]), float(points[:, 2].min()), float(points[:, 2].max()))
 
 
+_PRISMS: OrderedDict[tuple[int, bytes], tuple[BodySpec, list[Prism]]] = OrderedDict()
+_PRISMS_LOCK = threading.Lock()
+PRISM_CACHE_SIZE = (
+    512  # bodies at a pose: a step's scene, and the fixtures and resting bodies of the next steps
+)
+
+
 def body_prisms(body: BodySpec, position: np.ndarray, orientation: np.ndarray) -> list[Prism]:
-    """The body as prisms in the world: one per colliding primitive (a mesh by its bounding box)."""
+    """The body as prisms in the world: one per colliding primitive (a mesh by its bounding box).
+
+    Remembered per body and pose: a body that has not moved since the last step (every fixture, most bodies) has
+    the same prisms, and their hulls are much of the oracle's time. The key is the body's identity, the body kept
+    beside its entry so that no other object can take its id; the prisms are read-only."""
+    pose = np.concatenate([np.asarray(position, dtype=np.float64), np.asarray(orientation, dtype=np.float64)])
+    key = (id(body), pose.tobytes())
+    with _PRISMS_LOCK:
+        entry = _PRISMS.get(key)
+        if entry is not None and entry[0] is body:
+            _PRISMS.move_to_end(key)
+            return list(entry[1])
+    prisms = _body_prisms(body, position, orientation)
+    for piece in prisms:
+        piece.polygon.setflags(write=False)
+    with _PRISMS_LOCK:
+        _PRISMS[key] = (body, prisms)
+        while len(_PRISMS) > PRISM_CACHE_SIZE:
+            _PRISMS.popitem(last=False)
+    return list(prisms)
+
+
+def _body_prisms(body: BodySpec, position: np.ndarray, orientation: np.ndarray) -> list[Prism]:
     frame = pose_matrix(position, orientation)
     if body.shape == "compound":
         pieces = [
@@ -176,12 +205,10 @@ def pads_clear(pads: list[Prism], body: list[Prism], slack: float = FREE_SLACK) 
 
 def _overlapping(obstacle: np.ndarray, tool: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     """For each offset (n, 2): whether ``tool`` moved by it overlaps ``obstacle`` (convex polygons; separating
-    axis test over both polygons' edge normals)."""
-    hit = np.ones(len(offsets), dtype=bool)
-    for normal in np.concatenate([_normals(obstacle), _normals(tool)]):
-        o, t, shift = obstacle @ normal, tool @ normal, offsets @ normal
-        hit &= (t.max() + shift >= o.min()) & (t.min() + shift <= o.max())
-    return hit
+    axis test over both polygons' edge normals, all normals at once)."""
+    normals = np.concatenate([_normals(obstacle), _normals(tool)]).T  # (2, k)
+    o, t, shift = obstacle @ normals, tool @ normals, offsets @ normals
+    return np.all((t.max(axis=0) + shift >= o.min(axis=0)) & (t.min(axis=0) + shift <= o.max(axis=0)), axis=1)
 
 
 @dataclass
@@ -207,7 +234,7 @@ class CostToGo:
         self.xs, self.ys, grid = _grid(self.box_min, self.box_max)
         depth = max(float(self.tcp[2] - t.bottom) for t in self.tool)
         floor = np.full(len(grid), cell.TABLE_HEIGHT + depth)
-        _raise_floor(floor, grid, self.obstacles, self.tool, self.tcp)
+        _raise_floor(floor, self.xs, self.ys, grid, self.obstacles, self.tool, self.tcp)
         self.floor = floor.reshape(len(self.xs), len(self.ys))
         levels = np.unique(np.ceil(self.floor / LEVEL_STEP) * LEVEL_STEP)
         if self.ceiling is not None:
@@ -336,9 +363,16 @@ def _grid(
 
 
 def _raise_floor(
-    floor: np.ndarray, grid: np.ndarray, obstacles: list[Prism], tool: list[Prism], tcp: np.ndarray
+    floor: np.ndarray,
+    xs: np.ndarray,
+    ys: np.ndarray,
+    grid: np.ndarray,
+    obstacles: list[Prism],
+    tool: list[Prism],
+    tcp: np.ndarray,
 ) -> None:
-    """Raise ``floor`` (one TCP height per grid point) wherever a tool prism would overlap an obstacle prism."""
+    """Raise ``floor`` (one TCP height per point of the grid ``xs`` x ``ys``) wherever a tool prism would overlap
+    an obstacle prism."""
     for part in tool:
         # The tool part's footprint relative to the TCP, and how far its bottom hangs below the TCP.
         footprint, below = part.polygon - tcp[:2], float(tcp[2] - part.bottom)
@@ -347,9 +381,13 @@ def _raise_floor(
             if obstacle.top + below <= cell.TABLE_HEIGHT:
                 continue  # never above the table's own floor for this part (the palm over low things)
             lo, hi = obstacle.polygon.min(axis=0) - reach_hi, obstacle.polygon.max(axis=0) - reach_lo
-            near = np.flatnonzero(np.all((grid >= lo) & (grid <= hi), axis=1))
-            if len(near) == 0:
+            # The grid points inside [lo, hi], found on the sorted axes: the same points, in the same order, as
+            # testing every point of the grid (a fifth of the oracle's time when it did).
+            i0, i1 = np.searchsorted(xs, lo[0], "left"), np.searchsorted(xs, hi[0], "right")
+            j0, j1 = np.searchsorted(ys, lo[1], "left"), np.searchsorted(ys, hi[1], "right")
+            if i0 >= i1 or j0 >= j1:
                 continue
+            near = (np.arange(i0, i1)[:, None] * len(ys) + np.arange(j0, j1)[None, :]).ravel()
             hits = near[_overlapping(obstacle.polygon, footprint, grid[near])]
             floor[hits] = np.maximum(floor[hits], obstacle.top + below)
 
@@ -384,7 +422,7 @@ class ToolClearance:
         self.floors: dict[str, np.ndarray] = {}
         for name, prisms in self.bodies.items():
             floor = np.full(len(grid), -np.inf)
-            _raise_floor(floor, grid, prisms, grown, self.tcp)
+            _raise_floor(floor, self.xs, self.ys, grid, prisms, grown, self.tcp)
             self.floors[name] = floor.reshape(len(self.xs), len(self.ys))
 
     def clearance(self, name: str, points: np.ndarray) -> np.ndarray:

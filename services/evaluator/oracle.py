@@ -53,6 +53,7 @@ from services.evaluator.costmap import (
 )
 from services.evaluator.perception import (
     NoiseSource,
+    Occluders,
     ViewGeometry,
     noise_source,
     perceive_clarity,
@@ -79,7 +80,7 @@ from shared.messages import (
 )
 from shared.settings.evaluator import OracleEvaluatorConfig
 from shared.sim import cell, ur5e
-from shared.sim.shapes import signed_distance
+from shared.sim.shapes import signed_distances
 
 TEMPLATE_VERSION = (
     "oracle-v4"  # v4: integer answers, temperature-0 perception (v3: cost to go, tool clearance)
@@ -255,6 +256,8 @@ class Oracle:
         self._truth: OrderedDict[bytes, tuple[dict[int, np.ndarray], tasks.StageGoal]] = OrderedDict()
         self._truth_lock = threading.Lock()
         self._geometry: OrderedDict[bytes, ViewGeometry] = OrderedDict()
+        self._occluder_cache: OrderedDict[bytes, Occluders] = OrderedDict()
+        self._cameras: dict[int, Camera] = {}
 
     # -------------------------------------------------------------------------------------- true scores
     def true_scores(
@@ -325,13 +328,12 @@ class Oracle:
             position, orientation = poses.get(
                 body.name, (np.array(body.pose.position), np.array(body.pose.orientation))
             )
-            needed = signed_distance(body, position, orientation, goal.tcp_position)
-            threshold = float(np.clip(needed, 0.01, 0.06))
-            closest = min(
-                signed_distance(body, position, orientation, p) for p in points[:: max(1, len(points) // 25)]
-            )
-            closest = min(closest, signed_distance(body, position, orientation, points[-1]))
-            start = signed_distance(body, position, orientation, points[0])
+            # One call for the goal, the sampled path, its end and its start.
+            sampled = points[:: max(1, len(points) // 25)]
+            query = np.vstack([goal.tcp_position[None, :], sampled, points[-1:], points[:1]])
+            measured = signed_distances(body, position, orientation, query)
+            threshold = float(np.clip(measured[0], 0.01, 0.06))
+            closest, start = float(measured[1:-1].min()), float(measured[-1])
             if closest >= min(start, threshold) - 0.001:
                 continue  # no closer than it started (backing out of a cup, up from a released ring)
             worst = min(worst, float(np.clip(closest / threshold, 0.0, 1.0)))
@@ -428,7 +430,7 @@ class Oracle:
             else None
         )
         computed = view_geometry(
-            Camera(self.views[view], self.width, self.height),
+            self._camera(view),
             segments,
             goal.tcp_position,
             goal.target,
@@ -436,12 +438,38 @@ class Oracle:
             state,
             axes,
             held=state.attached if state is not None else None,
+            occluders=self._occluders(scene, state) if scene is not None and state is not None else None,
         )
         with self._truth_lock:
             self._geometry[key] = computed
             while len(self._geometry) > 64:
                 self._geometry.popitem(last=False)
         return computed
+
+    def _camera(self, view: int) -> Camera:
+        if view not in self._cameras:
+            self._cameras[view] = Camera(self.views[view], self.width, self.height)
+        return self._cameras[view]
+
+    def _occluders(self, scene: SceneSpec, state: TwinState) -> Occluders:
+        """The state's occluders, built once for all the views of a step."""
+        digest = hashlib.sha256(f"{state.scene_id}|{state.version}".encode())
+        digest.update("|".join(f"{b.name}{b.pose.position}" for b in scene.bodies).encode())
+        digest.update(np.ascontiguousarray(state.joints, dtype=np.float64).tobytes())
+        for body in state.bodies:
+            digest.update(
+                np.ascontiguousarray([*body.position, *body.orientation], dtype=np.float64).tobytes()
+            )
+        key = digest.digest()
+        with self._truth_lock:
+            cached = self._occluder_cache.get(key)
+        if cached is None:
+            cached = Occluders.of(scene, state)
+            with self._truth_lock:
+                self._occluder_cache[key] = cached
+                while len(self._occluder_cache) > 8:
+                    self._occluder_cache.popitem(last=False)
+        return cached
 
     def view_clarity(
         self,

@@ -36,8 +36,9 @@ from __future__ import annotations
 
 import hashlib
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import lru_cache, partial
 
 import numpy as np
 
@@ -105,32 +106,102 @@ def arm_capsules(joints: list[float]) -> list[tuple[np.ndarray, np.ndarray, floa
     return capsules
 
 
+def bounding_radius(body: BodySpec) -> float:
+    """Radius of the sphere about the body's origin that holds its solid envelope (what ``distances`` measures)."""
+    shape = envelope_shape(body)
+    if shape == "box":
+        return float(np.linalg.norm(np.asarray(body.size[:3]))) / 2
+    if shape == "cylinder":
+        return math.hypot(body.size[0], body.size[1] / 2)
+    return float(body.size[0])
+
+
+@dataclass(frozen=True)
+class Occluders:
+    """What can hide a line of sight in one state: every body at its pose and the arm's capsules, each with the
+    sphere that bounds it. Built once per state (the eight views and both rounds of a step share it)."""
+
+    names: tuple[str | None, ...]  # the body's name, None for an arm capsule
+    centres: np.ndarray  # (m, 3) bounding spheres
+    radii: np.ndarray  # (m,)
+    inside: tuple[Callable[[np.ndarray], np.ndarray], ...]  # per solid: which of many points are inside it
+
+    @classmethod
+    def of(cls, scene: SceneSpec, state: TwinState) -> Occluders:
+        poses = {b.name: (np.array(b.position), np.array(b.orientation)) for b in state.bodies}
+        names: list[str | None] = []
+        centres, radii = [], []
+        inside: list[Callable[[np.ndarray], np.ndarray]] = []
+        for body in scene.bodies:
+            where, turn = poses.get(
+                body.name, (np.array(body.pose.position), np.array(body.pose.orientation))
+            )
+            names.append(body.name)
+            centres.append(where)
+            radii.append(bounding_radius(body))
+            inside.append(partial(_inside_body, body, where, turn))
+        for a, b, radius in arm_capsules(state.joints):
+            names.append(None)
+            centres.append((a + b) / 2)
+            radii.append(float(np.linalg.norm(b - a)) / 2 + radius)
+            inside.append(partial(_inside_capsule, a, b, radius))
+        # A hair of slack on every sphere: a sample on a solid's surface is inside its sphere to rounding.
+        return cls(tuple(names), np.array(centres).reshape(-1, 3), np.array(radii) + 1e-6, tuple(inside))
+
+    def hidden(self, eye: np.ndarray, points: np.ndarray, exclude: set[str]) -> np.ndarray:
+        """Per point, whether its line of sight from ``eye`` passes through a solid (a body not in ``exclude``,
+        or the arm).
+
+        Each ray stops 1.5 cm short of its point, so that the surface the point lies on and what touches it do
+        not count: a geometric stand-in for the renderer's depth test. The rays are sampled every ``RAY_STEP``; a
+        solid is tested only on the samples inside its bounding sphere (no sample outside it can be inside the
+        solid), which gives the same answer as testing every sample at a small part of the cost.
+        """
+        if len(points) == 0:
+            return np.zeros(0, dtype=bool)
+        lengths = np.linalg.norm(points - eye, axis=1)
+        count = max(2, int(float(lengths.max()) / RAY_STEP))
+        stop = np.maximum(0.0, 1.0 - 0.015 / np.maximum(lengths, 1e-6))
+        t = np.linspace(0.0, 1.0, count)[None, :] * stop[:, None]  # (rays, samples)
+        samples = eye + t[:, :, None] * (points - eye)[:, None, :]
+        # Per solid and ray: whether the ray (as sampled: up to its last sample) comes within the solid's sphere.
+        ray = samples[:, -1, :] - eye
+        along = np.clip(
+            ((self.centres - eye) @ ray.T) / np.maximum(np.einsum("ij,ij->i", ray, ray), 1e-12), 0.0, 1.0
+        )
+        gap = np.linalg.norm(eye + along[:, :, None] * ray[None, :, :] - self.centres[:, None, :], axis=2)
+        near = gap <= self.radii[:, None]
+        blocked = np.zeros(samples.shape[:2], dtype=bool)
+        for k in np.flatnonzero(near.any(axis=1)):
+            if self.names[k] in exclude:
+                continue
+            rays = np.flatnonzero(near[k])
+            offset = samples[rays] - self.centres[k]
+            close = np.einsum("ijk,ijk->ij", offset, offset) <= self.radii[k] ** 2
+            if not close.any():
+                continue
+            hits = np.zeros(close.shape, dtype=bool)
+            hits[close] = self.inside[k](samples[rays][close])
+            blocked[rays] |= hits
+        return blocked.any(axis=1)
+
+
 def hidden(
     eye: np.ndarray, points: np.ndarray, scene: SceneSpec, state: TwinState, exclude: set[str]
 ) -> np.ndarray:
-    """Per point, whether its line of sight from ``eye`` passes through a body (other than ``exclude``) or the arm.
+    """Per point, whether its line of sight from ``eye`` passes through a body (other than ``exclude``) or the arm
+    (``Occluders.hidden``)."""
+    return Occluders.of(scene, state).hidden(eye, points, exclude)
 
-    Each ray stops 1.5 cm short of its point, so that the surface the point lies on and what touches it do not
-    count: a geometric stand-in for the renderer's depth test.
-    """
-    if len(points) == 0:
-        return np.zeros(0, dtype=bool)
-    poses = {b.name: (np.array(b.position), np.array(b.orientation)) for b in state.bodies}
-    lengths = np.linalg.norm(points - eye, axis=1)
-    count = max(2, int(float(lengths.max()) / RAY_STEP))
-    stop = np.maximum(0.0, 1.0 - 0.015 / np.maximum(lengths, 1e-6))
-    t = np.linspace(0.0, 1.0, count)[None, :] * stop[:, None]  # (rays, samples)
-    samples = eye + t[:, :, None] * (points - eye)[:, None, :]
-    flat = samples.reshape(-1, 3)
-    blocked = np.zeros(len(flat), dtype=bool)
-    for body in scene.bodies:
-        if body.name in exclude:
-            continue
-        where, turn = poses.get(body.name, (np.array(body.pose.position), np.array(body.pose.orientation)))
-        blocked |= distances(body, where, turn, flat) < 0.0
-    for a, b, radius in arm_capsules(state.joints):
-        blocked |= _capsule_distances(a, b, flat) < radius
-    return blocked.reshape(samples.shape[:2]).any(axis=1)
+
+def _inside_body(
+    body: BodySpec, position: np.ndarray, orientation: np.ndarray, points: np.ndarray
+) -> np.ndarray:
+    return distances(body, position, orientation, points) < 0.0
+
+
+def _inside_capsule(a: np.ndarray, b: np.ndarray, radius: float, points: np.ndarray) -> np.ndarray:
+    return _capsule_distances(a, b, points) < radius
 
 
 def _target_points(body: BodySpec, position: np.ndarray, orientation: np.ndarray) -> np.ndarray:
@@ -144,28 +215,40 @@ def _target_points(body: BodySpec, position: np.ndarray, orientation: np.ndarray
     return position + local @ quat_to_matrix(orientation).T
 
 
-def target_occlusion(eye: np.ndarray, scene: SceneSpec, state: TwinState, target: str) -> float:
+def target_occlusion(
+    eye: np.ndarray, scene: SceneSpec, state: TwinState, target: str, occluders: Occluders | None = None
+) -> float:
     """Share of the target's top-face sample points whose line of sight from ``eye`` passes through another body
     or the arm."""
     spec = next((b for b in scene.bodies if b.name == target), None)
     if spec is None:
         return 0.0
-    poses = {b.name: (np.array(b.position), np.array(b.orientation)) for b in state.bodies}
-    position, orientation = poses.get(target, (np.array(spec.pose.position), np.array(spec.pose.orientation)))
-    return float(np.mean(hidden(eye, _target_points(spec, position, orientation), scene, state, {target})))
+    position, orientation = body_pose(scene, state, target)
+    occluders = occluders or Occluders.of(scene, state)
+    return float(np.mean(occluders.hidden(eye, _target_points(spec, position, orientation), {target})))
 
 
 def foreshortened(camera: Camera, start: np.ndarray, end: np.ndarray) -> float:
     """Projected over true length of the segment start-end (1: seen side-on; 0: end-on or behind the camera)."""
-    length = float(np.linalg.norm(end - start))
-    if length < 1e-6:
-        return 1.0
-    pixels, depth = camera.project(np.array([start, end]))
-    if np.any(depth <= 0.05):
-        return 0.0
+    return float(foreshortened_many(camera, np.asarray(start)[None, :], np.asarray(end)[None, :])[0])
+
+
+def foreshortened_many(camera: Camera, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """``foreshortened`` of many segments (n, 3) -> (n,), projected in one call."""
+    starts, ends = np.asarray(starts, dtype=np.float64), np.asarray(ends, dtype=np.float64)
+    n = len(starts)
+    if n == 0:
+        return np.zeros(0)
+    lengths = np.linalg.norm(ends - starts, axis=1)
+    pixels, depth = camera.project(np.vstack([starts, ends]))
+    depth = depth.reshape(2, n)
     focal = camera.height / (2 * math.tan(math.radians(camera.spec.fov_deg) / 2))
-    expected = focal * length / float(np.mean(depth))
-    return float(np.clip(np.linalg.norm(pixels[1] - pixels[0]) / expected, 0.0, 1.0))
+    expected = focal * lengths / np.maximum(depth.mean(axis=0), 1e-12)
+    drawn = np.linalg.norm(pixels[n:] - pixels[:n], axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.clip(drawn / expected, 0.0, 1.0)
+    ratio = np.where((depth <= 0.05).any(axis=0), 0.0, ratio)
+    return np.where(lengths < 1e-6, 1.0, ratio)
 
 
 @dataclass(frozen=True)
@@ -200,9 +283,11 @@ def view_geometry(
     state: TwinState | None,
     relation_axes: list[tuple[np.ndarray, np.ndarray]] | None = None,
     held: str | None = None,
+    occluders: Occluders | None = None,
 ) -> ViewGeometry:
     """The geometry of ``camera``'s view of this step. ``relation_axes``: (origin, unit direction) of every axis
-    the stage's orientation relation is judged from."""
+    the stage's orientation relation is judged from; ``occluders``: the state's (``Occluders.of(scene, state)``),
+    when the caller keeps them for several views."""
     ends = np.array([s.waypoints[-1] for s in segments])
     pixels, depth = camera.project(ends)
     inside = (
@@ -219,19 +304,18 @@ def view_geometry(
     else:
         separation, nearest = np.full(len(ends), np.inf), np.zeros(len(ends), dtype=int)
     measured = np.array([path_length(s.waypoints) >= 1e-3 for s in segments], dtype=bool)
-    shortening = np.array(
-        [
-            1.0 - foreshortened(camera, s.waypoints[0], s.waypoints[-1]) if long else 0.0
-            for s, long in zip(segments, measured, strict=True)
-        ]
+    seen = foreshortened_many(
+        camera, np.array([s.waypoints[0] for s in segments]).reshape(-1, 3), ends.reshape(-1, 3)
     )
+    shortening = np.where(measured, 1.0 - seen, 0.0)
     goal_pixels, goal_depth = camera.project(np.asarray(goal_position)[None, :])
     u, v = goal_pixels[0]
     goal_in = 1.0 if goal_depth[0] > 0.05 and 0 <= u < camera.width and 0 <= v < camera.height else 0.0
     occlusion, path_hidden = 0.0, np.zeros(len(segments))
     if scene is not None and state is not None:
         eye = np.asarray(camera.spec.eye, dtype=np.float64)
-        occlusion = target_occlusion(eye, scene, state, target)
+        occluders = occluders or Occluders.of(scene, state)
+        occlusion = target_occlusion(eye, scene, state, target, occluders)
         points = np.array(
             [
                 s.waypoints[min(len(s.waypoints) - 1, round(f * (len(s.waypoints) - 1)))]
@@ -242,7 +326,7 @@ def view_geometry(
         # What the candidates carry moves with them, and a grasp's path ends inside its target: neither hides it.
         exclude = {target} | ({held} if held else set())
         path_hidden = (
-            hidden(eye, points, scene, state, exclude).reshape(len(segments), len(PATH_SAMPLES)).mean(axis=1)
+            occluders.hidden(eye, points, exclude).reshape(len(segments), len(PATH_SAMPLES)).mean(axis=1)
         )
     visible = 1.0
     for origin, direction in relation_axes or []:

@@ -12,6 +12,7 @@ three agree on when a grasp succeeds without a simulator call, and by the oracle
 from __future__ import annotations
 
 import math
+from typing import ClassVar
 
 import numpy as np
 
@@ -54,6 +55,84 @@ def signed_distance(
     if body.shape == "mesh":
         return mesh_signed_distance(body.mesh_spec(), local)
     return _primitive(body.shape, body.size, local)
+
+
+def _primitives(shape: str, size: list[float], local: np.ndarray) -> np.ndarray:
+    """``_primitive`` for many points (n, 3) at once."""
+    if shape == "box":
+        q = np.abs(local) - np.asarray(size) / 2
+        return np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(axis=1), 0.0)
+    if shape == "cylinder":
+        radius, height = size
+        dr = np.hypot(local[:, 0], local[:, 1]) - radius
+        dz = np.abs(local[:, 2]) - height / 2
+        return np.hypot(np.maximum(dr, 0.0), np.maximum(dz, 0.0)) + np.minimum(np.maximum(dr, dz), 0.0)
+    return np.linalg.norm(local, axis=1) - size[0]
+
+
+class _CompoundParts:
+    """A compound's solid parts as stacked arrays, per primitive shape (for many points at once)."""
+
+    _cache: ClassVar[dict[int, tuple[BodySpec, _CompoundParts]]] = {}
+
+    def __init__(self, body: BodySpec) -> None:
+        self.groups: list[
+            tuple[str, np.ndarray, np.ndarray, np.ndarray]
+        ] = []  # shape, positions, rotations, sizes
+        parts = solid_parts(body)
+        for shape in sorted({p.shape for p in parts}):
+            same = [p for p in parts if p.shape == shape]
+            self.groups.append(
+                (
+                    shape,
+                    np.array([p.pose.position for p in same], dtype=np.float64),
+                    np.array([quat_to_matrix(p.pose.orientation) for p in same]),
+                    np.array([p.size for p in same], dtype=np.float64),
+                )
+            )
+
+    @classmethod
+    def of(cls, body: BodySpec) -> _CompoundParts:
+        # Keyed by identity, the body kept alive beside its entry so that no other object can take its id.
+        entry = cls._cache.get(id(body))
+        if entry is None or entry[0] is not body:
+            if len(cls._cache) > 256:
+                cls._cache.clear()
+            entry = cls._cache[id(body)] = (body, cls(body))
+        return entry[1]
+
+
+def _compound_distances(parts: _CompoundParts, local: np.ndarray) -> np.ndarray:
+    """(parts, n): each solid part's signed distance at each point (in the body's frame)."""
+    out = []
+    for shape, positions, rotations, sizes in parts.groups:
+        # per part: (local - position) @ rotation, as _part_distance's rotation.T @ (local - position)
+        frames = np.einsum("pnj,pjk->pnk", local[None, :, :] - positions[:, None, :], rotations)
+        if shape == "box":
+            q = np.abs(frames) - sizes[:, None, :3] / 2
+            out.append(np.linalg.norm(np.maximum(q, 0.0), axis=2) + np.minimum(q.max(axis=2), 0.0))
+        elif shape == "cylinder":
+            dr = np.hypot(frames[..., 0], frames[..., 1]) - sizes[:, None, 0]
+            dz = np.abs(frames[..., 2]) - sizes[:, None, 1] / 2
+            out.append(
+                np.hypot(np.maximum(dr, 0.0), np.maximum(dz, 0.0)) + np.minimum(np.maximum(dr, dz), 0.0)
+            )
+        else:
+            out.append(np.linalg.norm(frames, axis=2) - sizes[:, None, 0])
+    return np.concatenate(out, axis=0)
+
+
+def signed_distances(
+    body: BodySpec, position: np.ndarray, orientation: np.ndarray, points: np.ndarray
+) -> np.ndarray:
+    """``signed_distance`` of many points (n, 3) at once (the same values, to rounding)."""
+    local = (np.asarray(points, dtype=np.float64) - np.asarray(position)) @ quat_to_matrix(orientation)
+    if body.shape == "compound":
+        return np.min(_compound_distances(_CompoundParts.of(body), local), axis=0)
+    if body.shape == "mesh":
+        mesh = body.mesh_spec()
+        return np.array([mesh_signed_distance(mesh, point) for point in local])
+    return _primitives(body.shape, body.size, local)
 
 
 def solid_parts(body: BodySpec) -> list[PartSpec]:
