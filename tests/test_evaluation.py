@@ -14,7 +14,7 @@ import pytest
 
 from services.cli import report
 from services.cli.refine import refine_weights, samples, write_outputs
-from services.control.records import EpisodeRecord, StepRecord
+from services.control.records import EpisodeRecord, StepRecord, decisions
 from services.control.store import EpisodeStore
 from services.evaluator import prompts
 from shared import tasks
@@ -69,6 +69,29 @@ def _step(index: int, validation_ok: bool = True, reason: str = "ok") -> StepRec
         index=index, stage=0, stage_name="grasp", stage_step=index, count=3, radius=0.1, theta_deg=30, version=index,
         validation={"ok": validation_ok, "reason": reason},
     )  # fmt: skip
+
+
+def test_a_missed_grasps_let_go_is_a_decision_for_what_it_corrected_not_for_its_times():
+    """Two runs of one seeded episode that let go of a missed grasp alike are the same decisions, however long the
+    re-registration took and whatever the twin's version numbers; a different correction is a different one."""
+
+    def missed(corrected_m: float, twin_ms: float, version: int) -> StepRecord:
+        step = _step(3)
+        step.execution = {
+            "ok": False,
+            "missed_grasp": True,
+            "let_go": {
+                "corrections": [{"body": "blue_tape", "position_m": corrected_m, "tipped": True}],
+                "twin_ms": twin_ms,
+                "waited_ms": twin_ms / 10,
+                "from_version": version,
+                "to_version": version + 1,
+            },
+        }
+        return step
+
+    assert decisions([missed(0.06, 123.1, 401)]) == decisions([missed(0.06, 64.0, 471)])
+    assert decisions([missed(0.06, 64.0, 471)]) != decisions([missed(0.05, 64.0, 471)])
 
 
 @pytest.mark.parametrize(

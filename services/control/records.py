@@ -108,12 +108,21 @@ def decisions(steps: list[StepRecord]) -> list[dict[str, Any]]:
                 "signals": step.signals,
                 "orientation_target": step.orientation_target,
                 "validation": step.validation,
-                "execution": step.execution,
+                "execution": _without_timing(step.execution),
                 "resync": (resync.get("corrections"), resync.get("halt")),
                 "outcome": step.outcome,
             }
         )
     return rows
+
+
+def _without_timing(execution: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The execution record as a decision: the re-registration a missed grasp's let-go ran is kept for what it
+    corrected and whether it halted, not for its times and the twin's version numbers."""
+    if execution is None or "let_go" not in execution:
+        return execution
+    let_go = execution["let_go"] or {}
+    return {**execution, "let_go": (let_go.get("corrections"), let_go.get("halt"))}
 
 
 class EpisodeRequest(BaseModel):
