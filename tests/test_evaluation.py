@@ -365,6 +365,11 @@ def test_compare_reports_each_named_run_only_its_own_episodes_side_by_side(tmp_p
     assert "| AntiGrounding (full (default)) | 2/3 |" in markdown
     assert "| AntiGrounding (full (paper)) | 1/3 |" in markdown
     assert "| full (paper) | 1/3 [" in markdown and "| full (default) | 2/3 [" in markdown
+    # The seeded episodes both runs hold are matched: none of the three ended alike.
+    same = document["same_episodes"]["run 2 against run 1"]
+    assert (same["matched"], same["same_outcome"]) == (3, 0) and len(same["differing"]) == 3
+    assert same["differing"][0]["outcomes"][0].startswith("succeeded")
+    assert "| run 2 against run 1 | 3 | 0 |" in markdown
     # A folder without a run, or a run the store does not hold, is an error naming it.
     assert compare.main([str(tmp_path / "nothing"), "--out", str(out)]) == 2
     assert compare.main([f"run-zzz@{tmp_path / 'b'}", "--out", str(out)]) == 2

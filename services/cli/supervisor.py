@@ -50,6 +50,16 @@ class Child:
     restarts: int = field(default=0)
 
 
+def process_cpu_seconds(pid: int) -> float | None:
+    """User + system CPU seconds of process ``pid`` from ``/proc/<pid>/stat``, or None (no such file)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    fields = stat.rsplit(")", 1)[1].split()  # after the command name, which may hold spaces
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 class Supervisor:
     """Starts, watches and stops the services of one cell as child processes."""
 
@@ -193,6 +203,18 @@ class Supervisor:
             timeout=5.0,
         )
         return int(reply.detail["port"])  # type: ignore[arg-type]
+
+    def cpu_seconds(self) -> dict[str, float]:
+        """CPU time (user + system, seconds) each service's running processes have used, by service; empty where
+        the system does not say (``/proc`` is Linux's). What a study's time goes to, process by process."""
+        used: dict[str, float] = {}
+        for child in self.children:
+            if child.process is None or child.exited is not None:
+                continue
+            seconds = process_cpu_seconds(child.process.pid)
+            if seconds is not None:
+                used[child.service] = used.get(child.service, 0.0) + seconds
+        return used
 
     async def stop(self) -> None:
         self.stopping = True

@@ -9,6 +9,11 @@ episodes of the runs it names. Every row of the report names the
 configuration its run used (``--label``, default the config file's stem): the paper preset's row beside the
 project's defaults. The report (``report.md``, ``results.json``, plots) goes to ``--out`` (default
 ``var/bench/compare-<time>``).
+
+Each later run's seeded episodes are matched with the first run's (task, variant, evaluators, seed): the report says
+how many ended the same way in the same number of steps and how many made the same decision at every step
+(``records.decisions``), and names each that differs and its first differing step: what a change that must not
+change behaviour (a speed-up) is checked by.
 """
 
 from __future__ import annotations
@@ -21,7 +26,7 @@ from typing import Any
 
 from services.cli import report
 from services.cli.common import BENCH_DIR, EXIT_OK, run, source_revision, tool_parser
-from services.control.records import EpisodeRecord
+from services.control.records import EpisodeRecord, decisions
 from services.control.store import EpisodeStore
 from shared.errors import ConfigError
 
@@ -62,6 +67,48 @@ def run_records(argument: str) -> tuple[dict[str, Any], list[EpisodeRecord]]:
     return described, [r if r.setup else r.model_copy(update={"setup": setup}) for r in records]
 
 
+def _episode_key(record: EpisodeRecord) -> tuple[str, str, str, int]:
+    return record.task, record.variant, "+".join(record.evaluators), record.seed
+
+
+def same_episodes(first: list[EpisodeRecord], later: list[EpisodeRecord]) -> dict[str, Any]:
+    """The seeded episodes two runs share: how many ended alike (status and steps) and decided alike at every step,
+    and each that did not, with its first differing decision (None: the decisions agree, the ending does not)."""
+    mine = {_episode_key(r): r for r in first}
+    matched = [(mine[_episode_key(r)], r) for r in later if _episode_key(r) in mine]
+    differing = []
+    same_outcome = same_decisions = 0
+    for a, b in matched:
+        outcome = (a.status, len(a.steps)) == (b.status, len(b.steps))
+        da, db = decisions(a.steps), decisions(b.steps)
+        same_outcome += outcome
+        same_decisions += da == db
+        if da != db or not outcome:
+            first_step = (
+                None
+                if da == db
+                else next(
+                    (i for i, (x, y) in enumerate(zip(da, db, strict=False)) if x != y), min(len(da), len(db))
+                )
+            )
+            differing.append(
+                {
+                    "episode": "/".join(str(part) for part in _episode_key(a)),
+                    "outcomes": [
+                        f"{a.status} in {len(a.steps)} steps",
+                        f"{b.status} in {len(b.steps)} steps",
+                    ],
+                    "first_differing_decision": first_step,
+                }
+            )
+    return {
+        "matched": len(matched),
+        "same_outcome": same_outcome,
+        "same_decisions": same_decisions,
+        "differing": differing,
+    }
+
+
 def main(argv: list[str], prog: str = "ag bench compare") -> int:
     parser = tool_parser(prog, __doc__)
     parser.add_argument("runs", nargs="+", help="run folders written by ag bench tasks, or RUN_ID@FOLDER")
@@ -72,9 +119,11 @@ def main(argv: list[str], prog: str = "ag bench compare") -> int:
     def body() -> int:
         described: list[dict[str, Any]] = []
         records: list[EpisodeRecord] = []
+        per_run: list[list[EpisodeRecord]] = []
         for argument in args.runs:
             about, mine = run_records(argument)
             described.append(about)
+            per_run.append(mine)
             records += mine
         out = Path(args.out) if args.out else BENCH_DIR / ("compare-" + time.strftime("%Y%m%d-%H%M%S"))
         runs = {
@@ -89,12 +138,31 @@ def main(argv: list[str], prog: str = "ag bench compare") -> int:
             "runs": [
                 {
                     key: d.get(key)
-                    for key in ("run", "setup", "command", "commit", "dirty", "machine", "wall_s")
+                    for key in (
+                        "run",
+                        "setup",
+                        "command",
+                        "commit",
+                        "dirty",
+                        "machine",
+                        "wall_s",
+                        "load_average_start",
+                        "load_average_end",
+                    )
                 }
                 for d in described
             ],
         }
         document = report.write(records, out, run=runs, provenance=provenance)
+        if len(per_run) > 1:
+            compared = {
+                f"run {k + 1} against run 1": same_episodes(per_run[0], later)
+                for k, later in enumerate(per_run[1:], start=1)
+            }
+            document["same_episodes"] = compared
+            (out / "results.json").write_text(json.dumps(document, indent=2))
+            with (out / "report.md").open("a") as text:
+                text.write(_same_episodes_markdown(compared))
         if args.json:
             print(json.dumps({"results": document["results"], "out": str(out), "episodes": len(records)}))
         else:
@@ -102,3 +170,22 @@ def main(argv: list[str], prog: str = "ag bench compare") -> int:
         return EXIT_OK
 
     return run(prog, body)
+
+
+def _same_episodes_markdown(compared: dict[str, dict[str, Any]]) -> str:
+    lines = [
+        "",
+        "## The same seeded episodes",
+        "",
+        "| | matched | same outcome and steps | same decisions |",
+        "|---|---|---|---|",
+    ]
+    for name, c in compared.items():
+        lines.append(f"| {name} | {c['matched']} | {c['same_outcome']} | {c['same_decisions']} |")
+    for name, c in compared.items():
+        for d in c["differing"]:
+            lines.append(
+                f"- {name}: {d['episode']} ({d['outcomes'][0]} / {d['outcomes'][1]}), first differing decision "
+                f"{d['first_differing_decision']}"
+            )
+    return "\n".join(lines) + "\n"

@@ -206,6 +206,7 @@ async def _run(args: argparse.Namespace, run_id: str, out: Path) -> dict[str, An
             print(file=sys.stderr)
             # The run's wall time, and that of its episodes alone (the cells' start and stop left out).
             described["episodes_s"] = round(time.monotonic() - episodes_began, 1)
+            described["cpu_s"] = _cpu_seconds([s for _, s in cells if s is not None])
             if budget.stopped:
                 described["stopped"] = budget.stopped
                 print(f"run {run_id}: {budget.stopped}", file=sys.stderr, flush=True)
@@ -225,6 +226,18 @@ async def _run(args: argparse.Namespace, run_id: str, out: Path) -> dict[str, An
     document["commit"] = described.get("commit")
     document["stopped"] = described.get("stopped", "")
     return document
+
+
+def _cpu_seconds(supervisors: list[Supervisor]) -> dict[str, float]:
+    """CPU seconds each service's processes used over the run (all cells together), and this process's own (the
+    episode loops: control), before anything stops: what the run's time went to."""
+    used: dict[str, float] = {}
+    for supervisor in supervisors:
+        for service, seconds in supervisor.cpu_seconds().items():
+            used[service] = used.get(service, 0.0) + seconds
+    own = os.times()
+    used["control"] = own.user + own.system
+    return {service: round(seconds, 1) for service, seconds in sorted(used.items(), key=lambda kv: -kv[1])}
 
 
 async def _worker(
