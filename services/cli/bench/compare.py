@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from services.cli import report
+from services.cli import breakdown, report
 from services.cli.common import BENCH_DIR, EXIT_OK, run, source_revision, tool_parser
 from services.control.records import EpisodeRecord, decisions
 from services.control.store import EpisodeStore
@@ -146,11 +146,15 @@ def main(argv: list[str], prog: str = "ag bench compare") -> int:
                         "dirty",
                         "machine",
                         "wall_s",
+                        "episodes_s",
+                        "cpu_s",
                         "load_average_start",
                         "load_average_end",
                     )
                 }
-                for d in described
+                # each run's own step breakdown: the merged one in the report mixes the runs
+                | {"step_breakdown": breakdown.breakdown(mine)}
+                for d, mine in zip(described, per_run, strict=True)
             ],
         }
         document = report.write(records, out, run=runs, provenance=provenance)
