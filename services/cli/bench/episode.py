@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import os
+import shlex
 import sys
 import tempfile
 from pathlib import Path
@@ -31,7 +32,15 @@ from typing import Any
 
 import httpx
 
-from services.cli.common import EXIT_OK, add_config_args, load_config, print_result, run, tool_parser
+from services.cli.common import (
+    EXIT_OK,
+    add_config_args,
+    load_config,
+    print_result,
+    run,
+    source_revision,
+    tool_parser,
+)
 from services.cli.supervisor import Supervisor
 from services.control.records import EpisodeRecord, StepRecord, decisions
 from services.control.store import EpisodeStore
@@ -169,6 +178,9 @@ def main(argv: list[str], prog: str = "ag bench episode") -> int:
     def body() -> int:
         tasks.load_task(args.task)
         result = asyncio.run(_measure(args))
+        # what made the figure: the command and the checkout, as every bench names them (docs/results.md)
+        result.update(command="ag bench episode " + shlex.join(argv), **source_revision())
+        result["loadavg"] = [round(x, 2) for x in os.getloadavg()]
         print_result(result, args.json)
         return EXIT_OK
 
