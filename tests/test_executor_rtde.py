@@ -162,7 +162,9 @@ def project(point: np.ndarray, waypoints: np.ndarray) -> tuple[float, int, float
     return best
 
 
-async def wait_for_servo(fake: FakeUR, count: int, timeout: float = 10.0) -> None:
+async def wait_for_servo(fake: FakeUR, count: int, timeout: float = 30.0) -> None:
+    # A deadline for the robot to start moving, not a timing check: 10 s ran out once in the full suite, on two cores
+    # shared with the slow tier's whole systems.
     deadline = asyncio.get_running_loop().time() + timeout
     while len(await asyncio.to_thread(fake.records, "servoL")) < count:
         assert asyncio.get_running_loop().time() < deadline, "the robot never moved"
