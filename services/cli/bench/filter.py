@@ -15,12 +15,14 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
+import shlex
 import statistics
 import time
 
 import numpy as np
 
-from services.cli.common import EXIT_OK, add_config_args, load_config, run, tool_parser
+from services.cli.common import EXIT_OK, add_config_args, load_config, run, source_revision, tool_parser
 from services.twin.twin import DigitalTwin
 from shared import tasks
 from shared.errors import AGError
@@ -132,10 +134,10 @@ def main(argv: list[str], prog: str = "ag bench filter") -> int:
     args = parser.parse_args(argv)
     if args.runs < 1 or not 1 <= args.candidates <= 64 or args.waypoints < 2:
         parser.error("--runs >= 1, 1 <= --candidates <= 64, --waypoints >= 2")
-    return run(prog, lambda: _bench(args))
+    return run(prog, lambda: _bench(args, argv))
 
 
-def _bench(args: argparse.Namespace) -> int:
+def _bench(args: argparse.Namespace, argv: list[str]) -> int:
     config = load_config(args)[0].twin
     twin = DigitalTwin(config, "bench", _SECRET)
     try:
@@ -171,6 +173,10 @@ def _bench(args: argparse.Namespace) -> int:
         "waypoints_swept": swept,
         "outcomes": {s: statuses.count(s) for s in sorted(set(statuses))},
         "validate_ms": round(statistics.median(validate_times), 3) if validate_times else None,
+        # what made the figure: the command and the checkout, as every bench names them (docs/results.md)
+        "command": "ag bench filter " + shlex.join(argv),
+        **source_revision(),
+        "loadavg": [round(x, 2) for x in os.getloadavg()],
     }
     if args.json:
         print(json.dumps(result_json))

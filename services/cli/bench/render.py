@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import os
+import shlex
 import statistics
 import tempfile
 import time
@@ -20,7 +21,15 @@ from typing import Any
 
 import numpy as np
 
-from services.cli.common import EXIT_OK, add_config_args, load_config, print_result, run, tool_parser
+from services.cli.common import (
+    EXIT_OK,
+    add_config_args,
+    load_config,
+    print_result,
+    run,
+    source_revision,
+    tool_parser,
+)
 from services.cli.supervisor import Supervisor
 from services.control.planner import ProposalSampler, schedule
 from services.render.farm import RenderFarm
@@ -132,6 +141,9 @@ def main(argv: list[str], prog: str = "ag bench render") -> int:
     def body() -> int:
         tasks.load_task(args.task)
         result = asyncio.run(_run(args))
+        # what made the figure: the command and the checkout, as every bench names them (docs/results.md)
+        result.update(command="ag bench render " + shlex.join(argv), **source_revision())
+        result["loadavg"] = [round(x, 2) for x in os.getloadavg()]
         print_result(result, args.json)
         return EXIT_OK
 
