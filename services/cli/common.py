@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import shlex
 import subprocess
 import sys
 from collections.abc import Callable, Sequence
@@ -85,6 +87,16 @@ def run(prog: str, body: Callable[[], int]) -> int:
 def print_result(result: dict[str, Any], as_json: bool) -> None:
     """A benchmark's result on stdout: one JSON object (``--json``), or one ``key: value`` line per field."""
     print(json.dumps(result) if as_json else "\n".join(f"{key}: {value}" for key, value in result.items()))
+
+
+def provenance(prog: str, argv: list[str]) -> dict[str, Any]:
+    """What made a result: the command as typed (``prog`` and its arguments) and the checkout it ran on."""
+    return {"command": f"{prog} {shlex.join(argv)}", **source_revision()}
+
+
+def load_average() -> list[float]:
+    """The 1, 5 and 15 minute load averages, as a result records them beside its timings."""
+    return [round(x, 2) for x in os.getloadavg()]
 
 
 def source_revision() -> dict[str, Any]:

@@ -19,13 +19,12 @@ change behaviour (a speed-up) is checked by.
 from __future__ import annotations
 
 import json
-import shlex
 import time
 from pathlib import Path
 from typing import Any
 
 from services.cli import breakdown, report
-from services.cli.common import BENCH_DIR, EXIT_OK, run, source_revision, tool_parser
+from services.cli.common import BENCH_DIR, EXIT_OK, provenance, run, tool_parser
 from services.control.records import EpisodeRecord, decisions
 from services.control.store import EpisodeStore
 from shared.errors import ConfigError
@@ -132,9 +131,8 @@ def main(argv: list[str], prog: str = "ag bench compare") -> int:
         }
         # What made this report: the comparison itself (its command and checkout), and every run's own command and
         # commit, so each figure can be traced to the code that produced it (docs/results.md).
-        provenance = {
-            "command": "ag bench compare " + shlex.join(argv),
-            **source_revision(),
+        made_by = {
+            **provenance("ag bench compare", argv),
             "runs": [
                 {
                     key: d.get(key)
@@ -157,7 +155,7 @@ def main(argv: list[str], prog: str = "ag bench compare") -> int:
                 for d, mine in zip(described, per_run, strict=True)
             ],
         }
-        document = report.write(records, out, run=runs, provenance=provenance)
+        document = report.write(records, out, run=runs, provenance=made_by)
         if len(per_run) > 1:
             compared = {
                 f"run {k + 1} against run 1": same_episodes(per_run[0], later)

@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import os
-import shlex
 import sys
 import tempfile
 from pathlib import Path
@@ -35,10 +34,11 @@ import httpx
 from services.cli.common import (
     EXIT_OK,
     add_config_args,
+    load_average,
     load_config,
     print_result,
+    provenance,
     run,
-    source_revision,
     tool_parser,
 )
 from services.cli.supervisor import Supervisor
@@ -179,8 +179,7 @@ def main(argv: list[str], prog: str = "ag bench episode") -> int:
         tasks.load_task(args.task)
         result = asyncio.run(_measure(args))
         # what made the figure: the command and the checkout, as every bench names them (docs/results.md)
-        result.update(command="ag bench episode " + shlex.join(argv), **source_revision())
-        result["loadavg"] = [round(x, 2) for x in os.getloadavg()]
+        result.update(provenance("ag bench episode", argv), loadavg=load_average())
         print_result(result, args.json)
         return EXIT_OK
 

@@ -15,14 +15,20 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
-import shlex
 import statistics
 import time
 
 import numpy as np
 
-from services.cli.common import EXIT_OK, add_config_args, load_config, run, source_revision, tool_parser
+from services.cli.common import (
+    EXIT_OK,
+    add_config_args,
+    load_average,
+    load_config,
+    provenance,
+    run,
+    tool_parser,
+)
 from services.twin.twin import DigitalTwin
 from shared import tasks
 from shared.errors import AGError
@@ -174,9 +180,8 @@ def _bench(args: argparse.Namespace, argv: list[str]) -> int:
         "outcomes": {s: statuses.count(s) for s in sorted(set(statuses))},
         "validate_ms": round(statistics.median(validate_times), 3) if validate_times else None,
         # what made the figure: the command and the checkout, as every bench names them (docs/results.md)
-        "command": "ag bench filter " + shlex.join(argv),
-        **source_revision(),
-        "loadavg": [round(x, 2) for x in os.getloadavg()],
+        **provenance("ag bench filter", argv),
+        "loadavg": load_average(),
     }
     if args.json:
         print(json.dumps(result_json))

@@ -26,7 +26,6 @@ import argparse
 import asyncio
 import math
 import os
-import shlex
 import statistics
 import sys
 import tempfile
@@ -39,10 +38,11 @@ import numpy as np
 from services.cli.common import (
     EXIT_OK,
     add_config_args,
+    load_average,
     load_config,
     print_result,
+    provenance,
     run,
-    source_revision,
     tool_parser,
 )
 from services.cli.supervisor import Supervisor
@@ -332,8 +332,7 @@ async def _measure(
         oracle_noise=config.evaluators[0].noise,
         oracle_correlation_m=getattr(config.evaluators[0], "correlation_m", None),
         oracle_fresh=getattr(config.evaluators[0], "fresh", None),
-        command="ag bench latency " + shlex.join(args.argv),
-        **source_revision(),
+        **provenance("ag bench latency", args.argv),
         same_decisions=True,  # every step checked above: chosen, active views and scores as the two-round protocol
         steps=len(rows),
         evaluators=len(names),
@@ -343,7 +342,7 @@ async def _measure(
         parallel_over_critical=round(result["parallel_s"] / result["critical_path_s"], 3),
         speedup_over_sequential=round(result["sequential_s"] / result["parallel_s"], 2),
         machine=f"{os.cpu_count()} cores",
-        loadavg=[round(x, 2) for x in os.getloadavg()],
+        loadavg=load_average(),
         per_step=rows,
     )
     return result

@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import asyncio
 import os
-import shlex
 import statistics
 import time
 from collections import defaultdict
@@ -53,8 +52,8 @@ from services.cli.common import (
     add_config_args,
     load_config,
     print_result,
+    provenance,
     run,
-    source_revision,
     tool_parser,
 )
 from services.cli.reference import ReferenceSolver, ScriptFailure
@@ -458,8 +457,7 @@ def main(argv: list[str], prog: str = "ag bench legibility") -> int:
         result["met"] = met
         result["elapsed_s"] = round(time.perf_counter() - started, 1)
         result["machine"] = f"{os.cpu_count()} cores"
-        result["command"] = "ag bench legibility " + shlex.join(argv)
-        result.update(source_revision())
+        result.update(provenance("ag bench legibility", argv))
         print_result(result, args.json)
         return EXIT_OK if met else EXIT_FAILED
 

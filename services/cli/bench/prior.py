@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import shlex
 import statistics
 from typing import Any
 
@@ -31,8 +30,8 @@ from services.cli.common import (
     add_config_args,
     load_config,
     print_result,
+    provenance,
     run,
-    source_revision,
     tool_parser,
 )
 from services.control.planner import DirectionalPrior, ProposalSampler, schedule
@@ -211,8 +210,7 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
         "repeats": args.repeats,
         "best_direction": [round(float(x), 3) for x in best],
         "rules": results,
-        "command": "ag bench prior " + shlex.join(args.argv),
-        **source_revision(),
+        **provenance("ag bench prior", args.argv),
         "machine": f"{os.cpu_count()} cores",
     }
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import os
-import shlex
 import statistics
 import tempfile
 import time
@@ -24,10 +23,11 @@ import numpy as np
 from services.cli.common import (
     EXIT_OK,
     add_config_args,
+    load_average,
     load_config,
     print_result,
+    provenance,
     run,
-    source_revision,
     tool_parser,
 )
 from services.cli.supervisor import Supervisor
@@ -142,8 +142,7 @@ def main(argv: list[str], prog: str = "ag bench render") -> int:
         tasks.load_task(args.task)
         result = asyncio.run(_run(args))
         # what made the figure: the command and the checkout, as every bench names them (docs/results.md)
-        result.update(command="ag bench render " + shlex.join(argv), **source_revision())
-        result["loadavg"] = [round(x, 2) for x in os.getloadavg()]
+        result.update(provenance("ag bench render", argv), loadavg=load_average())
         print_result(result, args.json)
         return EXIT_OK
 

@@ -20,7 +20,6 @@ import argparse
 import math
 import multiprocessing
 import os
-import shlex
 import time
 from typing import Any
 
@@ -30,8 +29,8 @@ from services.cli.common import (
     add_config_args,
     load_config,
     print_result,
+    provenance,
     run,
-    source_revision,
     tool_parser,
 )
 from services.cli.fake_ur import FakeUR
@@ -154,7 +153,7 @@ def main(argv: list[str], prog: str = "ag bench rtde") -> int:
             result = measure(args, executor)
         except SafetyError as exc:
             raise SafetyError(f"the driver failed against the fake controller: {exc.message}") from None
-        result.update(command="ag bench rtde " + shlex.join(argv), **source_revision())
+        result.update(provenance("ag bench rtde", argv))
         print_result(result, args.json)
         met = (
             result["period_p99_ms"] <= PERIOD_P99_TARGET_MS

@@ -26,7 +26,6 @@ import asyncio
 import json
 import os
 import random
-import shlex
 import sys
 import time
 import uuid
@@ -36,7 +35,15 @@ from typing import Any
 
 from services.cli import report
 from services.cli.bench.estimate import describe, estimate
-from services.cli.common import BENCH_DIR, EXIT_OK, add_config_args, run, source_revision, tool_parser
+from services.cli.common import (
+    BENCH_DIR,
+    EXIT_OK,
+    add_config_args,
+    load_average,
+    provenance,
+    run,
+    tool_parser,
+)
 from services.cli.supervisor import Supervisor
 from services.control.episode import EpisodeRunner
 from services.control.records import EpisodeRecord
@@ -154,15 +161,14 @@ async def _run(args: argparse.Namespace, run_id: str, out: Path) -> dict[str, An
     random.Random(args.seed).shuffle(jobs)  # mix tasks over cells: no cell gets all the slow ones
     described = {
         "run": run_id,
-        "command": "ag bench tasks " + shlex.join(args.argv),
-        **source_revision(),
+        **provenance("ag bench tasks", args.argv),
         "config": str(path),
         "setup": args.label or path.stem,
         "episodes": len(jobs),
         "machine": f"{os.cpu_count()} cores",
         "started": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
         # What else the cores did: timings mean little without it (1, 5, 15 minutes).
-        "load_average_start": [round(x, 2) for x in os.getloadavg()],
+        "load_average_start": load_average(),
     }
     services = ("twin", "executor", "evaluator", "fusion") + (() if args.no_render else ("render",))
     if base.resync_enabled:
@@ -218,7 +224,7 @@ async def _run(args: argparse.Namespace, run_id: str, out: Path) -> dict[str, An
         mine = [r.id for r in store.list(limit=10**6) if r.run == run_id]
         records = [store.require(i) for i in mine]
     described["wall_s"] = round(time.monotonic() - began, 1)
-    described["load_average_end"] = [round(x, 2) for x in os.getloadavg()]
+    described["load_average_end"] = load_average()
     document = report.write(records, out, run=described)
     document["out"] = str(out)
     document["episodes"] = len(records)
