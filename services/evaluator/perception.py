@@ -55,7 +55,7 @@ from shared.messages import (
 )
 from shared.settings.evaluator import OracleEvaluatorConfig
 from shared.sim import cell, ur5e
-from shared.sim.shapes import envelope_shape, half_height
+from shared.sim.shapes import envelope_shape, half_height, primitive_distances
 from shared.tasks import TaskSpec, body_pose
 
 RAY_STEP = 0.01  # metres between occlusion samples along a line of sight
@@ -73,17 +73,7 @@ def distances(
     """Signed distance of many points to a body's solid envelope (negative inside): boxes, cylinders, spheres; a
     compound or mesh as the envelope its ``size`` describes."""
     local = (points - position) @ quat_to_matrix(orientation)
-    shape = envelope_shape(body)
-    if shape == "box":
-        q = np.abs(local) - np.asarray(body.size[:3]) / 2
-        outside = np.linalg.norm(np.maximum(q, 0.0), axis=1)
-        return outside + np.minimum(q.max(axis=1), 0.0)
-    if shape == "cylinder":
-        radius, height = body.size[:2]
-        dr = np.hypot(local[:, 0], local[:, 1]) - radius
-        dz = np.abs(local[:, 2]) - height / 2
-        return np.hypot(np.maximum(dr, 0.0), np.maximum(dz, 0.0)) + np.minimum(np.maximum(dr, dz), 0.0)
-    return np.linalg.norm(local, axis=1) - body.size[0]
+    return primitive_distances(envelope_shape(body), body.size, local)
 
 
 def _capsule_distances(a: np.ndarray, b: np.ndarray, points: np.ndarray) -> np.ndarray:

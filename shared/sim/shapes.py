@@ -57,17 +57,18 @@ def signed_distance(
     return _primitive(body.shape, body.size, local)
 
 
-def _primitives(shape: str, size: list[float], local: np.ndarray) -> np.ndarray:
-    """``_primitive`` for many points (n, 3) at once."""
+def primitive_distances(shape: str, size: np.ndarray | list[float], local: np.ndarray) -> np.ndarray:
+    """``_primitive`` for many points at once: ``local`` (..., 3) in the primitive's frame, ``size`` broadcastable to
+    (..., k) (one primitive's size, or one per leading index: a compound's parts)."""
+    size = np.asarray(size, dtype=np.float64)
     if shape == "box":
-        q = np.abs(local) - np.asarray(size) / 2
-        return np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(axis=1), 0.0)
+        q = np.abs(local) - size[..., :3] / 2
+        return np.linalg.norm(np.maximum(q, 0.0), axis=-1) + np.minimum(q.max(axis=-1), 0.0)
     if shape == "cylinder":
-        radius, height = size
-        dr = np.hypot(local[:, 0], local[:, 1]) - radius
-        dz = np.abs(local[:, 2]) - height / 2
+        dr = np.hypot(local[..., 0], local[..., 1]) - size[..., 0]
+        dz = np.abs(local[..., 2]) - size[..., 1] / 2
         return np.hypot(np.maximum(dr, 0.0), np.maximum(dz, 0.0)) + np.minimum(np.maximum(dr, dz), 0.0)
-    return np.linalg.norm(local, axis=1) - size[0]
+    return np.linalg.norm(local, axis=-1) - size[..., 0]
 
 
 class _CompoundParts:
@@ -108,17 +109,7 @@ def _compound_distances(parts: _CompoundParts, local: np.ndarray) -> np.ndarray:
     for shape, positions, rotations, sizes in parts.groups:
         # per part: (local - position) @ rotation, as _part_distance's rotation.T @ (local - position)
         frames = np.einsum("pnj,pjk->pnk", local[None, :, :] - positions[:, None, :], rotations)
-        if shape == "box":
-            q = np.abs(frames) - sizes[:, None, :3] / 2
-            out.append(np.linalg.norm(np.maximum(q, 0.0), axis=2) + np.minimum(q.max(axis=2), 0.0))
-        elif shape == "cylinder":
-            dr = np.hypot(frames[..., 0], frames[..., 1]) - sizes[:, None, 0]
-            dz = np.abs(frames[..., 2]) - sizes[:, None, 1] / 2
-            out.append(
-                np.hypot(np.maximum(dr, 0.0), np.maximum(dz, 0.0)) + np.minimum(np.maximum(dr, dz), 0.0)
-            )
-        else:
-            out.append(np.linalg.norm(frames, axis=2) - sizes[:, None, 0])
+        out.append(primitive_distances(shape, sizes[:, None, :], frames))
     return np.concatenate(out, axis=0)
 
 
@@ -132,7 +123,7 @@ def signed_distances(
     if body.shape == "mesh":
         mesh = body.mesh_spec()
         return np.array([mesh_signed_distance(mesh, point) for point in local])
-    return _primitives(body.shape, body.size, local)
+    return primitive_distances(body.shape, body.size, local)
 
 
 def solid_parts(body: BodySpec) -> list[PartSpec]:
