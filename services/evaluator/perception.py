@@ -176,14 +176,6 @@ class Occluders:
         return blocked.any(axis=1)
 
 
-def hidden(
-    eye: np.ndarray, points: np.ndarray, scene: SceneSpec, state: TwinState, exclude: set[str]
-) -> np.ndarray:
-    """Per point, whether its line of sight from ``eye`` passes through a body (other than ``exclude``) or the arm
-    (``Occluders.hidden``)."""
-    return Occluders.of(scene, state).hidden(eye, points, exclude)
-
-
 def _inside_body(
     body: BodySpec, position: np.ndarray, orientation: np.ndarray, points: np.ndarray
 ) -> np.ndarray:
