@@ -116,6 +116,23 @@ def decisions(steps: list[StepRecord]) -> list[dict[str, Any]]:
     return rows
 
 
+def first_difference(
+    first: list[StepRecord],
+    second: list[StepRecord],
+    names: tuple[str, str] = ("in the first", "in the second"),
+) -> str | None:
+    """Where two runs' decisions (``decisions``) first differ, in words (the step and the fields that differ); None
+    where they are the same. ``names`` say which run is which when only their counts differ."""
+    ours, theirs = decisions(first), decisions(second)
+    for mine, other in zip(ours, theirs, strict=False):
+        if mine != other:
+            fields = [k for k in mine if mine[k] != other.get(k)]
+            return f"step {mine['step']}: {', '.join(fields)}"
+    if len(ours) != len(theirs):
+        return f"{len(ours)} decisions {names[0]}, {len(theirs)} {names[1]}"
+    return None
+
+
 def _without_timing(execution: dict[str, Any] | None) -> dict[str, Any] | None:
     """The execution record as a decision: the re-registration a missed grasp's let-go ran is kept for what it
     corrected and whether it halted, not for its times and the twin's version numbers."""

@@ -12,7 +12,7 @@ project's defaults. The report (``report.md``, ``results.json``, plots) goes to 
 
 Each later run's seeded episodes are matched with the first run's (task, variant, evaluators, seed): the report says
 how many ended the same way in the same number of steps and how many made the same decision at every step
-(``records.decisions``), and names each that differs and its first differing step: what a change that must not
+(``records.decisions``), and names each that differs and where its decisions first differ: what a change that must not
 change behaviour (a speed-up) is checked by.
 """
 
@@ -25,7 +25,7 @@ from typing import Any
 
 from services.cli import breakdown, report
 from services.cli.common import BENCH_DIR, EXIT_OK, provenance, run, tool_parser
-from services.control.records import EpisodeRecord, decisions
+from services.control.records import EpisodeRecord, first_difference
 from services.control.store import EpisodeStore
 from shared.errors import ConfigError
 
@@ -72,24 +72,18 @@ def _episode_key(record: EpisodeRecord) -> tuple[str, str, str, int]:
 
 def same_episodes(first: list[EpisodeRecord], later: list[EpisodeRecord]) -> dict[str, Any]:
     """The seeded episodes two runs share: how many ended alike (status and steps) and decided alike at every step,
-    and each that did not, with its first differing decision (None: the decisions agree, the ending does not)."""
+    and each that did not, with where its decisions first differ (``records.first_difference``; None: the decisions
+    agree, the ending does not)."""
     mine = {_episode_key(r): r for r in first}
     matched = [(mine[_episode_key(r)], r) for r in later if _episode_key(r) in mine]
     differing = []
     same_outcome = same_decisions = 0
     for a, b in matched:
         outcome = (a.status, len(a.steps)) == (b.status, len(b.steps))
-        da, db = decisions(a.steps), decisions(b.steps)
+        difference = first_difference(a.steps, b.steps)
         same_outcome += outcome
-        same_decisions += da == db
-        if da != db or not outcome:
-            first_step = (
-                None
-                if da == db
-                else next(
-                    (i for i, (x, y) in enumerate(zip(da, db, strict=False)) if x != y), min(len(da), len(db))
-                )
-            )
+        same_decisions += difference is None
+        if difference is not None or not outcome:
             differing.append(
                 {
                     "episode": "/".join(str(part) for part in _episode_key(a)),
@@ -97,7 +91,7 @@ def same_episodes(first: list[EpisodeRecord], later: list[EpisodeRecord]) -> dic
                         f"{a.status} in {len(a.steps)} steps",
                         f"{b.status} in {len(b.steps)} steps",
                     ],
-                    "first_differing_decision": first_step,
+                    "first_difference": difference,
                 }
             )
     return {
@@ -187,7 +181,7 @@ def _same_episodes_markdown(compared: dict[str, dict[str, Any]]) -> str:
     for name, c in compared.items():
         for d in c["differing"]:
             lines.append(
-                f"- {name}: {d['episode']} ({d['outcomes'][0]} / {d['outcomes'][1]}), first differing decision "
-                f"{d['first_differing_decision']}"
+                f"- {name}: {d['episode']} ({d['outcomes'][0]} / {d['outcomes'][1]}), decisions first differ: "
+                f"{d['first_difference']}"
             )
     return "\n".join(lines) + "\n"

@@ -42,7 +42,7 @@ from services.cli.common import (
     tool_parser,
 )
 from services.cli.supervisor import Supervisor
-from services.control.records import EpisodeRecord, StepRecord, decisions
+from services.control.records import EpisodeRecord, StepRecord, first_difference
 from services.control.store import EpisodeStore
 from shared import tasks
 from shared.bus import free_tcp_port
@@ -103,19 +103,6 @@ async def _episode(args: argparse.Namespace, folder: Path, plan_ahead: bool) -> 
     return record, last - first
 
 
-def first_difference(serial: list[StepRecord], pipelined: list[StepRecord]) -> str | None:
-    """Where the two runs' decisions (``records.decisions``: every step's state, proposals, choice, validation,
-    execution and re-registration) first differ, in words; None where they are the same."""
-    ours, theirs = decisions(serial), decisions(pipelined)
-    for mine, other in zip(ours, theirs, strict=False):
-        if mine != other:
-            fields = [k for k in mine if mine[k] != other.get(k)]
-            return f"step {mine['step']}: {', '.join(fields)}"
-    if len(ours) != len(theirs):
-        return f"{len(ours)} decisions serially, {len(theirs)} planned ahead"
-    return None
-
-
 def _plan_execute_s(steps: list[StepRecord], serial: bool) -> list[tuple[float, float]]:
     """(plan, execute) seconds per counted step: plan is the step's own time without its wait for the robot (and,
     serially, without its own execution)."""
@@ -138,7 +125,7 @@ async def _measure(args: argparse.Namespace) -> dict[str, Any]:
     rows = _plan_execute_s(pipelined.steps, serial=False)
     bound_s = sum(max(plan, execute) for plan, execute in rows)
     counted = [s for s in pipelined.steps if not s.outcome.startswith("discarded")]
-    difference = first_difference(serial.steps, pipelined.steps)
+    difference = first_difference(serial.steps, pipelined.steps, ("serially", "planned ahead"))
     return {
         "serial_s": round(serial_s, 2),
         "pipelined_s": round(pipelined_s, 2),
