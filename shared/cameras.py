@@ -79,9 +79,35 @@ class Camera:
         projection[3, 2] = -1.0
         self.view = view
         self.projection = projection
+        self.focal_px = height / (2 * math.tan(math.radians(spec.fov_deg) / 2))  # pixels per unit of x/depth
         # PyBullet takes column-major 16-tuples.
         self.view_list = [float(x) for x in view.T.reshape(-1)]
         self.projection_list = [float(x) for x in projection.T.reshape(-1)]
+
+    def crop(self, x0: float, y0: float, crop_width: float, width: int, height: int) -> Camera:
+        """The same camera looking at a part of its image: the pixel rectangle from (``x0``, ``y0``),
+        ``crop_width`` wide and as tall as the aspect of ``width`` x ``height`` makes it, drawn at that size.
+
+        The eye and the line of sight stay; only the projection changes (an off-centre frustum), so every point
+        lands where it lands in this camera's image, magnified by ``width / crop_width`` and shifted: a crop of a
+        sharper render of the same view (what ``shared.inset`` draws as a detail).
+        """
+        crop_height = crop_width * height / width
+        scale_x, scale_y = crop_width / self.width, crop_height / self.height
+        centre_x = (2 * x0 + crop_width) / self.width - 1.0
+        centre_y = 1.0 - (2 * y0 + crop_height) / self.height
+        cropped = Camera.__new__(Camera)
+        cropped.spec, cropped.width, cropped.height, cropped.view = self.spec, width, height, self.view
+        projection = self.projection.copy()
+        projection[0, 0] = self.projection[0, 0] / scale_x
+        projection[0, 2] = (self.projection[0, 2] + centre_x) / scale_x
+        projection[1, 1] = self.projection[1, 1] / scale_y
+        projection[1, 2] = (self.projection[1, 2] + centre_y) / scale_y
+        cropped.projection = projection
+        cropped.focal_px = self.focal_px * width / crop_width
+        cropped.view_list = self.view_list
+        cropped.projection_list = [float(x) for x in projection.T.reshape(-1)]
+        return cropped
 
     def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pixel coordinates (n, 2) of world points (n, 3), and their camera depth (n,) (positive in front)."""

@@ -24,6 +24,10 @@ import numpy as np
 
 from shared.cameras import Camera, ViewSpec
 from shared.errors import ConfigError
+from shared.geometry import quat_to_matrix
+from shared.scene import BodySpec, SceneSpec
+from shared.sim import cell, ur5e
+from shared.sim.shapes import envelope_shape
 
 FIXTURES = ("table", "pedestal")  # what every scene has: the cell, not the task
 WORKSPACE_MARGIN = 0.03  # metres around the task's bodies and the TCP
@@ -44,6 +48,41 @@ def workspace_box(
     hi = hi + WORKSPACE_MARGIN
     lo[2] = max(lo[2], table_top)  # the table itself is not work
     return lo, hi
+
+
+def body_box(body: BodySpec, position: np.ndarray, orientation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The axis-aligned box around a body's solid envelope at a pose (a compound's or a mesh's ``size``): what the
+    workspace is made of, computed from the scene alone so that the render farm and the oracle frame alike."""
+    rotation = quat_to_matrix(orientation)
+    shape = envelope_shape(body)
+    if shape == "box":
+        half = np.abs(rotation) @ (np.asarray(body.size[:3], dtype=np.float64) / 2)
+    elif shape == "cylinder":
+        radius, axis = body.size[0], rotation[:, 2]
+        half = np.abs(axis) * body.size[1] / 2 + radius * np.sqrt(np.clip(1.0 - axis**2, 0.0, 1.0))
+    else:
+        half = np.full(3, float(body.size[0]))
+    centre = np.asarray(position, dtype=np.float64)
+    return centre - half, centre + half
+
+
+def scene_workspace(scene: SceneSpec) -> tuple[np.ndarray, np.ndarray]:
+    """The episode's workspace: the task's bodies as the scene was reset and the TCP of its start joints
+    (``workspace_box``); a scene with no task bodies makes the whole table the work."""
+    kinematics = ur5e.UR5eKinematics(cell.ROBOT_BASE, cell.ROBOT_BASE_YAW)
+    tcp = kinematics.tcp_pose(np.asarray(scene.robot_joints, dtype=np.float64))[0]
+    boxes = [
+        body_box(b, np.array(b.pose.position), np.array(b.pose.orientation))
+        for b in scene.bodies
+        if b.name not in FIXTURES
+    ]
+    if not boxes:
+        boxes = [
+            body_box(b, np.array(b.pose.position), np.array(b.pose.orientation))
+            for b in scene.bodies
+            if b.name == "table"
+        ]
+    return workspace_box(boxes, tcp, cell.TABLE_HEIGHT)
 
 
 def corners(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

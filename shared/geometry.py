@@ -6,7 +6,6 @@ waypoints and orientations a candidate is filtered, drawn, validated and execute
 
 from __future__ import annotations
 
-import itertools
 import math
 from collections.abc import Sequence
 
@@ -215,12 +214,17 @@ def rigid_transfer(world_object_target: ArrayLike, object_in_ee: ArrayLike) -> n
 
 
 def densify(points: np.ndarray, spacing: float) -> np.ndarray:
-    """The polyline through ``points`` resampled so that consecutive points are at most ``spacing`` apart."""
-    out = [points[0]]
-    for a, b in itertools.pairwise(points):
-        count = max(1, math.ceil(float(np.linalg.norm(b - a)) / spacing))
-        out.extend(a + (b - a) * (k / count) for k in range(1, count + 1))
-    return np.array(out)
+    """The polyline through ``points`` resampled so that consecutive points are at most ``spacing`` apart: every
+    original point kept, each gap cut into equal pieces (vectorised: it runs for every path of every view)."""
+    points = np.asarray(points, dtype=np.float64)
+    if len(points) < 2:
+        return points.copy()
+    gaps = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    counts = np.maximum(1, np.ceil(gaps / spacing).astype(np.int64))
+    piece = np.repeat(np.arange(len(gaps)), counts)
+    k = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts) + 1
+    a, b = points[piece], points[piece + 1]
+    return np.vstack([points[:1], a + (b - a) * (k / counts[piece])[:, None]])
 
 
 def path_length(points: np.ndarray) -> float:

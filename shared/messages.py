@@ -8,14 +8,14 @@ planning step; an id's colour comes from ``shared.palette`` so that it is the sa
 
 from __future__ import annotations
 
-import re
-from typing import Annotated, Any, Literal, get_args
+from typing import Any, Literal, get_args
 
 import numpy as np
-from pydantic import AfterValidator, Field, field_validator, model_validator
+from pydantic import Field, field_validator, model_validator
 
 from shared.codec import Message, NDArray, shaped
 from shared.errors import MessageError
+from shared.inset import InsetSpec
 
 # The scene model (shared/scene.py), re-exported: the wire messages carry it, and its users import it from here.
 from shared.scene import MAX_PARTS as MAX_PARTS
@@ -34,42 +34,18 @@ from shared.scene import Shape as Shape
 from shared.scene import TwinState as TwinState
 from shared.scene import Vec3 as Vec3
 
+# The variants and prompt kinds (shared/variants.py), re-exported: requests name them.
+from shared.variants import POLICY_NAME as POLICY_NAME
+from shared.variants import POLICY_PREFIX as POLICY_PREFIX
+from shared.variants import PROMPT_KINDS as PROMPT_KINDS
+from shared.variants import VARIANTS as VARIANTS
+from shared.variants import MethodVariant as MethodVariant
+from shared.variants import PromptKind as PromptKind
+from shared.variants import Variant as Variant
+from shared.variants import policy_name as policy_name
+from shared.variants import prompt_for as prompt_for
+
 Gripper = Literal["open", "close", "none"]
-# The method (full) and its ablations (paper Table II), and the PIVOT-style baseline (docs/architecture.md,
-# "Variants").
-MethodVariant = Literal["full", "svt", "mvecw", "vgtg", "rcrm", "pivot"]
-VARIANTS: tuple[str, ...] = get_args(MethodVariant)
-# An external VLA policy configured under ``[[policies]]`` runs as the variant ``policy:<name>`` (paper Table I's
-# other rows: pi0, pi0.5, OpenVLA over their authors' servers); its actions pass the same filter, gate and grants.
-POLICY_PREFIX = "policy:"
-POLICY_NAME = r"[a-z0-9][a-z0-9_-]{0,47}"
-_POLICY_VARIANT = re.compile(rf"^{re.escape(POLICY_PREFIX)}{POLICY_NAME}$")
-
-
-def _check_variant(value: str) -> str:
-    if value in VARIANTS or _POLICY_VARIANT.match(value):
-        return value
-    raise ValueError(
-        f"{value!r} is not a variant: one of {', '.join(VARIANTS)}, or policy:<configured policy name>"
-    )
-
-
-def policy_name(variant: str) -> str | None:
-    """The policy a ``policy:<name>`` variant runs, or None for the method and its ablations."""
-    return variant[len(POLICY_PREFIX) :] if variant.startswith(POLICY_PREFIX) else None
-
-
-Variant = Annotated[
-    str,
-    AfterValidator(_check_variant),
-    Field(
-        json_schema_extra={"pattern": rf"^({'|'.join(VARIANTS)}|{re.escape(POLICY_PREFIX)}{POLICY_NAME})$"},
-        description=f"{', '.join(VARIANTS)}, or policy:<name> of a configured [[policies]] entry",
-    ),
-]
-# The prompt an evaluator is asked: four criteria (the method), one holistic score (AG-SVT), ranked picks (PIVOT).
-PromptKind = Literal["structured", "holistic", "pivot"]
-PROMPT_KINDS: tuple[str, ...] = get_args(PromptKind)
 # The four criteria in the paper's order (``CandidateScores`` fields), and the paper's weights in that order (§III-B).
 CRITERIA = ("safety", "alignment", "efficiency", "plausibility")
 PAPER_WEIGHTS = (0.25, 0.35, 0.20, 0.20)
@@ -87,15 +63,6 @@ def check_weights(weights: tuple[float, ...] | list[float] | np.ndarray) -> np.n
 EpisodeStatus = Literal["pending", "running", "completed", "succeeded", "failed", "aborted", "interrupted"]
 # Who judged an episode's outcome: the simulated world, only the twin's simulation, or a person.
 JudgedBy = Literal["world", "twin", "operator"]
-
-
-def prompt_for(variant: str) -> PromptKind:
-    """The prompt a variant asks its evaluators: AG-SVT the holistic score, the PIVOT baseline its picks."""
-    if variant == "svt":
-        return "holistic"
-    if variant == "pivot":
-        return "pivot"
-    return "structured"
 
 
 # --------------------------------------------------------------------------------------------------- common
@@ -329,6 +296,7 @@ class RenderRequest(Message):
     # Bodies whose RGB axis triads are drawn. Only the bodies' own axes: a target orientation is never drawn (it
     # would hand the evaluator the relation it is asked to judge).
     axes: list[str] = Field(default_factory=list)
+    inset: InsetSpec | None = None  # the detail inset around the gripper (shared/inset.py); None: none drawn
 
 
 class ViewImage(Message):
@@ -396,6 +364,7 @@ class AssessRequest(Message):
     # Empty when fusion runs with rendering off ([fusion] render = false): only the oracle answers without images.
     images: list[bytes] = Field(default_factory=list)
     seed: int = 0
+    inset: bool = False  # the views carry a detail inset where it helps (shared/inset.py): the prompt says so
 
     @model_validator(mode="after")
     def _candidates(self) -> AssessRequest:

@@ -346,3 +346,22 @@ def twin_after(task: str, seed: int, stages: int) -> DigitalTwin:
     for index, stage in enumerate(twin.task.stages[:stages]):
         getattr(solver, f"_{stage.kind}")(index, stage)
     return twin
+
+
+@pytest.fixture(scope="module")
+def sponge() -> Any:
+    """The sponge-stacking scene as reset, in a render mirror: (mirror, scene, state)."""
+    from services.render.renderer import SceneMirror
+    from shared.sim.world import World
+
+    scene = tasks.load_task("sponge_stacking").reset(0)
+    mirror = SceneMirror("tiny")
+    mirror.load(scene)
+    source = World(scene, gravity=False)
+    try:
+        state = source.snapshot("e", 1)
+    finally:
+        source.close()
+    mirror.apply(state)
+    yield mirror, scene, state
+    mirror.close()

@@ -24,7 +24,7 @@ from .conftest import subprocess_env
 from .test_evaluator_openai import KEY_ENV, ChatServer, Reply, evaluator
 
 AG = [sys.executable, "-m", "services.cli"]
-ACTIVE_TEMPLATE = PROJECT_ROOT / "configs" / "prompts" / "structured-v3.toml"
+ACTIVE_TEMPLATE = PROJECT_ROOT / "configs" / "prompts" / "structured-v4.toml"
 NOISY = 'evaluators=[{name = "oracle", provider = "oracle", seed = 3, noise = 0.8}]'
 # Three oracles perceiving with independent noise: their scores disagree, so σ_v > 0 (paper Eq. 7) in every view.
 TRIO = (
@@ -261,8 +261,8 @@ async def test_refinement_fits_weights_and_a_meta_evaluator_writes_a_new_templat
     written = write_outputs(tmp_path / "refined", fitted, "test", revised)
     weights = tomllib.loads(written[0].read_text())
     assert weights["weights"] == fitted["weights"]
-    new = prompts.load_template(tmp_path / "refined", "structured-v3-refined-test", "structured")
-    assert "calibrated" in new.system.template and new.version == "structured-v3-refined-test"
+    new = prompts.load_template(tmp_path / "refined", "structured-v4-refined-test", "structured")
+    assert "calibrated" in new.system.template and new.version == "structured-v4-refined-test"
     # The active prompt and weights are untouched.
     assert "calibrated" not in ACTIVE_TEMPLATE.read_text()
 

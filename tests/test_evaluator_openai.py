@@ -241,7 +241,7 @@ async def test_the_worker_sends_images_and_a_strict_schema_and_returns_validated
     assert candidate["properties"]["safety"] == {"type": "integer", "minimum": 1, "maximum": 10}
 
     assert reply.provider == "openai" and reply.model == "test-vlm"
-    assert reply.template_version == "structured-v3" and not reply.cached
+    assert reply.template_version == "structured-v4" and not reply.cached
     assert [v.view for v in reply.views] == [1, 4, 7] and all(v.valid for v in reply.views)
     assert [s.id for s in reply.views[0].scores] == [1, 2, 3]
     assert reply.views[0].scores[1].alignment == 8 and reply.views[1].clarity == 9
@@ -475,11 +475,11 @@ async def test_holistic_and_pivot_prompts_use_their_own_templates_and_schemas(
     schema = server.seen[0].body["response_format"]["json_schema"]["schema"]
     candidate = schema["properties"]["views"]["items"]["properties"]["candidates"]["items"]
     assert list(candidate["properties"]) == ["id", "score"]
-    assert holistic.template_version == "holistic-v3"
+    assert holistic.template_version == "holistic-v4"
     assert all(len(set(s.as_vector())) == 1 for s in holistic.views[0].scores)
     picks = server.seen[1].body["response_format"]["json_schema"]["schema"]["properties"]["views"]["items"]
     assert picks["properties"]["picks"]["maxItems"] == 3
-    assert pivot.template_version == "pivot-v3" and pivot.views[0].picks == [1]
+    assert pivot.template_version == "pivot-v4" and pivot.views[0].picks == [1]
 
 
 async def test_replay_answers_only_from_the_cache_and_fails_clearly_on_a_miss(

@@ -8,7 +8,6 @@ import json
 import math
 
 import numpy as np
-import pytest
 
 from services.cli.bench import legibility as bench
 from services.render.labels import LabelRequest, Marker, colliding_pairs, place_labels
@@ -30,22 +29,6 @@ PAPER = PROJECT_ROOT / "configs" / "views-paper.toml"
 
 def _segment(cid: int, start, end, n: int = 12) -> Segment:
     return Segment(id=cid, waypoints=np.linspace(start, end, n), orientations=np.tile([1.0, 0, 0, 0], (n, 1)))
-
-
-@pytest.fixture(scope="module")
-def sponge():
-    """The sponge-stacking scene as reset, in a render mirror."""
-    scene = tasks.load_task("sponge_stacking").reset(0)
-    mirror = SceneMirror("tiny")
-    mirror.load(scene)
-    source = World(scene, gravity=False)
-    try:
-        state = source.snapshot("e", 1)
-    finally:
-        source.close()
-    mirror.apply(state)
-    yield mirror, scene, state
-    mirror.close()
 
 
 def _fan(state, count: int, length: float) -> list[Segment]:

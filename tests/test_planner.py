@@ -258,13 +258,15 @@ def test_every_departure_is_an_option_whose_paper_setting_is_the_paper_preset():
         assert getattr(paper.planner, option) == _literal(literal), option
         assert getattr(paper.planner, option) != getattr(default.planner, option), option
     # The preset changes nothing but the departures: every other key is the default's, except the paper's serial,
-    # never re-registering loop that ends on the completion signal (outside [planner]: the control README's
-    # second table).
+    # never re-registering loop that ends on the completion signal, and its views without a detail inset (outside
+    # [planner]: the control README's second table).
     control = ("plan_ahead", "confirm_completion", "stage_regression")
     assert not paper.twin.resync and not any(getattr(paper.control, k) for k in control)
     assert default.resync_enabled and all(getattr(default.control, k) for k in control)
     others = paper.model_dump(exclude={"planner"})
     others["twin"]["resync"] = default.twin.resync
+    assert default.render.inset.enabled and not paper.render.inset.enabled  # the paper draws no inset
+    others["render"]["inset"]["enabled"] = default.render.inset.enabled
     for key in control:
         others["control"][key] = getattr(default.control, key)
     assert others == default.model_dump(exclude={"planner"})

@@ -245,7 +245,7 @@ def test_no_image_carries_the_goal_orientation():
     from shared.settings.twin import TwinConfig
 
     # What a render request can carry: no field for a target orientation.
-    assert set(RenderRequest.model_fields) == {"episode_id", "version", "views", "segments", "width", "height", "marks", "axes"}  # fmt: skip
+    assert set(RenderRequest.model_fields) == {"episode_id", "version", "views", "segments", "width", "height", "marks", "axes", "inset"}  # fmt: skip
     assert not {name for name in DecideRequest.model_fields if "goal" in name or "target" in name}
     base = tasks.load_task("sponge_stacking")
     stages = [s.model_copy() for s in base.stages]

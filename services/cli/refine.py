@@ -1,6 +1,6 @@
 """``ag refine``: offline prompt refinement from the execution logs (paper Appendix C). Never changes what runs.
 
-    ag refine [--store PATH] [--episodes ID,...] [--meta-evaluator NAME] [--template structured-v3] [--out DIR]
+    ag refine [--store PATH] [--episodes ID,...] [--meta-evaluator NAME] [--template structured-v4] [--out DIR]
 
 Only executed trajectories supply outcomes: every step whose segment was validated and executed contributes the
 criterion scores of the candidate it executed (averaged over the active views and evaluators that answered) and its
@@ -254,7 +254,7 @@ def main(argv: list[str], prog: str = "ag refine") -> int:
     parser.add_argument(
         "--meta-evaluator", help="a configured OpenAI-compatible evaluator asked for revised wording"
     )
-    parser.add_argument("--template", default="structured-v3", help="the prompt template to revise")
+    parser.add_argument("--template", default="structured-v4", help="the prompt template to revise")
     parser.add_argument(
         "--out", default=str(PROJECT_ROOT / "configs" / "refined"), help="where the new files go"
     )

@@ -87,7 +87,8 @@ def render_scene(config: ProjectConfig) -> Scene:
         specs = load_views(resolve_path(config.render.views_file))
         active = [v for v in config.fusion.initial_views if v in specs][: config.fusion.active_views]
         width, height, marks = config.render.width, config.render.height, config.render.marks
-        views = {v: mirror.render(specs[v], width, height, segments, marks, []) for v in active}
+        inset = config.render.inset.requested()
+        views = {v: mirror.render(specs[v], width, height, segments, marks, [], inset=inset) for v in active}
     finally:
         mirror.close()
         twin.close()

@@ -224,8 +224,7 @@ def foreshortened_many(camera: Camera, starts: np.ndarray, ends: np.ndarray) -> 
     lengths = np.linalg.norm(ends - starts, axis=1)
     pixels, depth = camera.project(np.vstack([starts, ends]))
     depth = depth.reshape(2, n)
-    focal = camera.height / (2 * math.tan(math.radians(camera.spec.fov_deg) / 2))
-    expected = focal * lengths / np.maximum(depth.mean(axis=0), 1e-12)
+    expected = camera.focal_px * lengths / np.maximum(depth.mean(axis=0), 1e-12)
     drawn = np.linalg.norm(pixels[n:] - pixels[:n], axis=1)
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.clip(drawn / expected, 0.0, 1.0)

@@ -12,7 +12,9 @@ Placeholders (``string.Template``: ``$name``): ``$instruction``, ``$task``, ``$s
 when none are drawn), ``$relation`` (the orientation question of an orientation-sensitive stage, with its
 vocabulary; empty otherwise), ``$precondition`` (from the second stage on: the earlier stages, and whether one's
 result no longer holds, answered as ``back_to_stage``; empty in the first stage; a template without it is not asked,
-as the v2 templates are not), ``$format`` (the answer's JSON form, generated here), ``$errors`` (``reask`` only).
+as the v2 templates are not), ``$inset`` (what the framed detail inset of a view shows, when the views carry one
+(``AssessRequest.inset``); empty otherwise; a v3 template cannot describe the inset, so an evaluator whose templates
+lack it refuses to start while ``[render.inset]`` is on), ``$format`` (the answer's JSON form, generated here), ``$errors`` (``reask`` only).
 
 The schema is built here, not in the file: it depends on the request's views and candidate ids (enums), and strict
 structured output needs every property required, ``additionalProperties: false`` and per-candidate scores as an
@@ -59,8 +61,16 @@ PLACEHOLDERS = {
     "marks",
     "relation",
     "precondition",
+    "inset",
 }
 TILT_RANGE = (0, 180)  # degrees from upright a tilt relation may name
+# What ``$inset`` says when the views carry the detail inset (shared/inset.py, services/render/overlay.py): it
+# follows the sentence that describes the drawing, so without an inset a v4 template reads as v3 word for word.
+INSET_TEXT = (
+    ' A view may also carry a framed inset in one corner, captioned "detail xN": the region around the gripper '
+    "seen through the same camera N times closer, with a scale bar; it shows the same candidates in the same "
+    "colours, labelled with the same ids where they end inside it."
+)
 
 
 @dataclass(frozen=True)
@@ -72,6 +82,11 @@ class Template:
     assess: string.Template
     reask: string.Template
     path: Path
+
+    @property
+    def describes_inset(self) -> bool:
+        """Whether this template says what the detail inset shows (``$inset``): it must, when one is drawn."""
+        return any("inset" in part.get_identifiers() for part in (self.view, self.assess))
 
     @property
     def precondition(self) -> bool:
@@ -356,6 +371,7 @@ def render(template: Template, request: AssessRequest, bounds: bool = True) -> R
         "marks": marks_text(request),
         "relation": relation_text(request),
         "precondition": precondition_text(request, earlier),
+        "inset": INSET_TEXT if request.inset else "",
     }
     # A one-view layout (AG-MVECW, the PIVOT-style baseline) is that view with a banner and legend: the single-view
     # wording fits it, "1 views side by side" does not.

@@ -44,6 +44,14 @@ class EvaluatorService(Service):
             )
         elif isinstance(self.spec, OpenAIEvaluatorConfig):
             self.provider = OpenAIProvider(self.spec)
+            if config.render.inset.enabled:
+                mute = [t for t in self.provider.templates.values() if not t.describes_inset]
+                if mute:
+                    raise ConfigError(
+                        f"evaluator {instance}: [render.inset] is on but {mute[0].path} has no $inset: the model "
+                        "would see an inset its prompt never names (use a v4 template, or [render.inset] "
+                        "enabled = false)"
+                    )
         else:  # the config union admits nothing else; this guards a future provider added to it only
             raise ConfigError(f"evaluator {instance}: provider {self.spec.provider!r} has no implementation")
         self.calls = 0

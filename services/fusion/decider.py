@@ -88,9 +88,10 @@ class _Ledger:
 
 
 def _question(
-    request: DecideRequest, kind: str, prompt: str, views: list[int], image: bytes
+    request: DecideRequest, kind: str, prompt: str, views: list[int], image: bytes, inset: bool
 ) -> AssessRequest:
-    """One evaluator question of this step: a single view (``view``) or the active-view layout (``assess``)."""
+    """One evaluator question of this step: a single view (``view``) or the active-view layout (``assess``);
+    ``inset``: its images were drawn with the detail inset."""
     return AssessRequest(
         episode_id=request.episode_id,
         step=request.step,
@@ -102,14 +103,18 @@ def _question(
         views=views,
         images=[image] if image else [],
         seed=request.seed,
+        inset=inset and bool(image),
     )
 
 
 class Decider:
     """One decision step, every render and evaluator call of a round issued at once."""
 
-    def __init__(self, config: FusionConfig, views: list[int], render: RenderFn, ask: AskFn) -> None:
+    def __init__(
+        self, config: FusionConfig, views: list[int], render: RenderFn, ask: AskFn, inset: bool = False
+    ) -> None:
         self.config = config
+        self.inset = inset  # the renders carry the detail inset ([render.inset]): every question says so
         self.views = sorted(views)
         self.weights = check_weights(config.weights)
         self._render = render
@@ -229,7 +234,7 @@ class Decider:
                 lambda: encode_png(compose_layout([decoded[v] for v in views], views, ids))
             )
         ledger = _Ledger(request.evaluators)
-        question = _question(request, "assess", prompt, views, layout_png)
+        question = _question(request, "assess", prompt, views, layout_png, self.inset)
         return await self._ask_all(request.evaluators, question, ledger), ledger, layout_png
 
     # ---------------------------------------------------------------------------------------- completion
@@ -321,7 +326,9 @@ class Decider:
             *(
                 self._ask_all(
                     request.evaluators,
-                    _question(request, "view", prompt, [v], images[v].png if v in images else b""),
+                    _question(
+                        request, "view", prompt, [v], images[v].png if v in images else b"", self.inset
+                    ),
                     ledger,
                 )
                 for v in views

@@ -35,7 +35,9 @@ class FusionService(Service):
         self.view_ids = sorted(load_views(resolve_path(config.render.views_file)))
         self.evaluator_timeouts = {e.name: e.timeout_s for e in config.evaluators}
         self.farm = RenderFarm(bus, config.render, self.config.render_retries)
-        self.decider = Decider(self.config, self.view_ids, self.render, self.ask)
+        self.decider = Decider(
+            self.config, self.view_ids, self.render, self.ask, inset=self.render_config.inset.enabled
+        )
         self.decisions = 0
         self.confirmations = 0
 
@@ -98,6 +100,7 @@ class FusionService(Service):
             height=self.render_config.height,
             marks=self.render_config.marks,
             axes=request.axes,
+            inset=self.render_config.inset.requested(),
         )
         return await self.farm.render(template, views)
 

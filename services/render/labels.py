@@ -6,6 +6,11 @@ stays inside the frame, intersects no label placed before it and covers no marke
 ring, every Set-of-Mark anchor, its own marker included). Among free spots, one that covers fewer drawn path pixels
 wins over a nearer one that hides a path. A label pushed away from its anchor gets a leader line.
 
+A candidate's label is placed outward: its request carries the direction its path arrives in at the anchor and the
+path's own pixels. Spots ahead of the path (beyond the endpoint, along that direction) cost less than spots beside or
+behind it (``ANGLE_WEIGHT``), and no spot may cover its own line (``OWN_CLEARANCE`` around every pixel of it): a
+label never hides the direction it names.
+
 When no spot around the anchor is free, the whole frame is searched; only a frame too small for all labels leaves a
 label where it overlaps least, and ``Placement.clear`` says so (the legibility benchmark counts it, it is never
 hidden). Placement is deterministic: the same anchors, sizes and ink give the same boxes.
@@ -14,10 +19,12 @@ hidden). Placement is deterministic: the same anchors, sizes and ink give the sa
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+
+from shared.geometry import densify
 
 GAP = 2  # pixels kept between a label's box and any other label or marker
 # Distances (pixels, from the anchor's marker edge to the label box) tried in turn; past the first two rings a
@@ -26,6 +33,13 @@ RINGS = (3, 10, 20, 32, 46, 62, 82, 106, 136, 172)
 DIRECTIONS = 16
 LEADER_FROM = 9  # a label whose box is farther than this from its marker's edge gets a leader line
 INK_WEIGHT = 60.0  # cost of covering a whole box of path pixels, in pixels of distance
+# Cost of a spot opposite the path's direction (behind the endpoint, over its own line), in pixels of distance; a
+# spot beside it costs half. A label ahead one ring out beats one behind at the nearest ring.
+ANGLE_WEIGHT = 24.0
+OWN_CLEARANCE = (
+    5  # pixels: half the outlined path's width and a pixel: no label box comes this close to its line
+)
+OWN_SPACING = 2.0  # pixels between the samples of a label's own line
 
 
 @dataclass(frozen=True)
@@ -72,6 +86,10 @@ class LabelRequest:
     anchor: Marker  # the marker the label names (labels never cover it either)
     width: int
     height: int
+    # A candidate's label: the unit direction (image x, y) its path arrives in at the anchor, and the path's own
+    # pixels (n, 2), which the label may not cover. None: a mark's label (no direction, no line).
+    direction: tuple[float, float] | None = None
+    own: np.ndarray | None = field(default=None, compare=False, repr=False)
 
 
 @dataclass(frozen=True)
@@ -103,17 +121,44 @@ _DX, _DY = np.cos(_THETA), np.sin(_THETA)
 
 
 def _spots(request: LabelRequest, width: int, height: int) -> np.ndarray:
-    """Candidate boxes (n, 5: x0, y0, x1, y1, ring) on rings around the anchor, nearest first."""
+    """Candidate boxes (n, 5: x0, y0, x1, y1, cost) on rings around the anchor, cheapest first: the ring's
+    distance, plus for a candidate's label ``ANGLE_WEIGHT`` times how far the spot turns from its path's direction
+    (0 straight ahead, 1 behind)."""
     del width, height  # the frame test is ``_free``'s
     a = request.anchor
     w, h = request.width, request.height
+    if request.direction is None:
+        dx, dy, turn = _DX, _DY, np.zeros(len(_RING))
+    else:
+        ahead = math.atan2(request.direction[1], request.direction[0])
+        theta = ahead + 2 * math.pi * np.arange(DIRECTIONS) / DIRECTIONS
+        theta = np.tile(theta, len(RINGS))
+        dx, dy = np.cos(theta), np.sin(theta)
+        turn = np.abs((theta - ahead + math.pi) % (2 * math.pi) - math.pi) / math.pi
     d = a.radius + GAP + _RING
     # The box's edge, not its centre, sits about ``d`` from the anchor along the direction.
-    cx = a.x + _DX * d + np.copysign(w / 2, _DX) * np.minimum(1.0, np.abs(_DX) * 1.5)
-    cy = a.y + _DY * d + np.copysign(h / 2, _DY) * np.minimum(1.0, np.abs(_DY) * 1.5)
+    cx = a.x + dx * d + np.copysign(w / 2, dx) * np.minimum(1.0, np.abs(dx) * 1.5)
+    cy = a.y + dy * d + np.copysign(h / 2, dy) * np.minimum(1.0, np.abs(dy) * 1.5)
     x0 = np.round(cx - w / 2).astype(np.int64)
     y0 = np.round(cy - h / 2).astype(np.int64)
-    return np.column_stack([x0, y0, x0 + w, y0 + h, _RING.astype(np.int64)])
+    cost = np.round(_RING + ANGLE_WEIGHT * turn).astype(np.int64)
+    order = np.argsort(cost, kind="stable")
+    return np.column_stack([x0, y0, x0 + w, y0 + h, cost])[order]
+
+
+def _off_own_line(spots: np.ndarray, own: np.ndarray | None) -> np.ndarray:
+    """Which boxes keep ``OWN_CLEARANCE`` from every pixel of the label's own line (all, without one)."""
+    if own is None or len(own) == 0:
+        return np.ones(len(spots), dtype=bool)
+    c = OWN_CLEARANCE
+    x, y = own[:, 0][None, :], own[:, 1][None, :]
+    near = (
+        (x >= spots[:, 0:1] - c)
+        & (x < spots[:, 2:3] + c)
+        & (y >= spots[:, 1:2] - c)
+        & (y < spots[:, 3:4] + c)
+    )
+    return ~near.any(axis=1)
 
 
 def _free(spots: np.ndarray, placed: list[Box], markers: list[Marker], width: int, height: int) -> np.ndarray:
@@ -167,12 +212,14 @@ def place_labels(
     width: int,
     height: int,
     ink: np.ndarray | None = None,
+    blocked: list[Box] | None = None,
 ) -> list[Placement]:
     """Boxes for every label, none overlapping another or any marker, all inside the frame (see the module doc).
 
     ``markers`` are every mark on the image no label may cover (the requests' own anchors are added to them);
-    ``ink`` is an optional uint8 mask (height, width) of drawn path pixels labels should avoid covering.
-    Returns the placements in the order of ``requests``.
+    ``ink`` is an optional uint8 mask (height, width) of drawn path pixels labels should avoid covering;
+    ``blocked`` are regions no label may enter (a detail inset, its caption). Returns the placements in the order
+    of ``requests``.
     """
     keys = [r.key for r in requests]
     if len(set(keys)) != len(keys):
@@ -181,15 +228,16 @@ def place_labels(
     integral = None
     if ink is not None:
         integral = _integral(ink > 0)
-    placed: list[Box] = []
+    placed: list[Box] = list(blocked or [])
     result: dict[str, Placement] = {}
     for request in _crowding(requests):
         best: Placement | None = None
+        own = _own_line(request.own)
         for search in (_spots, _grid):
             spots = search(request, width, height)
             if len(spots) == 0:
                 continue
-            free = _free(spots, placed, all_markers, width, height)
+            free = _free(spots, placed, all_markers, width, height) & _off_own_line(spots, own)
             if not free.any():
                 continue
             candidates = spots[free]
@@ -203,6 +251,13 @@ def place_labels(
         placed.append(best.box)
         result[request.key] = best
     return [result[k] for k in keys]
+
+
+def _own_line(own: np.ndarray | None) -> np.ndarray | None:
+    """A label's own line sampled every ``OWN_SPACING`` pixels (a box cannot slip between two samples)."""
+    if own is None or len(own) == 0:
+        return None
+    return densify(np.asarray(own, dtype=np.float64).reshape(-1, 2), OWN_SPACING)
 
 
 def _needs_leader(box: Box, anchor: Marker) -> bool:

@@ -13,6 +13,8 @@ mask and depth buffer of that same render:
   than the renderer's occlusion margin, not counting a body the endpoint lies in: the object a grasp closes on,
   the cup the TCP dips into); and its label is inside the frame and collides with no other label or marker. A
   hidden endpoint is named by what hides it: ``robot`` (the arm or the gripper) or a body;
+- with a detail inset (``shared.inset``), the same measures in the inset's own render: a candidate is legible in
+  the view when it is legible in the view itself or in its inset (``CandidateReading.inset``, ``by_inset``);
 - whether the stage's target body is visible in the view (at least ``TARGET_MIN_PIXELS`` of it in the
   segmentation mask): a candidate's direction is judged against what it approaches;
 - workspace fill: the share of the image covered by a given workspace box, and the share of that box's silhouette
@@ -23,7 +25,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -32,6 +34,7 @@ from services.render.overlay import OCCLUSION_MARGIN, Drawn, DrawnCandidate
 from services.render.renderer import SceneMirror, View
 from shared import framing
 from shared.cameras import Camera, ViewSpec
+from shared.inset import InsetSpec
 from shared.messages import Segment
 from shared.sim.shapes import grip_distance, signed_distance
 
@@ -65,9 +68,11 @@ class CandidateReading:
     )
     nearest_end_px: float | None = None  # to the nearest other candidate's endpoint (None: alone in the view)
     distinct: bool = True  # told apart from every other candidate (MIN_ANGLE_DEG or MIN_END_SEPARATION_PX)
+    inset: CandidateReading | None = None  # the same candidate read in the view's detail inset, if it has one
 
     @property
-    def legible(self) -> bool:
+    def legible_here(self) -> bool:
+        """Legible in this image alone (the view, or the inset for an inset's reading)."""
         return (
             self.path_px >= self.min_path_px
             and self.distinct
@@ -75,6 +80,16 @@ class CandidateReading:
             and self.hidden_by is None
             and self.label_clear
         )
+
+    @property
+    def legible(self) -> bool:
+        """Legible in the view as sent: in the view itself or in its detail inset."""
+        return self.legible_here or (self.inset is not None and self.inset.legible_here)
+
+    @property
+    def by_inset(self) -> bool:
+        """Legible only thanks to the inset."""
+        return self.legible and not self.legible_here
 
 
 @dataclass(frozen=True)
@@ -87,6 +102,7 @@ class ViewReading:
     workspace_fill: float
     workspace_shown: float  # share of the workspace's silhouette inside the frame (a close-up shows a part)
     target_visible: bool | None = None  # the stage's target in view; None: no target named
+    inset_zoom: float | None = None  # the detail inset's magnification; None: the view has none
 
     @property
     def legible(self) -> int:
@@ -212,11 +228,38 @@ def read_view(
     axes: list[str] | None = None,
     min_path_px: float = MIN_PATH_PX,
     target: str | None = None,
+    inset: InsetSpec | None = None,
 ) -> tuple[View, ViewReading]:
     """Draw one view as the render farm does (plus the segmentation mask) and measure what a model can read:
-    candidates judged legible from ``min_path_px`` of path; ``target``: the stage's body whose visibility counts."""
-    view = mirror.draw(spec, width, height, segments, marks, axes or [], segmentation=True)
+    candidates judged legible from ``min_path_px`` of path, in the view or in its detail ``inset``; ``target``:
+    the stage's body whose visibility counts."""
+    view = mirror.draw(spec, width, height, segments, marks, axes or [], segmentation=True, inset=inset)
+    readings = _read_candidates(mirror, view, segments, min_path_px)
+    bad, pairs = colliding_pairs(view.drawn.labels)
+    outside = sum(not p.box.inside(width, height) for p in view.drawn.labels)
+    zoom = None
+    if view.inset is not None:
+        planned, detail = view.inset
+        zoom = planned.zoom
+        in_detail = {r.id: r for r in _read_candidates(mirror, detail, segments, min_path_px)}
+        readings = [replace(r, inset=in_detail.get(r.id)) for r in readings]
+        detail_bad, detail_pairs = colliding_pairs(detail.drawn.labels)
+        bad, pairs = bad + detail_bad, pairs + detail_pairs
+        outside += sum(
+            not p.box.inside(detail.drawn.camera.width, detail.drawn.camera.height)
+            for p in detail.drawn.labels
+        )
+    fill, shown = framing.box_coverage(view.drawn.camera, *workspace)
+    visible = None if target is None else target_visible(mirror, view, target)
+    return view, ViewReading(spec.id, readings, pairs, bad, outside, fill, shown, visible, zoom)
+
+
+def _read_candidates(
+    mirror: SceneMirror, view: View, segments: list[Segment], min_path_px: float
+) -> list[CandidateReading]:
+    """Every candidate as one image (a view, or its inset) shows it."""
     drawn = view.drawn
+    width, height = drawn.camera.width, drawn.camera.height
     ends = {s.id: np.asarray(s.waypoints[-1]) for s in segments}
     geometry = screen_geometry(drawn.camera, segments)
     readings = []
@@ -236,8 +279,4 @@ def read_view(
                 distinct=distinct,
             )
         )
-    bad, pairs = colliding_pairs(drawn.labels)
-    outside = sum(not p.box.inside(width, height) for p in drawn.labels)
-    fill, shown = framing.box_coverage(drawn.camera, *workspace)
-    visible = None if target is None else target_visible(mirror, view, target)
-    return view, ViewReading(spec.id, readings, pairs, bad, outside, fill, shown, visible)
+    return readings

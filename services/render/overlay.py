@@ -11,7 +11,10 @@ path stays ≥ 3 px, an endpoint dot 11 px across and a label's text about 10 px
 - An arrow head just before the endpoint gives the direction; the endpoint is a filled dot (a hollow ring when the
   endpoint itself is hidden behind geometry); the TCP where every path starts is a black-and-white ring.
 - Labels (candidate ids, Set-of-Mark numbers) are placed by ``services.render.labels.place_labels``: never on another label
-  or on any marker, always inside the frame, with a leader line when pushed away from a crowded anchor. A candidate's
+  or on any marker, always inside the frame, with a leader line when pushed away from a crowded anchor; a
+  candidate's label outward, ahead of its path, never on its own line.
+- The detail inset (``shared.inset``): drawn by the renderer like a view, then framed, captioned ``detail xN`` and
+  given a scale bar here (``inset_furniture``, ``paste_inset``). A candidate's
   label is a box in its colour with its id; a mark is a white box with its number.
 """
 
@@ -26,6 +29,8 @@ import numpy as np
 from services.render.labels import Box, LabelRequest, Marker, Placement, place_labels
 from shared import palette
 from shared.cameras import Camera
+from shared.geometry import densify
+from shared.inset import Inset, scale_bar
 from shared.messages import Segment
 
 OCCLUSION_MARGIN = 0.015  # metres: a path point this far behind the visible surface counts as hidden
@@ -39,6 +44,9 @@ MARK_DOT = 3
 ARROW_LENGTH = 11
 ARROW_HALF_WIDTH = 6
 MIN_ARROW_PATH = 12.0  # pixels: a shorter path gets no arrow head (it would hide the path)
+ARRIVAL_PX = (
+    15.0  # pixels: a label's outward direction is its path's over this last stretch before the anchor
+)
 FONT = cv2.FONT_HERSHEY_SIMPLEX
 LABEL_SCALE, LABEL_THICKNESS, LABEL_PAD = 0.6, 2, 3
 MARK_SCALE, MARK_THICKNESS, MARK_PAD = 0.5, 1, 3
@@ -86,25 +94,15 @@ def _text_size(text: str, scale: float, thickness: int, pad: int) -> tuple[int, 
     return tw + 2 * pad, th + base + 2 * pad - 1, base
 
 
-def _densify(points: np.ndarray, spacing: float) -> np.ndarray:
-    """``shared.geometry.densify`` without a Python loop (the same points): it runs for every path of every view."""
-    points = np.asarray(points, dtype=np.float64)
-    if len(points) < 2:
-        return points.copy()
-    gaps = np.linalg.norm(np.diff(points, axis=0), axis=1)
-    counts = np.maximum(1, np.ceil(gaps / spacing).astype(np.int64))
-    piece = np.repeat(np.arange(len(gaps)), counts)
-    k = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts) + 1
-    a, b = points[piece], points[piece + 1]
-    return np.vstack([points[:1], a + (b - a) * (k / counts[piece])[:, None]])
-
-
 class _Path:
-    """A candidate's projected, depth-tested path."""
+    """A candidate's projected, depth-tested path (``covered``: the detail inset over the view, which hides what
+    lies under it: those points count as out of the frame)."""
 
-    def __init__(self, camera: Camera, depth: np.ndarray, segment: Segment) -> None:
+    def __init__(
+        self, camera: Camera, depth: np.ndarray, segment: Segment, covered: Inset | None = None
+    ) -> None:
         self.segment = segment
-        points = _densify(segment.waypoints, 0.005)
+        points = densify(segment.waypoints, 0.005)
         self.pixels, self.distances = camera.project(points)
         self.front = self.distances > NEAR
         u = np.clip(np.round(self.pixels[:, 0]).astype(int), 0, camera.width - 1)
@@ -116,6 +114,8 @@ class _Path:
             & (self.pixels[:, 1] >= 0)
             & (self.pixels[:, 1] < camera.height)
         )
+        if covered is not None:
+            self.inside &= ~covered.covers(self.pixels)
         self.visible = self.front & (self.distances <= depth[v, u] + OCCLUSION_MARGIN)
         steps = np.linalg.norm(np.diff(self.pixels, axis=0), axis=1)
         both = self.inside[:-1] & self.inside[1:]
@@ -147,11 +147,15 @@ def _dashes(run: np.ndarray, dash: float = 7.0) -> list[np.ndarray]:
 
 
 def draw_paths(
-    image: np.ndarray, camera: Camera, depth: np.ndarray, segments: list[Segment]
+    image: np.ndarray,
+    camera: Camera,
+    depth: np.ndarray,
+    segments: list[Segment],
+    covered: Inset | None = None,
 ) -> tuple[list[_Path], np.ndarray]:
     """Every candidate's outlined path and arrow head; returns the paths and the ink mask labels avoid."""
     ink = np.zeros(image.shape[:2], dtype=np.uint8)
-    paths = [_Path(camera, depth, s) for s in segments]
+    paths = [_Path(camera, depth, s, covered) for s in segments]
     for path in sorted(paths, key=lambda p: (-p.length_px, p.segment.id)):
         rgb = palette.colour_rgb(path.segment.id)
         for run in path.runs(path.visible):
@@ -271,6 +275,22 @@ def _box(
     cv2.putText(image, text, origin, FONT, style.scale, ink, style.thickness, cv2.LINE_AA)
 
 
+def _arrival(path: _Path, marker: Marker) -> tuple[tuple[float, float] | None, np.ndarray]:
+    """The direction (unit, image) the drawn path arrives in at its label's anchor, and the path's drawn pixels."""
+    drawn = path.pixels[path.front]
+    anchor = np.array([marker.x, marker.y])
+    # The path up to its anchor (the endpoint, or the last point in the frame), then the stretch before it.
+    upto = int(np.argmin(np.linalg.norm(drawn - anchor, axis=1))) if len(drawn) else 0
+    back = drawn[: upto + 1]
+    gaps = np.linalg.norm(back - anchor, axis=1)
+    far = np.nonzero(gaps >= ARRIVAL_PX)[0]
+    start = back[far[-1]] if len(far) else (back[0] if len(back) else anchor)
+    heading = anchor - start
+    norm = float(np.linalg.norm(heading))
+    direction = (float(heading[0] / norm), float(heading[1] / norm)) if norm > 1.0 else None
+    return direction, drawn
+
+
 def label_all(
     image: np.ndarray,
     drawn: Drawn,
@@ -278,8 +298,10 @@ def label_all(
     anchors: list[tuple[Marker | None, bool]],
     marks: list[tuple[int, np.ndarray]],
     ink: np.ndarray,
+    blocked: list[Box] | None = None,
 ) -> None:
-    """Place and draw every candidate label and Set-of-Mark number (``marks``: number, world position)."""
+    """Place and draw every candidate label and Set-of-Mark number (``marks``: number, world position); no label
+    enters a ``blocked`` box, and a mark under one is not drawn (the detail inset covers it)."""
     camera = drawn.camera
     requests: list[LabelRequest] = []
     texts: dict[str, tuple[str, tuple[int, int, int]]] = {}
@@ -288,7 +310,8 @@ def label_all(
             continue
         text = palette.label(path.segment.id)
         w, h, _ = _text_size(text, LABEL_SCALE, LABEL_THICKNESS, LABEL_PAD)
-        requests.append(LabelRequest(text, marker, w, h))
+        direction, own = _arrival(path, marker)
+        requests.append(LabelRequest(text, marker, w, h, direction, own))
         texts[text] = (text, palette.colour_rgb(path.segment.id))
     mark_keys = []
     for number, position in marks:
@@ -296,13 +319,17 @@ def label_all(
         u, v = pixels[0]
         if distances[0] <= NEAR or not (0 <= u < camera.width and 0 <= v < camera.height):
             continue
+        if any(b.x0 <= u < b.x1 and b.y0 <= v < b.y1 for b in blocked or []):
+            continue
         cv2.circle(image, _pt(pixels[0]), MARK_DOT, BLACK, -1, cv2.LINE_AA)
         cv2.circle(image, _pt(pixels[0]), MARK_DOT + 1, WHITE, 1, cv2.LINE_AA)
         key = f"mark:{number}"
         w, h, _ = _text_size(str(number), MARK_SCALE, MARK_THICKNESS, MARK_PAD)
         requests.append(LabelRequest(key, Marker(float(u), float(v), MARK_DOT + 2), w, h))
         mark_keys.append(key)
-    placements = {p.key: p for p in place_labels(requests, drawn.markers, camera.width, camera.height, ink)}
+    placements = {
+        p.key: p for p in place_labels(requests, drawn.markers, camera.width, camera.height, ink, blocked)
+    }
     for key in mark_keys:  # marks first: candidate labels are what the model must read, they go on top
         p = placements[key]
         _leader(image, p, BLACK, outline=False)
@@ -326,3 +353,41 @@ def label_all(
                 label=labels.get(palette.label(path.segment.id)) if marker is not None else None,
             )
         )
+
+
+INSET_BORDER = 3  # pixels: a white frame inside a black line, so the inset reads as a picture in the picture
+SCALE_BAR_MAX = 0.35  # the scale bar is at most this share of the inset's width
+
+
+def inset_furniture(image: np.ndarray, camera: Camera, inset: Inset, tcp: np.ndarray) -> list[Box]:
+    """The inset's caption (``detail xN``, top left) and scale bar (bottom left), drawn on the inset's image;
+    returns their boxes, which no label may enter."""
+    zoom = f"{inset.zoom:g}"
+    caption = f"detail x{zoom}"
+    w, h, _ = _text_size(caption, MARK_SCALE, MARK_THICKNESS, MARK_PAD)
+    top = INSET_BORDER + 1
+    caption_box = Box(top, top, top + w, top + h)
+    _box(image, caption_box, WHITE, caption, BLACK, MARK_STYLE)
+    boxes = [caption_box]
+    metres, pixels = scale_bar(camera, tcp, SCALE_BAR_MAX * camera.width)
+    if pixels >= 8:
+        text = f"{metres * 100:g} cm" if metres >= 0.01 else f"{metres * 1000:g} mm"
+        tw, th, _ = _text_size(text, MARK_SCALE, MARK_THICKNESS, MARK_PAD)
+        x0, y1 = INSET_BORDER + 4, camera.height - INSET_BORDER - 4
+        bar_y = y1 - 3
+        text_box = Box(x0 + round(pixels) + 4, y1 - th, x0 + round(pixels) + 4 + tw, y1)
+        cv2.line(image, (x0, bar_y), (x0 + round(pixels), bar_y), BLACK, 5)
+        cv2.line(image, (x0, bar_y), (x0 + round(pixels), bar_y), WHITE, 3)
+        for x in (x0, x0 + round(pixels)):
+            cv2.line(image, (x, bar_y - 5), (x, bar_y + 2), BLACK, 2)
+        _box(image, text_box, WHITE, text, BLACK, MARK_STYLE)
+        boxes += [Box(x0 - 2, bar_y - 7, x0 + round(pixels) + 3, y1), text_box]
+    return boxes
+
+
+def paste_inset(image: np.ndarray, inset: Inset, detail: np.ndarray) -> None:
+    """The inset's image into its box of the view, framed."""
+    x0, y0, x1, y1 = inset.box
+    image[y0:y1, x0:x1] = detail
+    cv2.rectangle(image, (x0, y0), (x1 - 1, y1 - 1), BLACK, 1)
+    cv2.rectangle(image, (x0 + 1, y0 + 1), (x1 - 2, y1 - 2), WHITE, INSET_BORDER - 1)

@@ -17,14 +17,16 @@ import cv2
 import numpy as np
 
 from services.render import overlay
+from services.render.labels import Box
 from services.render.layers import StaticLayer, composite
 from shared import framing
 from shared.cameras import Camera, ViewSpec, WristCamera
 from shared.errors import StateError
 from shared.geometry import quat_to_matrix
 from shared.imaging import encode_png, set_of_marks
+from shared.inset import Inset, InsetSpec, plan_inset
 from shared.messages import SceneSpec, Segment, TwinState
-from shared.sim import cell, ur5e
+from shared.sim import ur5e
 from shared.sim.bullet import pb
 from shared.sim.world import World
 
@@ -40,6 +42,8 @@ class View:
     depth: np.ndarray
     segmentation: np.ndarray | None  # PyBullet's object id + ((link index + 1) << 24), -1 for background
     drawn: overlay.Drawn
+    # The detail inset pasted into this view (shared/inset.py) and its own render, as drawn before pasting.
+    inset: tuple[Inset, View] | None = None
 
 
 def _egl_plugin_path() -> str | None:
@@ -78,25 +82,11 @@ class SceneMirror:
         self._pb_renderer, self.renderer_name = pb.ER_TINY_RENDERER, "tiny"
         self.world = World(scene, gravity=False, on_connect=self._choose_renderer)
         self.state = None
-        self.workspace = self._workspace(self.world)  # before the static layer hides its bodies
+        self.workspace = framing.scene_workspace(scene)  # as the oracle evaluator frames it
         self._cameras.clear()
         # TinyRenderer only: EGL draws the whole scene in one pass (its cost does not grow with covered pixels).
         if self._pb_renderer == pb.ER_TINY_RENDERER:
             self.static = StaticLayer(scene, self.world)
-
-    @staticmethod
-    def _workspace(world: World) -> tuple[np.ndarray, np.ndarray]:
-        """The task's bodies and the TCP as the scene was reset: one box, so framing is fixed for the episode."""
-        boxes = []
-        for name, body in world.ids.items():
-            if name in framing.FIXTURES:
-                continue
-            lo, hi = pb.getAABB(body, world.links[name], physicsClientId=world.client)
-            boxes.append((np.array(lo), np.array(hi)))
-        if not boxes and "table" in world.ids:  # a scene with no task bodies: the whole table is the work
-            lo, hi = pb.getAABB(world.ids["table"], -1, physicsClientId=world.client)
-            boxes.append((np.array(lo), np.array(hi)))
-        return framing.workspace_box(boxes, world.tcp()[0], cell.TABLE_HEIGHT)
 
     def _choose_renderer(self, client: int) -> None:
         if self.requested_renderer not in ("auto", "egl"):
@@ -159,8 +149,10 @@ class SceneMirror:
         marks: bool,
         axes: list[str],
         tcp_ring: bool = True,
+        inset: InsetSpec | None = None,
     ) -> bytes:
-        return encode_png(self.draw(spec, width, height, segments, marks, axes, tcp_ring=tcp_ring).image)
+        view = self.draw(spec, width, height, segments, marks, axes, tcp_ring=tcp_ring, inset=inset)
+        return encode_png(view.image)
 
     def draw(
         self,
@@ -172,13 +164,48 @@ class SceneMirror:
         axes: list[str],
         segmentation: bool = False,
         tcp_ring: bool = True,
+        inset: InsetSpec | None = None,
     ) -> View:
         """One view with its overlays, and what was drawn where (``segmentation``: also the body-id mask;
-        ``tcp_ring`` false: no TCP marker, as for the wrist camera, which would see it between its own fingers)."""
+        ``tcp_ring`` false: no TCP marker, as for the wrist camera, which would see it between its own fingers;
+        ``inset``: a detail inset around the gripper where it makes a short candidate readable)."""
         world = self._world()
         if self.state is None:
             raise StateError("the render mirror has no state of its scene yet")
         camera = self.camera(spec, width, height)
+        image, depth, segments_mask = self._shoot(camera, segmentation)
+        # The bodies' own axes, from which the evaluator judges the stage's orientation relationship; never a target
+        # orientation (that would hand it the answer it is asked for).
+        for name in axes:
+            position, orientation = world.pose(name) if name in world.ids else (None, None)
+            if position is not None:
+                self._draw_triad(image, camera, position, orientation, 0.07, 2)
+        numbered = [(n, world.pose(name)[0]) for n, name, _ in set_of_marks(world.scene)] if marks else []
+        tcp_position = np.array(self.state.tcp.position)
+        planned = None
+        if inset is not None and tcp_ring:
+            anchors_px = camera.project(np.array([p for _, p in numbered]).reshape(-1, 3))[0]
+            planned = plan_inset(
+                camera, {s.id: np.asarray(s.waypoints) for s in segments}, tcp_position, inset, anchors_px
+            )
+        drawn = overlay.Drawn(camera)
+        paths, ink = overlay.draw_paths(image, camera, depth, segments, planned)
+        tcp = overlay.draw_tcp(image, camera, tcp_position) if tcp_ring else None
+        if tcp is not None:
+            drawn.markers.append(tcp)
+        anchors = overlay.draw_endpoints(image, paths, camera)
+        blocked = [] if planned is None else [Box(*planned.box)]
+        overlay.label_all(image, drawn, paths, anchors, numbered, ink, blocked)
+        detail = None
+        if planned is not None:
+            detail = (planned, self._draw_inset(planned, segments, segmentation, tcp_position))
+            overlay.paste_inset(image, planned, detail[1].image)
+        return View(image, depth, segments_mask, drawn, detail)
+
+    def _shoot(self, camera: Camera, segmentation: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """The scene through ``camera``: RGB, metric depth and (when asked for) the body-id mask."""
+        world = self._world()
+        width, height = camera.width, camera.height
         # The mask costs render time: only the legibility benchmark asks for it. The colours do not depend on it.
         flags = pb.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX if segmentation else pb.ER_NO_SEGMENTATION_MASK
         _, _, rgba, depth_buffer, mask = pb.getCameraImage(
@@ -197,22 +224,28 @@ class SceneMirror:
         segments_mask = np.asarray(mask, dtype=np.int64).reshape(height, width) if segmentation else None
         if self.static is not None:
             image, buffer, segments_mask = composite(self.static.draw(camera), image, buffer, segments_mask)
-        depth = camera.depth_from_buffer(buffer)  # float32: sub-millimetre at these distances
-        # The bodies' own axes, from which the evaluator judges the stage's orientation relationship; never a target
-        # orientation (that would hand it the answer it is asked for).
-        for name in axes:
-            position, orientation = world.pose(name) if name in world.ids else (None, None)
-            if position is not None:
-                self._draw_triad(image, camera, position, orientation, 0.07, 2)
+        return image, camera.depth_from_buffer(buffer), segments_mask  # float32 depth: sub-millimetre here
+
+    def _draw_inset(
+        self, planned: Inset, segments: list[Segment], segmentation: bool, tcp_position: np.ndarray
+    ) -> View:
+        """The inset's own render: the cropped camera, the candidates, the TCP ring and their labels (no marks, no
+        axes: the view around it shows those), with its caption and scale bar."""
+        camera = planned.camera
+        image, depth, mask = self._shoot(camera, segmentation)
         drawn = overlay.Drawn(camera)
         paths, ink = overlay.draw_paths(image, camera, depth, segments)
-        tcp = overlay.draw_tcp(image, camera, np.array(self.state.tcp.position)) if tcp_ring else None
+        tcp = overlay.draw_tcp(image, camera, tcp_position)
         if tcp is not None:
             drawn.markers.append(tcp)
-        anchors = overlay.draw_endpoints(image, paths, camera)
-        numbered = [(n, world.pose(name)[0]) for n, name, _ in set_of_marks(world.scene)] if marks else []
-        overlay.label_all(image, drawn, paths, anchors, numbered, ink)
-        return View(image, depth, segments_mask, drawn)
+        # A path that leaves the inset is labelled in the view around it: only those that end inside get a label.
+        anchors = [
+            (marker, at_end) if at_end else (None, False)
+            for marker, at_end in overlay.draw_endpoints(image, paths, camera)
+        ]
+        furniture = overlay.inset_furniture(image, camera, planned, tcp_position)
+        overlay.label_all(image, drawn, paths, anchors, [], ink, furniture)
+        return View(image, depth, mask, drawn)
 
     @staticmethod
     def _draw_triad(

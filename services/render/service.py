@@ -76,6 +76,7 @@ class RenderService(Service):
                         request.marks,
                         request.axes,
                         tcp_ring=view != WRIST_VIEW,
+                        inset=request.inset if view != WRIST_VIEW else None,
                     ),
                     width=request.width,
                     height=request.height,

@@ -201,9 +201,9 @@ class PromptTemplates(ConfigModel):
     """Which versioned template file (``<dir>/<version>.toml``) answers each prompt kind."""
 
     dir: str = Field("configs/prompts", description="template directory (relative to the project root)")
-    structured: str = Field("structured-v3", pattern=NAME_PATTERN, description="four-criterion assessment")
-    holistic: str = Field("holistic-v3", pattern=NAME_PATTERN, description="single holistic score (AG-SVT)")
-    pivot: str = Field("pivot-v3", pattern=NAME_PATTERN, description="PIVOT-style selection of the best ids")
+    structured: str = Field("structured-v4", pattern=NAME_PATTERN, description="four-criterion assessment")
+    holistic: str = Field("holistic-v4", pattern=NAME_PATTERN, description="single holistic score (AG-SVT)")
+    pivot: str = Field("pivot-v4", pattern=NAME_PATTERN, description="PIVOT-style selection of the best ids")
     completion: str = Field(
         "completion-v1",
         pattern=NAME_PATTERN,

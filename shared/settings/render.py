@@ -8,6 +8,7 @@ from pydantic import Field
 
 from shared.cameras import WristCamera
 from shared.config import ConfigModel
+from shared.inset import InsetSpec
 
 
 class RenderConfig(ConfigModel):
@@ -26,6 +27,10 @@ class RenderConfig(ConfigModel):
         2.0, ge=0, description="how long a request for a newer state waits for it to arrive"
     )
     timeout_s: float = Field(10.0, gt=0, description="deadline of one render request (fusion side)")
+    inset: InsetSpec = Field(
+        default_factory=InsetSpec,
+        description="the detail inset around the gripper in every view (shared/inset.py); the paper draws none",
+    )
     wrist: WristCamera = Field(
         default_factory=WristCamera,
         description="the camera on the tool flange, view 0 of a RenderRequest (shared/cameras.py, WristCamera)",

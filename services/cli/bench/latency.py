@@ -213,6 +213,7 @@ async def _measure(
                 width=config.render.width,
                 height=config.render.height,
                 marks=config.render.marks,
+                inset=config.render.inset.requested(),
             )
             reply = await bus.request(
                 keys.RENDER_VIEWS.key(cell, workers[0]), keys.RENDER_VIEWS, message, TIMEOUT

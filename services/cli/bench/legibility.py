@@ -280,6 +280,7 @@ def _summary(readings: list[ViewReading], min_path_px: float) -> dict[str, Any]:
     hidden = [c.hidden_by for r in readings for c in r.candidates if c.hidden_by is not None]
     paths = [c.path_px for r in readings for c in r.candidates]
     targeted = [r.target_visible for r in readings if r.target_visible is not None]
+    zooms = [r.inset_zoom for r in readings if r.inset_zoom is not None]
     return {
         "label_overlap_rate": round(sum(r.colliding_pairs for r in readings) / pairs, 4) if pairs else 0.0,
         "legible_rate": round(sum(r.legible for r in readings) / candidates, 4) if candidates else 0.0,
@@ -299,6 +300,13 @@ def _summary(readings: list[ViewReading], min_path_px: float) -> dict[str, Any]:
         if candidates
         else 0.0,
         "views_measured": len(readings),
+        "inset_view_rate": round(sum(r.inset_zoom is not None for r in readings) / len(readings), 4)
+        if readings
+        else 0.0,
+        "inset_zoom_median": statistics.median(zooms) if zooms else None,
+        "by_inset_rate": round(sum(c.by_inset for r in readings for c in r.candidates) / candidates, 4)
+        if candidates
+        else 0.0,
     }
 
 
@@ -345,6 +353,7 @@ def measure(
                         step.axes,
                         min_path_px=min_path_px,
                         target=stage.target or stage.object,
+                        inset=config.render.inset.requested(),
                     )
                     readings[view_id] = reading
                     fusion.images[view_id] = ViewImage(
@@ -400,6 +409,7 @@ def measure(
         "scenes": sum(len(s.steps) for s in sources),
         "candidates": sum(len(step.segments) for s in sources for step in s.steps),
         "views_file": config.render.views_file,
+        "inset": config.render.inset.model_dump() if config.render.inset.enabled else None,
         "resolution": f"{width}x{height}",
     }
     return result

@@ -4,7 +4,8 @@
 
 Starts the twin and the render workers as processes (``ag up``'s supervisor), resets a cluttered scene, filters the
 candidates, then measures the wall time from one request (as fusion sends it) to all views rendered, overlaid with
-every candidate and PNG-encoded, spread over the workers. Prints the median and the throughput in views per second.
+every candidate (and the detail inset of ``[render.inset]``, on by default: ``--set render.inset.enabled=false``
+measures without it) and PNG-encoded, spread over the workers. Prints the median and the throughput in views per second.
 """
 
 from __future__ import annotations
@@ -89,6 +90,7 @@ async def _run(args: argparse.Namespace) -> dict[str, Any]:
                 width=args.width,
                 height=args.height,
                 marks=True,
+                inset=config.render.inset.requested(),
             )
             deadline = time.monotonic() + 30
             while len(farm.workers) < args.workers:  # tokens arrive from Zenoh's thread: poll with a deadline
@@ -114,6 +116,7 @@ async def _run(args: argparse.Namespace) -> dict[str, Any]:
                 "workers": args.workers,
                 "resolution": f"{args.width}x{args.height}",
                 "renderer": args.renderer,
+                "inset": config.render.inset.enabled,
                 "repeats": args.repeats,
                 "machine": f"{os.cpu_count()} cores",
             }

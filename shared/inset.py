@@ -1,0 +1,219 @@
+"""The detail inset: a magnified view of the gripper's neighbourhood in a corner of a view (issue 32).
+
+A grasp or a placement proposes centimetre moves: drawn 7-20 px long in a view of the whole workspace, shorter
+than their own labels, so their direction cannot be read. The inset shows the region around the TCP through the
+same camera, ``zoom`` times closer: a crop of a sharper render of that very view (``Camera.crop``: the same eye and
+line of sight, so every direction and every occlusion is the view's own), pasted into the corner it covers least,
+framed, captioned ``detail xN`` and given a scale bar.
+
+Everything here is geometry, so the render farm that draws the inset and the oracle evaluator that perceives it
+plan the same one (``plan_inset``):
+
+- the candidates it is for are those the view itself does not show at a readable length: a path shorter than
+  ``min_path_px`` in the frame, or one whose endpoint leaves the frame;
+- of the magnifications in ``zooms`` that leave a corner clear of the magnified region, the one that makes the
+  most of them readable in the inset (their path at least ``min_path_px`` inside it and their endpoint in it)
+  wins, the smaller on a tie (more context); none that makes one readable: no inset (the view shows everything at
+  a readable scale already, or nothing helps);
+- the corner is the one whose box covers the fewest drawn path points and endpoints (and the caller's ``avoid``
+  points: the Set-of-Mark anchors), never the region it magnifies (nor within ``SOURCE_CLEARANCE`` of it); the
+  order top-right, top-left, bottom-right, bottom-left breaks ties.
+
+``[render.inset]`` (``InsetSpec``) switches it and sizes it; fusion sends it with every render request. The paper
+draws none (``configs/paper.toml``: ``enabled = false``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import Field, field_validator
+
+from shared.cameras import Camera
+from shared.config import ConfigModel
+from shared.geometry import densify
+
+NEAR = 0.05  # metres: points nearer the camera plane than this are not drawn (the overlay's limit)
+MARGIN = 6  # pixels between the inset's box and the view's edge
+SOURCE_CLEARANCE = 8  # pixels the inset keeps away from the region it magnifies
+PATH_SPACING = 0.005  # metres: the paths are sampled as the overlay samples them
+ENDPOINT_COST = 20.0  # an endpoint (or an avoided point) under the inset costs as much as 20 path points
+CORNERS = ("top-right", "top-left", "bottom-right", "bottom-left")
+
+
+class InsetSpec(ConfigModel):
+    """``[render.inset]``: the detail inset of every view (this module's doc)."""
+
+    enabled: bool = Field(True, description="draw a detail inset where it makes a short candidate readable")
+    size: float = Field(0.4, ge=0.2, le=0.6, description="the inset's width as a share of the view's width")
+    zooms: tuple[float, ...] = Field(
+        (2.0, 3.0, 4.0, 6.0, 8.0), min_length=1, description="the magnifications it chooses from"
+    )
+    min_path_px: float = Field(
+        48.0,
+        gt=0,
+        le=400,
+        description="a path this long (pixels) can be read: what the inset brings short candidates to "
+        "(ag bench legibility's default threshold)",
+    )
+
+    def requested(self) -> InsetSpec | None:
+        """What a render request carries: this spec when the inset is on, else None (none is drawn)."""
+        return self if self.enabled else None
+
+    @field_validator("zooms")
+    @classmethod
+    def _magnifies(cls, zooms: tuple[float, ...]) -> tuple[float, ...]:
+        if any(not 1.0 < z <= 16.0 for z in zooms) or len(set(zooms)) != len(zooms):
+            raise ValueError(f"zooms must be distinct magnifications in (1, 16], got {list(zooms)}")
+        return tuple(sorted(zooms))
+
+
+@dataclass(frozen=True)
+class Inset:
+    """Where a view's inset goes, what it shows and for whom."""
+
+    zoom: float
+    box: tuple[int, int, int, int]  # x0, y0, x1, y1 in the view: where the inset is pasted
+    source: tuple[float, float, float, float]  # x0, y0, x1, y1 in the view: the region it magnifies
+    camera: Camera  # the view's camera cropped to ``source``, at the inset's resolution
+    readable: tuple[int, ...]  # the candidates it makes readable that the view alone does not
+    corner: str
+
+    def covers(self, pixels: np.ndarray) -> np.ndarray:
+        """Which view pixels (n, 2) lie under the inset."""
+        x0, y0, x1, y1 = self.box
+        return (pixels[:, 0] >= x0) & (pixels[:, 0] < x1) & (pixels[:, 1] >= y0) & (pixels[:, 1] < y1)
+
+
+def inset_size(spec: InsetSpec, width: int, height: int) -> tuple[int, int]:
+    """The inset's pixel size in a view of ``width`` x ``height`` (the view's aspect)."""
+    w = round(spec.size * width)
+    return w, round(w * height / width)
+
+
+def _drawn(camera: Camera, waypoints: np.ndarray) -> tuple[np.ndarray, float, bool]:
+    """A path as ``camera`` draws it: its pixels, its length inside the frame, whether its endpoint is in it."""
+    pixels, depth = camera.project(densify(np.asarray(waypoints, dtype=np.float64), PATH_SPACING))
+    inside = (
+        (depth > NEAR)
+        & (pixels[:, 0] >= 0)
+        & (pixels[:, 0] < camera.width)
+        & (pixels[:, 1] >= 0)
+        & (pixels[:, 1] < camera.height)
+    )
+    steps = np.linalg.norm(np.diff(pixels, axis=0), axis=1)
+    length = float(steps[inside[:-1] & inside[1:]].sum()) if len(steps) else 0.0
+    return pixels[depth > NEAR], length, bool(inside[-1])
+
+
+def readable(camera: Camera, waypoints: np.ndarray, min_path_px: float) -> bool:
+    """A path ``camera`` draws at least ``min_path_px`` long in its frame, its endpoint in the frame."""
+    _, length, end_in = _drawn(camera, waypoints)
+    return end_in and length >= min_path_px
+
+
+def plan_inset(
+    camera: Camera,
+    paths: dict[int, np.ndarray],
+    tcp: np.ndarray,
+    spec: InsetSpec | None,
+    avoid: np.ndarray | None = None,
+) -> Inset | None:
+    """The inset of one view (this module's doc), or None. ``paths``: each candidate's waypoints by id; ``tcp``:
+    where every path starts (the inset's centre); ``avoid``: view pixels (n, 2) the inset should not cover."""
+    if spec is None or not spec.enabled or not paths:
+        return None
+    width, height = camera.width, camera.height
+    centre, depth = camera.project(np.asarray(tcp, dtype=np.float64)[None, :])
+    u, v = centre[0]
+    if depth[0] <= NEAR or not (0 <= u < width and 0 <= v < height):
+        return None  # the gripper is not in this view
+    drawn = {key: _drawn(camera, points) for key, points in paths.items()}
+    wanting = [
+        key for key, (_, length, end_in) in drawn.items() if not (end_in and length >= spec.min_path_px)
+    ]
+    if not wanting:
+        return None
+    w, h = inset_size(spec, width, height)
+    best: Inset | None = None
+    for zoom in spec.zooms:
+        crop_w, crop_h = w / zoom, h / zoom
+        source = (u - crop_w / 2, v - crop_h / 2, u + crop_w / 2, v + crop_h / 2)
+        corner = _corner(drawn, source, avoid, width, height, w, h)
+        if corner is None:
+            continue  # every corner would hide the region it magnifies (a low zoom of a centred gripper)
+        cropped = camera.crop(source[0], source[1], crop_w, w, h)
+        made = tuple(key for key in wanting if readable(cropped, paths[key], spec.min_path_px))
+        if made and (best is None or len(made) > len(best.readable)):
+            best = Inset(zoom, corner[1], source, cropped, made, corner[0])
+    return best
+
+
+def _corner(
+    drawn: dict[int, tuple[np.ndarray, float, bool]],
+    source: tuple[float, float, float, float],
+    avoid: np.ndarray | None,
+    width: int,
+    height: int,
+    w: int,
+    h: int,
+) -> tuple[str, tuple[int, int, int, int]] | None:
+    """The corner box that hides the least of what is drawn and stays clear of the magnified region."""
+    points = [pixels for pixels, _, _ in drawn.values()]
+    every = np.vstack(points) if points else np.zeros((0, 2))
+    ends = np.array([pixels[-1] for pixels in points if len(pixels)]).reshape(-1, 2)
+    if avoid is not None and len(avoid):
+        ends = np.vstack([ends, np.asarray(avoid, dtype=np.float64).reshape(-1, 2)])
+    x_left, x_right = MARGIN, width - MARGIN - w
+    y_top, y_bottom = MARGIN, height - MARGIN - h
+    if x_right < x_left or y_bottom < y_top:
+        return None  # a view too small for an inset
+    origins = {
+        "top-right": (x_right, y_top),
+        "top-left": (x_left, y_top),
+        "bottom-right": (x_right, y_bottom),
+        "bottom-left": (x_left, y_bottom),
+    }
+    best: tuple[float, str, tuple[int, int, int, int]] | None = None
+    for name in CORNERS:
+        x0, y0 = origins[name]
+        box = (x0, y0, x0 + w, y0 + h)
+        c = SOURCE_CLEARANCE
+        if not (
+            box[2] + c <= source[0]
+            or source[2] + c <= box[0]
+            or box[3] + c <= source[1]
+            or source[3] + c <= box[1]
+        ):
+            continue  # it would hide what it magnifies
+        cost = _under(every, box) + ENDPOINT_COST * _under(ends, box)
+        if best is None or cost < best[0]:
+            best = (cost, name, box)
+    return None if best is None else (best[1], best[2])
+
+
+def _under(pixels: np.ndarray, box: tuple[int, int, int, int]) -> float:
+    x0, y0, x1, y1 = box
+    return float(
+        np.count_nonzero(
+            (pixels[:, 0] >= x0) & (pixels[:, 0] < x1) & (pixels[:, 1] >= y0) & (pixels[:, 1] < y1)
+        )
+    )
+
+
+def scale_bar(camera: Camera, tcp: np.ndarray, longest_px: float) -> tuple[float, float]:
+    """A round length (metres) and its pixels at the TCP's depth in ``camera``: the longest of 5 mm, 1, 2, 5 and
+    10 cm drawn no longer than ``longest_px``."""
+    side = camera.view[0, :3]  # the image's x axis in the world
+    per_metre = 0.0
+    tcp = np.asarray(tcp, dtype=np.float64)
+    pixels, depth = camera.project(np.vstack([tcp, tcp + 0.01 * side]))
+    if np.all(depth > NEAR):
+        per_metre = float(np.linalg.norm(pixels[1] - pixels[0])) / 0.01
+    choice = (0.005, 0.0)
+    for metres in (0.005, 0.01, 0.02, 0.05, 0.10):
+        if metres * per_metre <= longest_px:
+            choice = (metres, metres * per_metre)
+    return choice
