@@ -29,8 +29,8 @@ class ViewSpec(ConfigModel):
     up: tuple[float, float, float] = (0.0, 0.0, 1.0)
     fov_deg: float = Field(50.0, gt=5, lt=150)
     # How the render farm frames this view (``shared.framing``): exactly as written, re-aimed and zoomed on the
-    # episode's workspace from the same eye, or following the TCP from the same eye. The oracle evaluator reads the
-    # view as written: the eye (what hides what) is the same in every framing.
+    # episode's workspace from the same eye, or following the TCP from the same eye; the oracle evaluator frames it
+    # the same way. The eye (what hides what) is the same in every framing.
     framing: Literal["fixed", "workspace", "tcp"] = "fixed"
     # ``tcp`` framing: the radius around the TCP the view shows (a close-up of the gripper's neighbourhood).
     follow_radius: float = Field(0.12, gt=0.01, le=1.0)

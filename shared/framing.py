@@ -11,8 +11,9 @@ A view in ``configs/views.toml`` names its framing (``ViewSpec.framing``):
   close-up that follows the gripper from state to state, where the short candidates of a grasp or a placement
   (a centimetre or two: 6-10 px in a view of the whole workspace) are long enough to read.
 
-Keeping the eye keeps what hides what: occlusion by the arm or a body depends only on where the camera stands, so
-every framing of a view has the occlusions the oracle evaluator computes for its written eye (``oracle.py``).
+Keeping the eye keeps what hides what: occlusion by the arm or a body depends only on where the camera stands. The
+workspace is computed from the scene alone (``scene_workspace``: the bodies' envelopes as reset and the TCP of the
+start joints), so the render farm and the oracle evaluator (``oracle.py``) frame every view alike.
 """
 
 from __future__ import annotations

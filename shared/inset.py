@@ -34,6 +34,10 @@ from shared.cameras import Camera
 from shared.config import ConfigModel
 from shared.geometry import densify
 
+# A path this long on screen can be read (about two and a half label heights at 640x480: a direction is judged
+# against the objects around it): the inset's target, the legibility benchmark's threshold, and the length below
+# which the oracle evaluator perceives a candidate with more noise (services/evaluator/perception.py).
+READABLE_PATH_PX = 48.0
 NEAR = 0.05  # metres: points nearer the camera plane than this are not drawn (the overlay's limit)
 MARGIN = 6  # pixels between the inset's box and the view's edge
 SOURCE_CLEARANCE = 8  # pixels the inset keeps away from the region it magnifies
@@ -51,7 +55,7 @@ class InsetSpec(ConfigModel):
         (2.0, 3.0, 4.0, 6.0, 8.0), min_length=1, description="the magnifications it chooses from"
     )
     min_path_px: float = Field(
-        48.0,
+        READABLE_PATH_PX,
         gt=0,
         le=400,
         description="a path this long (pixels) can be read: what the inset brings short candidates to "
@@ -108,9 +112,15 @@ def _drawn(camera: Camera, waypoints: np.ndarray) -> tuple[np.ndarray, float, bo
     return pixels[depth > NEAR], length, bool(inside[-1])
 
 
+def drawn_length(camera: Camera, waypoints: np.ndarray) -> tuple[float, bool]:
+    """How long ``camera`` draws a path inside its frame (pixels), and whether its endpoint is in the frame."""
+    _, length, end_in = _drawn(camera, waypoints)
+    return length, end_in
+
+
 def readable(camera: Camera, waypoints: np.ndarray, min_path_px: float) -> bool:
     """A path ``camera`` draws at least ``min_path_px`` long in its frame, its endpoint in the frame."""
-    _, length, end_in = _drawn(camera, waypoints)
+    length, end_in = drawn_length(camera, waypoints)
     return end_in and length >= min_path_px
 
 

@@ -4,6 +4,7 @@ neighbours confused), the same whatever the prompt or variant asks, and the inje
 
 from __future__ import annotations
 
+import inspect
 import math
 
 import numpy as np
@@ -19,12 +20,14 @@ from services.evaluator.perception import (
     smooth_normals,
     spreads,
     target_occlusion,
+    view_geometry,
 )
 from services.evaluator.service import EvaluatorService
 from services.fusion.fuse import fuse
 from services.twin.service import TwinService
-from shared import keys, tasks
-from shared.cameras import load_views
+from shared import framing, keys, tasks
+from shared.cameras import Camera, load_views
+from shared.inset import READABLE_PATH_PX, InsetSpec, drawn_length
 from shared.messages import AssessRequest, BodySpec, Pose, ResetRequest, Segment
 from shared.settings.evaluator import OracleEvaluatorConfig, PerceptionModel
 from shared.sim import cell, ur5e
@@ -117,7 +120,7 @@ def test_the_same_seed_gives_the_same_answer_and_another_seed_another(world):
     other = oracle(seed=4).assess(request(state, [1, 4, 7]), TASK, scene, state)
     assert first.views == again.views and first.signals == again.signals
     assert first.views != other.views
-    assert first.template_version == "oracle-v4" and first.provider == "oracle"
+    assert first.template_version == "oracle-v5" and first.provider == "oracle"
 
 
 def test_without_noise_the_oracle_answers_the_true_scores_in_every_view(world):
@@ -306,6 +309,64 @@ def test_a_path_seen_end_on_is_foreshortened_and_its_efficiency_noisier(world):
     assert sigma[0, 2] > sigma[1, 2] + 1.5  # efficiency: sensitivity 2 per unit of foreshortening
 
 
+def _straight(state, ends) -> list[Segment]:
+    here = np.array(state.tcp.position)
+    return [
+        Segment(
+            id=i + 1, waypoints=np.linspace(here, end, 6), orientations=np.tile(state.tcp.orientation, (6, 1))
+        )
+        for i, end in enumerate(ends)
+    ]
+
+
+def test_a_candidate_drawn_shorter_than_a_reader_needs_is_perceived_with_more_noise(world):
+    """Issue 32 §3: the same sideways move, 1 cm and 12 cm long, in the front view (framed on the workspace, as the
+    farm draws it): the short one is drawn under 48 px, its short_path factor is 1 - drawn / 48 and each criterion's
+    noise grows by its sensitivity times that; the long one has none. The detail inset, when the farm draws one,
+    draws the short one longer and the factor shrinks with it; the factor reads no variant and no prompt."""
+    scene, state = world
+    here = np.array(state.tcp.position)
+    segments = _straight(state, (here + [0.01, 0.0, 0.0], here + [0.12, 0.0, 0.0]))
+    goal = tasks.stage_goal(TASK, 0, scene, state)
+    spec = OracleEvaluatorConfig(name="o", provider="oracle", noise=1.0)
+    plain = Oracle(spec, load_views(), 640, 480)
+    geometry = plain.geometry(1, segments, goal, scene, state)
+    assert geometry.drawn_px[0] < READABLE_PATH_PX <= geometry.drawn_px[1]
+    assert geometry.short_path[0] == pytest.approx(1.0 - geometry.drawn_px[0] / READABLE_PATH_PX)
+    assert geometry.short_path[1] == 0.0 and geometry.inset_zoom is None
+    blind = spec.model_copy(
+        update={
+            "perception": PerceptionModel.model_validate(
+                {
+                    k: {**v, "short_path": 0.0} if isinstance(v, dict) else v
+                    for k, v in PerceptionModel().model_dump().items()
+                }
+            )
+        }
+    )
+    growth = spreads(spec, geometry) - spreads(blind, geometry)
+    g = [
+        getattr(spec.perception, c).short_path for c in ("safety", "alignment", "efficiency", "plausibility")
+    ]
+    assert np.allclose(growth[0], np.array(g) * geometry.short_path[0]) and np.allclose(growth[1], 0.0)
+    assert growth[0, 2] == growth[0].max() > 0  # efficiency, judged from the path's length and direction
+    # The farm's camera, not the view as written: the front view framed on this scene's workspace.
+    framed = framing.frame(load_views()[1], framing.scene_workspace(scene), None, 640, 480)
+    assert geometry.drawn_px[1] == pytest.approx(
+        drawn_length(Camera(framed, 640, 480), segments[1].waypoints)[0]
+    )
+    # With the inset the 1 cm move is drawn magnified: a smaller factor, less noise.
+    inset = Oracle(spec, load_views(), 640, 480, InsetSpec())
+    magnified = inset.geometry(1, segments, goal, scene, state)
+    assert magnified.inset_zoom is not None and magnified.drawn_px[0] > geometry.drawn_px[0]
+    assert magnified.short_path[0] < geometry.short_path[0]
+    assert spreads(spec, magnified)[0, 2] < spreads(spec, geometry)[0, 2]
+    # Nothing the factor reads names a variant or a prompt: the geometry takes none, and every prompt of the same
+    # question is answered from the same geometry.
+    assert not {"variant", "prompt", "request"} & set(inspect.signature(view_geometry).parameters)
+    assert not {"variant", "prompt", "request"} & set(inspect.signature(inset.geometry).parameters)
+
+
 def test_neighbours_that_project_onto_each_other_are_partly_seen_as_each_other(world):
     scene, state = world
     here = np.array(state.tcp.position)
@@ -343,7 +404,7 @@ def test_no_perception_parameter_depends_on_the_variant_or_the_prompt(world):
     fields = set(OracleEvaluatorConfig.model_fields) | set(PerceptionModel.model_fields)
     assert not any(name in field for field in fields for name in names)
     assert "holistic_factor" not in OracleEvaluatorConfig.model_fields
-    assert FACTORS == ("target_hidden", "out_of_frame", "foreshortening", "hidden_path")
+    assert FACTORS == ("target_hidden", "out_of_frame", "foreshortening", "hidden_path", "short_path")
     # The same question in the holistic and the structured form sees the same: the holistic score is the
     # weighted sum of the criteria the structured answer reports, draw for draw.
     o = oracle(noise=1.0)

@@ -72,8 +72,9 @@ class Replayer:
         spec = self.config.evaluator(name)
         if isinstance(spec, OracleEvaluatorConfig):
             if name not in self._oracles:
+                render = self.config.render
                 self._oracles[name] = Oracle(
-                    spec, self.views, self.config.render.width, self.config.render.height
+                    spec, self.views, render.width, render.height, render.inset.requested()
                 )
             return self._oracles[name].assess(request, task, scene, state)
         if name not in self._providers:

@@ -63,9 +63,10 @@ from services.evaluator.perception import (
     view_geometry,
 )
 from services.evaluator.signals import RELEASE_BELOW, predict_signals
-from shared import tasks
+from shared import framing, tasks
 from shared.cameras import Camera, ViewSpec
 from shared.geometry import densify, path_length
+from shared.inset import InsetSpec, plan_inset
 from shared.messages import (
     PAPER_WEIGHTS,
     AssessReply,
@@ -82,9 +83,9 @@ from shared.settings.evaluator import OracleEvaluatorConfig
 from shared.sim import cell, ur5e
 from shared.sim.shapes import signed_distances
 
-TEMPLATE_VERSION = (
-    "oracle-v4"  # v4: integer answers, temperature-0 perception (v3: cost to go, tool clearance)
-)
+# v5: the farm's framed views and detail inset, short paths; v4: integer answers, temperature-0 perception (v3:
+# cost to go, tool clearance)
+TEMPLATE_VERSION = "oracle-v5"
 DEFAULT_WEIGHTS = np.array(PAPER_WEIGHTS)  # the oracle weighs its own best candidate as the paper does
 TOOL_MARGIN = 0.005  # metres the pads and a held body are grown by for safety: the world differs by a few mm
 PLACE_BAND_ABOVE = (
@@ -244,12 +245,18 @@ class Oracle:
     """Scores for one request; stateless apart from its configuration."""
 
     def __init__(
-        self, config: OracleEvaluatorConfig, views: dict[int, ViewSpec], width: int, height: int
+        self,
+        config: OracleEvaluatorConfig,
+        views: dict[int, ViewSpec],
+        width: int,
+        height: int,
+        inset: InsetSpec | None = None,
     ) -> None:
         self.config = config
         self.views = views
         self.width = width
         self.height = height
+        self.inset = inset  # the render farm's detail inset ([render.inset]), None when it draws none
         self.kin = ur5e.UR5eKinematics(cell.ROBOT_BASE, cell.ROBOT_BASE_YAW)
         # One decision step asks the same candidates about the same state once per view (8 ranking prompts and the
         # assessment): the true scores do not depend on the view, so they are computed once per step.
@@ -257,7 +264,7 @@ class Oracle:
         self._truth_lock = threading.Lock()
         self._geometry: OrderedDict[bytes, ViewGeometry] = OrderedDict()
         self._occluder_cache: OrderedDict[bytes, Occluders] = OrderedDict()
-        self._cameras: dict[int, Camera] = {}
+        self._cameras: OrderedDict[tuple[object, ...], Camera] = OrderedDict()
 
     # -------------------------------------------------------------------------------------- true scores
     def true_scores(
@@ -429,8 +436,19 @@ class Oracle:
             if task is not None and stage is not None and scene is not None and state is not None
             else None
         )
+        camera = self._camera(view, scene, state)
+        planned = (
+            plan_inset(
+                camera,
+                {s.id: np.asarray(s.waypoints) for s in segments},
+                np.array(state.tcp.position),
+                self.inset,
+            )
+            if state is not None
+            else None
+        )
         computed = view_geometry(
-            self._camera(view),
+            camera,
             segments,
             goal.tcp_position,
             goal.target,
@@ -439,6 +457,7 @@ class Oracle:
             axes,
             held=state.attached if state is not None else None,
             occluders=self._occluders(scene, state) if scene is not None and state is not None else None,
+            inset=planned,
         )
         with self._truth_lock:
             self._geometry[key] = computed
@@ -446,10 +465,26 @@ class Oracle:
                 self._geometry.popitem(last=False)
         return computed
 
-    def _camera(self, view: int) -> Camera:
-        if view not in self._cameras:
-            self._cameras[view] = Camera(self.views[view], self.width, self.height)
-        return self._cameras[view]
+    def _camera(self, view: int, scene: SceneSpec | None, state: TwinState | None) -> Camera:
+        """The camera the render farm draws ``view`` with in this state (``shared.framing``: on the episode's
+        workspace, from the scene as reset, or following the TCP); the view as written without a scene."""
+        spec = self.views[view]
+        tcp = tuple(state.tcp.position) if state is not None and spec.framing == "tcp" else None
+        scene_key = (scene.task, scene.seed, tuple(b.pose.position for b in scene.bodies)) if scene else None
+        key = (view, scene_key if spec.framing == "workspace" else None, tcp)
+        with self._truth_lock:
+            camera = self._cameras.get(key)
+        if camera is None:
+            workspace = framing.scene_workspace(scene) if scene is not None else None
+            framed = framing.frame(
+                spec, workspace, None if tcp is None else np.array(tcp), self.width, self.height
+            )
+            camera = Camera(framed, self.width, self.height)
+            with self._truth_lock:
+                self._cameras[key] = camera
+                while len(self._cameras) > 64:
+                    self._cameras.popitem(last=False)
+        return camera
 
     def _occluders(self, scene: SceneSpec, state: TwinState) -> Occluders:
         """The state's occluders, built once for all the views of a step."""

@@ -11,8 +11,16 @@ variant or the prompt being asked (``tests/test_evaluator_oracle.py`` holds the 
   1 end-on (a motion toward the camera cannot be judged for its length or its direction);
 - the candidate's path hidden (``hidden_path``): the share of its sample points behind bodies or the arm (where
   the render draws a thin dashed line);
+- the candidate's path drawn short (``short_path``): 1 - drawn length / 48 px, at least 0, where the drawn length
+  is the path's in the view or, when the view's detail inset (``shared.inset``, planned as the render farm plans it)
+  holds its endpoint, in the inset if that is longer: a line shorter than about two and a half label heights does
+  not show which way it goes;
 - confusion of neighbours (``confusion_px``): a candidate whose endpoint projects within a few pixels of another's
-  is perceived partly as that one (the scores mix by ``0.5 exp(-gap / confusion_px)``).
+  is perceived partly as that one (the scores mix by ``0.5 exp(-gap / confusion_px)``; in the inset the gap is
+  ``zoom`` times larger).
+
+Every factor is read through the camera the render farm draws the view with (``shared.framing``: a view framed on
+the episode's workspace, or following the TCP), so the oracle perceives the image a VLM is sent.
 
 A criterion's noise is ``noise * (1 + sum_f g_kf * factor_f)`` with its own sensitivities ``g_k``
 (``CriterionPerception``): clearance (safety) needs the path and what is near it in sight, task alignment the
@@ -44,6 +52,7 @@ import numpy as np
 
 from shared.cameras import Camera
 from shared.geometry import path_length, quat_to_matrix
+from shared.inset import READABLE_PATH_PX, Inset, drawn_length
 from shared.messages import (
     AXIS_ANGLE_DEG,
     CRITERIA,
@@ -63,7 +72,7 @@ ARM_RADIUS = 0.045  # the UR5e links as capsules between DH frame origins
 GRIPPER_RADIUS = 0.035
 AXIS_LENGTH = 0.07  # metres: the drawn axis triads' arrows (the renderer's length)
 PATH_SAMPLES = (0.25, 0.5, 0.75, 1.0)  # where along a candidate's path its visibility is sampled
-FACTORS = ("target_hidden", "out_of_frame", "foreshortening", "hidden_path")
+FACTORS = ("target_hidden", "out_of_frame", "foreshortening", "hidden_path", "short_path")
 FIELD_FEATURES = 256  # random Fourier features per field: the marginal is within a few % of a standard normal
 
 
@@ -242,16 +251,29 @@ class ViewGeometry:
     foreshortening: np.ndarray  # 1 - projected / true path length (0 for a path too short to tell)
     measured: np.ndarray  # where the path is long enough for its foreshortening to mean something
     hidden_path: np.ndarray  # share of the path's sample points behind something
+    drawn_px: (
+        np.ndarray
+    )  # how long the path is drawn: in the view, or in its detail inset when that is longer
+    short_path: (
+        np.ndarray
+    )  # 1 - drawn_px / READABLE_PATH_PX, at least 0: a path too short to read its direction
     target_hidden: float  # 1 - (goal in frame) * (1 - occlusion of the stage target)
     occlusion: float  # the stage target's occluded share alone
     goal_in_frame: float  # 1 when the stage goal projects inside the image
     axes_visible: float  # how face-on the view shows the axes the stage's relation is about (1 without one)
+    inset_zoom: float | None = None  # the view's detail inset (shared/inset.py); None: it has none
 
     def factors(self) -> np.ndarray:
-        """(n, 4): each candidate's factors in ``FACTORS`` order."""
+        """(n, 5): each candidate's factors in ``FACTORS`` order."""
         n = len(self.out_of_frame)
         return np.column_stack(
-            [np.full(n, self.target_hidden), self.out_of_frame, self.foreshortening, self.hidden_path]
+            [
+                np.full(n, self.target_hidden),
+                self.out_of_frame,
+                self.foreshortening,
+                self.hidden_path,
+                self.short_path,
+            ]
         )
 
 
@@ -265,10 +287,13 @@ def view_geometry(
     relation_axes: list[tuple[np.ndarray, np.ndarray]] | None = None,
     held: str | None = None,
     occluders: Occluders | None = None,
+    inset: Inset | None = None,
 ) -> ViewGeometry:
     """The geometry of ``camera``'s view of this step. ``relation_axes``: (origin, unit direction) of every axis
     the stage's orientation relation is judged from; ``occluders``: the state's (``Occluders.of(scene, state)``),
-    when the caller keeps them for several views."""
+    when the caller keeps them for several views; ``inset``: the view's detail inset, planned as the render farm
+    plans it (``shared.inset.plan_inset``), in which an endpoint's neighbours lie ``zoom`` times farther apart and a
+    path is drawn ``zoom`` times longer."""
     ends = np.array([s.waypoints[-1] for s in segments])
     pixels, depth = camera.project(ends)
     inside = (
@@ -284,6 +309,12 @@ def view_geometry(
         separation, nearest = gaps.min(axis=1), gaps.argmin(axis=1)
     else:
         separation, nearest = np.full(len(ends), np.inf), np.zeros(len(ends), dtype=int)
+    drawn = np.array([drawn_length(camera, s.waypoints)[0] for s in segments])
+    if inset is not None:
+        magnified = [drawn_length(inset.camera, s.waypoints) for s in segments]
+        in_inset = np.array([end_in for _, end_in in magnified], dtype=bool)
+        drawn = np.where(in_inset, np.maximum(drawn, [length for length, _ in magnified]), drawn)
+        separation = np.where(in_inset, separation * inset.zoom, separation)
     measured = np.array([path_length(s.waypoints) >= 1e-3 for s in segments], dtype=bool)
     seen = foreshortened_many(
         camera, np.array([s.waypoints[0] for s in segments]).reshape(-1, 3), ends.reshape(-1, 3)
@@ -319,10 +350,13 @@ def view_geometry(
         foreshortening=shortening,
         measured=measured,
         hidden_path=path_hidden,
+        drawn_px=drawn,
+        short_path=np.clip(1.0 - drawn / READABLE_PATH_PX, 0.0, 1.0),
         target_hidden=1.0 - goal_in * (1.0 - occlusion),
         occlusion=occlusion,
         goal_in_frame=goal_in,
         axes_visible=visible,
+        inset_zoom=None if inset is None else inset.zoom,
     )
 
 
@@ -353,7 +387,7 @@ def relation_axes(
 
 
 def sensitivities(config: OracleEvaluatorConfig) -> np.ndarray:
-    """(4 criteria, 4 factors): each criterion's noise growth per unit of each factor."""
+    """(4 criteria, 5 factors): each criterion's noise growth per unit of each factor."""
     model = config.perception
     return np.array([[getattr(getattr(model, criterion), f) for f in FACTORS] for criterion in CRITERIA])
 

@@ -36,6 +36,7 @@ from shared.bus import Bus
 from shared.cameras import ViewSpec
 from shared.config import resolve_path
 from shared.errors import CacheMiss, ConfigError, ProviderError, StateError
+from shared.inset import InsetSpec
 from shared.logging import redact
 from shared.messages import (
     PROMPT_KINDS,
@@ -77,9 +78,10 @@ class OracleProvider:
         height: int,
         state_wait_s: float,
         scene_timeout_s: float,
+        inset: InsetSpec | None = None,
     ) -> None:
         self.spec = spec
-        self.oracle = Oracle(spec, views, width, height)
+        self.oracle = Oracle(spec, views, width, height, inset)
         self.follower = StateFollower(bus, wait_s=state_wait_s, timeout_s=scene_timeout_s)
 
     async def start(self) -> None:

@@ -41,6 +41,7 @@ class EvaluatorService(Service):
                 config.render.height,
                 state_wait_s=config.render.state_wait_s,
                 scene_timeout_s=config.render.timeout_s,
+                inset=config.render.inset.requested(),
             )
         elif isinstance(self.spec, OpenAIEvaluatorConfig):
             self.provider = OpenAIProvider(self.spec)

@@ -34,14 +34,14 @@ from services.render.overlay import OCCLUSION_MARGIN, Drawn, DrawnCandidate
 from services.render.renderer import SceneMirror, View
 from shared import framing
 from shared.cameras import Camera, ViewSpec
-from shared.inset import InsetSpec
+from shared.inset import READABLE_PATH_PX, InsetSpec
 from shared.messages import Segment
 from shared.sim.shapes import grip_distance, signed_distance
 
 # A label is about 20 px tall at 640x480; a direction is read against the objects around it, which takes a line of a
 # few label heights. 48 px (about two and a half) is the default; 12 px, the earlier threshold, is a line shorter than
 # its own label (``ag bench legibility --min-path-px``).
-MIN_PATH_PX = 48.0
+MIN_PATH_PX = READABLE_PATH_PX
 # Two candidates can be told apart when their drawn directions differ by this much, or their endpoints lie apart by
 # more than a marker's diameter (two lines that point the same way but end in different places).
 MIN_ANGLE_DEG = 10.0

@@ -44,6 +44,12 @@ class CriterionPerception(ConfigModel):
     hidden_path: float = Field(
         ge=0, le=10, description="the share of the candidate's path behind bodies or the arm"
     )
+    short_path: float = Field(
+        ge=0,
+        le=10,
+        description="the candidate's path drawn shorter than a reader needs (1 - drawn px / 48, in the view or its "
+        "detail inset, whichever draws it longer)",
+    )
 
 
 class PerceptionModel(ConfigModel):
@@ -51,25 +57,27 @@ class PerceptionModel(ConfigModel):
     geometry; none names a variant or a prompt. Only active with ``noise > 0`` (the relation errors too)."""
 
     # Clearance is judged from the path and what is near it; task alignment from where the target is; efficiency
-    # from the path's true length and direction (lost end-on); plausibility from the gripper's end pose.
+    # from the path's true length and direction (lost end-on); plausibility from the gripper's end pose. A path drawn
+    # too short to read loses its length and direction as one seen end-on does: short_path is set equal to
+    # foreshortening, criterion by criterion, from that meaning (issue 32, before any study with it).
     safety: CriterionPerception = Field(
         default_factory=lambda: CriterionPerception(
-            target_hidden=0.5, out_of_frame=1.0, foreshortening=0.5, hidden_path=2.0
+            target_hidden=0.5, out_of_frame=1.0, foreshortening=0.5, hidden_path=2.0, short_path=0.5
         )
     )
     alignment: CriterionPerception = Field(
         default_factory=lambda: CriterionPerception(
-            target_hidden=2.0, out_of_frame=1.0, foreshortening=1.0, hidden_path=0.5
+            target_hidden=2.0, out_of_frame=1.0, foreshortening=1.0, hidden_path=0.5, short_path=1.0
         )
     )
     efficiency: CriterionPerception = Field(
         default_factory=lambda: CriterionPerception(
-            target_hidden=0.5, out_of_frame=1.0, foreshortening=2.0, hidden_path=0.5
+            target_hidden=0.5, out_of_frame=1.0, foreshortening=2.0, hidden_path=0.5, short_path=2.0
         )
     )
     plausibility: CriterionPerception = Field(
         default_factory=lambda: CriterionPerception(
-            target_hidden=0.5, out_of_frame=1.5, foreshortening=0.5, hidden_path=1.0
+            target_hidden=0.5, out_of_frame=1.5, foreshortening=0.5, hidden_path=1.0, short_path=0.5
         )
     )
     confusion_px: float = Field(

@@ -244,7 +244,8 @@ class _Fusion:
             )
         self.names = [s.name for s in specs]
         width, height = config.render.width, config.render.height
-        self.oracles = {s.name: Oracle(s, views, width, height) for s in specs}
+        inset = config.render.inset.requested()
+        self.oracles = {s.name: Oracle(s, views, width, height, inset) for s in specs}
         self.images: dict[int, ViewImage] = {}
         self.context: tuple[tasks.TaskSpec, SceneSpec, TwinState] | None = None
         self.decider = Decider(config.fusion, sorted(views), self._render, self._ask)

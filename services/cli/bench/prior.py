@@ -87,7 +87,7 @@ class Scene:
 
     def oracle(self, repeat: int) -> Oracle:
         spec = self.oracle_config.model_copy(update={"seed": self.oracle_config.seed + repeat})
-        return Oracle(spec, self.views, self.render.width, self.render.height)
+        return Oracle(spec, self.views, self.render.width, self.render.height, self.render.inset.requested())
 
     def true_totals(self, segments: list[Segment]) -> dict[int, np.ndarray]:
         truth, _ = self.truth_oracle.true_scores(self.task, self.scene, self.state, 0, segments)
