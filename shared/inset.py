@@ -97,31 +97,48 @@ def inset_size(spec: InsetSpec, width: int, height: int) -> tuple[int, int]:
     return w, round(w * height / width)
 
 
-def _drawn(camera: Camera, waypoints: np.ndarray) -> tuple[np.ndarray, float, bool]:
-    """A path as ``camera`` draws it: its pixels, its length inside the frame, whether its endpoint is in it."""
-    pixels, depth = camera.project(densify(np.asarray(waypoints, dtype=np.float64), PATH_SPACING))
-    inside = (
-        (depth > NEAR)
-        & (pixels[:, 0] >= 0)
-        & (pixels[:, 0] < camera.width)
-        & (pixels[:, 1] >= 0)
-        & (pixels[:, 1] < camera.height)
-    )
-    steps = np.linalg.norm(np.diff(pixels, axis=0), axis=1)
-    length = float(steps[inside[:-1] & inside[1:]].sum()) if len(steps) else 0.0
-    return pixels[depth > NEAR], length, bool(inside[-1])
+@dataclass(frozen=True)
+class Trace:
+    """A path projected once by a view's camera: what any crop of that view draws of it follows without projecting
+    again (a crop is the view's pixels shifted and scaled)."""
+
+    pixels: np.ndarray  # (n, 2) the densified path's pixels in the view
+    front: np.ndarray  # (n,) in front of the camera
+    width: int
+    height: int
+
+    @classmethod
+    def of(cls, camera: Camera, waypoints: np.ndarray) -> Trace:
+        pixels, depth = camera.project(densify(np.asarray(waypoints, dtype=np.float64), PATH_SPACING))
+        return cls(pixels, depth > NEAR, camera.width, camera.height)
+
+    def drawn(
+        self, box: tuple[float, float, float, float] | None = None, scale: float = 1.0
+    ) -> tuple[float, bool]:
+        """How long the path is drawn inside ``box`` (view pixels x0, y0, x1, y1; the whole view by default), in
+        pixels of an image that shows that box ``scale`` times larger, and whether its endpoint is inside."""
+        x0, y0, x1, y1 = box if box is not None else (0.0, 0.0, float(self.width), float(self.height))
+        u, v = self.pixels[:, 0], self.pixels[:, 1]
+        inside = self.front & (u >= x0) & (u < x1) & (v >= y0) & (v < y1)
+        steps = np.linalg.norm(np.diff(self.pixels, axis=0), axis=1)
+        length = float(steps[inside[:-1] & inside[1:]].sum()) * scale if len(steps) else 0.0
+        return length, bool(inside[-1])
+
+    def readable(
+        self, min_path_px: float, box: tuple[float, float, float, float] | None = None, scale: float = 1.0
+    ) -> bool:
+        length, end_in = self.drawn(box, scale)
+        return end_in and length >= min_path_px
 
 
 def drawn_length(camera: Camera, waypoints: np.ndarray) -> tuple[float, bool]:
     """How long ``camera`` draws a path inside its frame (pixels), and whether its endpoint is in the frame."""
-    _, length, end_in = _drawn(camera, waypoints)
-    return length, end_in
+    return Trace.of(camera, waypoints).drawn()
 
 
 def readable(camera: Camera, waypoints: np.ndarray, min_path_px: float) -> bool:
     """A path ``camera`` draws at least ``min_path_px`` long in its frame, its endpoint in the frame."""
-    length, end_in = drawn_length(camera, waypoints)
-    return end_in and length >= min_path_px
+    return Trace.of(camera, waypoints).readable(min_path_px)
 
 
 def plan_inset(
@@ -130,9 +147,11 @@ def plan_inset(
     tcp: np.ndarray,
     spec: InsetSpec | None,
     avoid: np.ndarray | None = None,
+    traces: dict[int, Trace] | None = None,
 ) -> Inset | None:
     """The inset of one view (this module's doc), or None. ``paths``: each candidate's waypoints by id; ``tcp``:
-    where every path starts (the inset's centre); ``avoid``: view pixels (n, 2) the inset should not cover."""
+    where every path starts (the inset's centre); ``avoid``: view pixels (n, 2) the inset should not cover;
+    ``traces``: the paths already projected by ``camera`` (``Trace.of``), when the caller has them."""
     if spec is None or not spec.enabled or not paths:
         return None
     width, height = camera.width, camera.height
@@ -140,29 +159,36 @@ def plan_inset(
     u, v = centre[0]
     if depth[0] <= NEAR or not (0 <= u < width and 0 <= v < height):
         return None  # the gripper is not in this view
-    drawn = {key: _drawn(camera, points) for key, points in paths.items()}
-    wanting = [
-        key for key, (_, length, end_in) in drawn.items() if not (end_in and length >= spec.min_path_px)
-    ]
+    traces = traces or {key: Trace.of(camera, points) for key, points in paths.items()}
+    wanting = [key for key in paths if not traces[key].readable(spec.min_path_px)]
     if not wanting:
         return None
     w, h = inset_size(spec, width, height)
-    best: Inset | None = None
+    best: (
+        tuple[
+            float, tuple[float, float, float, float], tuple[str, tuple[int, int, int, int]], tuple[int, ...]
+        ]
+        | None
+    ) = None
     for zoom in spec.zooms:
         crop_w, crop_h = w / zoom, h / zoom
         source = (u - crop_w / 2, v - crop_h / 2, u + crop_w / 2, v + crop_h / 2)
-        corner = _corner(drawn, source, avoid, width, height, w, h)
+        corner = _corner(traces, source, avoid, width, height, w, h)
         if corner is None:
             continue  # every corner would hide the region it magnifies (a low zoom of a centred gripper)
-        cropped = camera.crop(source[0], source[1], crop_w, w, h)
-        made = tuple(key for key in wanting if readable(cropped, paths[key], spec.min_path_px))
-        if made and (best is None or len(made) > len(best.readable)):
-            best = Inset(zoom, corner[1], source, cropped, made, corner[0])
-    return best
+        # The crop draws the view's pixels inside ``source``, ``zoom`` times larger (``Camera.crop``).
+        made = tuple(key for key in wanting if traces[key].readable(spec.min_path_px, source, zoom))
+        if made and (best is None or len(made) > len(best[3])):
+            best = (zoom, source, corner, made)
+    if best is None:
+        return None
+    zoom, source, corner, made = best
+    cropped = camera.crop(source[0], source[1], w / zoom, w, h)
+    return Inset(zoom, corner[1], source, cropped, made, corner[0])
 
 
 def _corner(
-    drawn: dict[int, tuple[np.ndarray, float, bool]],
+    traces: dict[int, Trace],
     source: tuple[float, float, float, float],
     avoid: np.ndarray | None,
     width: int,
@@ -171,7 +197,7 @@ def _corner(
     h: int,
 ) -> tuple[str, tuple[int, int, int, int]] | None:
     """The corner box that hides the least of what is drawn and stays clear of the magnified region."""
-    points = [pixels for pixels, _, _ in drawn.values()]
+    points = [t.pixels[t.front] for t in traces.values()]
     every = np.vstack(points) if points else np.zeros((0, 2))
     ends = np.array([pixels[-1] for pixels in points if len(pixels)]).reshape(-1, 2)
     if avoid is not None and len(avoid):

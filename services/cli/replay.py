@@ -104,6 +104,8 @@ class Replayer:
             views=step.active_views,
             images=[layout.read_bytes()] if layout is not None else [],
             seed=record.seed,
+            # The layout was drawn with the replaying config's inset setting, which the episode is replayed under.
+            inset=self.config.render.inset.enabled and layout is not None,
         )
 
     async def replay_step(

@@ -66,6 +66,7 @@ class Scene:
     segments: list[Segment]
     views: dict[int, bytes]
     layout: bytes
+    inset: bool = False  # the views were drawn with the detail inset ([render.inset]): the prompt says so
 
 
 def render_scene(config: ProjectConfig) -> Scene:
@@ -94,7 +95,7 @@ def render_scene(config: ProjectConfig) -> Scene:
         twin.close()
     ids = [s.id for s in segments]
     layout = encode_png(compose_layout([decode_png(views[v]) for v in active], active, ids))
-    return Scene(tasks.load_task(TASK).context(0), segments, views, layout)
+    return Scene(tasks.load_task(TASK).context(0), segments, views, layout, inset is not None)
 
 
 @dataclass
@@ -260,6 +261,7 @@ class Prober:
             segments=scene.segments,
             views=views,
             images=[image],
+            inset=scene.inset,
         )
 
     async def _structured(self, scene: Scene) -> None:

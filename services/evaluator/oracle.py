@@ -66,7 +66,7 @@ from services.evaluator.signals import RELEASE_BELOW, predict_signals
 from shared import framing, tasks
 from shared.cameras import Camera, ViewSpec
 from shared.geometry import densify, path_length
-from shared.inset import InsetSpec, plan_inset
+from shared.inset import InsetSpec, Trace, plan_inset
 from shared.messages import (
     PAPER_WEIGHTS,
     AssessReply,
@@ -437,16 +437,10 @@ class Oracle:
             else None
         )
         camera = self._camera(view, scene, state)
-        planned = (
-            plan_inset(
-                camera,
-                {s.id: np.asarray(s.waypoints) for s in segments},
-                np.array(state.tcp.position),
-                self.inset,
-            )
-            if state is not None
-            else None
-        )
+        traces = {s.id: Trace.of(camera, s.waypoints) for s in segments}
+        paths = {s.id: np.asarray(s.waypoints) for s in segments}
+        tcp = None if state is None else np.array(state.tcp.position)
+        planned = plan_inset(camera, paths, tcp, self.inset, traces=traces) if tcp is not None else None
         computed = view_geometry(
             camera,
             segments,
@@ -458,6 +452,7 @@ class Oracle:
             held=state.attached if state is not None else None,
             occluders=self._occluders(scene, state) if scene is not None and state is not None else None,
             inset=planned,
+            traces=traces,
         )
         with self._truth_lock:
             self._geometry[key] = computed

@@ -52,7 +52,7 @@ import numpy as np
 
 from shared.cameras import Camera
 from shared.geometry import path_length, quat_to_matrix
-from shared.inset import READABLE_PATH_PX, Inset, drawn_length
+from shared.inset import READABLE_PATH_PX, Inset, Trace
 from shared.messages import (
     AXIS_ANGLE_DEG,
     CRITERIA,
@@ -288,12 +288,14 @@ def view_geometry(
     held: str | None = None,
     occluders: Occluders | None = None,
     inset: Inset | None = None,
+    traces: dict[int, Trace] | None = None,
 ) -> ViewGeometry:
     """The geometry of ``camera``'s view of this step. ``relation_axes``: (origin, unit direction) of every axis
     the stage's orientation relation is judged from; ``occluders``: the state's (``Occluders.of(scene, state)``),
     when the caller keeps them for several views; ``inset``: the view's detail inset, planned as the render farm
     plans it (``shared.inset.plan_inset``), in which an endpoint's neighbours lie ``zoom`` times farther apart and a
-    path is drawn ``zoom`` times longer."""
+    path is drawn ``zoom`` times longer; ``traces``: the candidates' paths as ``camera`` projects them, when the
+    caller has them (``shared.inset.Trace``)."""
     ends = np.array([s.waypoints[-1] for s in segments])
     pixels, depth = camera.project(ends)
     inside = (
@@ -309,9 +311,10 @@ def view_geometry(
         separation, nearest = gaps.min(axis=1), gaps.argmin(axis=1)
     else:
         separation, nearest = np.full(len(ends), np.inf), np.zeros(len(ends), dtype=int)
-    drawn = np.array([drawn_length(camera, s.waypoints)[0] for s in segments])
+    traces = traces or {s.id: Trace.of(camera, s.waypoints) for s in segments}
+    drawn = np.array([traces[s.id].drawn()[0] for s in segments])
     if inset is not None:
-        magnified = [drawn_length(inset.camera, s.waypoints) for s in segments]
+        magnified = [traces[s.id].drawn(inset.source, inset.zoom) for s in segments]
         in_inset = np.array([end_in for _, end_in in magnified], dtype=bool)
         drawn = np.where(in_inset, np.maximum(drawn, [length for length, _ in magnified]), drawn)
         separation = np.where(in_inset, separation * inset.zoom, separation)
