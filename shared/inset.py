@@ -11,10 +11,12 @@ plan the same one (``plan_inset``):
 
 - the candidates it is for are those the view itself does not show at a readable length: a path shorter than
   ``min_path_px`` in the frame, or one whose endpoint leaves the frame;
-- of the magnifications in ``zooms`` that leave a corner clear of the magnified region, the one that makes the
-  most of them readable in the inset (their path at least ``min_path_px`` inside it and their endpoint in it)
-  wins, the smaller on a tie (more context); none that makes one readable: no inset (the view shows everything at
-  a readable scale already, or nothing helps);
+- of the magnifications in ``zooms``, each with the TCP at the inset's centre or shifted a quarter of its size
+  toward any side or corner (``OFFSETS``: moves that all go one way get the room they go into), and leaving a
+  corner clear of the magnified region, the one that makes the most of them readable in the inset (their path at
+  least ``min_path_px`` inside it and their endpoint in it) wins, the smaller zoom and then the centred crop on a
+  tie; none that makes one readable: no inset (the view shows everything at a readable scale already, or nothing
+  helps);
 - the corner is the one whose box covers the fewest drawn path points and endpoints (and the caller's ``avoid``
   points: the Set-of-Mark anchors), never the region it magnifies (nor within ``SOURCE_CLEARANCE`` of it); the
   order top-right, top-left, bottom-right, bottom-left breaks ties.
@@ -25,6 +27,7 @@ draws none (``configs/paper.toml``: ``enabled = false``).
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,6 +47,12 @@ SOURCE_CLEARANCE = 8  # pixels the inset keeps away from the region it magnifies
 PATH_SPACING = 0.005  # metres: the paths are sampled as the overlay samples them
 ENDPOINT_COST = 20.0  # an endpoint (or an avoided point) under the inset costs as much as 20 path points
 CORNERS = ("top-right", "top-left", "bottom-right", "bottom-left")
+# Where the TCP may sit in the inset, as offsets from its centre in shares of its size: centred first (it wins a
+# tie), then a quarter toward each side and corner, so the TCP stays in the middle half of the inset.
+OFFSETS = (
+    (0.0, 0.0),
+    *((dx, dy) for dx in (-0.25, 0.0, 0.25) for dy in (-0.25, 0.0, 0.25) if (dx, dy) != (0.0, 0.0)),
+)
 
 
 class InsetSpec(ConfigModel):
@@ -170,9 +179,10 @@ def plan_inset(
         ]
         | None
     ) = None
-    for zoom in spec.zooms:
+    for zoom, (dx, dy) in itertools.product(spec.zooms, OFFSETS):
         crop_w, crop_h = w / zoom, h / zoom
-        source = (u - crop_w / 2, v - crop_h / 2, u + crop_w / 2, v + crop_h / 2)
+        cx, cy = u - dx * crop_w, v - dy * crop_h  # the TCP at (0.5 + dx, 0.5 + dy) of the inset
+        source = (cx - crop_w / 2, cy - crop_h / 2, cx + crop_w / 2, cy + crop_h / 2)
         corner = _corner(traces, source, avoid, width, height, w, h)
         if corner is None:
             continue  # every corner would hide the region it magnifies (a low zoom of a centred gripper)

@@ -22,7 +22,7 @@ from shared.cameras import Camera, load_views
 from shared.config import PROJECT_ROOT
 from shared.errors import AGError, ConfigError
 from shared.imaging import encode_png
-from shared.inset import InsetSpec, inset_size, plan_inset, readable
+from shared.inset import OFFSETS, InsetSpec, inset_size, plan_inset, readable
 from shared.messages import AssessRequest, DecideRequest, RenderRequest, Segment, ViewImage
 from shared.settings.project import load_project_config
 from shared.sim.bullet import pb
@@ -116,14 +116,29 @@ def test_the_inset_picks_the_magnification_that_reads_the_most_and_the_corner_th
     mixed = {s.id: np.asarray(s.waypoints) for s in _fan(tcp, 4, 0.01) + _fan(tcp, 4, 0.04, first=5)}
     planned = plan_inset(camera, mixed, tcp, spec)
     assert planned is not None
+    # Against the brute force through real cropped cameras: every zoom, the TCP centred or shifted toward where the
+    # candidates go; the plan reads the most, and at the smallest zoom that does.
     counts = {}
-    for zoom in spec.zooms:
-        w, h = inset_size(spec, W, H)
-        pixel = camera.project(tcp[None, :])[0][0]
-        crop = camera.crop(pixel[0] - w / zoom / 2, pixel[1] - h / zoom / 2, w / zoom, w, h)
-        counts[zoom] = sum(readable(crop, p, spec.min_path_px) for p in mixed.values())
-    assert len(planned.readable) == max(counts.values())
-    assert planned.zoom == min(z for z, n in counts.items() if n == max(counts.values()))
+    w, h = inset_size(spec, W, H)
+    pixel = camera.project(tcp[None, :])[0][0]
+    for zoom, (dx, dy) in itertools.product(spec.zooms, OFFSETS):
+        x0 = pixel[0] - dx * w / zoom - w / zoom / 2
+        y0 = pixel[1] - dy * h / zoom - h / zoom / 2
+        crop = camera.crop(x0, y0, w / zoom, w, h)
+        counts[zoom, dx, dy] = sum(readable(crop, p, spec.min_path_px) for p in mixed.values())
+    most = max(counts.values())
+    assert len(planned.readable) == most
+    assert planned.zoom == min(z for (z, _, _), n in counts.items() if n == most)
+    # Short and longer moves that all go one way (sideways, across the view): no centred crop reads both (the zoom
+    # the 9 mm ones need puts the 2.4 cm ones' endpoints out of it); the inset shifts to hold them, the TCP off centre.
+    ends = [(0.009, -0.002), (0.009, 0.0), (0.009, 0.002), (0.024, -0.005), (0.024, 0.0), (0.024, 0.005)]
+    one_way = {k + 1: np.linspace(tcp, tcp + np.array([x, y, 0.0]), 12) for k, (x, y) in enumerate(ends)}
+    shifted = plan_inset(camera, one_way, tcp, spec)
+    assert shifted is not None and set(shifted.readable) == set(one_way)
+    centre = camera.project(tcp[None, :])[0][0]
+    sx0, sy0, sx1, sy1 = shifted.source
+    assert sx0 < centre[0] < sx1 and sy0 < centre[1] < sy1  # the gripper is in it
+    assert abs((sx0 + sx1) / 2 - centre[0]) > 1.0  # but not in its middle: the crop went where the moves go
     # Points to avoid (the Set-of-Mark anchors) under the chosen corner move the inset to another corner.
     x0, y0, x1, y1 = planned.box
     crowd = np.array([[x, y] for x in np.linspace(x0 + 5, x1 - 5, 6) for y in np.linspace(y0 + 5, y1 - 5, 6)])
