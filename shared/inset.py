@@ -173,40 +173,56 @@ def plan_inset(
     if not wanting:
         return None
     w, h = inset_size(spec, width, height)
-    best: (
-        tuple[
-            float, tuple[float, float, float, float], tuple[str, tuple[int, int, int, int]], tuple[int, ...]
-        ]
-        | None
-    ) = None
-    for zoom, (dx, dy) in itertools.product(spec.zooms, OFFSETS):
+    corners = _corners(traces, avoid, width, height, w, h)
+    crops = [(zoom, dx, dy) for zoom, (dx, dy) in itertools.product(spec.zooms, OFFSETS)]
+    sources = []
+    for zoom, dx, dy in crops:
         crop_w, crop_h = w / zoom, h / zoom
         cx, cy = u - dx * crop_w, v - dy * crop_h  # the TCP at (0.5 + dx, 0.5 + dy) of the inset
-        source = (cx - crop_w / 2, cy - crop_h / 2, cx + crop_w / 2, cy + crop_h / 2)
-        corner = _corner(traces, source, avoid, width, height, w, h)
-        if corner is None:
-            continue  # every corner would hide the region it magnifies (a low zoom of a centred gripper)
-        # The crop draws the view's pixels inside ``source``, ``zoom`` times larger (``Camera.crop``).
-        made = tuple(key for key in wanting if traces[key].readable(spec.min_path_px, source, zoom))
-        if made and (best is None or len(made) > len(best[3])):
-            best = (zoom, source, corner, made)
+        sources.append((cx - crop_w / 2, cy - crop_h / 2, cx + crop_w / 2, cy + crop_h / 2))
+    # The crop draws the view's pixels inside its source, ``zoom`` times larger (``Camera.crop``): every crop's
+    # reading of every wanting path from the one projection.
+    reads = _readable(
+        [traces[key] for key in wanting], np.array(sources), np.array([c[0] for c in crops]), spec.min_path_px
+    )
+    best: tuple[int, tuple[str, tuple[int, int, int, int]], tuple[int, ...]] | None = None
+    for k, source in enumerate(sources):  # the first of the most readable, in zoom and then OFFSETS order
+        made = tuple(key for key, ok in zip(wanting, reads[k], strict=True) if ok)
+        if not made or (best is not None and len(made) <= len(best[2])):
+            continue
+        corner = next(((name, box) for name, box in corners if _clear_of(box, source)), None)
+        if corner is not None:  # else every corner would hide the region it magnifies
+            best = (k, corner, made)
     if best is None:
         return None
-    zoom, source, corner, made = best
+    k, corner, made = best
+    zoom, source = crops[k][0], sources[k]
     cropped = camera.crop(source[0], source[1], w / zoom, w, h)
     return Inset(zoom, corner[1], source, cropped, made, corner[0])
 
 
-def _corner(
-    traces: dict[int, Trace],
-    source: tuple[float, float, float, float],
-    avoid: np.ndarray | None,
-    width: int,
-    height: int,
-    w: int,
-    h: int,
-) -> tuple[str, tuple[int, int, int, int]] | None:
-    """The corner box that hides the least of what is drawn and stays clear of the magnified region."""
+def _readable(traces: list[Trace], sources: np.ndarray, zooms: np.ndarray, min_path_px: float) -> np.ndarray:
+    """(crops, paths): whether each crop (``sources`` (m, 4) view boxes drawn ``zooms`` (m,) times larger) draws
+    each path ``min_path_px`` long with its endpoint inside: ``Trace.readable`` for all of them at once."""
+    pixels = np.vstack([t.pixels for t in traces])
+    front = np.concatenate([t.front for t in traces])
+    owner = np.repeat(np.arange(len(traces)), [len(t.pixels) for t in traces])
+    last = np.cumsum([len(t.pixels) for t in traces]) - 1
+    u, v = pixels[:, 0], pixels[:, 1]
+    x0, y0, x1, y1 = (sources[:, k : k + 1] for k in range(4))
+    inside = front & (u >= x0) & (u < x1) & (v >= y0) & (v < y1)  # (crops, points)
+    steps = np.linalg.norm(np.diff(pixels, axis=0), axis=1)
+    same = owner[:-1] == owner[1:]  # a step within one path, not from one path's end to the next one's start
+    counted = inside[:, :-1] & inside[:, 1:] & same
+    lengths = np.zeros((len(sources), len(traces)))
+    np.add.at(lengths.T, owner[:-1], (counted * steps).T)
+    return (lengths * zooms[:, None] >= min_path_px) & inside[:, last]
+
+
+def _corners(
+    traces: dict[int, Trace], avoid: np.ndarray | None, width: int, height: int, w: int, h: int
+) -> list[tuple[str, tuple[int, int, int, int]]]:
+    """The corner boxes, the one that hides the least of what is drawn first (``CORNERS`` order on a tie)."""
     points = [t.pixels[t.front] for t in traces.values()]
     every = np.vstack(points) if points else np.zeros((0, 2))
     ends = np.array([pixels[-1] for pixels in points if len(pixels)]).reshape(-1, 2)
@@ -215,29 +231,30 @@ def _corner(
     x_left, x_right = MARGIN, width - MARGIN - w
     y_top, y_bottom = MARGIN, height - MARGIN - h
     if x_right < x_left or y_bottom < y_top:
-        return None  # a view too small for an inset
+        return []  # a view too small for an inset
     origins = {
         "top-right": (x_right, y_top),
         "top-left": (x_left, y_top),
         "bottom-right": (x_right, y_bottom),
         "bottom-left": (x_left, y_bottom),
     }
-    best: tuple[float, str, tuple[int, int, int, int]] | None = None
-    for name in CORNERS:
+    ranked = []
+    for k, name in enumerate(CORNERS):
         x0, y0 = origins[name]
         box = (x0, y0, x0 + w, y0 + h)
-        c = SOURCE_CLEARANCE
-        if not (
-            box[2] + c <= source[0]
-            or source[2] + c <= box[0]
-            or box[3] + c <= source[1]
-            or source[3] + c <= box[1]
-        ):
-            continue  # it would hide what it magnifies
-        cost = _under(every, box) + ENDPOINT_COST * _under(ends, box)
-        if best is None or cost < best[0]:
-            best = (cost, name, box)
-    return None if best is None else (best[1], best[2])
+        ranked.append((_under(every, box) + ENDPOINT_COST * _under(ends, box), k, name, box))
+    return [(name, box) for _, _, name, box in sorted(ranked)]
+
+
+def _clear_of(box: tuple[int, int, int, int], source: tuple[float, float, float, float]) -> bool:
+    """The box keeps ``SOURCE_CLEARANCE`` from the region the inset magnifies (it would hide it otherwise)."""
+    c = SOURCE_CLEARANCE
+    return (
+        box[2] + c <= source[0]
+        or source[2] + c <= box[0]
+        or box[3] + c <= source[1]
+        or source[3] + c <= box[1]
+    )
 
 
 def _under(pixels: np.ndarray, box: tuple[int, int, int, int]) -> float:
