@@ -106,3 +106,14 @@ def test_weights_must_be_a_distribution():
         check_weights([0.5, 0.5, 0.5, 0.0])
     with pytest.raises(ValueError):
         check_weights([1.2, -0.2, 0.0, 0.0])
+
+
+@pytest.mark.parametrize("clarity", [(9.0, 9.0, 9.0), (7.0, 8.0, 8.0), (3.0, 9.0, 10.0)])
+def test_views_that_answer_alike_fuse_to_their_answer_exactly_whatever_their_weights(clarity):
+    """Three views answer 4 for task alignment: the fused criterion is 4.0, not 3.9999999999999996 (alpha = 1/3
+    each), which the hold rule (alignment < 4) read as below its threshold when the views' clarities changed."""
+    alpha = eq.fusion_weights(dict(zip((1, 4, 7), clarity, strict=True)), dict.fromkeys((1, 4, 7), 0.0), 0.5)
+    answer = np.array([[[6.0, 4.0, 7.0, 5.0], [3.0, 9.0, 2.0, 8.0]]])  # one evaluator, two candidates
+    fused = eq.fused_criteria(dict.fromkeys((1, 4, 7), answer), alpha)
+    assert np.array_equal(fused, answer[0])
+    assert fused[0, 1] >= 4.0

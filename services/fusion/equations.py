@@ -52,6 +52,9 @@ def fusion_weights(clarity: dict[int, float], sigma: dict[int, float], lambda_c:
     return {v: value / total for v, value in raw.items()}
 
 
+FUSED_DECIMALS = 9  # fused criteria are rounded here: far below any score step, far above the float error
+
+
 def fused_criteria(per_view: dict[int, np.ndarray], alpha: dict[int, float]) -> np.ndarray:
     """Eq. 3 before the criterion weights: (|F|, 4) of sum_v alpha_v mean_m s_{m,v,j,k}."""
     total: np.ndarray | None = None
@@ -60,7 +63,11 @@ def fused_criteria(per_view: dict[int, np.ndarray], alpha: dict[int, float]) -> 
         total = contribution if total is None else total + contribution
     if total is None:
         raise ValueError("no view to fuse")
-    return total
+    # The answers are integers (or a VLM's decimals) and the weights sum to 1, so equal answers fuse to the answer;
+    # in floating point they do not (three views at alpha = 1/3 answering 4 give 3.9999999999999996), and a
+    # threshold on a fused criterion ([planner] hold_alignment = 4) read that as below it. Rounded to 1e-9, the error
+    # of the weights is gone and no decision hangs on it.
+    return np.round(total, FUSED_DECIMALS)
 
 
 def final_scores(per_view: dict[int, np.ndarray], alpha: dict[int, float], weights: np.ndarray) -> np.ndarray:
