@@ -26,6 +26,10 @@ view (``services.render.legibility``) and summed over views and scenes:
   its ``target`` body, or the ``object`` a grasp stage approaches) say which of these a reading fails;
 - ``workspace_fill``: the mean share of the image covered by the task's workspace (the box around the task's bodies
   over the run and every TCP waypoint of the reference solution, or of the recorded steps);
+- with the detail inset of ``[render.inset]`` (on by default; ``--set render.inset.enabled=false`` measures
+  without it), a candidate is legible in a view when it is legible in the view or in its inset:
+  ``inset_view_rate`` (views that carry one), ``inset_zoom_median`` and ``by_inset_rate`` (candidates legible only
+  through the inset);
 - the same over the three active views (``active_*``: the layout the model is sent), and per view id and per task.
 
 The exit status is 1 when a target is missed (``label_overlap_rate`` = 0, ``active_legible_rate`` ≥ 0.9,
