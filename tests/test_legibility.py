@@ -317,3 +317,8 @@ def test_the_benchmark_prints_its_measures(capsys):
     assert 0 < result["legible_rate"] <= 1 and 0 < result["workspace_fill"] <= 1
     assert set(result["per_view"]) == {str(v) for v in range(1, 9)}
     assert code in (0, 1)
+    # The default draws the detail inset, and the result says so and what it read.
+    assert result["inset"]["enabled"] and result["inset"]["min_path_px"] == 48
+    active = result["active"]
+    assert 0 < active["inset_view_rate"] <= 1 and active["inset_zoom_median"] in result["inset"]["zooms"]
+    assert 0 < active["by_inset_rate"] <= result["active_view_legible_rate"]
