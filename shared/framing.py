@@ -19,6 +19,9 @@ start joints), so the render farm and the oracle evaluator (``oracle.py``) frame
 from __future__ import annotations
 
 import math
+import threading
+from collections import OrderedDict
+from collections.abc import Callable, Hashable
 
 import cv2
 import numpy as np
@@ -154,6 +157,59 @@ def frame(
     if spec.framing == "tcp" and tcp is not None:
         return aim(spec, sphere_points(tcp, spec.follow_radius), width, height, margin=0.0)
     return spec
+
+
+class FramedCameras:
+    """The cameras views are drawn through, framed (``frame``) and kept: the render mirror's and the oracle
+    evaluator's, so both frame alike. A workspace view is one camera per episode, a following view one per TCP
+    position; the newest ``KEEP`` are kept. Thread-safe (the oracle scores in worker threads)."""
+
+    KEEP = 64
+
+    def __init__(self) -> None:
+        self._cameras: OrderedDict[tuple[object, ...], Camera] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def clear(self) -> None:
+        with self._lock:
+            self._cameras.clear()
+
+    def get(
+        self,
+        spec: ViewSpec,
+        width: int,
+        height: int,
+        episode: Hashable,
+        workspace: Callable[[], tuple[np.ndarray, np.ndarray] | None],
+        tcp: np.ndarray | None,
+    ) -> Camera:
+        """The camera of ``spec`` now: ``episode`` names whose workspace it is (``workspace`` computes it, only for
+        a camera not kept yet), ``tcp`` is where a following view looks."""
+        follow = tuple(float(c) for c in tcp) if spec.framing == "tcp" and tcp is not None else None
+        key = (
+            spec.eye,
+            spec.target,
+            spec.up,
+            spec.fov_deg,
+            spec.framing,
+            spec.follow_radius,
+            width,
+            height,
+            episode if spec.framing == "workspace" else None,
+            follow,
+        )
+        with self._lock:
+            camera = self._cameras.get(key)
+        if camera is None:
+            box = workspace() if spec.framing == "workspace" else None
+            camera = Camera(
+                frame(spec, box, None if follow is None else np.array(follow), width, height), width, height
+            )
+            with self._lock:
+                self._cameras[key] = camera
+                while len(self._cameras) > self.KEEP:
+                    self._cameras.popitem(last=False)
+        return camera
 
 
 def box_coverage(camera: Camera, lo: np.ndarray, hi: np.ndarray) -> tuple[float, float]:

@@ -264,7 +264,7 @@ class Oracle:
         self._truth_lock = threading.Lock()
         self._geometry: OrderedDict[bytes, ViewGeometry] = OrderedDict()
         self._occluder_cache: OrderedDict[bytes, Occluders] = OrderedDict()
-        self._cameras: OrderedDict[tuple[object, ...], Camera] = OrderedDict()
+        self._cameras = framing.FramedCameras()
 
     # -------------------------------------------------------------------------------------- true scores
     def true_scores(
@@ -463,23 +463,16 @@ class Oracle:
     def _camera(self, view: int, scene: SceneSpec | None, state: TwinState | None) -> Camera:
         """The camera the render farm draws ``view`` with in this state (``shared.framing``: on the episode's
         workspace, from the scene as reset, or following the TCP); the view as written without a scene."""
-        spec = self.views[view]
-        tcp = tuple(state.tcp.position) if state is not None and spec.framing == "tcp" else None
-        scene_key = (scene.task, scene.seed, tuple(b.pose.position for b in scene.bodies)) if scene else None
-        key = (view, scene_key if spec.framing == "workspace" else None, tcp)
-        with self._truth_lock:
-            camera = self._cameras.get(key)
-        if camera is None:
-            workspace = framing.scene_workspace(scene) if scene is not None else None
-            framed = framing.frame(
-                spec, workspace, None if tcp is None else np.array(tcp), self.width, self.height
-            )
-            camera = Camera(framed, self.width, self.height)
-            with self._truth_lock:
-                self._cameras[key] = camera
-                while len(self._cameras) > 64:
-                    self._cameras.popitem(last=False)
-        return camera
+        episode = (scene.task, scene.seed, tuple(b.pose.position for b in scene.bodies)) if scene else None
+        tcp = None if state is None else np.array(state.tcp.position)
+        return self._cameras.get(
+            self.views[view],
+            self.width,
+            self.height,
+            episode,
+            lambda: framing.scene_workspace(scene) if scene is not None else None,
+            tcp,
+        )
 
     def _occluders(self, scene: SceneSpec, state: TwinState) -> Occluders:
         """The state's occluders, built once for all the views of a step."""

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import importlib.util
 import logging
-from collections import OrderedDict
 from dataclasses import dataclass
 
 import cv2
@@ -61,7 +60,7 @@ class SceneMirror:
         self.state: TwinState | None = None
         self.workspace: tuple[np.ndarray, np.ndarray] | None = None
         self.static: StaticLayer | None = None
-        self._cameras: OrderedDict[tuple[object, ...], Camera] = OrderedDict()
+        self._cameras = framing.FramedCameras()
         self._pb_renderer = pb.ER_TINY_RENDERER
 
     @property
@@ -117,28 +116,8 @@ class SceneMirror:
 
     def camera(self, spec: ViewSpec, width: int, height: int) -> Camera:
         """The camera ``spec`` renders through now: its framing applied to this episode's workspace and TCP."""
-        tcp = tuple(self.state.tcp.position) if self.state is not None and spec.framing == "tcp" else None
-        # A workspace view is one camera for the whole episode, a close-up one per TCP position.
-        key = (
-            spec.eye,
-            spec.target,
-            spec.up,
-            spec.fov_deg,
-            spec.framing,
-            spec.follow_radius,
-            width,
-            height,
-            tcp,
-        )
-        camera = self._cameras.get(key)
-        if camera is None:
-            framed = framing.frame(
-                spec, self.workspace, None if tcp is None else np.array(tcp), width, height
-            )
-            camera = self._cameras[key] = Camera(framed, width, height)
-            while len(self._cameras) > 64:
-                self._cameras.popitem(last=False)
-        return camera
+        tcp = None if self.state is None else np.array(self.state.tcp.position)
+        return self._cameras.get(spec, width, height, self.scene_id, lambda: self.workspace, tcp)
 
     def render(
         self,
