@@ -96,8 +96,7 @@ class Inset:
 
     def covers(self, pixels: np.ndarray) -> np.ndarray:
         """Which view pixels (n, 2) lie under the inset."""
-        x0, y0, x1, y1 = self.box
-        return (pixels[:, 0] >= x0) & (pixels[:, 0] < x1) & (pixels[:, 1] >= y0) & (pixels[:, 1] < y1)
+        return _inside(pixels, np.array([self.box]))[0]
 
 
 def inset_size(spec: InsetSpec, width: int, height: int) -> tuple[int, int]:
@@ -126,12 +125,9 @@ class Trace:
     ) -> tuple[float, bool]:
         """How long the path is drawn inside ``box`` (view pixels x0, y0, x1, y1; the whole view by default), in
         pixels of an image that shows that box ``scale`` times larger, and whether its endpoint is inside."""
-        x0, y0, x1, y1 = box if box is not None else (0.0, 0.0, float(self.width), float(self.height))
-        u, v = self.pixels[:, 0], self.pixels[:, 1]
-        inside = self.front & (u >= x0) & (u < x1) & (v >= y0) & (v < y1)
-        steps = np.linalg.norm(np.diff(self.pixels, axis=0), axis=1)
-        length = float(steps[inside[:-1] & inside[1:]].sum()) * scale if len(steps) else 0.0
-        return length, bool(inside[-1])
+        whole = (0.0, 0.0, float(self.width), float(self.height))
+        lengths, ends = drawn_in([self], np.array([box or whole]), np.array([scale]))
+        return float(lengths[0, 0]), bool(ends[0, 0])
 
     def readable(
         self, min_path_px: float, box: tuple[float, float, float, float] | None = None, scale: float = 1.0
@@ -169,7 +165,11 @@ def plan_inset(
     if depth[0] <= NEAR or not (0 <= u < width and 0 <= v < height):
         return None  # the gripper is not in this view
     traces = traces or {key: Trace.of(camera, points) for key, points in paths.items()}
-    wanting = [key for key in paths if not traces[key].readable(spec.min_path_px)]
+    keys = list(paths)
+    lengths, ends = drawn_in([traces[key] for key in keys], np.array([(0.0, 0.0, width, height)]), np.ones(1))
+    wanting = [
+        key for key, ok in zip(keys, ends[0] & (lengths[0] >= spec.min_path_px), strict=True) if not ok
+    ]
     if not wanting:
         return None
     w, h = inset_size(spec, width, height)
@@ -182,9 +182,10 @@ def plan_inset(
         sources.append((cx - crop_w / 2, cy - crop_h / 2, cx + crop_w / 2, cy + crop_h / 2))
     # The crop draws the view's pixels inside its source, ``zoom`` times larger (``Camera.crop``): every crop's
     # reading of every wanting path from the one projection.
-    reads = _readable(
-        [traces[key] for key in wanting], np.array(sources), np.array([c[0] for c in crops]), spec.min_path_px
+    lengths, ends = drawn_in(
+        [traces[key] for key in wanting], np.array(sources), np.array([c[0] for c in crops])
     )
+    reads = ends & (lengths >= spec.min_path_px)
     best: tuple[int, tuple[str, tuple[int, int, int, int]], tuple[int, ...]] | None = None
     for k, source in enumerate(sources):  # the first of the most readable, in zoom and then OFFSETS order
         made = tuple(key for key, ok in zip(wanting, reads[k], strict=True) if ok)
@@ -201,22 +202,28 @@ def plan_inset(
     return Inset(zoom, corner[1], source, cropped, made, corner[0])
 
 
-def _readable(traces: list[Trace], sources: np.ndarray, zooms: np.ndarray, min_path_px: float) -> np.ndarray:
-    """(crops, paths): whether each crop (``sources`` (m, 4) view boxes drawn ``zooms`` (m,) times larger) draws
-    each path ``min_path_px`` long with its endpoint inside: ``Trace.readable`` for all of them at once."""
+def _inside(pixels: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """(boxes, points): which pixels (n, 2) lie in each box (m, 4: x0, y0, x1, y1; x0 <= x < x1)."""
+    u, v = pixels[:, 0], pixels[:, 1]
+    x0, y0, x1, y1 = (boxes[:, k : k + 1] for k in range(4))
+    return (u >= x0) & (u < x1) & (v >= y0) & (v < y1)
+
+
+def drawn_in(traces: list[Trace], boxes: np.ndarray, scales: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(boxes, paths) twice: how long each box (m, 4, view pixels) draws each path, in pixels of an image that
+    shows the box ``scales`` (m,) times larger, and whether the path's endpoint is in it. One projection serves
+    the view itself and every crop of it."""
     pixels = np.vstack([t.pixels for t in traces])
     front = np.concatenate([t.front for t in traces])
     owner = np.repeat(np.arange(len(traces)), [len(t.pixels) for t in traces])
     last = np.cumsum([len(t.pixels) for t in traces]) - 1
-    u, v = pixels[:, 0], pixels[:, 1]
-    x0, y0, x1, y1 = (sources[:, k : k + 1] for k in range(4))
-    inside = front & (u >= x0) & (u < x1) & (v >= y0) & (v < y1)  # (crops, points)
+    inside = front & _inside(pixels, boxes)  # (boxes, points)
     steps = np.linalg.norm(np.diff(pixels, axis=0), axis=1)
     same = owner[:-1] == owner[1:]  # a step within one path, not from one path's end to the next one's start
     counted = inside[:, :-1] & inside[:, 1:] & same
-    lengths = np.zeros((len(sources), len(traces)))
+    lengths = np.zeros((len(boxes), len(traces)))
     np.add.at(lengths.T, owner[:-1], (counted * steps).T)
-    return (lengths * zooms[:, None] >= min_path_px) & inside[:, last]
+    return lengths * np.asarray(scales, dtype=np.float64)[:, None], inside[:, last]
 
 
 def _corners(
@@ -258,12 +265,7 @@ def _clear_of(box: tuple[int, int, int, int], source: tuple[float, float, float,
 
 
 def _under(pixels: np.ndarray, box: tuple[int, int, int, int]) -> float:
-    x0, y0, x1, y1 = box
-    return float(
-        np.count_nonzero(
-            (pixels[:, 0] >= x0) & (pixels[:, 0] < x1) & (pixels[:, 1] >= y0) & (pixels[:, 1] < y1)
-        )
-    )
+    return float(np.count_nonzero(_inside(pixels, np.array([box]))))
 
 
 def scale_bar(camera: Camera, tcp: np.ndarray, longest_px: float) -> tuple[float, float]:
