@@ -251,12 +251,10 @@ class ViewGeometry:
     foreshortening: np.ndarray  # 1 - projected / true path length (0 for a path too short to tell)
     measured: np.ndarray  # where the path is long enough for its foreshortening to mean something
     hidden_path: np.ndarray  # share of the path's sample points behind something
-    drawn_px: (
-        np.ndarray
-    )  # how long the path is drawn: in the view, or in its detail inset when that is longer
-    short_path: (
-        np.ndarray
-    )  # 1 - drawn_px / READABLE_PATH_PX, at least 0: a path too short to read its direction
+    # How long the path is drawn: in the view, or in its detail inset when that is longer.
+    drawn_px: np.ndarray
+    # 1 - drawn_px / READABLE_PATH_PX, at least 0: a path too short to read its direction.
+    short_path: np.ndarray
     target_hidden: float  # 1 - (goal in frame) * (1 - occlusion of the stage target)
     occlusion: float  # the stage target's occluded share alone
     goal_in_frame: float  # 1 when the stage goal projects inside the image

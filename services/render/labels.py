@@ -36,9 +36,8 @@ INK_WEIGHT = 60.0  # cost of covering a whole box of path pixels, in pixels of d
 # Cost of a spot opposite the path's direction (behind the endpoint, over its own line), in pixels of distance; a
 # spot beside it costs half. A label ahead one ring out beats one behind at the nearest ring.
 ANGLE_WEIGHT = 24.0
-OWN_CLEARANCE = (
-    5  # pixels: half the outlined path's width and a pixel: no label box comes this close to its line
-)
+# Pixels: half the outlined path's width and a pixel; no label box comes this close to its own line.
+OWN_CLEARANCE = 5
 OWN_SPACING = 2.0  # pixels between the samples of a label's own line
 
 

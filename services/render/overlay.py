@@ -12,10 +12,10 @@ path stays ≥ 3 px, an endpoint dot 11 px across and a label's text about 10 px
   endpoint itself is hidden behind geometry); the TCP where every path starts is a black-and-white ring.
 - Labels (candidate ids, Set-of-Mark numbers) are placed by ``services.render.labels.place_labels``: never on another label
   or on any marker, always inside the frame, with a leader line when pushed away from a crowded anchor; a
-  candidate's label outward, ahead of its path, never on its own line.
+  candidate's label outward, ahead of its path, never on its own line. A candidate's label is a box in its colour
+  with its id; a mark is a white box with its number.
 - The detail inset (``shared.inset``): drawn by the renderer like a view, then framed, captioned ``detail xN`` and
-  given a scale bar here (``inset_furniture``, ``paste_inset``). A candidate's
-  label is a box in its colour with its id; a mark is a white box with its number.
+  given a scale bar here (``inset_furniture``, ``paste_inset``).
 """
 
 from __future__ import annotations
@@ -44,9 +44,8 @@ MARK_DOT = 3
 ARROW_LENGTH = 11
 ARROW_HALF_WIDTH = 6
 MIN_ARROW_PATH = 12.0  # pixels: a shorter path gets no arrow head (it would hide the path)
-ARRIVAL_PX = (
-    15.0  # pixels: a label's outward direction is its path's over this last stretch before the anchor
-)
+# Pixels: a label's outward direction is its path's over this last stretch before the anchor.
+ARRIVAL_PX = 15.0
 FONT = cv2.FONT_HERSHEY_SIMPLEX
 LABEL_SCALE, LABEL_THICKNESS, LABEL_PAD = 0.6, 2, 3
 MARK_SCALE, MARK_THICKNESS, MARK_PAD = 0.5, 1, 3
