@@ -83,15 +83,19 @@ class Template:
     reask: string.Template
     path: Path
 
+    def uses(self, placeholder: str) -> bool:
+        """Whether either request shape (``view``, ``assess``) contains ``$placeholder``."""
+        return any(placeholder in part.get_identifiers() for part in (self.view, self.assess))
+
     @property
     def describes_inset(self) -> bool:
         """Whether this template says what the detail inset shows (``$inset``): it must, when one is drawn."""
-        return any("inset" in part.get_identifiers() for part in (self.view, self.assess))
+        return self.uses("inset")
 
     @property
     def precondition(self) -> bool:
         """Whether this template asks if an earlier stage's result no longer holds (``$precondition``)."""
-        return any("precondition" in part.get_identifiers() for part in (self.view, self.assess))
+        return self.uses("precondition")
 
 
 @dataclass(frozen=True)
