@@ -7,7 +7,7 @@ line of sight, so every direction and every occlusion is the view's own), pasted
 framed, captioned ``detail xN`` and given a scale bar.
 
 Everything here is geometry, so the render farm that draws the inset and the oracle evaluator that perceives it
-plan the same one (``plan_inset``):
+plan the same ones (``plan_insets``):
 
 - the candidates it is for are those the view itself does not show at a readable length: a path shorter than
   ``min_path_px`` in the frame, or one whose endpoint leaves the frame;
@@ -19,7 +19,11 @@ plan the same one (``plan_inset``):
   helps);
 - the corner is the one whose box covers the fewest drawn path points and endpoints (and the caller's ``avoid``
   points: the Set-of-Mark anchors), never the region it magnifies (nor within ``SOURCE_CLEARANCE`` of it); the
-  order top-right, top-left, bottom-right, bottom-left breaks ties.
+  order top-right, top-left, bottom-right, bottom-left breaks ties;
+- up to ``count`` insets (``plan_insets``): the next one is planned the same way for the candidates that neither
+  the view nor the insets before it make readable, in a corner still free. A step's moves are sampled over a wide
+  range of lengths (log-uniform from 1 cm), and one magnification reads one band of them: a crop close enough for
+  a 1 cm move holds no 4 cm one. No inset covers the region any of them magnifies.
 
 ``[render.inset]`` (``InsetSpec``) switches it and sizes it; fusion sends it with every render request. The paper
 draws none (``configs/paper.toml``: ``enabled = false``).
@@ -63,6 +67,13 @@ class InsetSpec(ConfigModel):
     zooms: tuple[float, ...] = Field(
         (2.0, 3.0, 4.0, 6.0, 8.0), min_length=1, description="the magnifications it chooses from"
     )
+    count: int = Field(
+        2,
+        ge=1,
+        le=3,
+        description="the most insets a view carries: each next one reads, at its own zoom, the candidates the view "
+        "and the insets before it leave unread",
+    )
     min_path_px: float = Field(
         READABLE_PATH_PX,
         gt=0,
@@ -74,6 +85,10 @@ class InsetSpec(ConfigModel):
     def requested(self) -> InsetSpec | None:
         """What a render request carries: this spec when the inset is on, else None (none is drawn)."""
         return self if self.enabled else None
+
+    def per_view(self) -> int:
+        """The most insets a view carries (``AssessRequest.insets``): ``count``, or 0 when the inset is off."""
+        return self.count if self.enabled else 0
 
     @field_validator("zooms")
     @classmethod
@@ -146,32 +161,31 @@ def readable(camera: Camera, waypoints: np.ndarray, min_path_px: float) -> bool:
     return Trace.of(camera, waypoints).readable(min_path_px)
 
 
-def plan_inset(
+def plan_insets(
     camera: Camera,
     paths: dict[int, np.ndarray],
     tcp: np.ndarray,
     spec: InsetSpec | None,
     avoid: np.ndarray | None = None,
     traces: dict[int, Trace] | None = None,
-) -> Inset | None:
-    """The inset of one view (this module's doc), or None. ``paths``: each candidate's waypoints by id; ``tcp``:
-    where every path starts (the inset's centre); ``avoid``: view pixels (n, 2) the inset should not cover;
-    ``traces``: the paths already projected by ``camera`` (``Trace.of``), when the caller has them."""
+) -> tuple[Inset, ...]:
+    """The insets of one view, in the order they were planned (this module's doc); none when no inset helps.
+    ``paths``: each candidate's waypoints by id; ``tcp``: where every path starts (each inset's centre);
+    ``avoid``: view pixels (n, 2) the insets should not cover; ``traces``: the paths already projected by
+    ``camera`` (``Trace.of``), when the caller has them."""
     if spec is None or not spec.enabled or not paths:
-        return None
+        return ()
     width, height = camera.width, camera.height
     centre, depth = camera.project(np.asarray(tcp, dtype=np.float64)[None, :])
     u, v = centre[0]
     if depth[0] <= NEAR or not (0 <= u < width and 0 <= v < height):
-        return None  # the gripper is not in this view
+        return ()  # the gripper is not in this view
     traces = traces or {key: Trace.of(camera, points) for key, points in paths.items()}
     keys = list(paths)
     lengths, ends = drawn_in([traces[key] for key in keys], np.array([(0.0, 0.0, width, height)]), np.ones(1))
     wanting = [
         key for key, ok in zip(keys, ends[0] & (lengths[0] >= spec.min_path_px), strict=True) if not ok
     ]
-    if not wanting:
-        return None
     w, h = inset_size(spec, width, height)
     corners = _corners(traces, avoid, width, height, w, h)
     crops = [(zoom, dx, dy) for zoom, (dx, dy) in itertools.product(spec.zooms, OFFSETS)]
@@ -180,6 +194,35 @@ def plan_inset(
         crop_w, crop_h = w / zoom, h / zoom
         cx, cy = u - dx * crop_w, v - dy * crop_h  # the TCP at (0.5 + dx, 0.5 + dy) of the inset
         sources.append((cx - crop_w / 2, cy - crop_h / 2, cx + crop_w / 2, cy + crop_h / 2))
+    planned: list[Inset] = []
+    while wanting and len(planned) < spec.count:
+        inset = _next_inset(camera, traces, wanting, spec, crops, sources, corners, planned)
+        if inset is None:
+            break
+        planned.append(inset)
+        wanting = [key for key in wanting if key not in inset.readable]
+    return tuple(planned)
+
+
+def _next_inset(
+    camera: Camera,
+    traces: dict[int, Trace],
+    wanting: list[int],
+    spec: InsetSpec,
+    crops: list[tuple[float, float, float]],
+    sources: list[tuple[float, float, float, float]],
+    corners: list[tuple[str, tuple[int, int, int, int]]],
+    planned: list[Inset],
+) -> Inset | None:
+    """The inset that makes the most of ``wanting`` readable, in a corner ``planned`` leaves free, clear of every
+    region an inset magnifies and magnifying none that an inset covers; None when none makes one readable."""
+    w, h = inset_size(spec, camera.width, camera.height)
+    taken = {inset.corner for inset in planned}
+    free = [
+        (name, box)
+        for name, box in corners
+        if name not in taken and all(_clear_of(box, inset.source) for inset in planned)
+    ]
     # The crop draws the view's pixels inside its source, ``zoom`` times larger (``Camera.crop``): every crop's
     # reading of every wanting path from the one projection.
     lengths, ends = drawn_in(
@@ -191,8 +234,10 @@ def plan_inset(
         made = tuple(key for key, ok in zip(wanting, reads[k], strict=True) if ok)
         if not made or (best is not None and len(made) <= len(best[2])):
             continue
-        corner = next(((name, box) for name, box in corners if _clear_of(box, source)), None)
-        if corner is not None:  # else every corner would hide the region it magnifies
+        if not all(_clear_of(inset.box, source) for inset in planned):
+            continue  # an inset already drawn would hide part of what this one magnifies
+        corner = next(((name, box) for name, box in free if _clear_of(box, source)), None)
+        if corner is not None:  # else every free corner would hide the region it magnifies
             best = (k, corner, made)
     if best is None:
         return None

@@ -364,7 +364,8 @@ class AssessRequest(Message):
     # Empty when fusion runs with rendering off ([fusion] render = false): only the oracle answers without images.
     images: list[bytes] = Field(default_factory=list)
     seed: int = 0
-    inset: bool = False  # the views carry a detail inset where it helps (shared/inset.py): the prompt says so
+    # The most detail insets a view carries where they help (shared/inset.py), 0: none drawn; the prompt says so.
+    insets: int = Field(0, ge=0, le=3)
 
     @model_validator(mode="after")
     def _candidates(self) -> AssessRequest:

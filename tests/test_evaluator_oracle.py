@@ -120,7 +120,7 @@ def test_the_same_seed_gives_the_same_answer_and_another_seed_another(world):
     other = oracle(seed=4).assess(request(state, [1, 4, 7]), TASK, scene, state)
     assert first.views == again.views and first.signals == again.signals
     assert first.views != other.views
-    assert first.template_version == "oracle-v5" and first.provider == "oracle"
+    assert first.template_version == "oracle-v6" and first.provider == "oracle"
 
 
 def test_without_noise_the_oracle_answers_the_true_scores_in_every_view(world):
@@ -333,7 +333,7 @@ def test_a_candidate_drawn_shorter_than_a_reader_needs_is_perceived_with_more_no
     geometry = plain.geometry(1, segments, goal, scene, state)
     assert geometry.drawn_px[0] < READABLE_PATH_PX <= geometry.drawn_px[1]
     assert geometry.short_path[0] == pytest.approx(1.0 - geometry.drawn_px[0] / READABLE_PATH_PX)
-    assert geometry.short_path[1] == 0.0 and geometry.inset_zoom is None
+    assert geometry.short_path[1] == 0.0 and geometry.inset_zooms == ()
     blind = spec.model_copy(
         update={
             "perception": PerceptionModel.model_validate(
@@ -358,7 +358,7 @@ def test_a_candidate_drawn_shorter_than_a_reader_needs_is_perceived_with_more_no
     # With the inset the 1 cm move is drawn magnified: a smaller factor, less noise.
     inset = Oracle(spec, load_views(), 640, 480, InsetSpec())
     magnified = inset.geometry(1, segments, goal, scene, state)
-    assert magnified.inset_zoom is not None and magnified.drawn_px[0] > geometry.drawn_px[0]
+    assert magnified.inset_zooms and magnified.drawn_px[0] > geometry.drawn_px[0]
     assert magnified.short_path[0] < geometry.short_path[0]
     assert spreads(spec, magnified)[0, 2] < spreads(spec, geometry)[0, 2]
     # Nothing the factor reads names a variant or a prompt: the geometry takes none, and every prompt of the same

@@ -22,7 +22,7 @@ from shared.cameras import Camera, load_views
 from shared.config import PROJECT_ROOT
 from shared.errors import AGError, ConfigError
 from shared.imaging import encode_png
-from shared.inset import OFFSETS, InsetSpec, inset_size, plan_inset, readable
+from shared.inset import OFFSETS, Inset, InsetSpec, inset_size, plan_insets, readable
 from shared.messages import AssessRequest, DecideRequest, RenderRequest, Segment, ViewImage
 from shared.settings.project import load_project_config
 from shared.sim.bullet import pb
@@ -36,6 +36,12 @@ VIEWS = load_views()
 
 def _segment(cid: int, start, end, n: int = 12) -> Segment:
     return Segment(id=cid, waypoints=np.linspace(start, end, n), orientations=np.tile([1.0, 0, 0, 0], (n, 1)))
+
+
+def _first(*args, **kwargs) -> Inset | None:
+    """The first inset a view would carry (the one that reads the most)."""
+    planned = plan_insets(*args, **kwargs)
+    return planned[0] if planned else None
 
 
 def _fan(here: np.ndarray, count: int, length: float, first: int = 1) -> list[Segment]:
@@ -88,7 +94,7 @@ def test_short_candidates_get_an_inset_that_makes_them_readable_and_long_ones_no
     spec = InsetSpec()
     short = {s.id: np.asarray(s.waypoints) for s in _fan(tcp, 6, 0.015)}
     assert not any(readable(camera, w, spec.min_path_px) for w in short.values())
-    planned = plan_inset(camera, short, tcp, spec)
+    planned = _first(camera, short, tcp, spec)
     assert planned is not None and planned.zoom > 1
     assert set(planned.readable) == set(short)  # all six read at ≥ 48 px in the inset
     for waypoints in short.values():
@@ -102,9 +108,9 @@ def test_short_candidates_get_an_inset_that_makes_them_readable_and_long_ones_no
     sideways = [(0.15, 0, 0), (-0.15, 0, 0), (0.1, 0, -0.1), (-0.1, 0, -0.1)]  # across the front view
     long = {k + 1: np.linspace(tcp, tcp + np.array(d), 12) for k, d in enumerate(sideways)}
     assert all(readable(camera, w, spec.min_path_px) for w in long.values())
-    assert plan_inset(camera, long, tcp, spec) is None
-    assert plan_inset(camera, short, tcp, InsetSpec(enabled=False)) is None
-    assert plan_inset(camera, short, tcp, None) is None
+    assert _first(camera, long, tcp, spec) is None
+    assert _first(camera, short, tcp, InsetSpec(enabled=False)) is None
+    assert _first(camera, short, tcp, None) is None
 
 
 def test_the_inset_picks_the_magnification_that_reads_the_most_and_the_corner_that_hides_least(sponge):
@@ -114,7 +120,7 @@ def test_the_inset_picks_the_magnification_that_reads_the_most_and_the_corner_th
     spec = InsetSpec()
     # Four 1 cm candidates and four of 4 cm: no single zoom reads both; the one that reads more wins.
     mixed = {s.id: np.asarray(s.waypoints) for s in _fan(tcp, 4, 0.01) + _fan(tcp, 4, 0.04, first=5)}
-    planned = plan_inset(camera, mixed, tcp, spec)
+    planned = _first(camera, mixed, tcp, spec)
     assert planned is not None
     # Against the brute force through real cropped cameras: every zoom, the TCP centred or shifted toward where the
     # candidates go; the plan reads the most, and at the smallest zoom that does.
@@ -133,7 +139,7 @@ def test_the_inset_picks_the_magnification_that_reads_the_most_and_the_corner_th
     # the 9 mm ones need puts the 2.4 cm ones' endpoints out of it); the inset shifts to hold them, the TCP off centre.
     ends = [(0.009, -0.002), (0.009, 0.0), (0.009, 0.002), (0.024, -0.005), (0.024, 0.0), (0.024, 0.005)]
     one_way = {k + 1: np.linspace(tcp, tcp + np.array([x, y, 0.0]), 12) for k, (x, y) in enumerate(ends)}
-    shifted = plan_inset(camera, one_way, tcp, spec)
+    shifted = _first(camera, one_way, tcp, spec)
     assert shifted is not None and set(shifted.readable) == set(one_way)
     centre = camera.project(tcp[None, :])[0][0]
     sx0, sy0, sx1, sy1 = shifted.source
@@ -142,8 +148,59 @@ def test_the_inset_picks_the_magnification_that_reads_the_most_and_the_corner_th
     # Points to avoid (the Set-of-Mark anchors) under the chosen corner move the inset to another corner.
     x0, y0, x1, y1 = planned.box
     crowd = np.array([[x, y] for x in np.linspace(x0 + 5, x1 - 5, 6) for y in np.linspace(y0 + 5, y1 - 5, 6)])
-    moved = plan_inset(camera, mixed, tcp, spec, avoid=crowd)
+    moved = _first(camera, mixed, tcp, spec, avoid=crowd)
     assert moved is not None and moved.corner != planned.corner
+
+
+def test_a_second_inset_reads_at_its_own_zoom_the_moves_the_first_leaves_unread(sponge):
+    """One zoom reads one band of lengths: the 1 cm moves need a crop that cannot hold the 4 cm ones. With
+    ``count = 2`` a second inset, planned for what the view and the first inset leave unread, reads the rest at
+    another zoom, in another corner, and neither covers what either magnifies. The view draws both."""
+    mirror, _, state = sponge
+    camera = mirror.camera(VIEWS[1], W, H)
+    tcp = np.array(state.tcp.position)
+    mixed = {s.id: np.asarray(s.waypoints) for s in _fan(tcp, 4, 0.01) + _fan(tcp, 4, 0.04, first=5)}
+    (alone,) = plan_insets(camera, mixed, tcp, InsetSpec(count=1))
+    first, second = plan_insets(camera, mixed, tcp, InsetSpec(count=2))
+    # The first inset is planned as a single one is.
+    assert (first.zoom, first.source, first.box, first.readable) == (
+        alone.zoom,
+        alone.source,
+        alone.box,
+        alone.readable,
+    )
+    together = set(first.readable) | set(second.readable)
+    assert len(together) > len(first.readable)
+    # What neither reads, no crop of any zoom and offset reads (the brute force, through real cropped cameras).
+    spec = InsetSpec()
+    w, h = inset_size(spec, W, H)
+    pixel = camera.project(tcp[None, :])[0][0]
+    crops = [
+        camera.crop(pixel[0] - (dx + 0.5) * w / z, pixel[1] - (dy + 0.5) * h / z, w / z, w, h)
+        for z, (dx, dy) in itertools.product(spec.zooms, OFFSETS)
+    ]
+    for key in set(mixed) - together:
+        assert not any(readable(crop, mixed[key], spec.min_path_px) for crop in crops)
+    assert not set(first.readable) & set(second.readable) and first.zoom != second.zoom
+    assert first.corner != second.corner
+    for box in (first.box, second.box):
+        for source in (first.source, second.source):
+            x0, y0, x1, y1 = box
+            sx0, sy0, sx1, sy1 = source
+            assert x1 <= sx0 or sx1 <= x0 or y1 <= sy0 or sy1 <= y0  # no inset hides what an inset magnifies
+    for inset in (first, second):
+        assert all(readable(inset.camera, mixed[key], InsetSpec().min_path_px) for key in inset.readable)
+    # Drawn: both pasted, each with its own render, and no label of the view under either.
+    segments = _fan(tcp, 4, 0.01) + _fan(tcp, 4, 0.04, first=5)
+    view = mirror.draw(VIEWS[1], W, H, segments, True, [], inset=InsetSpec(count=2))
+    assert [p.zoom for p, _ in view.insets] == [first.zoom, second.zoom]
+    for planned, detail in view.insets:
+        x0, y0, x1, y1 = planned.box
+        assert np.array_equal(view.image[y0 + 3 : y1 - 3, x0 + 3 : x1 - 3], detail.image[3:-3, 3:-3])
+        assert all(not label.box.intersects(Box(*planned.box)) for label in view.drawn.labels)
+    _, reading = read_view(mirror, VIEWS[1], W, H, segments, True, mirror.workspace, inset=InsetSpec(count=2))
+    _, single = read_view(mirror, VIEWS[1], W, H, segments, True, mirror.workspace, inset=InsetSpec(count=1))
+    assert reading.inset_zooms == (first.zoom, second.zoom) and reading.legible > single.legible
 
 
 def test_bad_inset_settings_name_the_field():
@@ -166,8 +223,8 @@ def test_a_drawn_inset_is_pasted_framed_with_its_labels_and_the_views_labels_sta
     spec = InsetSpec()
     plain = mirror.draw(VIEWS[1], W, H, segments, True, [])
     view = mirror.draw(VIEWS[1], W, H, segments, True, [], inset=spec)
-    assert plain.inset is None and view.inset is not None
-    planned, detail = view.inset
+    assert plain.insets == () and len(view.insets) == 1  # one zoom reads all six
+    ((planned, detail),) = view.insets
     x0, y0, x1, y1 = planned.box
     assert np.array_equal(view.image[y0 + 3 : y1 - 3, x0 + 3 : x1 - 3], detail.image[3:-3, 3:-3])
     assert not np.array_equal(view.image[y0:y1, x0:x1], plain.image[y0:y1, x0:x1])
@@ -183,7 +240,7 @@ def test_a_drawn_inset_is_pasted_framed_with_its_labels_and_the_views_labels_sta
     workspace = mirror.workspace
     _, plain_reading = read_view(mirror, VIEWS[1], W, H, segments, True, workspace)
     _, reading = read_view(mirror, VIEWS[1], W, H, segments, True, workspace, inset=spec)
-    assert plain_reading.inset_zoom is None and reading.inset_zoom == planned.zoom
+    assert plain_reading.inset_zooms == () and reading.inset_zooms == (planned.zoom,)
     assert plain_reading.legible == 0  # 1.5 cm is ~10 px in the front view
     assert reading.legible > 0 and all(c.by_inset for c in reading.candidates if c.legible)
     assert reading.colliding_pairs == 0
@@ -233,14 +290,14 @@ def test_a_label_is_never_placed_over_its_own_line_even_where_that_spot_is_neare
         assert placed.clear
 
 
-def _question(inset: bool) -> AssessRequest:
+def _question(insets: int) -> AssessRequest:
     segment = Segment(
         id=1, waypoints=[[0.0, 0.0, 1.0], [0.0, 0.01, 1.0]], orientations=[[1.0, 0.0, 0.0, 0.0]] * 2
     )
     task = tasks.load_task("tape_stacking").context(1)
     return AssessRequest(
         episode_id="ep", step=2, version=3, kind="assess", task=task, segments=[segment], views=[1, 4],
-        images=[b"png"], inset=inset,
+        images=[b"png"], insets=insets,
     )  # fmt: skip
 
 
@@ -248,14 +305,18 @@ def _question(inset: bool) -> AssessRequest:
 def test_the_prompt_names_the_inset_only_when_the_views_carry_one_and_is_v3_without(kind):
     v3, v4 = (prompts.load_template(PROMPTS, f"{kind}-{v}", kind) for v in ("v3", "v4"))  # type: ignore[arg-type]
     assert v4.describes_inset and not v3.describes_inset
-    plain, with_inset, old = (
-        prompts.render(v4, _question(False)),
-        prompts.render(v4, _question(True)),
-        prompts.render(v3, _question(False)),
+    plain, with_inset, with_two, old = (
+        prompts.render(v4, _question(0)),
+        prompts.render(v4, _question(1)),
+        prompts.render(v4, _question(2)),
+        prompts.render(v3, _question(0)),
     )
     assert plain.user == old.user and plain.system == old.system  # without an inset: v3 word for word
     assert 'captioned "detail xN"' in with_inset.user and "detail" not in plain.user
-    assert prompts.INSET_TEXT.strip() in with_inset.user
+    assert prompts.INSET_TEXT.strip() in with_inset.user and "insets" not in with_inset.user
+    # Up to two insets a view (the default [render.inset] count): the prompt says so, and that each has its own N.
+    assert "up to two framed insets" in with_two.user and "each inset its own N" in with_two.user
+    assert with_two.user.replace(prompts.inset_text(2), "") == plain.user
 
 
 async def test_a_vlm_whose_templates_cannot_name_the_inset_refuses_to_start(hub, config, tmp_path):
@@ -289,9 +350,9 @@ async def test_fusion_tells_the_evaluators_when_its_renders_carry_the_inset():
         raise AGError("not answering: the question is what this test reads")
 
     config, _ = load_project_config(None, [])
-    for inset in (True, False):
+    for insets in (2, 1, 0):
         asked.clear()
-        decider = Decider(config.fusion, list(VIEWS), render, ask, inset=inset)
+        decider = Decider(config.fusion, list(VIEWS), render, ask, insets=insets)
         segment = Segment(
             id=1, waypoints=[[0.0, 0.0, 1.0], [0.0, 0.01, 1.0]], orientations=[[1.0, 0, 0, 0]] * 2
         )
@@ -301,4 +362,4 @@ async def test_fusion_tells_the_evaluators_when_its_renders_carry_the_inset():
         )  # fmt: skip
         with contextlib.suppress(AGError):
             await decider.decide(request)
-        assert asked and all(q.inset is inset for q in asked)
+        assert asked and all(q.insets == insets for q in asked)

@@ -105,7 +105,7 @@ class Replayer:
             images=[layout.read_bytes()] if layout is not None else [],
             seed=record.seed,
             # The layout was drawn with the replaying config's inset setting, which the episode is replayed under.
-            inset=self.config.render.inset.enabled and layout is not None,
+            insets=self.config.render.inset.per_view() if layout is not None else 0,
         )
 
     async def replay_step(

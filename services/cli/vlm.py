@@ -66,7 +66,7 @@ class Scene:
     segments: list[Segment]
     views: dict[int, bytes]
     layout: bytes
-    inset: bool = False  # the views were drawn with the detail inset ([render.inset]): the prompt says so
+    insets: int = 0  # the most detail insets a view was drawn with ([render.inset]): the prompt says so
 
 
 def render_scene(config: ProjectConfig) -> Scene:
@@ -95,7 +95,7 @@ def render_scene(config: ProjectConfig) -> Scene:
         twin.close()
     ids = [s.id for s in segments]
     layout = encode_png(compose_layout([decode_png(views[v]) for v in active], active, ids))
-    return Scene(tasks.load_task(TASK).context(0), segments, views, layout, inset is not None)
+    return Scene(tasks.load_task(TASK).context(0), segments, views, layout, config.render.inset.per_view())
 
 
 @dataclass
@@ -261,7 +261,7 @@ class Prober:
             segments=scene.segments,
             views=views,
             images=[image],
-            inset=scene.inset,
+            insets=scene.insets,
         )
 
     async def _structured(self, scene: Scene) -> None:

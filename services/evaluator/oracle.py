@@ -66,7 +66,7 @@ from services.evaluator.signals import RELEASE_BELOW, predict_signals
 from shared import framing, tasks
 from shared.cameras import Camera, ViewSpec
 from shared.geometry import densify, path_length
-from shared.inset import InsetSpec, Trace, plan_inset
+from shared.inset import InsetSpec, Trace, plan_insets
 from shared.messages import (
     PAPER_WEIGHTS,
     AssessReply,
@@ -83,9 +83,9 @@ from shared.settings.evaluator import OracleEvaluatorConfig
 from shared.sim import cell, ur5e
 from shared.sim.shapes import signed_distances
 
-# v5: the farm's framed views and detail inset, short paths; v4: integer answers, temperature-0 perception (v3:
-# cost to go, tool clearance)
-TEMPLATE_VERSION = "oracle-v5"
+# v6: every detail inset of a view ([render.inset] count); v5: the farm's framed views and detail inset, short paths;
+# v4: integer answers, temperature-0 perception (v3: cost to go, tool clearance)
+TEMPLATE_VERSION = "oracle-v6"
 DEFAULT_WEIGHTS = np.array(PAPER_WEIGHTS)  # the oracle weighs its own best candidate as the paper does
 TOOL_MARGIN = 0.005  # metres the pads and a held body are grown by for safety: the world differs by a few mm
 PLACE_BAND_ABOVE = (
@@ -256,7 +256,7 @@ class Oracle:
         self.views = views
         self.width = width
         self.height = height
-        self.inset = inset  # the render farm's detail inset ([render.inset]), None when it draws none
+        self.inset = inset  # the render farm's detail insets ([render.inset]), None when it draws none
         self.kin = ur5e.UR5eKinematics(cell.ROBOT_BASE, cell.ROBOT_BASE_YAW)
         # One decision step asks the same candidates about the same state once per view (8 ranking prompts and the
         # assessment): the true scores do not depend on the view, so they are computed once per step.
@@ -440,7 +440,7 @@ class Oracle:
         traces = {s.id: Trace.of(camera, s.waypoints) for s in segments}
         paths = {s.id: np.asarray(s.waypoints) for s in segments}
         tcp = None if state is None else np.array(state.tcp.position)
-        planned = plan_inset(camera, paths, tcp, self.inset, traces=traces) if tcp is not None else None
+        planned = plan_insets(camera, paths, tcp, self.inset, traces=traces) if tcp is not None else ()
         computed = view_geometry(
             camera,
             segments,
@@ -451,7 +451,7 @@ class Oracle:
             axes,
             held=state.attached if state is not None else None,
             occluders=self._occluders(scene, state) if scene is not None and state is not None else None,
-            inset=planned,
+            insets=planned,
             traces=traces,
         )
         with self._truth_lock:

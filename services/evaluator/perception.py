@@ -12,12 +12,12 @@ variant or the prompt being asked (``tests/test_evaluator_oracle.py`` holds the 
 - the candidate's path hidden (``hidden_path``): the share of its sample points behind bodies or the arm (where
   the render draws a thin dashed line);
 - the candidate's path drawn short (``short_path``): 1 - drawn length / 48 px, at least 0, where the drawn length
-  is the path's in the view or, when the view's detail inset (``shared.inset``, planned as the render farm plans it)
-  holds its endpoint, in the inset if that is longer: a line shorter than about two and a half label heights does
+  is the longest of the path's in the view and in each of the view's detail insets (``shared.inset``, planned as
+  the render farm plans them) that holds its endpoint: a line shorter than about two and a half label heights does
   not show which way it goes;
 - confusion of neighbours (``confusion_px``): a candidate whose endpoint projects within a few pixels of another's
-  is perceived partly as that one (the scores mix by ``0.5 exp(-gap / confusion_px)``; in the inset the gap is
-  ``zoom`` times larger).
+  is perceived partly as that one (the scores mix by ``0.5 exp(-gap / confusion_px)``; in an inset that holds its
+  endpoint the gap is ``zoom`` times larger, the largest zoom of those that hold it).
 
 Every factor is read through the camera the render farm draws the view with (``shared.framing``: a view framed on
 the episode's workspace, or following the TCP), so the oracle perceives the image a VLM is sent.
@@ -259,7 +259,9 @@ class ViewGeometry:
     occlusion: float  # the stage target's occluded share alone
     goal_in_frame: float  # 1 when the stage goal projects inside the image
     axes_visible: float  # how face-on the view shows the axes the stage's relation is about (1 without one)
-    inset_zoom: float | None = None  # the view's detail inset (shared/inset.py); None: it has none
+    inset_zooms: tuple[
+        float, ...
+    ] = ()  # the view's detail insets' magnifications (shared/inset.py); none: no inset
 
     def factors(self) -> np.ndarray:
         """(n, 5): each candidate's factors in ``FACTORS`` order."""
@@ -285,14 +287,14 @@ def view_geometry(
     relation_axes: list[tuple[np.ndarray, np.ndarray]] | None = None,
     held: str | None = None,
     occluders: Occluders | None = None,
-    inset: Inset | None = None,
+    insets: tuple[Inset, ...] = (),
     traces: dict[int, Trace] | None = None,
 ) -> ViewGeometry:
     """The geometry of ``camera``'s view of this step. ``relation_axes``: (origin, unit direction) of every axis
     the stage's orientation relation is judged from; ``occluders``: the state's (``Occluders.of(scene, state)``),
-    when the caller keeps them for several views; ``inset``: the view's detail inset, planned as the render farm
-    plans it (``shared.inset.plan_inset``), in which an endpoint's neighbours lie ``zoom`` times farther apart and a
-    path is drawn ``zoom`` times longer; ``traces``: the candidates' paths as ``camera`` projects them, when the
+    when the caller keeps them for several views; ``insets``: the view's detail insets, planned as the render farm
+    plans them (``shared.inset.plan_insets``), in each of which an endpoint's neighbours lie ``zoom`` times farther
+    apart and a path is drawn ``zoom`` times longer; ``traces``: the candidates' paths as ``camera`` projects them, when the
     caller has them (``shared.inset.Trace``)."""
     ends = np.array([s.waypoints[-1] for s in segments])
     pixels, depth = camera.project(ends)
@@ -311,11 +313,13 @@ def view_geometry(
         separation, nearest = np.full(len(ends), np.inf), np.zeros(len(ends), dtype=int)
     traces = traces or {s.id: Trace.of(camera, s.waypoints) for s in segments}
     drawn = np.array([traces[s.id].drawn()[0] for s in segments])
-    if inset is not None:
+    gaps_seen = separation
+    for inset in insets:
         magnified = [traces[s.id].drawn(inset.source, inset.zoom) for s in segments]
         in_inset = np.array([end_in for _, end_in in magnified], dtype=bool)
         drawn = np.where(in_inset, np.maximum(drawn, [length for length, _ in magnified]), drawn)
-        separation = np.where(in_inset, separation * inset.zoom, separation)
+        gaps_seen = np.where(in_inset, np.maximum(gaps_seen, separation * inset.zoom), gaps_seen)
+    separation = gaps_seen
     measured = np.array([path_length(s.waypoints) >= 1e-3 for s in segments], dtype=bool)
     seen = foreshortened_many(
         camera, np.array([s.waypoints[0] for s in segments]).reshape(-1, 3), ends.reshape(-1, 3)
@@ -357,7 +361,7 @@ def view_geometry(
         occlusion=occlusion,
         goal_in_frame=goal_in,
         axes_visible=visible,
-        inset_zoom=None if inset is None else inset.zoom,
+        inset_zooms=tuple(inset.zoom for inset in insets),
     )
 
 

@@ -12,8 +12,8 @@ Placeholders (``string.Template``: ``$name``): ``$instruction``, ``$task``, ``$s
 when none are drawn), ``$relation`` (the orientation question of an orientation-sensitive stage, with its
 vocabulary; empty otherwise), ``$precondition`` (from the second stage on: the earlier stages, and whether one's
 result no longer holds, answered as ``back_to_stage``; empty in the first stage; a template without it is not asked,
-as the v2 templates are not), ``$inset`` (what the framed detail inset of a view shows, when the views carry one
-(``AssessRequest.inset``); empty otherwise; a v3 template cannot describe the inset, so an evaluator whose templates
+as the v2 templates are not), ``$inset`` (what the framed detail insets of a view show, when the views carry any
+(``AssessRequest.insets``: one inset or up to that many, each worded as ``inset_text`` says); empty otherwise; a v3 template cannot describe the inset, so an evaluator whose templates
 lack it refuses to start while ``[render.inset]`` is on), ``$format`` (the answer's JSON form, generated here), ``$errors`` (``reask`` only).
 
 The schema is built here, not in the file: it depends on the request's views and candidate ids (enums), and strict
@@ -71,6 +71,23 @@ INSET_TEXT = (
     "seen through the same camera N times closer, with a scale bar; it shows the same candidates in the same "
     "colours, labelled with the same ids where they end inside it."
 )
+# With more than one inset a view ([render.inset] count): each its own N, for moves of a different length.
+INSETS_TEXT = (
+    ' A view may also carry up to $most framed insets in its corners, each captioned "detail xN": the region '
+    "around the gripper seen through the same camera N times closer (each inset its own N, for moves of a different "
+    "length), with a scale bar; they show the same candidates in the same colours, labelled with the same ids where "
+    "they end inside them."
+)
+NUMBER_WORDS = {2: "two", 3: "three"}
+
+
+def inset_text(insets: int) -> str:
+    """What ``$inset`` says for views that carry up to ``insets`` detail insets (0: nothing)."""
+    if insets <= 0:
+        return ""
+    if insets == 1:
+        return INSET_TEXT
+    return string.Template(INSETS_TEXT).substitute(most=NUMBER_WORDS.get(insets, str(insets)))
 
 
 @dataclass(frozen=True)
@@ -375,7 +392,7 @@ def render(template: Template, request: AssessRequest, bounds: bool = True) -> R
         "marks": marks_text(request),
         "relation": relation_text(request),
         "precondition": precondition_text(request, earlier),
-        "inset": INSET_TEXT if request.inset else "",
+        "inset": inset_text(request.insets),
     }
     # A one-view layout (AG-MVECW, the PIVOT-style baseline) is that view with a banner and legend: the single-view
     # wording fits it, "1 views side by side" does not.

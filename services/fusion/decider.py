@@ -88,10 +88,10 @@ class _Ledger:
 
 
 def _question(
-    request: DecideRequest, kind: str, prompt: str, views: list[int], image: bytes, inset: bool
+    request: DecideRequest, kind: str, prompt: str, views: list[int], image: bytes, insets: int
 ) -> AssessRequest:
     """One evaluator question of this step: a single view (``view``) or the active-view layout (``assess``);
-    ``inset``: its images were drawn with the detail inset."""
+    ``insets``: the most detail insets its images were drawn with in a view (0: none)."""
     return AssessRequest(
         episode_id=request.episode_id,
         step=request.step,
@@ -103,7 +103,7 @@ def _question(
         views=views,
         images=[image] if image else [],
         seed=request.seed,
-        inset=inset and bool(image),
+        insets=insets if image else 0,
     )
 
 
@@ -111,10 +111,11 @@ class Decider:
     """One decision step, every render and evaluator call of a round issued at once."""
 
     def __init__(
-        self, config: FusionConfig, views: list[int], render: RenderFn, ask: AskFn, inset: bool = False
+        self, config: FusionConfig, views: list[int], render: RenderFn, ask: AskFn, insets: int = 0
     ) -> None:
         self.config = config
-        self.inset = inset  # the renders carry the detail inset ([render.inset]): every question says so
+        # The most detail insets a render carries in a view ([render.inset]; 0: none): every question says so.
+        self.insets = insets
         self.views = sorted(views)
         self.weights = check_weights(config.weights)
         self._render = render
@@ -234,7 +235,7 @@ class Decider:
                 lambda: encode_png(compose_layout([decoded[v] for v in views], views, ids))
             )
         ledger = _Ledger(request.evaluators)
-        question = _question(request, "assess", prompt, views, layout_png, self.inset)
+        question = _question(request, "assess", prompt, views, layout_png, self.insets)
         return await self._ask_all(request.evaluators, question, ledger), ledger, layout_png
 
     # ---------------------------------------------------------------------------------------- completion
@@ -327,7 +328,7 @@ class Decider:
                 self._ask_all(
                     request.evaluators,
                     _question(
-                        request, "view", prompt, [v], images[v].png if v in images else b"", self.inset
+                        request, "view", prompt, [v], images[v].png if v in images else b"", self.insets
                     ),
                     ledger,
                 )

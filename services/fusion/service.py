@@ -36,7 +36,7 @@ class FusionService(Service):
         self.evaluator_timeouts = {e.name: e.timeout_s for e in config.evaluators}
         self.farm = RenderFarm(bus, config.render, self.config.render_retries)
         self.decider = Decider(
-            self.config, self.view_ids, self.render, self.ask, inset=self.render_config.inset.enabled
+            self.config, self.view_ids, self.render, self.ask, insets=self.render_config.inset.per_view()
         )
         self.decisions = 0
         self.confirmations = 0

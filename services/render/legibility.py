@@ -13,8 +13,9 @@ mask and depth buffer of that same render:
   than the renderer's occlusion margin, not counting a body the endpoint lies in: the object a grasp closes on,
   the cup the TCP dips into); and its label is inside the frame and collides with no other label or marker. A
   hidden endpoint is named by what hides it: ``robot`` (the arm or the gripper) or a body;
-- with a detail inset (``shared.inset``), the same measures in the inset's own render: a candidate is legible in
-  the view when it is legible in the view itself or in its inset (``CandidateReading.inset``, ``by_inset``);
+- with detail insets (``shared.inset``), the same measures in each inset's own render: a candidate is legible in
+  the view when it is legible in the view itself or in one of its insets (``CandidateReading.insets``,
+  ``by_inset``);
 - whether the stage's target body is visible in the view (at least ``TARGET_MIN_PIXELS`` of it in the
   segmentation mask): a candidate's direction is judged against what it approaches;
 - workspace fill: the share of the image covered by a given workspace box, and the share of that box's silhouette
@@ -68,7 +69,7 @@ class CandidateReading:
     )
     nearest_end_px: float | None = None  # to the nearest other candidate's endpoint (None: alone in the view)
     distinct: bool = True  # told apart from every other candidate (MIN_ANGLE_DEG or MIN_END_SEPARATION_PX)
-    inset: CandidateReading | None = None  # the same candidate read in the view's detail inset, if it has one
+    insets: tuple[CandidateReading, ...] = ()  # the same candidate read in each of the view's detail insets
 
     @property
     def legible_here(self) -> bool:
@@ -83,12 +84,12 @@ class CandidateReading:
 
     @property
     def legible(self) -> bool:
-        """Legible in the view as sent: in the view itself or in its detail inset."""
-        return self.legible_here or (self.inset is not None and self.inset.legible_here)
+        """Legible in the view as sent: in the view itself or in one of its detail insets."""
+        return self.legible_here or any(inset.legible_here for inset in self.insets)
 
     @property
     def by_inset(self) -> bool:
-        """Legible only thanks to the inset."""
+        """Legible only thanks to an inset."""
         return self.legible and not self.legible_here
 
 
@@ -102,7 +103,9 @@ class ViewReading:
     workspace_fill: float
     workspace_shown: float  # share of the workspace's silhouette inside the frame (a close-up shows a part)
     target_visible: bool | None = None  # the stage's target in view; None: no target named
-    inset_zoom: float | None = None  # the detail inset's magnification; None: the view has none
+    inset_zooms: tuple[
+        float, ...
+    ] = ()  # each detail inset's magnification, in the order planned; none: no inset
 
     @property
     def legible(self) -> int:
@@ -231,18 +234,17 @@ def read_view(
     inset: InsetSpec | None = None,
 ) -> tuple[View, ViewReading]:
     """Draw one view as the render farm does (plus the segmentation mask) and measure what a model can read:
-    candidates judged legible from ``min_path_px`` of path, in the view or in its detail ``inset``; ``target``:
-    the stage's body whose visibility counts."""
+    candidates judged legible from ``min_path_px`` of path, in the view or in one of the detail insets ``inset``
+    plans; ``target``: the stage's body whose visibility counts."""
     view = mirror.draw(spec, width, height, segments, marks, axes or [], segmentation=True, inset=inset)
     readings = _read_candidates(mirror, view, segments, min_path_px)
     bad, pairs = colliding_pairs(view.drawn.labels)
     outside = sum(not p.box.inside(width, height) for p in view.drawn.labels)
-    zoom = None
-    if view.inset is not None:
-        planned, detail = view.inset
-        zoom = planned.zoom
+    for _planned, detail in view.insets:
         in_detail = {r.id: r for r in _read_candidates(mirror, detail, segments, min_path_px)}
-        readings = [replace(r, inset=in_detail.get(r.id)) for r in readings]
+        readings = [
+            replace(r, insets=(*r.insets, in_detail[r.id])) if r.id in in_detail else r for r in readings
+        ]
         detail_bad, detail_pairs = colliding_pairs(detail.drawn.labels)
         bad, pairs = bad + detail_bad, pairs + detail_pairs
         outside += sum(
@@ -251,7 +253,8 @@ def read_view(
         )
     fill, shown = framing.box_coverage(view.drawn.camera, *workspace)
     visible = None if target is None else target_visible(mirror, view, target)
-    return view, ViewReading(spec.id, readings, pairs, bad, outside, fill, shown, visible, zoom)
+    zooms = tuple(planned.zoom for planned, _ in view.insets)
+    return view, ViewReading(spec.id, readings, pairs, bad, outside, fill, shown, visible, zooms)
 
 
 def _read_candidates(

@@ -94,11 +94,11 @@ def _text_size(text: str, scale: float, thickness: int, pad: int) -> tuple[int, 
 
 
 class _Path:
-    """A candidate's projected, depth-tested path (``covered``: the detail inset over the view, which hides what
-    lies under it: those points count as out of the frame)."""
+    """A candidate's projected, depth-tested path (``covered``: the detail insets over the view, which hide what
+    lies under them: those points count as out of the frame)."""
 
     def __init__(
-        self, camera: Camera, depth: np.ndarray, segment: Segment, covered: Inset | None = None
+        self, camera: Camera, depth: np.ndarray, segment: Segment, covered: tuple[Inset, ...] = ()
     ) -> None:
         self.segment = segment
         points = densify(segment.waypoints, 0.005)
@@ -113,8 +113,8 @@ class _Path:
             & (self.pixels[:, 1] >= 0)
             & (self.pixels[:, 1] < camera.height)
         )
-        if covered is not None:
-            self.inside &= ~covered.covers(self.pixels)
+        for inset in covered:
+            self.inside &= ~inset.covers(self.pixels)
         self.visible = self.front & (self.distances <= depth[v, u] + OCCLUSION_MARGIN)
         steps = np.linalg.norm(np.diff(self.pixels, axis=0), axis=1)
         both = self.inside[:-1] & self.inside[1:]
@@ -150,7 +150,7 @@ def draw_paths(
     camera: Camera,
     depth: np.ndarray,
     segments: list[Segment],
-    covered: Inset | None = None,
+    covered: tuple[Inset, ...] = (),
 ) -> tuple[list[_Path], np.ndarray]:
     """Every candidate's outlined path and arrow head; returns the paths and the ink mask labels avoid."""
     ink = np.zeros(image.shape[:2], dtype=np.uint8)

@@ -23,7 +23,7 @@ from shared.cameras import Camera, ViewSpec, WristCamera
 from shared.errors import StateError
 from shared.geometry import quat_to_matrix
 from shared.imaging import encode_png, set_of_marks
-from shared.inset import Inset, InsetSpec, plan_inset
+from shared.inset import Inset, InsetSpec, plan_insets
 from shared.messages import SceneSpec, Segment, TwinState
 from shared.sim import ur5e
 from shared.sim.bullet import pb
@@ -41,8 +41,8 @@ class View:
     depth: np.ndarray
     segmentation: np.ndarray | None  # PyBullet's object id + ((link index + 1) << 24), -1 for background
     drawn: overlay.Drawn
-    # The detail inset pasted into this view (shared/inset.py) and its own render, as drawn before pasting.
-    inset: tuple[Inset, View] | None = None
+    # The detail insets pasted into this view (shared/inset.py), each with its own render as drawn before pasting.
+    insets: tuple[tuple[Inset, View], ...] = ()
 
 
 def _egl_plugin_path() -> str | None:
@@ -147,7 +147,7 @@ class SceneMirror:
     ) -> View:
         """One view with its overlays, and what was drawn where (``segmentation``: also the body-id mask;
         ``tcp_ring`` false: no TCP marker, as for the wrist camera, which would see it between its own fingers;
-        ``inset``: a detail inset around the gripper where it makes a short candidate readable)."""
+        ``inset``: detail insets around the gripper where they make a short candidate readable)."""
         world = self._world()
         if self.state is None:
             raise StateError("the render mirror has no state of its scene yet")
@@ -161,10 +161,10 @@ class SceneMirror:
                 self._draw_triad(image, camera, position, orientation, 0.07, 2)
         numbered = [(n, world.pose(name)[0]) for n, name, _ in set_of_marks(world.scene)] if marks else []
         tcp_position = np.array(self.state.tcp.position)
-        planned = None
+        planned: tuple[Inset, ...] = ()
         if inset is not None and tcp_ring:
             anchors_px = camera.project(np.array([p for _, p in numbered]).reshape(-1, 3))[0]
-            planned = plan_inset(
+            planned = plan_insets(
                 camera, {s.id: np.asarray(s.waypoints) for s in segments}, tcp_position, inset, anchors_px
             )
         drawn = overlay.Drawn(camera)
@@ -173,13 +173,11 @@ class SceneMirror:
         if tcp is not None:
             drawn.markers.append(tcp)
         anchors = overlay.draw_endpoints(image, paths, camera)
-        blocked = [] if planned is None else [Box(*planned.box)]
-        overlay.label_all(image, drawn, paths, anchors, numbered, ink, blocked)
-        detail = None
-        if planned is not None:
-            detail = (planned, self._draw_inset(planned, segments, segmentation, tcp_position))
-            overlay.paste_inset(image, planned, detail[1].image)
-        return View(image, depth, segments_mask, drawn, detail)
+        overlay.label_all(image, drawn, paths, anchors, numbered, ink, [Box(*p.box) for p in planned])
+        details = tuple((p, self._draw_inset(p, segments, segmentation, tcp_position)) for p in planned)
+        for p, detail in details:
+            overlay.paste_inset(image, p, detail.image)
+        return View(image, depth, segments_mask, drawn, details)
 
     def _shoot(self, camera: Camera, segmentation: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """The scene through ``camera``: RGB, metric depth and (when asked for) the body-id mask."""

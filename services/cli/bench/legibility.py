@@ -26,10 +26,11 @@ view (``services.render.legibility``) and summed over views and scenes:
   its ``target`` body, or the ``object`` a grasp stage approaches) say which of these a reading fails;
 - ``workspace_fill``: the mean share of the image covered by the task's workspace (the box around the task's bodies
   over the run and every TCP waypoint of the reference solution, or of the recorded steps);
-- with the detail inset of ``[render.inset]`` (on by default; ``--set render.inset.enabled=false`` measures
-  without it), a candidate is legible in a view when it is legible in the view or in its inset:
-  ``inset_view_rate`` (views that carry one), ``inset_zoom_median`` and ``by_inset_rate`` (candidates legible only
-  through the inset);
+- with the detail insets of ``[render.inset]`` (on by default; ``--set render.inset.enabled=false`` measures
+  without them), a candidate is legible in a view when it is legible in the view or in one of its insets:
+  ``inset_view_rate`` (views that carry one), ``insets_per_inset_view`` (how many those carry, at most
+  ``[render.inset] count``), ``inset_zoom_median`` (over every inset drawn) and ``by_inset_rate`` (candidates
+  legible only through an inset);
 - the same over the three active views (``active_*``: the layout the model is sent), and per view id and per task.
 
 The exit status is 1 when a target is missed (``label_overlap_rate`` = 0, ``active_legible_rate`` ≥ 0.9,
@@ -285,7 +286,8 @@ def _summary(readings: list[ViewReading], min_path_px: float) -> dict[str, Any]:
     hidden = [c.hidden_by for r in readings for c in r.candidates if c.hidden_by is not None]
     paths = [c.path_px for r in readings for c in r.candidates]
     targeted = [r.target_visible for r in readings if r.target_visible is not None]
-    zooms = [r.inset_zoom for r in readings if r.inset_zoom is not None]
+    zooms = [zoom for r in readings for zoom in r.inset_zooms]
+    with_insets = [len(r.inset_zooms) for r in readings if r.inset_zooms]
     return {
         "label_overlap_rate": round(sum(r.colliding_pairs for r in readings) / pairs, 4) if pairs else 0.0,
         "legible_rate": round(sum(r.legible for r in readings) / candidates, 4) if candidates else 0.0,
@@ -305,9 +307,8 @@ def _summary(readings: list[ViewReading], min_path_px: float) -> dict[str, Any]:
         if candidates
         else 0.0,
         "views_measured": len(readings),
-        "inset_view_rate": round(sum(r.inset_zoom is not None for r in readings) / len(readings), 4)
-        if readings
-        else 0.0,
+        "inset_view_rate": round(len(with_insets) / len(readings), 4) if readings else 0.0,
+        "insets_per_inset_view": round(statistics.fmean(with_insets), 3) if with_insets else None,
         "inset_zoom_median": statistics.median(zooms) if zooms else None,
         "by_inset_rate": round(sum(c.by_inset for r in readings for c in r.candidates) / candidates, 4)
         if candidates
