@@ -664,6 +664,7 @@ class WorldState(Message):
     tcp: Pose
     attached: str | None = None
     bodies: list[BodyState]
+    particles: list[Vec3] = Field(default_factory=list)  # the liquid's particle centres (water pouring)
 
 
 # ---------------------------------------------------------------------------------------------- perception
@@ -685,6 +686,14 @@ class ObservedPose(Message):
         return self
 
 
+class LiquidReading(Message):
+    """The share of the scene's liquid one container holds, as a perception source measured it (a scale under it)."""
+
+    container: str
+    share: float = Field(ge=0, le=1)
+    confidence: float = Field(ge=0, le=1)
+
+
 class PerceptionFrame(Message):
     """One capture of a perception source: the bodies it saw (a body not listed was not seen), at capture time."""
 
@@ -695,6 +704,9 @@ class PerceptionFrame(Message):
     )
     episode_id: str = ""  # the episode whose scene the source looks at, where it knows ("" otherwise)
     poses: list[ObservedPose] = Field(default_factory=list)
+    liquid: list[LiquidReading] = Field(
+        default_factory=list
+    )  # the containers it weighs (none: it weighs none)
 
 
 class ResyncRequest(Message):
@@ -726,11 +738,24 @@ class Correction(Message):
     tipped: bool = False  # past the safety bound, taken where seen because the robot touched it
 
 
+class LiquidCorrection(Message):
+    """A container whose liquid the twin set to what a perception source measured, by moving particles."""
+
+    container: str
+    source: str
+    believed: float  # the share of the liquid the twin's container held
+    observed: float  # the share measured (the median of the window)
+    moved: int  # particles moved in (positive) or out (negative)
+
+
 class ResyncReply(Message):
     state: (
         TwinState  # the twin's state afterwards (unchanged when nothing was corrected or the episode halts)
     )
     corrections: list[Correction] = Field(default_factory=list)
+    liquid: list[LiquidCorrection] = Field(
+        default_factory=list
+    )  # containers whose liquid was set as measured
     grant: ValidatedSegment | None = None  # ``resync`` grant for the executor; None when nothing moved
     # a correction past the safety bound: the episode stops (re-registration never hides a fault)
     halt: str = ""

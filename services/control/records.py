@@ -65,7 +65,8 @@ class StepRecord(BaseModel):
     # A policy:<name> episode: the query that gave the chunk, the action (as sent and as a TCP target), the gripper.
     policy: dict[str, Any] = Field(default_factory=dict)
     outcome: str = ""  # what this step led to, in words
-    # Re-registration before this step planned ([twin] resync): which bodies moved, by how much, from which source.
+    # Re-registration before this step planned ([twin] resync): which bodies moved, by how much, from which source,
+    # and which containers' liquid was set to what a source weighed.
     resync: dict[str, Any] = Field(default_factory=dict)
     # The completion check after this step signalled completion ([control] confirm_completion): the re-registration,
     # every evaluator's answer, the verdict, the stage gone on in, its cost (services/control/completion.py).
@@ -109,7 +110,7 @@ def decisions(steps: list[StepRecord]) -> list[dict[str, Any]]:
                 "orientation_target": step.orientation_target,
                 "validation": step.validation,
                 "execution": _without_timing(step.execution),
-                "resync": (resync.get("corrections"), resync.get("halt")),
+                "resync": (resync.get("corrections"), resync.get("liquid") or None, resync.get("halt")),
                 "outcome": step.outcome,
             }
         )

@@ -59,6 +59,8 @@ async def resync(
     )
     record: dict[str, Any] = {
         "corrections": [c.model_dump() for c in reply.corrections],
+        # Containers whose liquid the twin set to what a source weighed (services/twin/liquid.py).
+        "liquid": [c.model_dump() for c in reply.liquid],
         "frames": reply.frames,
         "waited_ms": round(reply.waited_ms, 1),  # the twin's wait for frames
         "twin_ms": round(reply.elapsed_ms, 1),  # the twin's whole time (the wait, the corrections)

@@ -46,6 +46,7 @@ class Observation:
     # Bodies the robot or the body it holds touched during the segment, where the backend can tell which (the
     # simulated world); a real robot's force signal does not say which body: empty there.
     touched: list[str] = field(default_factory=list)
+    particles: np.ndarray | None = None  # (n, 3) the liquid's particle centres, where the backend has a world
 
 
 class RobotBackend(abc.ABC):
@@ -208,6 +209,7 @@ class SimWorldBackend(RobotBackend):
             bodies=world.body_states(),
             attached=world.attached,
             joints=world.joint_positions(),
+            particles=world.particle_positions() if world.particle_ids else None,
             **extra,  # type: ignore[arg-type]
         )
 

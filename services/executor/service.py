@@ -464,6 +464,9 @@ class ExecutorService(Service):
                 tcp=observation.tcp,
                 attached=observation.attached,
                 bodies=observation.bodies,
+                particles=[]
+                if observation.particles is None
+                else [tuple(float(v) for v in p) for p in observation.particles],
             ),
         )
         return self._world_seq

@@ -5,7 +5,9 @@ looks at it through a modelled camera: only bodies whose centre the camera can s
 collision copy of the world's own scene) are observed, each frame misses a visible body with probability
 ``dropout``, positions get Gaussian noise per axis and orientations a random rotation of Gaussian angle (drawn once
 per world state and body, seeded: a still camera looking at a still world makes the same error in every frame),
-and the frame is published ``latency_s`` after its capture. While the world moves (a segment running) nothing is captured:
+and the frame is published ``latency_s`` after its capture. With ``weigh_liquid``, every container stands on a scale:
+each frame also reports the share of the scene's liquid each container holds (``LiquidReading``), with a Gaussian
+error of ``liquid_noise`` drawn once per world state and container, and no dropout (a scale does not look). While the world moves (a segment running) nothing is captured:
 the twin re-registers from a world at rest only. So the twin never gets the world's truth for free.
 
 Re-registration does not wait for the periodic captures: it asks (``frames``) for the frames the camera's next
@@ -21,12 +23,14 @@ import math
 
 import numpy as np
 
+from shared import tasks
 from shared.geometry import quat_from_axis_angle, quat_multiply, quat_to_matrix
-from shared.messages import BodySpec, ObservedPose, PerceptionFrame, Pose, WorldState
+from shared.messages import BodySpec, LiquidReading, ObservedPose, PerceptionFrame, Pose, WorldState
 from shared.settings.perception import PerceptionConfig
 from shared.sim.bullet import pb
 from shared.sim.shapes import envelope_shape, half_height
 from shared.sim.world import World
+from shared.tasks import liquid
 
 
 def sample_points(spec: BodySpec, position: np.ndarray, orientation: np.ndarray) -> list[np.ndarray]:
@@ -56,6 +60,7 @@ class SimSource:
         # What the camera sees of one published world state (which bodies, then each one's seeded pose): a state
         # never changes once published, so the ray tests run once per state, not at every capture.
         self._seen: tuple[str, int, list[tuple[str, ObservedPose]]] | None = None
+        self._weighed: tuple[str, int, list[LiquidReading]] | None = None  # the scales' readings of one state
 
     def update(self, truth: WorldState) -> None:
         """Take a new publication of the world (newer than the last one of the same episode)."""
@@ -153,11 +158,38 @@ class SimSource:
         self._seen = (truth.episode_id, truth.seq, observed)
         return observed
 
+    def weigh(self, truth: WorldState) -> list[LiquidReading]:
+        """Every container's share of the scene's liquid as its scale reads it in this world state (none without a
+        liquid, or with ``weigh_liquid`` off): the truth plus an error drawn once per state and container."""
+        cached = self._weighed
+        if cached is not None and cached[0] == truth.episode_id and cached[1] == truth.seq:
+            return cached[2]
+        readings = []
+        if self.config.weigh_liquid and truth.particles:
+            task = tasks.load_task(truth.scene.task)
+            poses = {b.name: (np.array(b.position), np.array(b.orientation)) for b in truth.bodies}
+            for name, share in liquid.shares(task, truth.scene, poses, np.array(truth.particles)).items():
+                error = self._error_rng(truth, f"liquid in {name}").normal(0.0, self.config.liquid_noise)
+                readings.append(
+                    LiquidReading(
+                        container=name,
+                        share=float(np.clip(share + error, 0.0, 1.0)),
+                        confidence=self.config.confidence,
+                    )
+                )
+        self._weighed = (truth.episode_id, truth.seq, readings)
+        return readings
+
     def _frame(self, truth: WorldState, stamp: float, dropout: np.random.Generator) -> PerceptionFrame:
         self._seq += 1
         poses = [pose for _, pose in self._observations(truth) if not dropout.random() < self.config.dropout]
         return PerceptionFrame(
-            source=self.config.name, seq=self._seq, stamp=stamp, episode_id=truth.episode_id, poses=poses
+            source=self.config.name,
+            seq=self._seq,
+            stamp=stamp,
+            episode_id=truth.episode_id,
+            poses=poses,
+            liquid=self.weigh(truth),
         )
 
     def capture(self, stamp: float) -> PerceptionFrame:

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from services.twin import liquid
 from services.twin.real2sim import Real2SimImporter, same_geometry
 from services.twin.resync import held_grasp, plan_corrections
 from services.twin.sweep import SweepScene
@@ -43,6 +44,7 @@ from shared.messages import (
     FilterOutcome,
     FilterReply,
     FilterRequest,
+    LiquidCorrection,
     PerceptionFrame,
     Proposal,
     ResetReply,
@@ -551,11 +553,6 @@ class DigitalTwin:
         if let_go is not None:
             world.detach()
             world.close_gripper_empty()  # the jaw stays closed on nothing, as the robot's is
-        if not plan.moves:
-            detail = "; ".join(plan.notes) or (
-                "no frames captured since the step" if not count else "every observation agrees with the twin"
-            )
-            return ResyncReply(state=self.snapshot(), frames=count, detail=detail)
         tcp = world.tcp_matrix()
         for found, correction in plan.moves:
             world.set_pose(found.body, found.position, found.orientation)
@@ -563,7 +560,20 @@ class DigitalTwin:
             if correction.held:
                 # It slipped: the hand holds it where it was seen, and the constraint holds it there from now on.
                 world.restore_attachment(found.body, held_grasp(tcp, found), physical=True)
-        world.step(self.config.resync_settle_steps)
+        if plan.moves:
+            world.step(self.config.resync_settle_steps)
+        # The liquid after the bodies: a container re-registered holds what lies in it where it really is.
+        poured: list[LiquidCorrection] = []
+        if self.config.resync_liquid and world.particle_ids:
+            task, scene = self._task_scene()
+            believed = liquid.believed_shares(world, task, scene)
+            wanted = liquid.plan_liquid(frames, believed, len(world.particle_ids), self.config, request.exact)
+            poured = liquid.set_liquid(world, task, scene, wanted, self.config.particle_settle_steps)
+        if not plan.moves and not poured:
+            detail = "; ".join(plan.notes) or (
+                "no frames captured since the step" if not count else "every observation agrees with the twin"
+            )
+            return ResyncReply(state=self.snapshot(), frames=count, detail=detail)
         from_version = self.version
         self._drop_undo(world)
         self.version += 1
@@ -582,7 +592,8 @@ class DigitalTwin:
             "episode %s: re-registered %s (v%d -> v%d)",
             self.episode_id,
             ", ".join(
-                f"{c.body} {c.position_m * 1000:.0f} mm/{c.rotation_deg:.1f} deg" for _, c in plan.moves
+                [f"{c.body} {c.position_m * 1000:.0f} mm/{c.rotation_deg:.1f} deg" for _, c in plan.moves]
+                + [f"{c.container}'s liquid {c.believed:.0%} -> {c.observed:.0%}" for c in poured]
             ),
             from_version,
             self.version,
@@ -590,6 +601,7 @@ class DigitalTwin:
         return ResyncReply(
             state=state,
             corrections=[c for _, c in plan.moves],
+            liquid=poured,
             grant=grant,
             frames=count,
             detail="; ".join(plan.notes),

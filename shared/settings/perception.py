@@ -78,6 +78,17 @@ class PerceptionConfig(ConfigModel):
         description="sim: the camera's eye in the world frame; a body whose centre it cannot see is not observed",
     )
     confidence: float = Field(0.9, ge=0, le=1, description="sim: the confidence every observation carries")
+    weigh_liquid: bool = Field(
+        True,
+        description="sim: a scale under every container: each frame reports the share of the scene's liquid each "
+        "holds (false: the liquid is not perceived, as before issue 30)",
+    )
+    liquid_noise: float = Field(
+        0.004,
+        ge=0,
+        le=0.2,
+        description="sim: std of a weighed share (0.004 of 120 g of water is half a gram: a kitchen scale)",
+    )
     seed: int = Field(0, description="sim: noise seed (mixed with the episode)")
     # aruco
     capture: str | int | None = Field(

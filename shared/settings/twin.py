@@ -121,6 +121,18 @@ class TwinConfig(ConfigModel):
         "physics or the executor's measurement) seen past the safety bound was knocked over by the robot: take it "
         "where seen and go back to the stage that grasps it; false: it halts like any other (before issue 30)",
     )
+    resync_liquid: bool = Field(
+        True,
+        description="set a container's liquid to what a perception source weighs (services/twin/liquid.py), "
+        "moving the twin's particles; false: the twin's water is its own simulation only (before issue 30)",
+    )
+    resync_liquid_share: float = Field(
+        0.02,
+        gt=0,
+        le=1,
+        description="a container's weighed share of the liquid farther than this from the twin's sets it (0.02 of "
+        "120 particles: 2.4); the completion check corrects any whole particle",
+    )
     resync_wait_s: float = Field(
         0.6,
         ge=0,

@@ -337,6 +337,14 @@ class World:
             [pb.getBasePositionAndOrientation(p, physicsClientId=self.client)[0] for p in self.particle_ids]
         )
 
+    def set_particle_positions(self, positions: np.ndarray) -> None:
+        """Put every particle at rest at its centre in ``positions`` (n, 3), in ``particle_ids`` order."""
+        for pid, position in zip(self.particle_ids, np.asarray(positions, dtype=np.float64), strict=True):
+            pb.resetBasePositionAndOrientation(
+                pid, [float(v) for v in position], (0, 0, 0, 1), physicsClientId=self.client
+            )
+            pb.resetBaseVelocity(pid, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], physicsClientId=self.client)
+
     def particle_speed(self) -> float:
         if not self.particle_ids:
             return 0.0

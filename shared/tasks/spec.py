@@ -14,6 +14,7 @@ from shared.geometry import matrix_pose, pose_matrix, quat_from_yaw, yaw_of
 from shared.messages import BodySpec, Mark, ParticleSpec, Pose, SceneSpec, StageInfo, TaskContext
 from shared.sim import cell, ur5e
 from shared.sim.shapes import envelope_shape, footprint_radius, half_height
+from shared.tasks.liquid import cavity_lattice
 from shared.tasks.objects import BoardObject, CupObject, DrawerObject, ObjectBase, ObjectSpec, ParticlesSpec
 from shared.tasks.stages import StageSpec
 from shared.tasks.success import Predicate
@@ -149,33 +150,16 @@ class TaskSpec(ConfigModel):
         if not isinstance(container, CupObject):  # the task's validation requires a cup
             raise TaskError(f"task {self.name}: particles.container {spec.container!r} is not a cup")
         body = bodies[spec.container]
-        pitch = 2 * spec.radius + 0.0005
-        # The cavity of a polygonal wall: its inner faces are at the inner radius (the apothem).
-        reach = container.inner_radius() - spec.radius - 0.001
-        ring = [
-            (i * pitch, j * pitch)
-            for i in range(-20, 21)
-            for j in range(-20, 21)
-            if math.hypot(i * pitch, j * pitch) <= reach
-        ]
-        if not ring:
+        lattice = cavity_lattice(
+            container, spec.radius, pose_matrix(body.pose.position, body.pose.orientation)
+        )
+        if not len(lattice):
             raise TaskError(
                 f"task {self.name}: particles of radius {spec.radius} do not fit in {spec.container}"
             )
-        floor = -container.height / 2 + container.bottom + spec.radius + 0.0005
-        world = pose_matrix(body.pose.position, body.pose.orientation)
-        positions: list[tuple[float, float, float]] = []
-        layer = 0
-        while len(positions) < spec.count:
-            z = floor + layer * pitch
-            if z > container.height / 2 - spec.radius:
-                raise TaskError(f"task {self.name}: {spec.count} particles do not fit in {spec.container}")
-            for x, y in ring:
-                if len(positions) == spec.count:
-                    break
-                point = world @ np.array([x, y, z, 1.0])
-                positions.append((float(point[0]), float(point[1]), float(point[2])))
-            layer += 1
+        if len(lattice) < spec.count:
+            raise TaskError(f"task {self.name}: {spec.count} particles do not fit in {spec.container}")
+        positions = [(float(x), float(y), float(z)) for x, y, z in lattice[: spec.count]]
         return ParticleSpec(
             name=spec.name,
             label=spec.label,
