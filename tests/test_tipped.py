@@ -1,22 +1,34 @@
 """A body the robot knocked over is re-registered where it lies and grasped again (issue 30 §3); a body nobody
 touched that is seen past the safety bound still halts. The twin's gate and the simulated world record what the robot
-touched; the twin takes a touched body where it is seen; the loop goes back to the stage that grasps it."""
+touched; the twin takes a touched body where it is seen; the loop goes back to the stage that grasps it; a whole episode shows a tape knocked off its holder grasped again."""
 
 from __future__ import annotations
 
+import asyncio
+import time
+
+import httpx
 import numpy as np
+import pytest
 
 from services.control import rules
+from services.control.service import ControlService
+from services.evaluator.service import EvaluatorService
 from services.executor.backends import Observation
-from services.executor.service import divergence_from
+from services.executor.service import ExecutorService, divergence_from
+from services.fusion.service import FusionService
+from services.twin.service import TwinService
 from services.twin.twin import DigitalTwin
-from shared import tasks
+from shared import keys, tasks
+from shared.bus import Bus
 from shared.geometry import pose_matrix, quat_from_axis_angle, quat_multiply
-from shared.messages import BodyState, Pose, ResyncRequest
+from shared.messages import BodyState, ObservedPose, PerceptionFrame, Pose, ResyncRequest, TwinState
+from shared.settings.project import ProjectConfig
 from shared.settings.twin import TwinConfig
+from shared.sim import cell
 from shared.sim.world import World
 
-from .conftest import SECRET, twin_after
+from .conftest import SECRET, ended, episode_until, eventually, twin_after, whole_episode
 from .test_resync import frames
 
 
@@ -154,3 +166,129 @@ def test_a_held_body_seen_askew_in_the_hand_past_the_bound_is_corrected_in_the_g
         assert twin.world.attached == "yellow_sponge"  # still in the hand, where it is seen
     finally:
         twin.close()
+
+
+class KnockingCamera:
+    """A perception peer that agrees with the twin, except once: after the robot let go of the red tape on its holder,
+    it sees the tape knocked off, lying flat on the table 12 cm away and turned (past the 10 cm safety bound), until
+    the twin believes it there too. It publishes ``PerceptionFrame``s at 20 Hz on its own key, as any camera does."""
+
+    SOURCE = "cam"
+    SHIFT = (0.0, -0.12, 0.0)  # metres: where the knocked tape lies, from where it was let go
+
+    def __init__(self, bus: Bus, cell: str) -> None:
+        self.bus = bus
+        self.key = keys.PERCEPTION_POSES.key(cell, self.SOURCE)
+        self.state: TwinState | None = None
+        self.flat: tuple[float, ...] | None = None  # the tape's orientation lying on the table (as reset)
+        self.held = False  # the twin has held the red tape
+        self.knocked: Pose | None = None  # where the tape lies once knocked off
+        self.taken = False  # the twin believes it there
+        self.seq = 0
+
+    async def on_state(self, _key: str, state: TwinState) -> None:
+        self.state = state
+        body = state.body("red_tape")
+        if self.flat is None:
+            self.flat = body.orientation
+        if state.attached == "red_tape":
+            self.held = True
+        elif self.held and self.knocked is None:
+            assert self.flat is not None
+            position = np.array(body.position) + self.SHIFT
+            position[2] = cell.TABLE_HEIGHT + tasks.load_task("tape_stacking").object("red_tape").height / 2
+            turned = quat_multiply(quat_from_axis_angle((0.0, 0.0, 1.0), 0.5), np.array(self.flat))
+            self.knocked = Pose(position=tuple(position), orientation=tuple(turned))
+        elif self.knocked is not None and not self.taken:
+            self.taken = float(np.linalg.norm(np.array(body.position) - self.knocked.position)) < 0.01
+
+    def frame(self) -> PerceptionFrame | None:
+        state = self.state
+        if state is None:
+            return None
+        poses = []
+        for body in state.bodies:
+            if body.joint is not None:
+                continue
+            pose = Pose(position=body.position, orientation=body.orientation)
+            if body.name == "red_tape" and self.knocked is not None and not self.taken:
+                pose = self.knocked
+            poses.append(ObservedPose(body=body.name, pose=pose, confidence=0.9))
+        self.seq += 1
+        return PerceptionFrame(
+            source=self.SOURCE, seq=self.seq, stamp=time.time(), episode_id=state.episode_id, poses=poses
+        )
+
+    async def run(self) -> None:
+        while True:
+            frame = self.frame()
+            if frame is not None:
+                self.bus.publish(self.key, keys.PERCEPTION_POSES, frame)
+            await asyncio.sleep(0.05)
+
+
+@pytest.mark.slow
+async def test_a_tape_the_robot_knocked_over_is_re_registered_and_grasped_again(
+    start_service, client_bus, config
+):
+    """A whole tape_stacking episode through every service on Zenoh (twin, fusion, the oracle, a dry-run executor,
+    control) with a camera peer that sees the red tape knocked over once the robot let go of it. The twin takes it
+    where it lies (the robot touched it: it held it), the loop goes back to grasp_red, and the oracle grasps it
+    again. Slow: a whole episode of about 50 steps through every service (25-30 s)."""
+    data = config.model_dump()
+    data["perception"] = []  # the camera is this test's peer
+    data["twin"]["resync"] = True
+    data["fusion"]["render"] = False
+    data["planner"]["max_steps"] = 80
+    project = ProjectConfig.model_validate(data)
+    camera = KnockingCamera(client_bus, project.cell)
+    client_bus.subscribe(keys.TWIN_STATE.key(project.cell, "main"), TwinState, camera.on_state)
+    publishing = asyncio.create_task(camera.run())
+    try:
+        for service, instance in (
+            (TwinService, "main"),
+            (EvaluatorService, "oracle"),
+            (FusionService, "main"),
+            (ExecutorService, "main"),
+        ):
+            await start_service(service, instance, project)
+        control = await start_service(ControlService, "main", project)
+        async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{control.port}", timeout=30) as client:
+            response = await client.post(
+                "/episodes", json={"task": "tape_stacking", "seed": 0, "backend": "dry-run"}
+            )
+            assert response.status_code == 201, response.text
+            episode = response.json()["id"]
+
+            async def grasps() -> int:
+                steps = (await client.get(f"/episodes/{episode}/steps", params={"limit": 1000})).json()
+                return sum("grasped red_tape" in s["outcome"] for s in steps)
+
+            await eventually(
+                grasps,
+                "the red tape grasped a second time",
+                timeout=240,
+                interval=0.5,
+                until=lambda n: n >= 2,
+            )
+            await client.post(f"/episodes/{episode}/abort")
+            await episode_until(client, episode, ended, timeout=60)
+            record = await whole_episode(client, episode)
+    finally:
+        publishing.cancel()
+    steps = record["steps"]
+    tipped = [
+        s for s in steps if any(c.get("tipped") for c in (s.get("resync") or {}).get("corrections", []))
+    ]
+    assert len(tipped) == 1, [s["outcome"] for s in steps]
+    (correction,) = tipped[0]["resync"]["corrections"]
+    assert (
+        correction["body"] == "red_tape" and correction["position_m"] > 0.10
+    )  # past the bound: taken, no halt
+    released = [s["index"] for s in steps if "released red_tape" in s["outcome"]]
+    grasped = [s["index"] for s in steps if "grasped red_tape" in s["outcome"]]
+    assert len(grasped) == 2 and grasped[0] < released[0] < tipped[0]["index"] < grasped[1]
+    # From the re-registration on, the loop is back in grasp_red (stage 0) until it holds the tape again.
+    between = [s for s in steps if tipped[0]["index"] <= s["index"] <= grasped[1]]
+    assert {s["stage"] for s in between} == {0}, [(s["index"], s["stage"], s["outcome"]) for s in between]
+    assert record["status"] == "aborted"  # it went on, and this test ended it
