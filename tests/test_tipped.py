@@ -1,6 +1,7 @@
 """A body the robot knocked over is re-registered where it lies and grasped again (issue 30 §3); a body nobody
 touched that is seen past the safety bound still halts. The twin's gate and the simulated world record what the robot
-touched; the twin takes a touched body where it is seen; the loop goes back to the stage that grasps it; a whole episode shows a tape knocked off its holder grasped again."""
+touched; the twin takes a touched body where it is seen; the loop goes back to the stage that grasps it. A whole
+episode through every service shows a tape knocked off its holder grasped again."""
 
 from __future__ import annotations
 
