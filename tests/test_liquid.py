@@ -88,6 +88,11 @@ def test_the_scales_read_each_containers_share_the_same_for_the_same_state():
         assert {r.container for r in first.liquid} == {"green_cup", "steel_bowl"}
         for reading in first.liquid:
             assert abs(reading.share - {"green_cup": 0.75, "steel_bowl": 0.25}[reading.container]) < 0.02
+        lifted = SimSource(PerceptionConfig(name="sim", source="sim", liquid_noise=0.0))
+        lifted.update(truth.model_copy(update={"attached": "green_cup"}))
+        # The cup the robot holds is off its scale: only the bowl is weighed.
+        assert [(r.container, r.share) for r in lifted.capture(time.time()).liquid] == [("steel_bowl", 0.25)]
+        lifted.close()
         blind = SimSource(PerceptionConfig(name="sim", source="sim", weigh_liquid=False))
         blind.update(truth)
         assert blind.capture(time.time()).liquid == []  # the liquid is not perceived (before issue 30)
@@ -143,6 +148,24 @@ def test_the_twins_water_follows_the_scales_and_a_short_pour_is_not_complete():
         request = request.model_copy(update={"version": twin.version})
         assert not twin.resync(request, _weighed({"steel_bowl": 0.3}, confidence=0.1)).liquid
         assert not twin.resync(request, _weighed({"steel_bowl": 0.3}, count=2)).liquid
+    finally:
+        twin.close()
+
+
+def test_a_bowl_weighed_while_the_cup_is_off_its_scale_takes_its_water_from_the_cup():
+    twin = DigitalTwin(TwinConfig(), "c0", SECRET.encode())
+    try:
+        twin.reset("ep", TASK, 0)
+        count = len(twin.world.particle_ids)
+        request = ResyncRequest(episode_id="ep", version=twin.version, after=0.0)
+        reply = twin.resync(request, _weighed({"steel_bowl": 0.5}))  # only the bowl: the cup is held
+        (bowl,) = reply.liquid
+        assert (bowl.container, bowl.moved) == ("steel_bowl", round(0.5 * count))
+        assert abs(_bowl_share(twin) - 0.5) <= 1.0 / count
+        state = twin.snapshot()
+        poses = {b.name: (np.array(b.position), np.array(b.orientation)) for b in state.bodies}
+        cup = liquid.shares(twin.task, twin.scene, poses, np.array(state.particles))["green_cup"]
+        assert abs(cup - 0.5) <= 1.0 / count  # what the bowl took came out of the cup, none from nowhere
     finally:
         twin.close()
 

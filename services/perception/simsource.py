@@ -7,7 +7,8 @@ collision copy of the world's own scene) are observed, each frame misses a visib
 per world state and body, seeded: a still camera looking at a still world makes the same error in every frame),
 and the frame is published ``latency_s`` after its capture. With ``weigh_liquid``, every container stands on a scale:
 each frame also reports the share of the scene's liquid each container holds (``LiquidReading``), with a Gaussian
-error of ``liquid_noise`` drawn once per world state and container, and no dropout (a scale does not look). While the world moves (a segment running) nothing is captured:
+error of ``liquid_noise`` drawn once per world state and container, and no dropout (a scale does not look); a
+container the robot holds is off its scale and not weighed. While the world moves (a segment running) nothing is captured:
 the twin re-registers from a world at rest only. So the twin never gets the world's truth for free.
 
 Re-registration does not wait for the periodic captures: it asks (``frames``) for the frames the camera's next
@@ -169,6 +170,8 @@ class SimSource:
             task = tasks.load_task(truth.scene.task)
             poses = {b.name: (np.array(b.position), np.array(b.orientation)) for b in truth.bodies}
             for name, share in liquid.shares(task, truth.scene, poses, np.array(truth.particles)).items():
+                if name == truth.attached:
+                    continue  # lifted off its scale: a scale cannot weigh what the robot holds
                 error = self._error_rng(truth, f"liquid in {name}").normal(0.0, self.config.liquid_noise)
                 readings.append(
                     LiquidReading(

@@ -9,7 +9,8 @@ whole particle with ``exact``, the completion check):
 
 - a container that holds too many particles gives up its topmost ones;
 - one that holds too few takes them, lowest lattice point of its cavity first (``shared.tasks.liquid``): first
-  those another container gave up, then those lying outside every container, nearest first;
+  those another container gave up, then those lying outside every container, nearest first, then the topmost of a
+  container nothing weighed (the cup the robot pours from is off its scale);
 - particles given up that no container takes lie on the table beside the container they left (what liquid that
   missed a bowl does).
 
@@ -88,6 +89,10 @@ def set_liquid(
     inside = {c: liquid.holding(task, scene, poses, c, particles) for c in names}
     anywhere = np.logical_or.reduce([inside[c] for c in names]) if names else np.zeros(count, dtype=bool)
     wanted = {found.container: round(found.share * count) for found, _ in plan}
+    in_unweighed = np.zeros(count, dtype=bool)  # in a container nothing weighed (the held cup, off its scale)
+    for c in names:
+        if c not in wanted:
+            in_unweighed |= inside[c]
     given_up: list[tuple[int, str]] = []  # (particle, the container it left)
     for container, target in wanted.items():
         held = np.flatnonzero(inside[container])
@@ -106,7 +111,11 @@ def set_liquid(
         centre = poses[container][0] if container in poses else np.zeros(3)
         outside = np.flatnonzero(~anywhere)
         outside = outside[np.argsort(np.linalg.norm(particles[outside] - centre, axis=1), kind="stable")]
-        supply = [k for k, _ in given_up if k not in taken] + [int(k) for k in outside if int(k) not in taken]
+        unweighed = np.flatnonzero(in_unweighed)
+        unweighed = unweighed[np.argsort(-particles[unweighed, 2], kind="stable")]
+        supply = [k for k, _ in given_up if k not in taken] + [
+            int(k) for k in (*outside, *unweighed) if int(k) not in taken
+        ]
         free = liquid.free_lattice(task, scene, poses, container, particles, radius)
         for k, point in zip(supply[:missing], free, strict=False):
             particles[k] = point
