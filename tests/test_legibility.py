@@ -8,6 +8,7 @@ import json
 import math
 
 import numpy as np
+import pytest
 
 from services.cli.bench import legibility as bench
 from services.render.labels import LabelRequest, Marker, colliding_pairs, place_labels
@@ -322,3 +323,34 @@ def test_the_benchmark_prints_its_measures(capsys):
     active = result["active"]
     assert 0 < active["inset_view_rate"] <= 1 and active["inset_zoom_median"] in result["inset"]["zooms"]
     assert 0 < active["by_inset_rate"] <= result["active_view_legible_rate"]
+
+
+def test_per_stage_framing_refuses_an_unknown_stage_kind_before_it_runs(capsys):
+    code = bench.main(
+        ["--tasks", "sponge_stacking", "--fine-views", "configs/views-close.toml", "--fine-stages", "grab"]
+    )
+    assert code == 2 and "--fine-stages" in capsys.readouterr().err
+    code = bench.main(
+        ["--tasks", "sponge_stacking", "--fine-views", "configs/views.toml", "--fine-stages", "place"]
+    )
+    assert code != 2  # a known kind and views of the same ids: it runs (targets met or not)
+
+
+@pytest.mark.slow
+def test_per_stage_framing_draws_the_fine_stages_closer(capsys):
+    """``--fine-views``: the grasp and place steps drawn with views that follow the TCP, the others as configured.
+    Slow: the benchmark twice over a task's reference run (about 15 s)."""
+    base = ["--tasks", "sponge_stacking", "--scenes", "2", "--json"]
+    bench.main(base)
+    plain = json.loads(capsys.readouterr().out)
+    bench.main([*base, "--fine-views", "configs/views-close.toml"])
+    fine = json.loads(capsys.readouterr().out)
+    assert fine["fine_views"] == "configs/views-close.toml" and fine["fine_stages"] == [
+        "grasp",
+        "place",
+        "place_into",
+    ]
+    assert plain["fine_stages"] is None and "fine_views" not in plain
+    # Both of sponge_stacking's stages are fine (grasp, place): every view follows the TCP and shows less of the
+    # workspace than the workspace-framed views do.
+    assert fine["overall"]["workspace_shown"] < plain["overall"]["workspace_shown"]

@@ -1,7 +1,7 @@
 """``ag bench legibility``: can a model read the visual prompt? Label collisions, legible candidates, framing.
 
     ag bench legibility [--tasks all] [--seed 0] [--scenes 5] [--store PATH [--episodes 20]] [--min-path-px 48]
-                        [--out DIR] [--json]
+                        [--fine-views FILE [--fine-stages grasp,place,place_into]] [--out DIR] [--json]
 
 Scenes come from every task's scripted reference solution (``services.cli.reference``), or with ``--store`` from
 the recorded steps of a study (an episode store written by ``ag bench tasks`` or control). Reference scenes: the
@@ -33,6 +33,10 @@ view (``services.render.legibility``) and summed over views and scenes:
   legible only through an inset);
 - the same over the three active views (``active_*``: the layout the model is sent), and per view id and per task.
 
+``--fine-views FILE`` evaluates per-stage framing (issue 32 §2): the steps of the ``--fine-stages`` kinds (the fine
+ones, grasp and place, by default) are drawn with the views of FILE (a views file whose views come closer to the
+gripper), every other step with ``[render] views_file``; the JSON names both.
+
 The exit status is 1 when a target is missed (``label_overlap_rate`` = 0, ``active_legible_rate`` ≥ 0.9,
 ``active_view_legible_rate`` ≥ 0.6, ``workspace_fill`` ≥ 0.5). The JSON states the threshold it judged with
 (``min_path_px``) and the median path length in the active views (``active_median_path_px``). A benchmark, not a test: it takes about a minute on two shared cores.
@@ -47,7 +51,7 @@ import time
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args
 
 import numpy as np
 
@@ -241,7 +245,9 @@ def _bodies_box(mirror: SceneMirror) -> list[tuple[np.ndarray, np.ndarray]]:
 class _Fusion:
     """Fusion's own decision step with the config's oracle evaluators, over images rendered here."""
 
-    def __init__(self, config: ProjectConfig, views: dict[int, ViewSpec]) -> None:
+    def __init__(
+        self, config: ProjectConfig, views: dict[int, ViewSpec], fine: dict[int, ViewSpec] | None = None
+    ) -> None:
         specs = [e for e in config.evaluators if isinstance(e, OracleEvaluatorConfig)]
         if not specs:
             raise ConfigError(
@@ -250,7 +256,12 @@ class _Fusion:
         self.names = [s.name for s in specs]
         width, height = config.render.width, config.render.height
         inset = config.render.inset.requested()
-        self.oracles = {s.name: Oracle(s, views, width, height, inset) for s in specs}
+        # The oracle perceives each view through the camera the image was drawn with: the fine stages' views there.
+        self.oracle_sets = {
+            drawn_fine: {s.name: Oracle(s, drawn, width, height, inset) for s in specs}
+            for drawn_fine, drawn in ((False, views), (True, fine or views))
+        }
+        self.fine = False  # this step is drawn with the fine stages' views
         self.images: dict[int, ViewImage] = {}
         self.context: tuple[tasks.TaskSpec, SceneSpec, TwinState] | None = None
         self.decider = Decider(config.fusion, sorted(views), self._render, self._ask)
@@ -261,7 +272,7 @@ class _Fusion:
     async def _ask(self, name: str, request: AssessRequest) -> AssessReply:
         if self.context is None:
             raise AGError("no scene to assess")
-        return self.oracles[name].assess(request, *self.context)
+        return self.oracle_sets[self.fine][name].assess(request, *self.context)
 
     def choose(
         self, task: tasks.TaskSpec, scene: SceneSpec, step: Scene, active: list[int], index: int
@@ -317,11 +328,16 @@ def _summary(readings: list[ViewReading], min_path_px: float) -> dict[str, Any]:
 
 
 def measure(
-    config: ProjectConfig, sources: list[TaskScenes], out: Path | None, min_path_px: float = MIN_PATH_PX
+    config: ProjectConfig,
+    sources: list[TaskScenes],
+    out: Path | None,
+    min_path_px: float = MIN_PATH_PX,
+    fine: tuple[dict[int, ViewSpec], frozenset[str]] | None = None,
 ) -> dict[str, Any]:
+    """``fine``: the views the steps of these stage kinds are drawn with instead (``--fine-views``)."""
     width, height, marks = config.render.width, config.render.height, config.render.marks
     views = load_views(resolve_path(config.render.views_file))
-    fusion = _Fusion(config, views)
+    fusion = _Fusion(config, views, fine[0] if fine is not None else None)
     every: list[ViewReading] = []
     active_readings: list[ViewReading] = []
     per_view: dict[int, list[ViewReading]] = defaultdict(list)
@@ -347,7 +363,9 @@ def measure(
                 stage = source.task.stages[step.stage]
                 readings: dict[int, ViewReading] = {}
                 fusion.images = {}
-                for view_id, spec in views.items():
+                fusion.fine = fine is not None and stage.kind in fine[1]
+                drawn_with = fine[0] if fine is not None and fusion.fine else views
+                for view_id, spec in drawn_with.items():
                     view, reading = read_view(
                         mirror,
                         spec,
@@ -415,6 +433,7 @@ def measure(
         "scenes": sum(len(s.steps) for s in sources),
         "candidates": sum(len(step.segments) for s in sources for step in s.steps),
         "views_file": config.render.views_file,
+        "fine_stages": None if fine is None else sorted(fine[1]),
         "inset": config.render.inset.model_dump() if config.render.inset.enabled else None,
         "resolution": f"{width}x{height}",
     }
@@ -439,6 +458,15 @@ def main(argv: list[str], prog: str = "ag bench legibility") -> int:
         default=MIN_PATH_PX,
         help=f"path length in pixels from which a candidate can be read (default {MIN_PATH_PX:g})",
     )
+    parser.add_argument(
+        "--fine-views",
+        help="draw the steps of the --fine-stages kinds with this views file (per-stage framing)",
+    )
+    parser.add_argument(
+        "--fine-stages",
+        default="grasp,place,place_into",
+        help="with --fine-views: the stage kinds drawn with it (default grasp,place,place_into)",
+    )
     parser.add_argument("--out", help="write every step's layout image (PNG) here")
     parser.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
     args = parser.parse_args(argv)
@@ -454,6 +482,19 @@ def main(argv: list[str], prog: str = "ag bench legibility") -> int:
         )
         for name in names:
             tasks.load_task(name)  # an unknown task is bad input (exit 2) before anything runs
+        fine = None
+        if args.fine_views:
+            kinds = frozenset(k.strip() for k in args.fine_stages.split(",") if k.strip())
+            unknown = sorted(kinds - set(get_args(tasks.StageKind)))
+            if unknown:
+                raise ConfigError(
+                    f"--fine-stages: unknown stage kinds {unknown} (known: {list(get_args(tasks.StageKind))})"
+                )
+            fine = (load_views(resolve_path(args.fine_views)), kinds)
+            if set(fine[0]) != set(load_views(resolve_path(config.render.views_file))):
+                raise ConfigError(
+                    f"--fine-views {args.fine_views}: its view ids differ from [render] views_file's"
+                )
         started = time.perf_counter()
         sources = (
             store_scenes(config, args.store, args.episodes)
@@ -462,7 +503,9 @@ def main(argv: list[str], prog: str = "ag bench legibility") -> int:
         )
         if not sources:
             raise AGError("no scenes to measure (an empty store?)")
-        result = measure(config, sources, Path(args.out) if args.out else None, args.min_path_px)
+        result = measure(config, sources, Path(args.out) if args.out else None, args.min_path_px, fine)
+        if fine is not None:
+            result["fine_views"] = args.fine_views
         result["targets"] = TARGETS
         met = (
             result["label_overlap_rate"] <= TARGETS["label_overlap_rate"]
