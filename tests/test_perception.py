@@ -26,6 +26,8 @@ from shared.settings.executor import SimWorldConfig
 from shared.settings.perception import PerceptionConfig
 from shared.settings.project import load_project_config
 
+from .conftest import twin_after
+
 BASE = pose_matrix((0.0, -0.34, 0.7), quat_from_yaw(-math.pi / 2))
 INTRINSICS = "{fx=600, fy=600, cx=320, cy=240}"
 EXTRINSIC = "{position=[0, 0, 1], orientation=[0, 0, 0, 1]}"
@@ -184,3 +186,31 @@ def test_the_sim_source_sees_only_what_its_camera_can_see():
 def test_bad_perception_config_names_the_field(override, field):
     with pytest.raises(ConfigError, match=field):
         load_project_config(PROJECT_ROOT / "configs" / "default.toml", [override])
+
+
+def test_the_sim_camera_sees_the_middle_roll_of_a_stack_by_its_side():
+    """The reference solution stacks the red tape on the green one and the blue on the red: the red roll's top is
+    under the blue one, its side in plain view. The camera sees all three (before the side points it missed the
+    red one, and the completion check judged the blue roll against a red one never re-registered)."""
+    twin = twin_after("tape_stacking", 0, 4)
+    try:
+        state = twin.snapshot()
+        assert twin.scene is not None
+        truth = WorldState(
+            episode_id="ep",
+            seq=1,
+            stamp=time.time(),
+            scene=twin.scene,
+            joints=list(state.joints),
+            tcp=state.tcp,
+            bodies=state.bodies,
+        )
+    finally:
+        twin.close()
+    positions = {b.name: np.array(b.position) for b in truth.bodies}
+    assert positions["blue_tape"][2] > positions["red_tape"][2] > positions["green_tape"][2]  # stacked
+    source = SimSource(PerceptionConfig(name="sim", source="sim", dropout=0.0))
+    try:
+        assert {"green_tape", "red_tape", "blue_tape"} <= source.visible(truth)
+    finally:
+        source.close()

@@ -35,14 +35,28 @@ from shared.tasks import liquid
 
 
 def sample_points(spec: BodySpec, position: np.ndarray, orientation: np.ndarray) -> list[np.ndarray]:
-    """World points a camera looks at to see a body: its centre, and five points just under its top face."""
+    """World points a camera looks at to see a body: its centre, five points just under its top face, and four
+    inside its sides at mid-height. A body in the middle of a stack (a tape roll with another on it) shows its side,
+    not its top: without the side points the camera never saw it, and re-registration left it where the twin
+    believed it (a false completion in the seed-0 study, tape_stacking 9)."""
     shape = envelope_shape(spec)
     top = 0.9 * half_height(spec)
     if shape in ("box", "mesh"):
         hx, hy = 0.75 * spec.size[0] / 2, 0.75 * spec.size[1] / 2
     else:
         hx = hy = 0.75 * spec.size[0] * (0.7 if shape == "sphere" else 1.0)
-    local = [(0, 0, 0), (0, 0, top), (hx, 0, top), (-hx, 0, top), (0, hy, top), (0, -hy, top)]
+    local = [
+        (0, 0, 0),
+        (0, 0, top),
+        (hx, 0, top),
+        (-hx, 0, top),
+        (0, hy, top),
+        (0, -hy, top),
+        (hx, 0, 0),
+        (-hx, 0, 0),
+        (0, hy, 0),
+        (0, -hy, 0),
+    ]
     rotation = quat_to_matrix(orientation)
     return [position + rotation @ np.array(p, dtype=np.float64) for p in local]
 
