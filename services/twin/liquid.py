@@ -93,6 +93,8 @@ def set_liquid(
     for c in names:
         if c not in wanted:
             in_unweighed |= inside[c]
+    unweighed = np.flatnonzero(in_unweighed)  # the topmost first: what a pour gives up first
+    unweighed = unweighed[np.argsort(-particles[unweighed, 2], kind="stable")]
     given_up: list[tuple[int, str]] = []  # (particle, the container it left)
     for container, target in wanted.items():
         held = np.flatnonzero(inside[container])
@@ -111,8 +113,6 @@ def set_liquid(
         centre = poses[container][0] if container in poses else np.zeros(3)
         outside = np.flatnonzero(~anywhere)
         outside = outside[np.argsort(np.linalg.norm(particles[outside] - centre, axis=1), kind="stable")]
-        unweighed = np.flatnonzero(in_unweighed)
-        unweighed = unweighed[np.argsort(-particles[unweighed, 2], kind="stable")]
         supply = [k for k, _ in given_up if k not in taken] + [
             int(k) for k in (*outside, *unweighed) if int(k) not in taken
         ]
@@ -125,10 +125,7 @@ def set_liquid(
     for container in dict.fromkeys(c for _, c in spilled):
         mine = [k for k, c in spilled if c == container]
         ring = liquid.table_ring(task, scene, poses, container, 3 * len(mine) + 8, radius)
-        others = np.delete(particles, mine, axis=0)
-        if len(others):
-            gaps = np.linalg.norm(ring[:, None, :] - others[None, :, :], axis=2).min(axis=1)
-            ring = ring[gaps >= 2 * radius]
+        ring = liquid.unoccupied(ring, np.delete(particles, mine, axis=0), radius)
         for k, point in zip(mine, ring, strict=False):
             particles[k] = point
     world.set_particle_positions(particles)

@@ -89,11 +89,16 @@ def free_lattice(
     if not isinstance(cup, CupObject):
         return np.zeros((0, 3))
     position, orientation = pose_in(scene, poses, container)
-    points = cavity_lattice(cup, radius, pose_matrix(position, orientation))
-    if len(particles) and len(points):
-        gaps = np.linalg.norm(points[:, None, :] - np.asarray(particles)[None, :, :], axis=2).min(axis=1)
-        points = points[gaps >= 2 * radius]
-    return points
+    return unoccupied(cavity_lattice(cup, radius, pose_matrix(position, orientation)), particles, radius)
+
+
+def unoccupied(points: np.ndarray, particles: np.ndarray, radius: float) -> np.ndarray:
+    """The points (n, 3) no particle of ``radius`` among ``particles`` (m, 3) overlaps, in their order."""
+    particles = np.asarray(particles, dtype=np.float64).reshape(-1, 3)
+    if not len(particles) or not len(points):
+        return points
+    gaps = np.linalg.norm(points[:, None, :] - particles[None, :, :], axis=2).min(axis=1)
+    return points[gaps >= 2 * radius]
 
 
 def table_ring(
