@@ -3,9 +3,11 @@ through its form, and shows the episode's active views and its view x criterion 
 
 from __future__ import annotations
 
+import asyncio
 import shutil
 
 import pytest
+from playwright.async_api import TimeoutError as PlaywrightTimeout
 from playwright.async_api import async_playwright
 
 from .conftest import ended, episode_until, eventually, running_system
@@ -81,7 +83,11 @@ async def test_the_dashboard_starts_an_episode_and_shows_its_views_and_heatmap(t
 
 async def test_the_dashboard_follows_an_episode_started_elsewhere_and_links_open_one(tmp_path):
     """Opened while an episode runs (started through the API, as with curl), the page shows that episode without a
-    click; ``/#/episodes/<id>`` opens a given one.
+    click, to its end even when an older answer arrives after a newer one; ``/#/episodes/<id>`` opens a given one.
+
+    Every overview that says "running" reaches the page 2 s late, as on a loaded machine: an update started on a
+    step's event then ends after the one started on ``finished``, and must not paint the episode running again (the
+    page once stayed "running" forever after the episode ended).
 
     Slow: a browser (headless Chromium) and a whole system under ag up."""
     async with (
@@ -94,12 +100,28 @@ async def test_the_dashboard_follows_an_episode_started_elsewhere_and_links_open
             page = await browser.new_page(viewport={"width": 1400, "height": 1000})
             errors: list[str] = []
             page.on("pageerror", lambda error: errors.append(str(error)))
+
+            async def late_while_running(route) -> None:
+                response = await route.fetch()
+                if (await response.json()).get("status") == "running":
+                    await asyncio.sleep(2.0)
+                await route.fulfill(response=response)
+
+            await page.route(f"**/episodes/{first}", late_while_running)
             await page.goto(str(client.base_url) + "/")
             await page.wait_for_selector("#views img", timeout=60_000)  # no click: it opened the running one
             assert first in await page.locator("#title").inner_text()
-            await page.wait_for_function(
-                "document.querySelector('#episode-status')?.textContent !== 'running'", timeout=90_000
-            )
+            record = await episode_until(client, first, ended, timeout=150)
+            try:
+                await page.wait_for_function(
+                    "document.querySelector('#episode-status')?.textContent !== 'running'", timeout=20_000
+                )
+            except PlaywrightTimeout:
+                shown = await page.locator("#episode-status").inner_text()
+                raise AssertionError(
+                    f"the episode ended {record['status']}; the page still shows {shown}"
+                ) from None
+            await page.unroute_all(behavior="wait")
             # A second episode started elsewhere: the page moves on to it by itself.
             second = (await client.post("/episodes", json={"task": "sponge_stacking", "seed": 3})).json()[
                 "id"
