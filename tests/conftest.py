@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import inspect
 import os
+import sys
 import time
 import uuid
 from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
@@ -38,6 +39,12 @@ from shared.messages import HealthReply, HealthRequest
 from shared.service import Service
 from shared.settings.project import ProjectConfig, load_project_config
 from shared.settings.twin import TwinConfig
+
+# pytest rewrites every test module's asserts when it imports it, and caches the result beside the module only where
+# bytecode may be written. Where PYTHONDONTWRITEBYTECODE is set (this project's CI machine sets it) every worker
+# redid it on every run: collection took 8.1 s of CPU per worker instead of 4.0 s. The suite writes its caches
+# (git ignores __pycache__/); the processes it starts still honour the variable.
+sys.dont_write_bytecode = False
 
 SECRET = "test-secret-0123456789abcdef"
 

@@ -23,6 +23,8 @@ import asyncio
 import sys
 from pathlib import Path
 
+import pytest
+
 from services.control.records import decisions
 from services.control.store import EpisodeStore
 from services.evaluator.service import EvaluatorService
@@ -44,9 +46,12 @@ SETTING = (
 BUSY = "while True:\n    pass\n"
 
 
+@pytest.mark.slow
 async def test_a_seeded_episode_decides_the_same_serially_and_planned_ahead_with_renders_under_load(
     start_service, client_bus, tmp_path: Path, endpoint: str
 ):
+    """Slow: two whole episodes through seven services, the second planned ahead over real time while two busy
+    processes load the machine on purpose (about 15 s; in the fast tier the load slowed every test beside it)."""
     # Serially through a fusion that renders nothing (as the oracle studies run), planned ahead through one that
     # renders the eight views on a render worker and sends them to the evaluator: the oracle reads no pixels, so
     # renders may cost time only.

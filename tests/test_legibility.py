@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -325,15 +326,17 @@ def test_the_benchmark_prints_its_measures(capsys):
     assert 0 < active["by_inset_rate"] <= result["active_view_legible_rate"]
 
 
-def test_per_stage_framing_refuses_an_unknown_stage_kind_before_it_runs(capsys):
+def test_per_stage_framing_refuses_an_unknown_stage_kind_or_other_view_ids_before_it_runs(capsys, tmp_path):
+    """Bad input exits 2 before any scene is built (a known kind and views of the same ids run: the slow test
+    below)."""
     code = bench.main(
         ["--tasks", "sponge_stacking", "--fine-views", "configs/views-close.toml", "--fine-stages", "grab"]
     )
-    assert code == 2 and "--fine-stages" in capsys.readouterr().err
-    code = bench.main(
-        ["--tasks", "sponge_stacking", "--fine-views", "configs/views.toml", "--fine-stages", "place"]
-    )
-    assert code != 2  # a known kind and views of the same ids: it runs (targets met or not)
+    assert code == 2 and "--fine-stages: unknown stage kinds ['grab']" in capsys.readouterr().err
+    first_view = Path("configs/views-close.toml").read_text().split("[[views]]")[:2]
+    (tmp_path / "one-view.toml").write_text("[[views]]".join(first_view))
+    code = bench.main(["--tasks", "sponge_stacking", "--fine-views", str(tmp_path / "one-view.toml")])
+    assert code == 2 and "its view ids differ from [render] views_file's" in capsys.readouterr().err
 
 
 @pytest.mark.slow

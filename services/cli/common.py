@@ -21,12 +21,16 @@ import subprocess
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from services.control.store import EpisodeStore
 from shared.config import PROJECT_ROOT, resolve_path
 from shared.errors import AGError
-from shared.settings.project import ProjectConfig, load_project_config
+
+if (
+    TYPE_CHECKING
+):  # imported where used: a light tool (the fake UR controller) starts without the settings' models
+    from services.control.store import EpisodeStore
+    from shared.settings.project import ProjectConfig
 
 EXIT_OK = 0
 EXIT_FAILED = 1
@@ -60,6 +64,8 @@ def add_config_args(parser: argparse.ArgumentParser) -> None:
 
 def load_config(args: argparse.Namespace, extra: Sequence[str] = ()) -> tuple[ProjectConfig, Path]:
     """The config of ``--config``/``$AG_CONFIG``, with the tool's own ``extra`` overrides, then the user's ``--set``."""
+    from shared.settings.project import load_project_config
+
     return load_project_config(args.config, [*extra, *args.set])
 
 
@@ -69,6 +75,8 @@ def add_store_arg(parser: argparse.ArgumentParser) -> None:
 
 def read_store(args: argparse.Namespace, config: ProjectConfig) -> EpisodeStore:
     """The episode store of ``--store`` (or the config's), opened for reading: it must exist, nothing is changed."""
+    from services.control.store import EpisodeStore
+
     return EpisodeStore.existing(resolve_path(args.store or config.control.store))
 
 

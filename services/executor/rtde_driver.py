@@ -443,17 +443,24 @@ class Driver:
         return False
 
     def close(self) -> None:
-        if self.control is not None:
-            try:
-                if self.connected() and self.program_running():
-                    self.control.stopL(self.args.deceleration)
-                    self.control.stopScript()
-            finally:
-                self.control.disconnect()
-        if self.receive is not None:
-            self.receive.disconnect()
-        if self.gripper is not None:
-            self.gripper.disconnect()
+        try:
+            if self.control is not None and self.connected() and self.program_running():
+                self.control.stopL(self.args.deceleration)
+                self.control.stopScript()
+        finally:
+            # ur_rtde's disconnect() sleeps 500 ms after closing its socket ("until everything has disconnected"),
+            # and releases the GIL: the two interfaces disconnect side by side, a release costs 0.5 s, not 1 s.
+            closing = [
+                threading.Thread(target=interface.disconnect, name=f"disconnect-{name}")
+                for name, interface in (("control", self.control), ("receive", self.receive))
+                if interface is not None
+            ]
+            for thread in closing:
+                thread.start()
+            for thread in closing:
+                thread.join()
+            if self.gripper is not None:
+                self.gripper.disconnect()
 
 
 def main(argv: list[str] | None = None) -> int:

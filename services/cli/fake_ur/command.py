@@ -36,7 +36,6 @@ from types import FrameType
 
 from services.cli.common import EXIT_FAILED, EXIT_OK, add_config_args, load_config, run, tool_parser
 from services.cli.fake_ur.server import FakeController
-from shared import tasks
 from shared.errors import ConfigError
 
 DEFAULT_HOST = "127.0.0.2"
@@ -54,6 +53,8 @@ def _joints(args: argparse.Namespace) -> list[float]:
     if args.joints and args.task:
         raise ConfigError("give either --joints or --task/--seed, not both")
     if args.task:
+        from shared import tasks  # only here: the fake otherwise starts without the task models
+
         return [float(q) for q in tasks.load_task(args.task).reset(args.seed).robot_joints]
     if not args.joints:
         return list(DEFAULT_JOINTS)
@@ -91,8 +92,12 @@ def main(argv: list[str], prog: str = "ag fake-ur") -> int:
 
 
 def _serve(args: argparse.Namespace) -> int:
-    configured = load_config(args)[0].executor.rtde.host
-    host = args.host or (configured if _loopback(configured) else DEFAULT_HOST)
+    host = args.host
+    if (
+        host is None
+    ):  # the config's robot, where that is a loopback address (the config is read only for this)
+        configured = load_config(args)[0].executor.rtde.host
+        host = configured if _loopback(configured) else DEFAULT_HOST
     if not _loopback(host):
         raise ConfigError(
             f"--host must be a loopback address (127.x.y.z), not {host!r}: the fake is no robot"
