@@ -65,6 +65,13 @@ class ZenohSettings(ConfigModel):
     rpc_over_shm: bool = Field(
         False, description="let queries use shared memory (off by default: zenoh #2628 drops stalled queries)"
     )
+    lease_s: float | None = Field(
+        None,
+        ge=1.0,
+        le=600.0,
+        description="how long this session's peers keep it (and its liveliness tokens) without hearing from it: a "
+        "frozen process's token goes after this lease; unset: Zenoh's own 10 s (docs/zenoh.md)",
+    )
 
     @field_validator("connect", "listen")
     @classmethod

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import asyncio
+import signal
+import sys
+import time
 
 import pytest
 
@@ -131,3 +134,42 @@ async def test_liveliness_tokens_come_and_go(peers):
     await eventually(lambda: ("render", "w1", False) in seen, "the token's end seen by the watch")
     assert ("render", "w1", False) in seen
     assert ("render", "w1") not in await client.alive("render")
+
+
+FROZEN_PEER = """
+import asyncio, sys
+from shared.bus import Bus
+from shared.config import ZenohSettings
+
+async def main():
+    settings = ZenohSettings(mode="peer", connect=[sys.argv[1]], listen=[sys.argv[2]], lease_s=1.0)
+    bus = await Bus.connect(settings, "c0")
+    bus.declare_alive("evaluator", "frozen")
+    print("ready", flush=True)
+    await asyncio.sleep(3600)
+
+asyncio.run(main())
+"""
+
+
+async def test_a_frozen_peer_with_a_short_lease_loses_its_token_after_that_lease(peers, endpoint, listen):
+    """``[zenoh] lease_s``: a process frozen (SIGSTOP) keeps its token only as long as the lease it announced, here
+    1 s instead of Zenoh's 10 s."""
+    _, client = peers
+    seen: list[tuple[str, str, bool, float]] = []
+    client.watch_alive("evaluator", lambda s, i, alive: seen.append((s, i, alive, time.monotonic())))
+    child = await asyncio.create_subprocess_exec(
+        sys.executable, "-c", FROZEN_PEER, endpoint, listen()[0], stdout=asyncio.subprocess.PIPE
+    )
+    try:
+        assert child.stdout is not None
+        assert (await asyncio.wait_for(child.stdout.readline(), 30)).startswith(b"ready")
+        await eventually(lambda: any(alive for *_, alive, _ in seen), "the frozen peer's token seen")
+        child.send_signal(signal.SIGSTOP)
+        frozen = time.monotonic()
+        await eventually(lambda: any(not alive for *_, alive, _ in seen), "the token's end", timeout=8)
+        gone = next(at for *_, alive, at in seen if not alive)
+        assert gone - frozen < 6.0  # Zenoh's default lease would keep it 10 s
+    finally:
+        child.kill()
+        await child.wait()

@@ -323,18 +323,21 @@ async def test_killed_render_and_evaluator_workers_do_not_end_the_episode(tmp_pa
 
 
 async def test_a_frozen_evaluator_and_a_killed_fusion_cost_time_not_the_episode(tmp_path):
-    """An evaluator that stops answering for 30 s (SIGSTOP: its token outlives it by the 10 s lease) and a fusion
-    that dies mid-episode are outages: the robot stands still, the loop waits for them to come back (ag up restarts
-    fusion; control sees its token go and does not wait out the decide deadline) and the episode goes on.
+    """An evaluator that stops answering for 15 s (SIGSTOP: its token outlives it by the 4 s lease set here) and a
+    fusion that dies mid-episode are outages: the robot stands still, the loop waits for them to come back (ag up
+    restarts fusion; control sees its token go and does not wait out the decide deadline) and the episode goes on.
+    The barren budget is 2 steps here and the freeze outlasts it (3-4 outage steps in our runs): were outage steps
+    counted toward it, the episode would end.
 
-    Slow: a whole system, an evaluator frozen longer than the barren budget used to last and Zenoh's 10 s lease, and the episode run to its end."""
-    async with running_system(tmp_path, "fusion.render=false") as (supervisor, client, _):
+    Slow: a whole system, an evaluator frozen past its lease, and the episode run to its end."""
+    setting = ("fusion.render=false", "zenoh.lease_s=4", "planner.max_barren_steps=2")
+    async with running_system(tmp_path, *setting) as (supervisor, client, _):
         episode = await _start(client)
         await episode_until(client, episode, lambda r: r["steps"] >= 2)
         oracle = _child(supervisor, "evaluator", "oracle")
         oracle.process.send_signal(signal.SIGSTOP)
         try:
-            await asyncio.sleep(30.0)  # longer than the 6-step barren budget lasted before (about 26 s)
+            await asyncio.sleep(15.0)  # past the 4 s lease and more steps than the barren budget
         finally:
             oracle.process.send_signal(signal.SIGCONT)
         frozen_until = (await client.get(f"/episodes/{episode}")).json()["steps"]
