@@ -162,11 +162,16 @@ def project(point: np.ndarray, waypoints: np.ndarray) -> tuple[float, int, float
     return best
 
 
-async def wait_for_servo(fake: FakeUR, count: int, timeout: float = 30.0) -> None:
-    # A deadline for the robot to start moving, not a timing check: 10 s ran out once in the full suite, on two cores
-    # shared with the slow tier's whole systems.
+async def wait_for_servo(fake: FakeUR, count: int, running: asyncio.Task, timeout: float = 30.0) -> None:
+    """Until the fake has ``count`` servoL commands, while ``running`` (the segment's execute request) goes on.
+
+    A deadline for the robot to start moving, not a timing check: 10 s ran out once in the full suite, on two cores
+    shared with the slow tier's whole systems. A segment that ended before it moved fails here with its reply."""
     deadline = asyncio.get_running_loop().time() + timeout
     while len(await asyncio.to_thread(fake.records, "servoL")) < count:
+        if running.done():
+            reply = running.result()
+            raise AssertionError(f"the segment ended before the robot moved: ok={reply.ok}, {reply.reason!r}")
         assert asyncio.get_running_loop().time() < deadline, "the robot never moved"
         await asyncio.sleep(0.02)
 
@@ -305,7 +310,7 @@ async def test_an_abort_stops_the_robot_mid_segment_with_stopl(
         await begin(client_bus, first)
         step = await validated(client_bus, first.state, (0.08, 0.0, 0.0))
         running = asyncio.create_task(execute(client_bus, step))
-        await wait_for_servo(fake, 15)
+        await wait_for_servo(fake, 15, running)
         asked = time.monotonic()  # the same clock as the fake's (CLOCK_MONOTONIC is system-wide)
         if trigger == "abort":
             stopped = await client_bus.request(
@@ -360,7 +365,7 @@ async def test_a_dropped_connection_is_reconnected_between_segments_and_aborts_a
 
     nxt = await validated(client_bus, step.state, (0.06, 0.0, 0.0))
     running = asyncio.create_task(execute(client_bus, nxt))
-    await wait_for_servo(fake, len(fake.records("servoL")) + 10)
+    await wait_for_servo(fake, len(fake.records("servoL")) + 10, running)
     fake.call("drop_connections")  # during a segment
     reply = await running
     assert not reply.ok and "connection" in reply.reason, reply.reason
@@ -616,7 +621,7 @@ async def test_a_stop_the_driver_does_not_act_on_faults_the_executor_until_a_per
     running = asyncio.create_task(
         execute(client_bus, await validated(client_bus, first.state, (0.08, 0.0, 0.0)))
     )
-    await wait_for_servo(fake, 15)
+    await wait_for_servo(fake, 15, running)
     driver = executor.backend.driver.process
     os.kill(driver.pid, signal.SIGSTOP)
     try:
