@@ -298,7 +298,10 @@ def test_a_piece_turned_away_from_its_slot_does_not_drop_in(twin):
     assert solver.moves >= 3
 
 
+@pytest.mark.slow
 def test_the_pour_target_is_the_cup_tilted_toward_the_bowl_by_rigid_transfer():
+    """Slow: the reference solution grasps the cup and carries it to the bowl first, 120 water particles simulated
+    on the way (about 10 s)."""
     task = tasks.load_task("water_pouring")
     twin = DigitalTwin(TwinConfig(), "c0", SECRET)
     try:
