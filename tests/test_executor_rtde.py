@@ -48,6 +48,11 @@ from shared.messages import (
 from shared.sim import cell, ur5e
 from tests.conftest import eventually, health, make_config
 
+# One worker runs this module's tests one after another (``--dist loadgroup``, pyproject addopts): each starts a fake
+# controller at SCHED_FIFO 70, and two or three of them beside each other on the two cores held the other tests'
+# drivers (normal priority) off the CPU past the controller's 100 ms watchdog ("the robot never moved").
+pytestmark = pytest.mark.xdist_group("fake-ur-controller")
+
 SEED = 1
 TIMEOUT = 30.0
 DT = 1 / 125
