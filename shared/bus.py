@@ -111,9 +111,8 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
         config.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
     if "rpc_over_shm" in explicit and not settings.rpc_over_shm:
         config.insert_json5("transport/shared_memory/transport_optimization/messages", '["put"]')
-    if (
-        settings.lease_s is not None
-    ):  # keep-alives go at a quarter of it (Zenoh's transport/link/tx/keep_alive)
+    # Unset, the base file's lease (or Zenoh's 10 s) stays; keep-alives go at a quarter of it (tx/keep_alive = 4).
+    if settings.lease_s is not None:
         config.insert_json5("transport/link/tx/lease", json.dumps(round(settings.lease_s * 1000)))
     return config
 

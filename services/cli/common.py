@@ -26,9 +26,8 @@ from typing import TYPE_CHECKING, Any
 from shared.config import PROJECT_ROOT, resolve_path
 from shared.errors import AGError
 
-if (
-    TYPE_CHECKING
-):  # imported where used: a light tool (the fake UR controller) starts without the settings' models
+# Imported where used: a light tool (the fake UR controller) starts without the settings' models.
+if TYPE_CHECKING:
     from services.control.store import EpisodeStore
     from shared.settings.project import ProjectConfig
 

@@ -93,9 +93,8 @@ def main(argv: list[str], prog: str = "ag fake-ur") -> int:
 
 def _serve(args: argparse.Namespace) -> int:
     host = args.host
-    if (
-        host is None
-    ):  # the config's robot, where that is a loopback address (the config is read only for this)
+    # Without --host: the config's robot, where that is a loopback address (the config is read only for this).
+    if host is None:
         configured = load_config(args)[0].executor.rtde.host
         host = configured if _loopback(configured) else DEFAULT_HOST
     if not _loopback(host):
