@@ -51,7 +51,7 @@ import time
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, get_args
+from typing import Any, NamedTuple, get_args
 
 import numpy as np
 
@@ -242,6 +242,13 @@ def _bodies_box(mirror: SceneMirror) -> list[tuple[np.ndarray, np.ndarray]]:
     return boxes
 
 
+class FineFraming(NamedTuple):
+    """Per-stage framing (``--fine-views``): the views the steps of these stage kinds are drawn with."""
+
+    views: dict[int, ViewSpec]
+    kinds: frozenset[str]
+
+
 class _Fusion:
     """Fusion's own decision step with the config's oracle evaluators, over images rendered here."""
 
@@ -332,12 +339,12 @@ def measure(
     sources: list[TaskScenes],
     out: Path | None,
     min_path_px: float = MIN_PATH_PX,
-    fine: tuple[dict[int, ViewSpec], frozenset[str]] | None = None,
+    fine: FineFraming | None = None,
 ) -> dict[str, Any]:
-    """``fine``: the views the steps of these stage kinds are drawn with instead (``--fine-views``)."""
+    """``fine``: the views the steps of its stage kinds are drawn with instead (``--fine-views``)."""
     width, height, marks = config.render.width, config.render.height, config.render.marks
     views = load_views(resolve_path(config.render.views_file))
-    fusion = _Fusion(config, views, fine[0] if fine is not None else None)
+    fusion = _Fusion(config, views, fine.views if fine is not None else None)
     every: list[ViewReading] = []
     active_readings: list[ViewReading] = []
     per_view: dict[int, list[ViewReading]] = defaultdict(list)
@@ -363,8 +370,8 @@ def measure(
                 stage = source.task.stages[step.stage]
                 readings: dict[int, ViewReading] = {}
                 fusion.images = {}
-                fusion.fine = fine is not None and stage.kind in fine[1]
-                drawn_with = fine[0] if fine is not None and fusion.fine else views
+                fusion.fine = fine is not None and stage.kind in fine.kinds
+                drawn_with = fine.views if fusion.fine else views
                 for view_id, spec in drawn_with.items():
                     view, reading = read_view(
                         mirror,
@@ -433,7 +440,7 @@ def measure(
         "scenes": sum(len(s.steps) for s in sources),
         "candidates": sum(len(step.segments) for s in sources for step in s.steps),
         "views_file": config.render.views_file,
-        "fine_stages": None if fine is None else sorted(fine[1]),
+        "fine_stages": None if fine is None else sorted(fine.kinds),
         "inset": config.render.inset.model_dump() if config.render.inset.enabled else None,
         "resolution": f"{width}x{height}",
     }
@@ -490,8 +497,8 @@ def main(argv: list[str], prog: str = "ag bench legibility") -> int:
                 raise ConfigError(
                     f"--fine-stages: unknown stage kinds {unknown} (known: {list(get_args(tasks.StageKind))})"
                 )
-            fine = (load_views(resolve_path(args.fine_views)), kinds)
-            if set(fine[0]) != set(load_views(resolve_path(config.render.views_file))):
+            fine = FineFraming(load_views(resolve_path(args.fine_views)), kinds)
+            if set(fine.views) != set(load_views(resolve_path(config.render.views_file))):
                 raise ConfigError(
                     f"--fine-views {args.fine_views}: its view ids differ from [render] views_file's"
                 )
