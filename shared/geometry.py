@@ -185,6 +185,16 @@ def quats_to_matrices(q: np.ndarray) -> np.ndarray:
     )
 
 
+def pose_matrices(positions: ArrayLike, orientations: ArrayLike) -> np.ndarray:
+    """4x4 matrices (n, 4, 4) of n positions (n, 3) and unit quaternions (n, 4)."""
+    positions = np.asarray(positions, dtype=np.float64)
+    out = np.zeros((len(positions), 4, 4))
+    out[:, :3, :3] = quats_to_matrices(orientations)
+    out[:, :3, 3] = positions
+    out[:, 3, 3] = 1.0
+    return out
+
+
 def pose_matrix(position: ArrayLike, orientation: ArrayLike) -> np.ndarray:
     t = np.eye(4)
     t[:3, :3] = quat_to_matrix(orientation)

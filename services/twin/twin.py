@@ -34,9 +34,9 @@ from shared.geometry import (
     interpolate_segment,
     invert,
     normalize,
+    pose_matrices,
     pose_matrix,
     quat_angle,
-    quats_to_matrices,
     rigid_transfer,
     slerp,
 )
@@ -59,7 +59,7 @@ from shared.messages import (
     ValidateRequest,
 )
 from shared.settings.twin import TwinConfig
-from shared.sim import cell
+from shared.sim import cell, ur5e
 from shared.sim.bodies import ROBOT, Contact
 from shared.sim.bullet import pb
 from shared.sim.shapes import half_height
@@ -243,11 +243,19 @@ class DigitalTwin:
         # included (observed: all eight candidates "collision:holder" at waypoint 1, six steps in a row, the episode
         # given up). Leaving a contact, or keeping it no deeper, is never refused; going deeper still is.
         in_contact = {(c.a, c.b): c.distance for c in sweeper.contacts() if c.distance < 0}
-        outcomes = [
-            self._sweep(
-                proposal, world.q, start_position, start_orientation, orientation_target, goal, in_contact
-            )
+        segments = [
+            self._segment(proposal, start_position, start_orientation, orientation_target)
             for proposal in request.proposals
+        ]
+        poses = [_pose_matrices(segment) for segment in segments]
+        # Every candidate's joint path in one pass over the poses (waypoint 0 is where the arm is).
+        longest = max((len(p) for p in poses), default=1)
+        padded = np.full((len(poses), max(longest - 1, 1), 4, 4), np.nan)  # NaN poses end a shorter path
+        for k, matrices in enumerate(poses):
+            padded[k, : len(matrices) - 1] = matrices[1:]
+        paths = world.kin.ik_paths(padded, world.q, self.config.max_joint_step)
+        outcomes = [
+            self._sweep(segment, poses[k], paths, k, goal, in_contact) for k, segment in enumerate(segments)
         ]
         return FilterReply(
             version=self.version,
@@ -311,33 +319,35 @@ class DigitalTwin:
         )
         return Segment(id=proposal.id, waypoints=waypoints, orientations=orientations)
 
-    def _sweep(
+    def _segment(
         self,
         proposal: Proposal,
-        start_q: np.ndarray,
         start_position: np.ndarray,
         start_orientation: np.ndarray,
         orientation_target: np.ndarray | None,
+    ) -> Segment:
+        if proposal.orientation is not None:
+            # the caller's own orientation (a policy's action) over the stage's
+            orientation_target = normalize(np.array(proposal.orientation, dtype=np.float64))
+        return self.interpolate(proposal, start_position, start_orientation, orientation_target)
+
+    def _sweep(
+        self,
+        segment: Segment,
+        poses: np.ndarray,
+        paths: ur5e.IKPaths,
+        path: int,
         goal: tasks.StageGoal,
         started: dict[tuple[str, str], float] | None = None,
     ) -> FilterOutcome:
-        world, sweeper = self._world(), self._sweeper()
-        if (
-            proposal.orientation is not None
-        ):  # the caller's own orientation (a policy's action) over the stage's
-            orientation_target = normalize(np.array(proposal.orientation, dtype=np.float64))
-        segment = self.interpolate(proposal, start_position, start_orientation, orientation_target)
-        poses = _pose_matrices(segment)
-        q = start_q.copy()
+        """One candidate's kinematic sweep along its joint path ``paths.joints[path]`` (pose k is waypoint k+1)."""
+        sweeper = self._sweeper()
         limit = goal.max_lift if goal.held is not None and goal.held == sweeper.held else None
         for index in range(1, len(segment.waypoints)):
             world_tcp = poses[index]
-            solution = world.kin.ik_matrix(world_tcp, q, self.config.max_joint_step)
-            if solution is None:
-                unconstrained = world.kin.ik_matrix(world_tcp, q)
-                return self._truncate(segment, index, "ik" if unconstrained is None else "joint_jump")
-            q = solution
-            sweeper.set_arm(q)
+            if index - 1 >= paths.reached[path]:
+                return self._truncate(segment, index, "joint_jump" if paths.jumped[path] else "ik")
+            sweeper.set_arm(paths.joints[path, index - 1])
             held_reason = sweeper.place(
                 world_tcp, self.config.held_slack, math.radians(self.config.held_turn_slack_deg)
             )
@@ -350,7 +360,7 @@ class DigitalTwin:
                     reason = f"lifted:{sweeper.held}"
             if reason is not None:
                 return self._truncate(segment, index, reason)
-        return FilterOutcome(id=proposal.id, status="ok", reason="ok", segment=segment)
+        return FilterOutcome(id=segment.id, status="ok", reason="ok", segment=segment)
 
     def classify(
         self,
@@ -771,8 +781,4 @@ class DigitalTwin:
 
 def _pose_matrices(segment: Segment) -> np.ndarray:
     """World TCP matrices (n, 4, 4) of every waypoint."""
-    out = np.zeros((len(segment.waypoints), 4, 4))
-    out[:, :3, :3] = quats_to_matrices(segment.orientations)
-    out[:, :3, 3] = segment.waypoints
-    out[:, 3, 3] = 1.0
-    return out
+    return pose_matrices(segment.waypoints, segment.orientations)

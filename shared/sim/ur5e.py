@@ -13,11 +13,12 @@ import math
 import os
 import tempfile
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import ur_analytic_ik
 
-from shared.geometry import invert, matrix_pose, pose_matrix
+from shared.geometry import invert, matrix_pose, pose_matrices, pose_matrix
 
 # Universal Robots' published DH parameters for the UR5e (docs/robot.md).
 DH_A = (0.0, -0.425, -0.3922, 0.0, 0.0, 0.0)
@@ -63,6 +64,94 @@ def fk_flange(q: np.ndarray | list[float]) -> np.ndarray:
 FLANGE_TO_TCP = np.eye(4)
 FLANGE_TO_TCP[2, 3] = TCP_OFFSET
 TCP_TO_FLANGE = invert(FLANGE_TO_TCP)
+
+
+_TWO_PI = 2 * math.pi
+_IK_WEIGHTS = np.array([2.0, 2.0, 1.5, 1.0, 1.0, 0.5])
+
+
+def _wrap(angles: np.ndarray) -> np.ndarray:
+    return (angles + math.pi) % _TWO_PI - math.pi
+
+
+def _dh_batch(a: float, d: float, alpha: float, theta: np.ndarray) -> np.ndarray:
+    """``dh_transform`` for an array of joint angles: (...,) -> (..., 4, 4)."""
+    ct, st, ca, sa = np.cos(theta), np.sin(theta), math.cos(alpha), math.sin(alpha)
+    m = np.zeros((*theta.shape, 4, 4))
+    m[..., 0, 0], m[..., 0, 1], m[..., 0, 2], m[..., 0, 3] = ct, -st * ca, st * sa, a * ct
+    m[..., 1, 0], m[..., 1, 1], m[..., 1, 2], m[..., 1, 3] = st, ct * ca, -ct * sa, a * st
+    m[..., 2, 1], m[..., 2, 2], m[..., 2, 3] = sa, ca, d
+    m[..., 3, 3] = 1.0
+    return m
+
+
+def _invert_batch(m: np.ndarray) -> np.ndarray:
+    out = np.zeros_like(m)
+    rotation_t = np.swapaxes(m[..., :3, :3], -1, -2)
+    out[..., :3, :3] = rotation_t
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", rotation_t, m[..., :3, 3])
+    out[..., 3, 3] = 1.0
+    return out
+
+
+_BRANCH = np.array([1.0, -1.0])
+
+
+def ik_solutions_batch(flange: np.ndarray) -> np.ndarray:
+    """All eight closed-form IK solutions of many base -> flange poses at once: (n, 4, 4) -> (n, 8, 6), in
+    [-pi, pi], a row of NaN where a branch does not reach the pose.
+
+    The same closed form ``ur_analytic_ik`` solves one pose at a time, in array operations over every pose and
+    branch: the filter asks for whole segments of every candidate, and one call per waypoint costs ~30 us of which
+    the arithmetic is a fraction (``tests/test_kinematics.py`` checks the two give the same solution sets).
+    Derivation on the DH table above: the shoulder angle puts the wrist centre at the shoulder offset d4 off the
+    arm's plane; joint 2's axis seen from the flange, (s5 c6, -s5 s6, c5), gives the wrist angles; the planar
+    two-link arm (a2, a3) in frame 1 gives the elbow and shoulder lift, and the plane's total angle the wrist 1.
+    A wrist singularity (s5 = 0) leaves joint 6 free: it is set to 0 there.
+    """
+    flange = np.asarray(flange, dtype=np.float64)
+    r, p = flange[:, :3, :3], flange[:, :3, 3]
+    a2, a3, d4, d6 = DH_A[1], DH_A[2], DH_D[3], DH_D[5]
+    with np.errstate(invalid="ignore", divide="ignore"):  # unreachable branches become NaN rows
+        wrist = p - d6 * r[:, :, 2]
+        reach = np.arccos(d4 / np.hypot(wrist[:, 0], wrist[:, 1]))
+        q1 = _wrap(np.arctan2(wrist[:, 1], wrist[:, 0])[:, None] + math.pi / 2 + _BRANCH * reach[:, None])
+        s1, c1 = np.sin(q1), np.cos(q1)
+        c5 = (p[:, None, 0] * s1 - p[:, None, 1] * c1 - d4) / d6
+        q5 = np.arccos(c5)[:, :, None] * _BRANCH  # (n, 2, 2)
+        s5 = np.sin(q5)
+        free = np.abs(s5) < 1e-9
+        s5 = np.where(free, 1.0, s5)
+        x_along = (r[:, None, 0, 0] * s1 - r[:, None, 1, 0] * c1)[:, :, None]
+        y_along = (r[:, None, 0, 1] * s1 - r[:, None, 1, 1] * c1)[:, :, None]
+        q6 = np.where(free, 0.0, np.arctan2(-y_along / s5, x_along / s5))
+        base_1 = _dh_batch(DH_A[0], DH_D[0], DH_ALPHA[0], np.broadcast_to(q1[:, :, None], q5.shape))
+        wrist_56 = _dh_batch(DH_A[4], DH_D[4], DH_ALPHA[4], q5) @ _dh_batch(DH_A[5], d6, DH_ALPHA[5], q6)
+        link_14 = _invert_batch(base_1) @ flange[:, None, None] @ _invert_batch(wrist_56)  # (n, 2, 2, 4, 4)
+        x, y = link_14[..., 0, 3], link_14[..., 1, 3]
+        q3 = np.arccos((x * x + y * y - a2 * a2 - a3 * a3) / (2 * a2 * a3))[..., None] * _BRANCH
+        q2 = np.arctan2(y, x)[..., None] - np.arctan2(a3 * np.sin(q3), a2 + a3 * np.cos(q3))
+        q4 = np.arctan2(link_14[..., 1, 0], link_14[..., 0, 0])[..., None] - q2 - q3
+    out = np.empty((len(flange), 2, 2, 2, 6))
+    out[..., 0] = q1[:, :, None, None]
+    out[..., 1], out[..., 2], out[..., 3] = q2, q3, q4
+    out[..., 4], out[..., 5] = q5[..., None], q6[..., None]
+    out = _wrap(out).reshape(len(flange), 8, 6)
+    out[np.isnan(out).any(axis=2)] = np.nan
+    return out
+
+
+class IKPaths(NamedTuple):
+    """Joint paths through poses, one per path (``UR5eKinematics.ik_paths``).
+
+    ``joints[b, k]`` is path b's configuration at pose k, valid for k < ``reached[b]``; ``reached[b]`` is the first
+    pose path b has no solution for (the number of poses when it has one everywhere), and ``jumped[b]`` tells why:
+    True when a solution exists there but only past ``max_step`` from the one before (a wrist flip).
+    """
+
+    joints: np.ndarray  # (b, n, 6)
+    reached: np.ndarray  # (b,) int
+    jumped: np.ndarray  # (b,) bool
 
 
 class UR5eKinematics:
@@ -130,9 +219,54 @@ class UR5eKinematics:
             return None
         return shifted[best]
 
+    def ik_path(
+        self, positions: np.ndarray, orientations: np.ndarray, near: np.ndarray, max_step: float | None = None
+    ) -> tuple[np.ndarray, int, bool]:
+        """``ik_paths`` for one path of TCP positions (n, 3) and orientations (n, 4): its joints (n, 6), the first
+        pose it has no solution for (n when none) and whether that was a joint jump."""
+        paths = self.ik_paths(pose_matrices(positions, orientations)[None], near, max_step)
+        return paths.joints[0], int(paths.reached[0]), bool(paths.jumped[0])
 
-_TWO_PI = 2 * math.pi
-_IK_WEIGHTS = np.array([2.0, 2.0, 1.5, 1.0, 1.0, 0.5])
+    def ik_paths(self, world_tcps: np.ndarray, near: np.ndarray, max_step: float | None = None) -> IKPaths:
+        """``ik_matrix`` along many paths at once: each pose's solution nearest the one before it, from ``near``.
+
+        ``world_tcps`` is (b, n, 4, 4): b paths of n TCP poses (pad a shorter path with NaN poses: it ends there).
+        ``near`` is (6,) or (b, 6). The same choice as ``ik_matrix`` pose by pose (shift by 2*pi toward the previous
+        solution, unshifted past a limit, weighted nearest, ``max_step`` per joint), made for every path in one
+        array operation per pose on every branch from ``ik_solutions_batch``.
+        """
+        world_tcps = np.asarray(world_tcps, dtype=np.float64)
+        paths, poses = world_tcps.shape[:2]
+        flange = self.base_world @ world_tcps.reshape(-1, 4, 4) @ TCP_TO_FLANGE
+        solutions = ik_solutions_batch(flange).reshape(paths, poses, 8, 6)
+        joints = np.full((paths, poses, 6), np.nan)
+        reached = np.full(paths, poses)
+        jumped = np.zeros(paths, dtype=bool)
+        current = np.broadcast_to(np.asarray(near, dtype=np.float64), (paths, 6)).copy()
+        active = np.ones(paths, dtype=bool)
+        rows = np.arange(paths)
+        for k in range(poses):
+            here = solutions[:, k]
+            delta = (here - current[:, None] + math.pi) % _TWO_PI - math.pi
+            shifted = current[:, None] + delta
+            beyond = np.abs(shifted) > JOINT_UPPER
+            shifted = np.where(beyond, here, shifted)
+            step = np.abs(shifted - current[:, None])
+            cost = step @ _IK_WEIGHTS
+            cost[np.isnan(cost)] = np.inf
+            allowed = cost if max_step is None else np.where(step.max(axis=2) > max_step, np.inf, cost)
+            best = np.argmin(allowed, axis=1)
+            found = allowed[rows, best] < np.inf
+            failed = active & ~found
+            if failed.any():
+                reached[failed] = k
+                jumped[failed] = (cost[failed] < np.inf).any(axis=1)
+                active &= found
+                if not active.any():
+                    break
+            current = np.where(active[:, None], shifted[rows, best], current)
+            joints[active, k] = current[active]
+        return IKPaths(joints, reached, jumped)
 
 
 def _box(
