@@ -12,7 +12,10 @@ from shared import palette
 from shared.errors import MessageError
 from shared.messages import SceneSpec
 
-PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1]
+# No row filter: a render is flat colour regions and antialiased lines, which zlib packs as well unfiltered (66 kB
+# for a 640x480 view against 77 kB with libpng's adaptive filters), and choosing the filters cost two thirds of the
+# encoding (9.1 ms a view here, 3.2 ms without).
+PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
 
 
 def set_of_marks(scene: SceneSpec) -> list[tuple[int, str, str]]:
