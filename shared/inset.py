@@ -266,9 +266,12 @@ def drawn_in(traces: list[Trace], boxes: np.ndarray, scales: np.ndarray) -> tupl
     steps = np.linalg.norm(np.diff(pixels, axis=0), axis=1)
     same = owner[:-1] == owner[1:]  # a step within one path, not from one path's end to the next one's start
     counted = inside[:, :-1] & inside[:, 1:] & same
-    lengths = np.zeros((len(boxes), len(traces)))
-    np.add.at(lengths.T, owner[:-1], (counted * steps).T)
-    return lengths * np.asarray(scales, dtype=np.float64)[:, None], inside[:, last]
+    # Per (box, path) bin, the counted steps summed in order: bincount over the flattened pairs, which adds in the
+    # same order as np.add.at did (the same sums, bit for bit) at a tenth of its cost.
+    paths = len(traces)
+    bins = (np.arange(len(boxes))[:, None] * paths + owner[None, :-1]).ravel()
+    lengths = np.bincount(bins, weights=(counted * steps).ravel(), minlength=len(boxes) * paths)
+    return lengths.reshape(len(boxes), paths) * np.asarray(scales, dtype=np.float64)[:, None], inside[:, last]
 
 
 def _corners(

@@ -52,7 +52,7 @@ import numpy as np
 
 from shared.cameras import Camera
 from shared.geometry import path_length, quat_to_matrix
-from shared.inset import READABLE_PATH_PX, Inset, Trace
+from shared.inset import READABLE_PATH_PX, Inset, Trace, drawn_in
 from shared.messages import (
     AXIS_ANGLE_DEG,
     CRITERIA,
@@ -312,12 +312,16 @@ def view_geometry(
     else:
         separation, nearest = np.full(len(ends), np.inf), np.zeros(len(ends), dtype=int)
     traces = traces or {s.id: Trace.of(camera, s.waypoints) for s in segments}
-    drawn = np.array([traces[s.id].drawn()[0] for s in segments])
+    # Every path in the whole view and in each inset's source box, in one pass (``shared.inset.drawn_in``).
+    boxes = np.array([(0.0, 0.0, float(camera.width), float(camera.height))] + [i.source for i in insets], float)
+    lengths, ends_in = drawn_in(
+        [traces[s.id] for s in segments], boxes, np.array([1.0] + [i.zoom for i in insets], dtype=np.float64)
+    )
+    drawn = lengths[0]
     gaps_seen = separation
-    for inset in insets:
-        magnified = [traces[s.id].drawn(inset.source, inset.zoom) for s in segments]
-        in_inset = np.array([end_in for _, end_in in magnified], dtype=bool)
-        drawn = np.where(in_inset, np.maximum(drawn, [length for length, _ in magnified]), drawn)
+    for k, inset in enumerate(insets, start=1):
+        in_inset = ends_in[k]
+        drawn = np.where(in_inset, np.maximum(drawn, lengths[k]), drawn)
         gaps_seen = np.where(in_inset, np.maximum(gaps_seen, separation * inset.zoom), gaps_seen)
     separation = gaps_seen
     measured = np.array([path_length(s.waypoints) >= 1e-3 for s in segments], dtype=bool)
