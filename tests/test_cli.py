@@ -47,6 +47,26 @@ def _children(pid: int) -> set[int]:
     return found
 
 
+def _descendants(pid: int) -> set[int]:
+    """Every process under ``pid``: ag up's services are its children, or the fork server's (forkserver.py)."""
+    found = _children(pid)
+    for child in list(found):
+        found |= _descendants(child)
+    return found
+
+
+def _services(pid: int) -> set[int]:
+    """The service processes under ``pid`` (the fork server itself is not one)."""
+    return {d for d in _descendants(pid) if "services.cli.forkserver" not in _cmdline(d)}
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+    except OSError:
+        return ""
+
+
 @pytest.mark.slow
 def test_ag_demo_runs_one_episode_and_exits_0_on_success(tmp_path):
     """``ag demo`` starts the system, runs one episode and exits 0 on success, one line per step. Slow: the ag
@@ -100,10 +120,14 @@ def test_ag_up_serves_rest_refuses_bad_input_and_stops_every_child(tmp_path):
     process, port = _ag_up(tmp_path)
     children: set[int] = set()
     try:
-        children = _children(process.pid)
-        assert (
-            len(children) == 8
-        )  # twin, executor, the sim perception source, 2 render, oracle, fusion, control
+        services = _services(process.pid)
+        # twin, executor, the sim perception source, 2 render, oracle, fusion, control; each shows its command
+        commands = sorted(_cmdline(pid).split(" -m ")[-1].split()[0] for pid in services)
+        assert commands == sorted(
+            f"services.{s}"
+            for s in ("twin", "executor", "perception", "render", "render", "evaluator", "fusion", "control")
+        ), commands
+        children = _descendants(process.pid)
         client = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30)
 
         health = client.get("/health").json()
@@ -208,8 +232,8 @@ def test_orphans_are_impossible_even_if_ag_is_killed(tmp_path):
     ag console command as a user runs it, a fresh interpreter importing the whole stack (ag up), then waiting
     for its children to notice."""
     process, _ = _ag_up(tmp_path)
-    children = _children(process.pid)
-    assert children
+    children = _descendants(process.pid)
+    assert len(_services(process.pid)) == 8
     os.kill(process.pid, signal.SIGKILL)
     process.wait()
     deadline = time.monotonic() + 20

@@ -9,6 +9,7 @@ import signal
 
 import pytest
 
+from services.cli.supervisor import MAX_RESTARTS
 from services.control.planner import schedule
 from shared.config import PROJECT_ROOT
 from shared.settings.control import PlannerConfig
@@ -96,6 +97,7 @@ async def test_a_dead_evaluator_out_of_three_does_not_stop_the_episode(system):
     own process under ag up's supervisor, an episode through them, three evaluators, one killed."""
     supervisor, client = system
     dead = next(c for c in supervisor.children if c.service == "evaluator" and c.instance == "o3")
+    dead.restarts = MAX_RESTARTS  # it stays dead: ag up has restarted it as often as it will
     dead.process.send_signal(signal.SIGKILL)
     await dead.process.wait()
     record = await run_episode(
@@ -107,9 +109,10 @@ async def test_a_dead_evaluator_out_of_three_does_not_stop_the_episode(system):
         assert step["chosen"] is not None  # o1 and o2 kept deciding
         outcomes = {e["evaluator"]: e for e in step["evaluators"]}
         assert outcomes["o1"]["ok"] and outcomes["o2"]["ok"]
-    # o3 was left out with its reason while it was down (ag up restarts it after a moment).
-    first = {e["evaluator"]: e for e in record["steps"][0]["evaluators"]}
-    assert not first["o3"]["ok"] and first["o3"]["reason"]
+    # o3 was left out with its reason at every step.
+    for step in record["steps"]:
+        left_out = {e["evaluator"]: e for e in step["evaluators"]}["o3"]
+        assert not left_out["ok"] and left_out["reason"]
 
 
 async def test_lazy_view_ranking_asks_fewer_questions_than_eager(tmp_path):

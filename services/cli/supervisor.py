@@ -20,6 +20,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from services.cli.forkserver import ForkedProcess, ForkServer
 from shared import keys
 from shared.bus import Bus
 from shared.config import ZenohSettings
@@ -32,6 +33,7 @@ from shared.tokens import new_secret
 log = logging.getLogger("ag")
 GRACE_S = 10.0
 RESTARTABLE = ("render", "evaluator", "fusion", "perception")
+SECRET_HOLDERS = ("twin", "executor")  # the only services given the token secret
 MAX_RESTARTS = 5
 RESTART_DELAY_S = 0.5
 _LOCAL = ("tcp/127.0.0.1:", "tcp/localhost:", "tcp/[::1]:", "unixsock-stream/")
@@ -43,7 +45,7 @@ class Child:
     instance: str
     args: list[str]
     env: dict[str, str]
-    process: asyncio.subprocess.Process | None = None
+    process: asyncio.subprocess.Process | ForkedProcess | None = None
     exited: int | None = None
     ready: bool = False
     ready_once: bool = False  # announced itself at least once (a child failing at start is not restarted)
@@ -87,6 +89,9 @@ class Supervisor:
         self.children: list[Child] = []
         self.hub: Bus | None = None
         self._watchers: list[asyncio.Task[None]] = []
+        self.forks: ForkServer | None = (
+            None  # services forked from one process that imported them (forkserver.py)
+        )
         self.stopping = False
         self.secret = os.environ.get(config.security.token_secret_env) or new_secret()
 
@@ -109,7 +114,7 @@ class Supervisor:
             if service not in self.services:
                 continue
             env = dict(base_env)
-            if service in ("twin", "executor"):  # the only holders of the token secret
+            if service in SECRET_HOLDERS:
                 env[c.security.token_secret_env] = self.secret
             args = [
                 sys.executable,
@@ -143,13 +148,23 @@ class Supervisor:
             )
         self.hub.watch_alive(None, self._on_alive)
         self.children = self.plan()
+        secret_env = self.config.security.token_secret_env
+        self.forks = await ForkServer.start({k: v for k, v in os.environ.items() if k != secret_env})
         for child in self.children:
             await self._spawn(child)
 
     async def _spawn(self, child: Child) -> None:
         # Services never write results to stdout; native libraries do (pybullet, EGL). Keep ag's stdout for its own
         # output (demo lines, benchmark JSON) by sending the children's stdout to stderr.
-        process = await asyncio.create_subprocess_exec(*child.args, env=child.env, stdout=sys.stderr.fileno())
+        process: asyncio.subprocess.Process | ForkedProcess
+        # The token secret never passes through the fork server (its memory is every later child's): its holders,
+        # the twin and the executor, start as interpreters of their own.
+        if self.forks is not None and child.service not in SECRET_HOLDERS:
+            process = await self.forks.spawn(child.args[2], child.args[3:], child.env)
+        else:
+            process = await asyncio.create_subprocess_exec(
+                *child.args, env=child.env, stdout=sys.stderr.fileno()
+            )
         child.process, child.exited = process, None
         self._watchers.append(asyncio.create_task(self._watch(child, process)))
 
@@ -235,6 +250,9 @@ class Supervisor:
                 await process.wait()
         for watcher in self._watchers:
             watcher.cancel()
+        if self.forks is not None:
+            await self.forks.close()
+            self.forks = None
         if self.hub is not None:
             await self.hub.close()
             self.hub = None
