@@ -168,6 +168,7 @@ def tiny_benchmark(tmp_path_factory):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("tiny-benchmark")  # one worker builds the module fixture once
 def test_the_tiny_benchmark_tables_match_the_episodes_in_its_store(tiny_benchmark):
     """``ag bench tasks`` on two cells: the report's tables, results.json and --json match the episodes in its
     store. Slow: ag bench tasks end to end (the module's tiny benchmark: 8 episodes on two cells of service
@@ -201,6 +202,7 @@ def test_the_tiny_benchmark_tables_match_the_episodes_in_its_store(tiny_benchmar
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("tiny-benchmark")  # one worker builds the module fixture once
 def test_replaying_a_recorded_episode_with_its_evaluator_reproduces_every_decision(tiny_benchmark):
     """``ag replay`` of a recorded episode with its evaluator reproduces every decision. Slow: needs the
     module's tiny benchmark (ag bench tasks on two cells), and replays through the CLI."""
@@ -224,6 +226,7 @@ def test_replaying_a_recorded_episode_with_its_evaluator_reproduces_every_decisi
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("tiny-benchmark")  # one worker builds the module fixture once
 async def test_refinement_fits_weights_and_a_meta_evaluator_writes_a_new_template_version(
     tiny_benchmark, tmp_path, monkeypatch
 ):
@@ -291,6 +294,7 @@ def _steps_of(store: EpisodeStore, run: str) -> dict[tuple[str, int], list[tuple
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("trio-runs")  # one worker builds the module fixture once
 def test_each_run_reports_its_own_episodes_and_a_seeded_run_repeats_itself(two_runs_of_a_trio):
     """Two runs into one store each report only their own episodes, and the seeded run repeats its outcomes.
     Slow: ag bench tasks twice end to end (three evaluators, two cells)."""
@@ -306,6 +310,7 @@ def test_each_run_reports_its_own_episodes_and_a_seeded_run_repeats_itself(two_r
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("trio-runs")  # one worker builds the module fixture once
 def test_replay_with_three_disagreeing_evaluators_reproduces_every_decision(two_runs_of_a_trio):
     """Replaying with three disagreeing evaluators reproduces every fused decision (sigma_v included). Slow:
     needs two ag bench tasks runs end to end."""

@@ -114,6 +114,7 @@ def _decoded(path: Path) -> tuple[list[float], list[np.ndarray]]:
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("lerobot-recorded")  # one worker builds the module fixture once
 def test_v3_export_follows_the_executed_motion_and_reads_back(recorded, tmp_path):
     """The LeRobot v3.0 export's frames follow the executed motion, and the dataset reads back. Slow: a whole
     recorded episode under ag up, then ag export end to end."""
@@ -192,6 +193,7 @@ def test_v3_export_follows_the_executed_motion_and_reads_back(recorded, tmp_path
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("lerobot-recorded")  # one worker builds the module fixture once
 def test_v21_export_has_the_layout_openpis_lerobot_reads(recorded, tmp_path):
     """Field by field against lerobot 0cf8648 (the revision openpi pins): create_empty_dataset_info,
     DEFAULT_PARQUET_PATH / DEFAULT_VIDEO_PATH, write_episode, write_task, write_episode_stats (no quantiles).
@@ -230,6 +232,7 @@ def test_v21_export_has_the_layout_openpis_lerobot_reads(recorded, tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("lerobot-recorded")  # one worker builds the module fixture once
 def test_the_wrist_camera_sees_what_the_base_view_does_not(recorded):
     """The wrist camera rides on the flange near the TCP and draws another picture than the base view. Slow: it
     needs the module's recorded episode (a whole system under ag up)."""
