@@ -131,8 +131,11 @@ class Trace:
     height: int
 
     @classmethod
-    def of(cls, camera: Camera, waypoints: np.ndarray) -> Trace:
-        pixels, depth = camera.project(densify(np.asarray(waypoints, dtype=np.float64), PATH_SPACING))
+    def of(cls, camera: Camera, waypoints: np.ndarray, dense: np.ndarray | None = None) -> Trace:
+        """``dense``: the waypoints already densified at ``PATH_SPACING`` (the same path seen by several views)."""
+        if dense is None:
+            dense = densify(np.asarray(waypoints, dtype=np.float64), PATH_SPACING)
+        pixels, depth = camera.project(dense)
         return cls(pixels, depth > NEAR, camera.width, camera.height)
 
     def drawn(

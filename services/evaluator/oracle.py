@@ -66,7 +66,7 @@ from services.evaluator.signals import RELEASE_BELOW, predict_signals
 from shared import framing, tasks
 from shared.cameras import Camera, ViewSpec
 from shared.geometry import densify, path_length
-from shared.inset import InsetSpec, Trace, plan_insets
+from shared.inset import PATH_SPACING, InsetSpec, Trace, plan_insets
 from shared.messages import (
     PAPER_WEIGHTS,
     AssessReply,
@@ -264,6 +264,9 @@ class Oracle:
         self._truth_lock = threading.Lock()
         self._geometry: OrderedDict[bytes, ViewGeometry] = OrderedDict()
         self._occluder_cache: OrderedDict[bytes, Occluders] = OrderedDict()
+        self._dense: OrderedDict[bytes, np.ndarray] = (
+            OrderedDict()
+        )  # a step's paths densified once for its views
         self._cameras = framing.FramedCameras()
 
     # -------------------------------------------------------------------------------------- true scores
@@ -437,7 +440,7 @@ class Oracle:
             else None
         )
         camera = self._camera(view, scene, state)
-        traces = {s.id: Trace.of(camera, s.waypoints) for s in segments}
+        traces = {s.id: Trace.of(camera, s.waypoints, self._densified(s.waypoints)) for s in segments}
         paths = {s.id: np.asarray(s.waypoints) for s in segments}
         tcp = None if state is None else np.array(state.tcp.position)
         planned = plan_insets(camera, paths, tcp, self.inset, traces=traces) if tcp is not None else ()
@@ -459,6 +462,20 @@ class Oracle:
             while len(self._geometry) > 64:
                 self._geometry.popitem(last=False)
         return computed
+
+    def _densified(self, waypoints: np.ndarray) -> np.ndarray:
+        """The path as every view's trace samples it (``shared.inset.PATH_SPACING``), computed once per path."""
+        points = np.ascontiguousarray(waypoints, dtype=np.float64)
+        key = points.tobytes()
+        with self._truth_lock:
+            dense = self._dense.get(key)
+        if dense is None:
+            dense = densify(points, PATH_SPACING)
+            with self._truth_lock:
+                self._dense[key] = dense
+                while len(self._dense) > 256:
+                    self._dense.popitem(last=False)
+        return dense
 
     def _camera(self, view: int, scene: SceneSpec | None, state: TwinState | None) -> Camera:
         """The camera the render farm draws ``view`` with in this state (``shared.framing``: on the episode's

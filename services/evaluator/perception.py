@@ -138,7 +138,10 @@ class Occluders:
             names.append(body.name)
             centres.append(where)
             radii.append(bounding_radius(body))
-            inside.append(partial(_inside_body, body, where, turn))
+            # The pose's rotation once per state, not once per line of sight (the same matrix, the same answers).
+            inside.append(
+                partial(_inside_posed, envelope_shape(body), body.size, where, quat_to_matrix(turn))
+            )
         for a, b, radius in arm_capsules(state.joints):
             names.append(None)
             centres.append((a + b) / 2)
@@ -175,20 +178,22 @@ class Occluders:
             if self.names[k] in exclude:
                 continue
             rays = np.flatnonzero(near[k])
-            offset = samples[rays] - self.centres[k]
+            along_rays = samples[rays]
+            offset = along_rays - self.centres[k]
             close = np.einsum("ijk,ijk->ij", offset, offset) <= self.radii[k] ** 2
             if not close.any():
                 continue
             hits = np.zeros(close.shape, dtype=bool)
-            hits[close] = self.inside[k](samples[rays][close])
+            hits[close] = self.inside[k](along_rays[close])
             blocked[rays] |= hits
         return blocked.any(axis=1)
 
 
-def _inside_body(
-    body: BodySpec, position: np.ndarray, orientation: np.ndarray, points: np.ndarray
+def _inside_posed(
+    shape: str, size: list[float], position: np.ndarray, rotation: np.ndarray, points: np.ndarray
 ) -> np.ndarray:
-    return distances(body, position, orientation, points) < 0.0
+    """Which points lie inside a solid envelope (``distances``, with the pose's rotation matrix given)."""
+    return primitive_distances(shape, size, (points - position) @ rotation) < 0.0
 
 
 def _inside_capsule(a: np.ndarray, b: np.ndarray, radius: float, points: np.ndarray) -> np.ndarray:
@@ -313,7 +318,9 @@ def view_geometry(
         separation, nearest = np.full(len(ends), np.inf), np.zeros(len(ends), dtype=int)
     traces = traces or {s.id: Trace.of(camera, s.waypoints) for s in segments}
     # Every path in the whole view and in each inset's source box, in one pass (``shared.inset.drawn_in``).
-    boxes = np.array([(0.0, 0.0, float(camera.width), float(camera.height))] + [i.source for i in insets], float)
+    boxes = np.array(
+        [(0.0, 0.0, float(camera.width), float(camera.height))] + [i.source for i in insets], float
+    )
     lengths, ends_in = drawn_in(
         [traces[s.id] for s in segments], boxes, np.array([1.0] + [i.zoom for i in insets], dtype=np.float64)
     )
