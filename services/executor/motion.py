@@ -219,14 +219,22 @@ def check(trajectory: Trajectory, limits: MotionLimits) -> dict[str, float]:
 def joint_speed(
     trajectory: Trajectory, kin: UR5eKinematics, start: np.ndarray, max_joint_step: float = 0.5
 ) -> float:
-    """Follow the samples with the analytic IK from ``start``; the peak joint speed, rad/s."""
-    start = np.asarray(start, dtype=np.float64)
-    path, reached, _ = kin.ik_path(trajectory.positions, trajectory.orientations, start, max_joint_step)
-    if reached < len(path):
-        raise SafetyError(f"sample {reached} of the segment has no IK solution near the current joints")
-    if len(path) < 2:
-        return 0.0
-    return float(np.abs(np.diff(path, axis=0)).max()) / trajectory.dt
+    """Follow the samples with the analytic IK from ``start``; the peak joint speed, rad/s.
+
+    Pose by pose with the library's IK, not the batch (``UR5eKinematics.ik_paths``): the peak sets how much a
+    segment is slowed, the simulated world's physics is chaotic, and the batch's solutions differ in the 12th digit
+    (with it, 5 of 80 seeded study episodes took other steps, all in tasks that turn the tool).
+    """
+    q = np.asarray(start, dtype=np.float64)
+    peak = 0.0
+    for k, (p, o) in enumerate(zip(trajectory.positions, trajectory.orientations, strict=True)):
+        solution = kin.ik(p, o, q, max_joint_step)
+        if solution is None:
+            raise SafetyError(f"sample {k} of the segment has no IK solution near the current joints")
+        if k:
+            peak = max(peak, float(np.abs(solution - q).max()) / trajectory.dt)
+        q = solution
+    return peak
 
 
 def plan_within_limits(
