@@ -18,7 +18,7 @@ from typing import NamedTuple
 import numpy as np
 import ur_analytic_ik
 
-from shared.geometry import invert, matrix_pose, pose_matrices, pose_matrix
+from shared.geometry import invert, matrix_pose, pose_matrix
 
 # Universal Robots' published DH parameters for the UR5e (docs/robot.md).
 DH_A = (0.0, -0.425, -0.3922, 0.0, 0.0, 0.0)
@@ -197,43 +197,23 @@ class UR5eKinematics:
     ) -> np.ndarray | None:
         """``ik`` for a TCP pose given as a 4x4 world matrix (vectorized over the analytic solutions).
 
-        Kept to a dozen array operations: it runs once per waypoint of every filtered candidate.
+        Kept to a dozen array operations: it runs once per waypoint of every validated and executed segment.
         """
         solutions = self._solutions(world_tcp)
         if not len(solutions):
             return None
-        delta = (solutions - near + math.pi) % _TWO_PI - math.pi  # NaN rows (degenerate solutions) stay NaN
-        shifted = near + delta
-        # A shift past a limit: the unshifted solution (within +-pi) is always inside the limits.
-        beyond = np.abs(shifted) > JOINT_UPPER
-        if beyond.any():
-            shifted = np.where(beyond, solutions, shifted)
-            delta = shifted - near
-        step = np.abs(delta)
-        cost = step @ _IK_WEIGHTS
-        if max_step is not None:
-            cost[step.max(axis=1) > max_step] = np.inf
-        cost[np.isnan(cost)] = np.inf
-        best = int(np.argmin(cost))
-        if cost[best] == np.inf:
-            return None
-        return shifted[best]
-
-    def ik_path(
-        self, positions: np.ndarray, orientations: np.ndarray, near: np.ndarray, max_step: float | None = None
-    ) -> tuple[np.ndarray, int, bool]:
-        """``ik_paths`` for one path of TCP positions (n, 3) and orientations (n, 4): its joints (n, 6), the first
-        pose it has no solution for (n when none) and whether that was a joint jump."""
-        paths = self.ik_paths(pose_matrices(positions, orientations)[None], near, max_step)
-        return paths.joints[0], int(paths.reached[0]), bool(paths.jumped[0])
+        chosen, allowed, _ = _choose_nearest(
+            solutions[None], np.asarray(near, dtype=np.float64)[None], max_step
+        )
+        return chosen[0] if allowed[0] else None
 
     def ik_paths(self, world_tcps: np.ndarray, near: np.ndarray, max_step: float | None = None) -> IKPaths:
         """``ik_matrix`` along many paths at once: each pose's solution nearest the one before it, from ``near``.
 
         ``world_tcps`` is (b, n, 4, 4): b paths of n TCP poses (pad a shorter path with NaN poses: it ends there).
-        ``near`` is (6,) or (b, 6). The same choice as ``ik_matrix`` pose by pose (shift by 2*pi toward the previous
-        solution, unshifted past a limit, weighted nearest, ``max_step`` per joint), made for every path in one
-        array operation per pose on every branch from ``ik_solutions_batch``.
+        ``near`` is (6,) or (b, 6). ``ik_matrix``'s choice pose by pose (``_choose_nearest``: shift by 2*pi toward
+        the previous solution, unshifted past a limit, weighted nearest, ``max_step`` per joint), made for every
+        path at once on every branch from ``ik_solutions_batch``.
         """
         world_tcps = np.asarray(world_tcps, dtype=np.float64)
         paths, poses = world_tcps.shape[:2]
@@ -244,29 +224,43 @@ class UR5eKinematics:
         jumped = np.zeros(paths, dtype=bool)
         current = np.broadcast_to(np.asarray(near, dtype=np.float64), (paths, 6)).copy()
         active = np.ones(paths, dtype=bool)
-        rows = np.arange(paths)
         for k in range(poses):
-            here = solutions[:, k]
-            delta = (here - current[:, None] + math.pi) % _TWO_PI - math.pi
-            shifted = current[:, None] + delta
-            beyond = np.abs(shifted) > JOINT_UPPER
-            shifted = np.where(beyond, here, shifted)
-            step = np.abs(shifted - current[:, None])
-            cost = step @ _IK_WEIGHTS
-            cost[np.isnan(cost)] = np.inf
-            allowed = cost if max_step is None else np.where(step.max(axis=2) > max_step, np.inf, cost)
-            best = np.argmin(allowed, axis=1)
-            found = allowed[rows, best] < np.inf
-            failed = active & ~found
+            chosen, allowed, exists = _choose_nearest(solutions[:, k], current, max_step)
+            failed = active & ~allowed
             if failed.any():
                 reached[failed] = k
-                jumped[failed] = (cost[failed] < np.inf).any(axis=1)
-                active &= found
+                jumped[failed] = exists[failed]
+                active &= allowed
                 if not active.any():
                     break
-            current = np.where(active[:, None], shifted[rows, best], current)
+            current = np.where(active[:, None], chosen, current)
             joints[active, k] = current[active]
         return IKPaths(joints, reached, jumped)
+
+
+def _choose_nearest(
+    solutions: np.ndarray, near: np.ndarray, max_step: float | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The IK choice of ``ik_matrix`` and ``ik_paths``, for b rows at once: of each row's solutions (b, m, 6; NaN
+    rows: degenerate), the one nearest that row's ``near`` (b, 6) by weighted joint travel, each joint shifted by
+    2*pi toward it, unshifted past a limit; with ``max_step`` none that moves a joint further. Returns the chosen
+    solutions (b, 6), whether a row has one allowed (b,) and whether it has any at all, ``max_step`` aside (b,).
+    """
+    near = near[:, None]
+    delta = (solutions - near + math.pi) % _TWO_PI - math.pi  # NaN rows (degenerate solutions) stay NaN
+    shifted = near + delta
+    # A shift past a limit: the unshifted solution (within +-pi) is always inside the limits.
+    beyond = np.abs(shifted) > JOINT_UPPER
+    if beyond.any():
+        shifted = np.where(beyond, solutions, shifted)
+        delta = np.where(beyond.any(axis=(1, 2))[:, None, None], shifted - near, delta)
+    step = np.abs(delta)
+    cost = step @ _IK_WEIGHTS
+    cost[np.isnan(cost)] = np.inf
+    allowed = cost if max_step is None else np.where(step.max(axis=2) > max_step, np.inf, cost)
+    rows = np.arange(len(solutions))
+    best = np.argmin(allowed, axis=1)
+    return shifted[rows, best], allowed[rows, best] < np.inf, (cost < np.inf).any(axis=1)
 
 
 def _box(
