@@ -43,13 +43,12 @@ from typing import Any
 
 import setproctitle
 
+from shared.service import PARENT_ENV
+
 log = logging.getLogger("ag")
 
 SERVICES = ("twin", "executor", "perception", "render", "evaluator", "fusion", "control")
 SPAWN_ENV = "AG_SPAWN"  # "exec": no fork server
-_PARENT_ENV = (
-    "AG_PARENT_PID"  # shared.service.PARENT_ENV (not imported here: the server imports before its ready)
-)
 
 
 # ----------------------------------------------------------------------------------------------- the server
@@ -74,8 +73,8 @@ def _child(request: dict[str, Any]) -> None:
     # Services never write results to stdout; native libraries do (pybullet): the supervisor's stderr, as exec'd.
     os.dup2(2, 1)
     env = dict(request["env"])
-    if _PARENT_ENV in env:
-        env[_PARENT_ENV] = str(os.getppid())  # the server: it lives exactly as long as the supervisor
+    if PARENT_ENV in env:
+        env[PARENT_ENV] = str(os.getppid())  # the server: it lives exactly as long as the supervisor
     # What ps and top show: the service's own command line, not the server's (before the environment changes:
     # the title takes the space of the server's argv and environment strings).
     setproctitle.setproctitle(" ".join([sys.executable, "-m", request["module"], *request["argv"]]))
@@ -153,9 +152,6 @@ class ForkedProcess:
         if self.returncode is not None:
             raise ProcessLookupError(f"process {self.pid} has ended")
         self._server.signal(self.pid, sig)
-
-    def terminate(self) -> None:
-        self.send_signal(signal.SIGTERM)
 
     def kill(self) -> None:
         self.send_signal(signal.SIGKILL)

@@ -20,7 +20,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from services.cli.forkserver import ForkedProcess, ForkServer
+from services.cli.forkserver import SERVICES, ForkedProcess, ForkServer
 from shared import keys
 from shared.bus import Bus
 from shared.config import ZenohSettings
@@ -70,15 +70,7 @@ class Supervisor:
         config: ProjectConfig,
         config_path: Path,
         overrides: list[str],
-        services: tuple[str, ...] = (
-            "twin",
-            "executor",
-            "perception",
-            "render",
-            "evaluator",
-            "fusion",
-            "control",
-        ),
+        services: tuple[str, ...] = SERVICES,
         listen_hub: bool = True,
     ) -> None:
         self.config = config
@@ -89,9 +81,8 @@ class Supervisor:
         self.children: list[Child] = []
         self.hub: Bus | None = None
         self._watchers: list[asyncio.Task[None]] = []
-        self.forks: ForkServer | None = (
-            None  # services forked from one process that imported them (forkserver.py)
-        )
+        # Services forked from one process that imported them (forkserver.py).
+        self.forks: ForkServer | None = None
         self.stopping = False
         self.secret = os.environ.get(config.security.token_secret_env) or new_secret()
 
@@ -107,7 +98,7 @@ class Supervisor:
             ("fusion", c.fusion.instance),
             ("control", c.control.instance),
         ]
-        base_env = {k: v for k, v in os.environ.items() if k != c.security.token_secret_env}
+        base_env = self._environment()
         base_env[PARENT_ENV] = str(os.getpid())
         children = []
         for service, instance in layout:
@@ -130,6 +121,10 @@ class Supervisor:
             children.append(Child(service, instance, args, env))
         return children
 
+    def _environment(self) -> dict[str, str]:
+        """This process's environment without the token secret: what every child and the fork server start from."""
+        return {k: v for k, v in os.environ.items() if k != self.config.security.token_secret_env}
+
     async def start(self) -> None:
         hub_endpoints = [e for e in self.config.zenoh.connect if e.startswith(_LOCAL)]
         if self.config.zenoh.mode == "peer" and hub_endpoints and self.listen_hub:
@@ -148,8 +143,8 @@ class Supervisor:
             )
         self.hub.watch_alive(None, self._on_alive)
         self.children = self.plan()
-        secret_env = self.config.security.token_secret_env
-        self.forks = await ForkServer.start({k: v for k, v in os.environ.items() if k != secret_env})
+        if any(child.service not in SECRET_HOLDERS for child in self.children):
+            self.forks = await ForkServer.start(self._environment())
         for child in self.children:
             await self._spawn(child)
 

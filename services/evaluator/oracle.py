@@ -264,9 +264,8 @@ class Oracle:
         self._truth_lock = threading.Lock()
         self._geometry: OrderedDict[bytes, ViewGeometry] = OrderedDict()
         self._occluder_cache: OrderedDict[bytes, Occluders] = OrderedDict()
-        self._dense: OrderedDict[bytes, np.ndarray] = (
-            OrderedDict()
-        )  # a step's paths densified once for its views
+        # A step's paths densified once for its eight views.
+        self._dense: OrderedDict[bytes, np.ndarray] = OrderedDict()
         self._cameras = framing.FramedCameras()
 
     # -------------------------------------------------------------------------------------- true scores

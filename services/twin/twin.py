@@ -247,7 +247,7 @@ class DigitalTwin:
             self._segment(proposal, start_position, start_orientation, orientation_target)
             for proposal in request.proposals
         ]
-        poses = [_pose_matrices(segment) for segment in segments]
+        poses = [pose_matrices(segment.waypoints, segment.orientations) for segment in segments]
         # Every candidate's joint path in one pass over the poses (waypoint 0 is where the arm is).
         longest = max((len(p) for p in poses), default=1)
         padded = np.full((len(poses), max(longest - 1, 1), 4, 4), np.nan)  # NaN poses end a shorter path
@@ -777,8 +777,3 @@ class DigitalTwin:
                 force=60,
                 physicsClientId=world.client,
             )
-
-
-def _pose_matrices(segment: Segment) -> np.ndarray:
-    """World TCP matrices (n, 4, 4) of every waypoint."""
-    return pose_matrices(segment.waypoints, segment.orientations)
