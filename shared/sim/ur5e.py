@@ -202,10 +202,24 @@ class UR5eKinematics:
         solutions = self._solutions(world_tcp)
         if not len(solutions):
             return None
-        chosen, allowed, _ = _choose_nearest(
-            solutions[None], np.asarray(near, dtype=np.float64)[None], max_step
-        )
-        return chosen[0] if allowed[0] else None
+        # _choose_nearest's choice for one row, written out: this runs hundreds of times per executed segment (the
+        # joint-speed check), and the batch function's generality costs 16 us a call (57 -> 73 us measured).
+        delta = (solutions - near + math.pi) % _TWO_PI - math.pi  # NaN rows (degenerate solutions) stay NaN
+        shifted = near + delta
+        # A shift past a limit: the unshifted solution (within +-pi) is always inside the limits.
+        beyond = np.abs(shifted) > JOINT_UPPER
+        if beyond.any():
+            shifted = np.where(beyond, solutions, shifted)
+            delta = shifted - near
+        step = np.abs(delta)
+        cost = step @ _IK_WEIGHTS
+        if max_step is not None:
+            cost[step.max(axis=1) > max_step] = np.inf
+        cost[np.isnan(cost)] = np.inf
+        best = int(np.argmin(cost))
+        if cost[best] == np.inf:
+            return None
+        return shifted[best]
 
     def ik_paths(self, world_tcps: np.ndarray, near: np.ndarray, max_step: float | None = None) -> IKPaths:
         """``ik_matrix`` along many paths at once: each pose's solution nearest the one before it, from ``near``.
@@ -241,7 +255,7 @@ class UR5eKinematics:
 def _choose_nearest(
     solutions: np.ndarray, near: np.ndarray, max_step: float | None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The IK choice of ``ik_matrix`` and ``ik_paths``, for b rows at once: of each row's solutions (b, m, 6; NaN
+    """``ik_matrix``'s IK choice for b rows at once (``ik_paths``' step): of each row's solutions (b, m, 6; NaN
     rows: degenerate), the one nearest that row's ``near`` (b, 6) by weighted joint travel, each joint shifted by
     2*pi toward it, unshifted past a limit; with ``max_step`` none that moves a joint further. Returns the chosen
     solutions (b, 6), whether a row has one allowed (b,) and whether it has any at all, ``max_step`` aside (b,).
