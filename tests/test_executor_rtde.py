@@ -54,6 +54,8 @@ from tests.conftest import eventually, health, make_config
 pytestmark = pytest.mark.xdist_group("fake-ur-controller")
 
 SEED = 1
+FAKE_PRIORITY = 70  # SCHED_FIFO of the fake controller's process
+DRIVER_PRIORITY = 40  # SCHED_FIFO of the executor's driver process: below the fake's, above every other test
 TIMEOUT = 30.0
 DT = 1 / 125
 
@@ -68,7 +70,7 @@ def fake(scene) -> Iterator[FakeUR]:
     with FakeUR.start(joints=scene.robot_joints, unlock_delay_s=0.3) as ur:
         # A real controller is a computer of its own: the fake must not be slowed by the suite's other workers (seen:
         # ur_rtde's setTcp unanswered in time while the slow tier ran beside it). As ag bench rtde raises it.
-        ur.raise_priority(70)
+        ur.raise_priority(FAKE_PRIORITY)
         yield ur
 
 
@@ -84,9 +86,11 @@ def rtde(tmp_path: Path, endpoint: str, secret: str, fake: FakeUR) -> Callable[.
             f'executor.rtde.host="{fake.host}"',
             # 2 shared cores: leave the freshness check room for scheduling hiccups of the test machine
             "executor.rtde.stale_after_s=0.5",
-            # The fake controller shares this machine's two cores: a SCHED_FIFO driver would starve it (a real
-            # controller is a computer of its own). `ag bench rtde` measures the real-time loop, the fake raised too.
-            "executor.rtde.realtime_priority=0",
+            # The driver runs at SCHED_FIFO as it does beside a real robot, below the fake controller's 70: the
+            # fake shares this machine's two cores and must not be starved by it (a real controller is a computer
+            # of its own). At normal priority the suite's other workers held the driver off the CPU past the
+            # controller's 100 ms watchdog (1 run in 7 of the fast tier, 1 in 12 beside three busy loops).
+            f"executor.rtde.realtime_priority={DRIVER_PRIORITY}",
             *extra,
         )
 

@@ -22,6 +22,7 @@ import json
 import logging
 import math
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -96,6 +97,16 @@ class DriverProcess:
         except subprocess.TimeoutExpired:
             return False
 
+    def _ending(self) -> str:
+        """How the driver process ended, for the reason: its exit status or the signal that ended it."""
+        try:
+            status = self.process.wait(timeout=2.0)
+        except subprocess.TimeoutExpired:
+            return "its socket closed, the process still runs"
+        if status < 0:
+            return f"signal {signal.Signals(-status).name}"
+        return f"exit status {status}"
+
     def _send(self, message: dict[str, Any]) -> None:
         with self._send_lock:
             self.sock.sendall((json.dumps(message) + "\n").encode())
@@ -108,7 +119,7 @@ class DriverProcess:
             while True:
                 line = self._lines.readline()
                 if not line:
-                    self.lost = self.lost or "the RTDE driver process ended"
+                    self.lost = self.lost or f"the RTDE driver process ended ({self._ending()})"
                     raise SafetyError(f"rtde {op}: {self.lost}")
                 message = json.loads(line)
                 if message.get("event") == "lost":
