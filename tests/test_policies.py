@@ -284,7 +284,9 @@ async def test_the_openpi_client_reads_metadata_sends_the_key_and_survives_a_ser
 
 
 async def test_an_openpi_server_without_the_key_or_that_is_silent_is_a_clear_error(monkeypatch):
-    handler = Scripted(5.0, {"actions": np.ones((2, 7))})
+    # Silent for 1.5 s, five times the client's deadline: a client that kept the connection would read this late
+    # answer (zeros) as the next call's, and the server's stop waits for it.
+    handler = Scripted(1.5, {"actions": np.ones((2, 7))})
     server = OpenPIProtocolServer(handler, api_key="sk-test-0123456789")
     await server.start()
     monkeypatch.setenv("WRONG_KEY", "sk-wrong-000000")
