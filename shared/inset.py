@@ -232,11 +232,12 @@ def _next_inset(
         [traces[key] for key in wanting], np.array(sources), np.array([c[0] for c in crops])
     )
     reads = ends & (lengths >= spec.min_path_px)
+    counts = reads.sum(axis=1).tolist()  # per crop, how many it makes readable: most crops are passed over
     best: tuple[int, tuple[str, tuple[int, int, int, int]], tuple[int, ...]] | None = None
     for k, source in enumerate(sources):  # the first of the most readable, in zoom and then OFFSETS order
-        made = tuple(key for key, ok in zip(wanting, reads[k], strict=True) if ok)
-        if not made or (best is not None and len(made) <= len(best[2])):
+        if counts[k] == 0 or (best is not None and counts[k] <= len(best[2])):
             continue
+        made = tuple(key for key, ok in zip(wanting, reads[k].tolist(), strict=True) if ok)
         if not all(_clear_of(inset.box, source) for inset in planned):
             continue  # an inset already drawn would hide part of what this one magnifies
         corner = next(((name, box) for name, box in free if _clear_of(box, source)), None)

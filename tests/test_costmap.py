@@ -8,13 +8,14 @@ import numpy as np
 import pytest
 
 from services.cli.reference import ReferenceSolver
-from services.evaluator.costmap import scene_cost
+from services.evaluator.costmap import convex_hull, gripper_prisms, scene_cost
 from services.evaluator.oracle import Oracle, approach_potential, stage_progress
 from services.twin.twin import DigitalTwin
 from shared.cameras import load_views
 from shared.geometry import quat_to_matrix
 from shared.messages import Segment
 from shared.settings.evaluator import OracleEvaluatorConfig
+from shared.sim.shapes import primitive_distances, primitive_inside
 from tests.conftest import twin_after
 
 
@@ -155,4 +156,64 @@ def test_a_stage_that_turns_the_held_body_measures_the_way_through_a_gap_only_th
     assert task.stages[1].relation == "align"
     assert stage_progress(task, 1, scene, state, goal)(here) == pytest.approx(
         turned.cost(here), rel=0.05, abs=0.02
+    )
+
+
+def _reference_hull(points: np.ndarray) -> np.ndarray:
+    """The textbook monotone chain, with its turn as a function: what ``convex_hull`` must give point for point."""
+    pts = sorted({(round(float(x), 9), round(float(y), 9)) for x, y in points})
+    if len(pts) < 3:
+        return np.array(pts)
+
+    def turn(o, a, b):
+        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+
+    lower, upper = [], []
+    for p in pts:
+        while len(lower) >= 2 and turn(lower[-2], lower[-1], p) <= 0:
+            lower.pop()
+        lower.append(p)
+    for p in reversed(pts):
+        while len(upper) >= 2 and turn(upper[-2], upper[-1], p) <= 0:
+            upper.pop()
+        upper.append(p)
+    return np.array(lower[:-1] + upper[:-1])
+
+
+def test_the_hull_is_the_monotone_chain_point_for_point():
+    rng = np.random.default_rng(3)
+    cases = [rng.normal(size=(n, 2)) for n in (1, 2, 3, 5, 8, 30) for _ in range(40)]
+    cases += [np.round(rng.normal(size=(12, 2)), 1) for _ in range(40)]  # repeated and collinear points
+    cases.append(np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [1.0, 1.0]]))
+    for points in cases:
+        np.testing.assert_array_equal(convex_hull(points), _reference_hull(points))
+
+
+def test_the_pads_alone_are_the_first_two_of_the_gripper_prisms():
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        position = rng.normal(size=3)
+        orientation = rng.normal(size=4)
+        orientation /= np.linalg.norm(orientation)
+        every = gripper_prisms(position, orientation, 0.05)
+        pads = gripper_prisms(position, orientation, 0.05, palm=False)
+        assert len(every) == 3 and len(pads) == 2
+        for a, b in zip(pads, every[:2], strict=True):
+            np.testing.assert_array_equal(a.polygon, b.polygon)
+            assert (a.bottom, a.top) == (b.bottom, b.top)
+
+
+@pytest.mark.parametrize(
+    "shape, size", [("box", [0.1, 0.2, 0.05]), ("cylinder", [0.04, 0.1]), ("sphere", [0.03])]
+)
+def test_inside_is_a_negative_distance_bit_for_bit(shape, size):
+    rng = np.random.default_rng(5)
+    half = np.array(
+        size if shape == "box" else [size[0], size[0], size[-1] / 2 if shape == "cylinder" else size[0]]
+    )
+    points = rng.uniform(-1.5, 1.5, size=(20000, 3)) * half
+    if shape == "box":  # points on the faces and edges, where a strict test may differ from a rounded one
+        points[:3000] = np.sign(points[:3000]) * half / 2 * (1 + (rng.integers(0, 2, size=(3000, 3)) == 0))
+    np.testing.assert_array_equal(
+        primitive_inside(shape, size, points), primitive_distances(shape, size, points) < 0
     )

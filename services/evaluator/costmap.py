@@ -65,23 +65,20 @@ class Prism:
 
 def convex_hull(points: np.ndarray) -> np.ndarray:
     """Counter-clockwise convex hull of 2-D points (monotone chain)."""
-    pts = sorted({(round(float(x), 9), round(float(y), 9)) for x, y in points})
+    pts = sorted({(round(x, 9), round(y, 9)) for x, y in np.asarray(points, dtype=np.float64).tolist()})
     if len(pts) < 3:
         return np.array(pts)
-
-    def turn(o: tuple[float, float], a: tuple[float, float], b: tuple[float, float]) -> float:
-        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
-
+    # The cross product of (a - o) and (b - o) written out: a function call per turn was most of a hull's time.
     lower: list[tuple[float, float]] = []
     upper: list[tuple[float, float]] = []
-    for p in pts:
-        while len(lower) >= 2 and turn(lower[-2], lower[-1], p) <= 0:
-            lower.pop()
-        lower.append(p)
-    for p in reversed(pts):
-        while len(upper) >= 2 and turn(upper[-2], upper[-1], p) <= 0:
-            upper.pop()
-        upper.append(p)
+    for chain, order in ((lower, pts), (upper, pts[::-1])):
+        for p in order:
+            while len(chain) >= 2:
+                (ox, oy), (ax, ay) = chain[-2], chain[-1]
+                if not (ax - ox) * (p[1] - oy) - (ay - oy) * (p[0] - ox) <= 0:
+                    break
+                chain.pop()
+            chain.append(p)
     return np.array(lower[:-1] + upper[:-1])
 
 
@@ -164,8 +161,11 @@ def tool_prisms(state: TwinState) -> list[Prism]:
     return gripper_prisms(np.array(state.tcp.position), np.array(state.tcp.orientation), state.opening)
 
 
-def gripper_prisms(position: np.ndarray, orientation: np.ndarray, opening: float) -> list[Prism]:
-    """The two finger pads, then the palm, for the TCP at ``position``/``orientation`` and a jaw ``opening``."""
+def gripper_prisms(
+    position: np.ndarray, orientation: np.ndarray, opening: float, palm: bool = True
+) -> list[Prism]:
+    """The two finger pads, then the palm (unless ``palm`` is false: the pads' checks, many per step, need only
+    them), for the TCP at ``position``/``orientation`` and a jaw ``opening``."""
     tcp = pose_matrix(position, orientation)
     half, thick = opening / 2, ur5e.FINGER_THICKNESS
     pad_depth = ur5e.FINGERTIP_BELOW_TCP
@@ -176,7 +176,8 @@ def gripper_prisms(position: np.ndarray, orientation: np.ndarray, opening: float
         ((0.022, thick, pad_depth - palm_low), (0.0, sign * (half + thick / 2), (pad_depth + palm_low) / 2))
         for sign in (1.0, -1.0)
     ]
-    boxes.append(((0.05, 0.11, ur5e.PALM_DEPTH), (0.0, 0.0, palm_low - ur5e.PALM_DEPTH / 2)))
+    if palm:
+        boxes.append(((0.05, 0.11, ur5e.PALM_DEPTH), (0.0, 0.0, palm_low - ur5e.PALM_DEPTH / 2)))
     out = []
     for size, centre in boxes:
         local = _primitive_points("box", list(size)) + np.asarray(centre)

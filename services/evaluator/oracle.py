@@ -211,7 +211,7 @@ def _pads_touch(segment: Segment, body: list[Prism], opening: float) -> bool:
     not at the start: getting the pads off the body is not held against a motion, landing them on it is."""
 
     def touching(index: int) -> bool:
-        pads = gripper_prisms(segment.waypoints[index], segment.orientations[index], opening)[:2]
+        pads = gripper_prisms(segment.waypoints[index], segment.orientations[index], opening, palm=False)
         return not pads_clear(pads, body, slack=0.001)
 
     last = len(segment.waypoints) - 1

@@ -64,7 +64,7 @@ from shared.messages import (
 )
 from shared.settings.evaluator import OracleEvaluatorConfig
 from shared.sim import cell, ur5e
-from shared.sim.shapes import envelope_shape, half_height, primitive_distances
+from shared.sim.shapes import envelope_shape, half_height, primitive_distances, primitive_inside
 from shared.tasks import TaskSpec, body_pose
 
 RAY_STEP = 0.01  # metres between occlusion samples along a line of sight
@@ -173,7 +173,7 @@ class Occluders:
         )
         gap = np.linalg.norm(eye + along[:, :, None] * ray[None, :, :] - self.centres[:, None, :], axis=2)
         near = gap <= self.radii[:, None]
-        blocked = np.zeros(samples.shape[:2], dtype=bool)
+        blocked = np.zeros(len(points), dtype=bool)
         for k in np.flatnonzero(near.any(axis=1)):
             if self.names[k] in exclude:
                 continue
@@ -185,15 +185,15 @@ class Occluders:
                 continue
             hits = np.zeros(close.shape, dtype=bool)
             hits[close] = self.inside[k](along_rays[close])
-            blocked[rays] |= hits
-        return blocked.any(axis=1)
+            blocked[rays[hits.any(axis=1)]] = True
+        return blocked
 
 
 def _inside_posed(
     shape: str, size: list[float], position: np.ndarray, rotation: np.ndarray, points: np.ndarray
 ) -> np.ndarray:
     """Which points lie inside a solid envelope (``distances``, with the pose's rotation matrix given)."""
-    return primitive_distances(shape, size, (points - position) @ rotation) < 0.0
+    return primitive_inside(shape, size, (points - position) @ rotation)
 
 
 def _inside_capsule(a: np.ndarray, b: np.ndarray, radius: float, points: np.ndarray) -> np.ndarray:

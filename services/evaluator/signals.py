@@ -59,7 +59,7 @@ def predict_signals(
         distance = grip_distance(body, position, orientation, end_position)
         # The object must be between the open fingers, not under one: a pad resting on a rim is allowed contact
         # in the twin but pushes the object away in the world (observed: a cup shoved 4 mm, the grasp missed).
-        pads = gripper_prisms(end_position, end_orientation, ur5e.MAX_OPENING)[:2]
+        pads = gripper_prisms(end_position, end_orientation, ur5e.MAX_OPENING, palm=False)
         around = pads_clear(pads, body_prisms(body, position, orientation))
         if state.attached is None and distance <= GRASP_REACH - GRASP_MARGIN and around:
             return PredictedSignals("close", done.stage_transition, done.task_complete)

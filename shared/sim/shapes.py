@@ -71,6 +71,20 @@ def primitive_distances(shape: str, size: np.ndarray | list[float], local: np.nd
     return np.linalg.norm(local, axis=-1) - size[..., 0]
 
 
+def primitive_inside(shape: str, size: np.ndarray | list[float], local: np.ndarray) -> np.ndarray:
+    """Whether each point of ``local`` lies strictly inside the primitive: ``primitive_distances(...) < 0``, without
+    the distances. A box's or a cylinder's distance is negative exactly when every term ``a - b`` of it is, and for
+    finite doubles ``a - b < 0`` exactly when ``a < b``: the two agree bit for bit, at a third of the cost."""
+    size = np.asarray(size, dtype=np.float64)
+    if shape == "box":
+        return np.all(np.abs(local) < size[..., :3] / 2, axis=-1)
+    if shape == "cylinder":
+        return (np.hypot(local[..., 0], local[..., 1]) < size[..., 0]) & (
+            np.abs(local[..., 2]) < size[..., 1] / 2
+        )
+    return primitive_distances(shape, size, local) < 0.0
+
+
 class _CompoundParts:
     """A compound's solid parts as stacked arrays, per primitive shape (for many points at once)."""
 
