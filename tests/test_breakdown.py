@@ -62,5 +62,14 @@ async def test_every_stage_of_a_step_is_measured_and_the_report_breaks_the_steps
     assert table["total"]["steps"] == len(counted)
     document = report.write(records, tmp_path / "report")
     assert document["step_breakdown"] == table
+    task = document["time_by_task"][records[0].task]
+    assert task["episodes"] == 1 and task["steps"] == len(counted)
+    assert task["step_s"] == round(sum(s.timings_ms["total_ms"] for s in counted) / 1000, 2)
+    assert (
+        task["execute_s"]
+        == round(sum(s.timings_ms.get("execute.executor_ms", 0) for s in counted) / 1000, 2)
+        > 0
+    )
+    assert task["validate_s"] > 0
     text = (tmp_path / "report" / "report.md").read_text()
     assert "## Where a step's time goes" in text and "| oracle |" in text and "| hops |" in text

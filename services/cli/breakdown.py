@@ -131,6 +131,33 @@ def breakdown(records: list[EpisodeRecord]) -> dict[str, dict[str, Any]]:
     return out
 
 
+def by_task(records: list[EpisodeRecord]) -> dict[str, dict[str, Any]]:
+    """Per task: its episodes and counted steps, and the seconds its steps took in all (``step_s``), of which the
+    executor's execution (``execute_s``) and the twin's validation (``validate_s``), both the worlds' physics. The
+    steps of one task run one after another, so ``step_s`` is how long the task held its cell; which tasks a study's
+    time goes to (plan-ahead overlaps execution with the next step, so the parts may add up to more)."""
+    out: dict[str, dict[str, Any]] = {}
+    for record in records:
+        row = out.setdefault(
+            record.task, {"episodes": 0, "steps": 0, "step_s": 0.0, "execute_s": 0.0, "validate_s": 0.0}
+        )
+        row["episodes"] += 1
+        for step in record.steps:
+            if step.outcome.startswith("discarded"):
+                continue
+            row["steps"] += 1
+            for key, timing in (
+                ("step_s", "total_ms"),
+                ("execute_s", "execute.executor_ms"),
+                ("validate_s", "validate.twin_ms"),
+            ):
+                row[key] += step.timings_ms.get(timing, 0.0) / 1000
+    for row in out.values():
+        for key in ("step_s", "execute_s", "validate_s"):
+            row[key] = round(row[key], 2)
+    return dict(sorted(out.items()))
+
+
 def markdown(table: dict[str, dict[str, Any]]) -> list[str]:
     """The breakdown as a report section (nothing when no step carried timings)."""
     if not table:

@@ -436,6 +436,7 @@ def write(
         "results": results(records),
         "summary": _step_summaries(records),
         "step_breakdown": breakdown.breakdown(records),
+        "time_by_task": breakdown.by_task(records),
         "mechanisms": mechanisms.mechanisms(records),
         "recovery": recovery.recovery(records),
         "simulation": True,

@@ -377,7 +377,17 @@ def main(argv: list[str], prog: str = "ag bench tasks") -> int:
             latest.unlink(missing_ok=True)
             latest.symlink_to(run_id)
         if args.json:
-            keep = ("run", "results", "out", "summary", "step_breakdown", "episodes", "commit", "stopped")
+            keep = (
+                "run",
+                "results",
+                "out",
+                "summary",
+                "step_breakdown",
+                "time_by_task",
+                "episodes",
+                "commit",
+                "stopped",
+            )
             print(json.dumps({key: document[key] for key in keep}))
         else:
             print(Path(document["out"], "report.md").read_text())
