@@ -10,6 +10,7 @@ import pybullet as pb
 import pytest
 
 from services.cli.bench import filter as filter_bench
+from services.cli.bench import physics as physics_bench
 from services.twin.twin import DigitalTwin
 from shared import tasks, tokens
 from shared.errors import MessageError, StaleStateError, TokenError
@@ -277,6 +278,27 @@ def test_the_filter_benchmark_reports_its_median(capsys):
     # The benchmark's scene is seeded: some candidates are feasible, so a validation was timed (validate_ms is
     # None only where none was).
     assert result["outcomes"].get("ok", 0) >= 1 and result["validate_ms"] > 0, result
+
+
+def test_the_physics_benchmark_times_a_step_of_each_world_and_the_waters_what_ifs(capsys):
+    assert (
+        physics_bench.main(
+            ["--json", "--tasks", "sponge_stacking,water_pouring", "--settle", "5", "--steps", "5"]
+        )
+        == 0
+    )
+    result = json.loads(capsys.readouterr().out)
+    sponge, water = result["tasks"]["sponge_stacking"], result["tasks"]["water_pouring"]
+    assert sponge["particles"] == 0 and "what_if" not in sponge and sponge["us_per_step"] > 0
+    assert water["particles"] == 120 and water["contacts"] > sponge["contacts"]
+    assert set(water["what_if"]) == set(physics_bench.WHAT_IFS)
+    assert water["what_if"]["half_the_particles"]["particles"] == 60
+    assert result["command"].startswith("ag bench physics") and len(result["commit"]) == 40
+
+
+def test_the_physics_benchmark_names_an_unknown_task(capsys):
+    assert physics_bench.main(["--tasks", "nosuch"]) != 0
+    assert "nosuch" in capsys.readouterr().err
 
 
 def test_rcrm_keeps_the_grasp_alignment_and_drops_only_the_held_objects_rigid_transfer(twin):

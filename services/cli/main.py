@@ -3,7 +3,7 @@
     ag up | demo | tasks                        run the system, one episode, the task list
     ag check-tasks | replay | refine | export | real2sim | home | fake-ur | policy-server
     ag vlm probe --evaluator NAME               a VLM endpoint's checks before an episode runs on it
-    ag bench tasks | compare | render | latency | episode | filter | rtde | api | legibility | aruco
+    ag bench tasks | compare | render | latency | episode | filter | physics | rtde | api | legibility | aruco
 
 Every command is a module of ``services.cli`` with ``main(argv, prog) -> int``, its own ``--help``, ``--config`` /
 ``$AG_CONFIG`` and ``--set``, and the exit codes of ``services.cli.common`` (0 ok, 1 failed, 2 bad input, 130
@@ -49,6 +49,10 @@ BENCHES = {
     "latency": ("services.cli.bench.latency", "a decision step's latency against its critical path"),
     "episode": ("services.cli.bench.episode", "one episode's wall time, serial against plan-ahead"),
     "filter": ("services.cli.bench.filter", "the twin's feasibility filter and validation time"),
+    "physics": (
+        "services.cli.bench.physics",
+        "one physics step of each task's world, and the water's what-ifs",
+    ),
     "legibility": (
         "services.cli.bench.legibility",
         "can a model read the views: label collisions, legible candidates, workspace framing",
