@@ -24,10 +24,12 @@ import json
 import statistics
 import time
 from collections.abc import Callable
+from typing import Any
 
 from services.cli.common import EXIT_OK, load_average, provenance, run, tool_parser
 from shared import tasks
 from shared.errors import AGError
+from shared.messages import SceneSpec
 from shared.sim.bullet import pb
 from shared.sim.world import World
 
@@ -61,9 +63,9 @@ WHAT_IFS: dict[str, Callable[[World], None]] = {
 
 
 def measure(
-    scene: object, settle: int, steps: int, change: Callable[[World], None] | None = None
-) -> dict[str, object]:
-    world = World(scene)  # type: ignore[arg-type]
+    scene: SceneSpec, settle: int, steps: int, change: Callable[[World], None] | None = None
+) -> dict[str, Any]:
+    world = World(scene)
     try:
         if change is not None:
             change(world)
@@ -108,7 +110,7 @@ def _bench(args: argparse.Namespace, argv: list[str]) -> int:
     unknown = sorted(set(names) - set(tasks.task_names()))
     if unknown or not names:
         raise AGError(f"--tasks: unknown task(s) {unknown}; expected names from {tasks.task_names()} or all")
-    rows: dict[str, dict[str, object]] = {}
+    rows: dict[str, dict[str, Any]] = {}
     for name in names:
         scene = tasks.load_task(name).reset(args.seed)
         row = measure(scene, args.settle, args.steps)
@@ -133,7 +135,7 @@ def _bench(args: argparse.Namespace, argv: list[str]) -> int:
             f"{name:20s} {row['us_per_step']:9.1f} us a step  ({row['bodies']} bodies, {row['particles']} particles, "
             f"{row['contacts']} contacts)"
         )
-        for label, other in row.get("what_if", {}).items():  # type: ignore[union-attr]
+        for label, other in row.get("what_if", {}).items():
             print(f"  what if {label:22s} {other['us_per_step']:9.1f} us a step")
     print("(2 shared cores: noisy)")
     return EXIT_OK
