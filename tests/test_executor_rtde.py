@@ -89,7 +89,7 @@ def rtde(tmp_path: Path, endpoint: str, secret: str, fake: FakeUR) -> Callable[.
             # The driver runs at SCHED_FIFO as it does beside a real robot, below the fake controller's 70: the
             # fake shares this machine's two cores and must not be starved by it (a real controller is a computer
             # of its own). At normal priority the suite's other workers held the driver off the CPU past the
-            # controller's 100 ms watchdog (1 run in 7 of the fast tier, 1 in 12 beside three busy loops).
+            # controller's 100 ms watchdog (1 run in 7 of the fast tier; docs/results/issue29-seventh/).
             f"executor.rtde.realtime_priority={DRIVER_PRIORITY}",
             *extra,
         )
