@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from shared.config import PROJECT_ROOT, resolve_path
-from shared.errors import AGError
+from shared.errors import AGError, TaskError
 
 # Imported where used: a light tool (the fake UR controller) starts without the settings' models.
 if TYPE_CHECKING:
@@ -77,6 +77,19 @@ def read_store(args: argparse.Namespace, config: ProjectConfig) -> EpisodeStore:
     from services.control.store import EpisodeStore
 
     return EpisodeStore.existing(resolve_path(args.store or config.control.store))
+
+
+def task_list(spec: str) -> list[str]:
+    """A ``--tasks`` value: ``all`` (every task file) or comma-separated names, each loaded once here so that an
+    unknown one is bad input (exit 2, naming it and the known ones) before anything runs."""
+    from shared import tasks  # imported where used: a light tool starts without the task files' models
+
+    names = tasks.task_names() if spec == "all" else [n.strip() for n in spec.split(",") if n.strip()]
+    if not names:
+        raise TaskError(f"--tasks {spec!r}: no task named (comma-separated names, or all)")
+    for name in names:
+        tasks.load_task(name)
+    return names
 
 
 def run(prog: str, body: Callable[[], int]) -> int:

@@ -35,6 +35,7 @@ from services.cli.common import (
     load_config,
     print_result,
     run,
+    task_list,
     tool_parser,
 )
 from services.perception.aruco import ArucoSource, marker_image, marker_in_body
@@ -427,9 +428,7 @@ def main(argv: list[str], prog: str) -> int:
 
     def body() -> int:
         config = load_config(args)[0]
-        names = tasks.task_names() if args.tasks == "all" else [t.strip() for t in args.tasks.split(",")]
-        for name in names:
-            tasks.load_task(name)  # an unknown name fails here, with its message
+        names = task_list(args.tasks)  # an unknown name fails here, with its message
         views = load_views(PROJECT_ROOT / config.render.views_file)
         if args.cameras != "all":
             try:

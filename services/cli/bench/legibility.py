@@ -63,6 +63,7 @@ from services.cli.common import (
     print_result,
     provenance,
     run,
+    task_list,
     tool_parser,
 )
 from services.cli.reference import ReferenceSolver, ScriptFailure
@@ -482,13 +483,7 @@ def main(argv: list[str], prog: str = "ag bench legibility") -> int:
 
     def body() -> int:
         config, _ = load_config(args)
-        names = (
-            tasks.task_names()
-            if args.tasks == "all"
-            else [t.strip() for t in args.tasks.split(",") if t.strip()]
-        )
-        for name in names:
-            tasks.load_task(name)  # an unknown task is bad input (exit 2) before anything runs
+        names = task_list(args.tasks)  # an unknown task is bad input (exit 2) before anything runs
         fine = None
         if args.fine_views:
             kinds = frozenset(k.strip() for k in args.fine_stages.split(",") if k.strip())

@@ -26,9 +26,8 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from services.cli.common import EXIT_OK, load_average, provenance, run, tool_parser
+from services.cli.common import EXIT_OK, load_average, provenance, run, task_list, tool_parser
 from shared import tasks
-from shared.errors import AGError
 from shared.messages import SceneSpec
 from shared.sim.bullet import pb
 from shared.sim.world import World
@@ -70,11 +69,12 @@ def measure(
         if change is not None:
             change(world)
         world.step(settle)
+        block = max(1, steps // BLOCKS)
         per_step = []
         for _ in range(BLOCKS):
             started = time.perf_counter()
-            world.step(max(1, steps // BLOCKS))
-            per_step.append((time.perf_counter() - started) / max(1, steps // BLOCKS) * 1e6)
+            world.step(block)
+            per_step.append((time.perf_counter() - started) / block * 1e6)
         return {
             "us_per_step": round(statistics.median(per_step), 1),
             "bodies": pb.getNumBodies(physicsClientId=world.client),
@@ -104,14 +104,8 @@ def main(argv: list[str], prog: str = "ag bench physics") -> int:
 
 
 def _bench(args: argparse.Namespace, argv: list[str]) -> int:
-    names = (
-        tasks.task_names() if args.tasks == "all" else [n.strip() for n in args.tasks.split(",") if n.strip()]
-    )
-    unknown = sorted(set(names) - set(tasks.task_names()))
-    if unknown or not names:
-        raise AGError(f"--tasks: unknown task(s) {unknown}; expected names from {tasks.task_names()} or all")
     rows: dict[str, dict[str, Any]] = {}
-    for name in names:
+    for name in task_list(args.tasks):
         scene = tasks.load_task(name).reset(args.seed)
         row = measure(scene, args.settle, args.steps)
         if scene.particles is not None:

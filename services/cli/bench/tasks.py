@@ -42,6 +42,7 @@ from services.cli.common import (
     load_average,
     provenance,
     run,
+    task_list,
     tool_parser,
 )
 from services.cli.supervisor import Supervisor
@@ -69,11 +70,7 @@ class Job:
 
 
 def plan(args: argparse.Namespace, config: ProjectConfig) -> list[Job]:
-    names = (
-        tasks.task_names() if args.tasks == "all" else [t.strip() for t in args.tasks.split(",") if t.strip()]
-    )
-    for name in names:
-        tasks.load_task(name)  # a clear error for an unknown task, before anything starts
+    names = task_list(args.tasks)  # a clear error for an unknown task, before anything starts
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     policies = {p.name: p for p in config.policies}
     known = [*VARIANTS, *(f"{POLICY_PREFIX}{name}" for name in policies)]
